@@ -1,0 +1,127 @@
+//! Run-time CPU feature detection and the [`Isa`] token that kernels dispatch on.
+//!
+//! An [`Isa`] value can only be obtained for an instruction set the running CPU supports,
+//! so a kernel that receives one may use that instruction set without further checks.
+
+use std::sync::OnceLock;
+
+/// The instruction-set families the kernels have code paths for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum IsaKind {
+    /// Plain Rust, one element at a time: the reference twin of every kernel.
+    Scalar,
+    /// x86-64 AVX2 + FMA + F16C, 8 f32 lanes.
+    Avx2,
+    /// x86-64 AVX-512 F/BW/DQ/VL, 16 f32 lanes.
+    Avx512,
+    /// AArch64 Advanced SIMD, 4 f32 lanes.
+    Neon,
+}
+
+impl IsaKind {
+    /// Lower-case name as accepted by `M2TOK_ISA` and printed by benches.
+    pub fn name(self) -> &'static str {
+        match self {
+            IsaKind::Scalar => "scalar",
+            IsaKind::Avx2 => "avx2",
+            IsaKind::Avx512 => "avx512",
+            IsaKind::Neon => "neon",
+        }
+    }
+
+    /// Parses a name as produced by [`IsaKind::name`].
+    pub fn from_name(s: &str) -> Option<IsaKind> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "scalar" | "portable" => Some(IsaKind::Scalar),
+            "avx2" => Some(IsaKind::Avx2),
+            "avx512" | "avx-512" => Some(IsaKind::Avx512),
+            "neon" => Some(IsaKind::Neon),
+            _ => None,
+        }
+    }
+
+    fn supported(self) -> bool {
+        match self {
+            IsaKind::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            IsaKind::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                    && std::arch::is_x86_feature_detected!("f16c")
+            }
+            #[cfg(target_arch = "x86_64")]
+            IsaKind::Avx512 => {
+                IsaKind::Avx2.supported()
+                    && std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+            }
+            #[cfg(target_arch = "aarch64")]
+            IsaKind::Neon => std::arch::is_aarch64_feature_detected!("neon"),
+            #[allow(unreachable_patterns)]
+            _ => false,
+        }
+    }
+}
+
+/// Proof that the CPU supports an instruction set; kernels take it to choose a code path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Isa(IsaKind);
+
+impl Isa {
+    /// The scalar reference path, available everywhere.
+    pub const SCALAR: Isa = Isa(IsaKind::Scalar);
+
+    /// The instruction set named, if this CPU supports it.
+    pub fn new(kind: IsaKind) -> Option<Isa> {
+        kind.supported().then_some(Isa(kind))
+    }
+
+    /// The best supported instruction set, or the one named by the environment variable
+    /// `M2TOK_ISA` (`scalar`, `avx2`, `avx512`, `neon`) when that one is supported.
+    /// Detected once per process.
+    pub fn detect() -> Isa {
+        static DETECTED: OnceLock<Isa> = OnceLock::new();
+        *DETECTED.get_or_init(|| {
+            if let Some(kind) = std::env::var("M2TOK_ISA")
+                .ok()
+                .and_then(|s| IsaKind::from_name(&s))
+                && let Some(isa) = Isa::new(kind)
+            {
+                return isa;
+            }
+            Isa::best()
+        })
+    }
+
+    /// The widest supported instruction set, ignoring `M2TOK_ISA`.
+    pub fn best() -> Isa {
+        [IsaKind::Avx512, IsaKind::Avx2, IsaKind::Neon]
+            .into_iter()
+            .find_map(Isa::new)
+            .unwrap_or(Isa::SCALAR)
+    }
+
+    /// Every instruction set this CPU supports, scalar first.
+    pub fn all_supported() -> impl Iterator<Item = Isa> {
+        [
+            IsaKind::Scalar,
+            IsaKind::Avx2,
+            IsaKind::Avx512,
+            IsaKind::Neon,
+        ]
+        .into_iter()
+        .filter_map(Isa::new)
+    }
+
+    /// Which family this is.
+    pub fn kind(self) -> IsaKind {
+        self.0
+    }
+
+    /// Lower-case name of the family.
+    pub fn name(self) -> &'static str {
+        self.0.name()
+    }
+}

@@ -1,0 +1,67 @@
+//! The error every kernel returns when its shapes do not fit together.
+
+/// A kernel was called with buffers whose sizes disagree with the stated shapes.
+/// Kernels check shapes once, at their boundary, and never read or write out of bounds.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum KernelError {
+    /// A buffer's length differs from what the shapes require.
+    #[error("{kernel}: {what} has {got} elements, expected {expected}")]
+    Len {
+        /// The kernel that rejected the call.
+        kernel: &'static str,
+        /// Which argument.
+        what: &'static str,
+        /// Its length.
+        got: usize,
+        /// The length the shapes require.
+        expected: usize,
+    },
+    /// Shapes that cannot work together (zero sizes, indivisible heads, bad blocks).
+    #[error("{kernel}: {reason}")]
+    Shape {
+        /// The kernel that rejected the call.
+        kernel: &'static str,
+        /// What is wrong.
+        reason: &'static str,
+    },
+    /// The requested code path does not exist on this CPU.
+    #[error("{kernel}: not available on this CPU: {reason}")]
+    Unsupported {
+        /// The kernel that rejected the call.
+        kernel: &'static str,
+        /// What is missing.
+        reason: &'static str,
+    },
+}
+
+/// Checks `got == expected`, naming the argument on failure.
+pub(crate) fn check_len(
+    kernel: &'static str,
+    what: &'static str,
+    got: usize,
+    expected: usize,
+) -> Result<(), KernelError> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(KernelError::Len {
+            kernel,
+            what,
+            got,
+            expected,
+        })
+    }
+}
+
+/// Fails with `reason` unless `ok`.
+pub(crate) fn check(
+    kernel: &'static str,
+    ok: bool,
+    reason: &'static str,
+) -> Result<(), KernelError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(KernelError::Shape { kernel, reason })
+    }
+}

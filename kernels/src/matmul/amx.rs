@@ -1,0 +1,350 @@
+//! AMX BF16 matrix products for prefill-sized inputs (x86-64 with AMX-TILE + AMX-BF16).
+//!
+//! Activations are rounded to bfloat16 and weights expanded to bfloat16; the tiles
+//! accumulate in f32. So results equal the f32 product of the bf16-rounded operands up to
+//! summation order, not the f32 product of the originals: callers opt in.
+//!
+//! AMX is used only after a probe in a forked child process has configured the tiles and
+//! run one product correctly: a kernel that lacks permission or tile support then dies in
+//! the child (SIGILL), not in the daemon.
+
+use super::Matrix;
+use crate::cpu::Isa;
+use crate::error::{KernelError, check_len};
+use std::sync::OnceLock;
+
+/// Rows of `x` per AMX block (two 16-row tiles).
+const MB: usize = 32;
+/// Weight rows per packed panel (two 16-column tiles).
+const NB: usize = 32;
+/// Depth of one tile step (32 bf16 = 64 bytes per tile row).
+const KB: usize = 32;
+
+fn round_up(v: usize, to: usize) -> usize {
+    v.div_ceil(to) * to
+}
+
+/// Whether AMX BF16 can be used in this process (CPU support, kernel permission, and a
+/// successful probe). Set `M2TOK_AMX=0` to refuse it. Decided once per process.
+pub fn is_available() -> bool {
+    static AVAILABLE: OnceLock<bool> = OnceLock::new();
+    *AVAILABLE.get_or_init(|| {
+        if std::env::var("M2TOK_AMX").is_ok_and(|v| v == "0") {
+            return false;
+        }
+        imp::detect()
+    })
+}
+
+/// Scratch (`u16` elements) that [`matmul_bf16`] needs for `m` rows of depth `k`.
+pub fn scratch_len(m: usize, k: usize) -> usize {
+    let kp = round_up(k, KB);
+    round_up(m, MB) * kp + 2 * NB * kp
+}
+
+/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles; shapes as in [`super::matmul`].
+/// `scratch` must hold at least [`scratch_len`]`(m, k)` elements.
+pub fn matmul_bf16(
+    isa: Isa,
+    w: &Matrix<'_>,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    scratch: &mut [u16],
+) -> Result<(), KernelError> {
+    const K: &str = "matmul_amx_bf16";
+    crate::error::check(K, m > 0, "m must be positive")?;
+    check_len(K, "x", x.len(), m.saturating_mul(w.cols()))?;
+    check_len(K, "y", y.len(), m.saturating_mul(w.rows()))?;
+    if let Some(b) = bias {
+        check_len(K, "bias", b.len(), w.rows())?;
+    }
+    let need = scratch_len(m, w.cols());
+    if scratch.len() < need {
+        return Err(KernelError::Len {
+            kernel: K,
+            what: "scratch",
+            got: scratch.len(),
+            expected: need,
+        });
+    }
+    if !is_available() {
+        return Err(KernelError::Unsupported {
+            kernel: K,
+            reason: "no usable AMX-BF16",
+        });
+    }
+    imp::matmul(isa, w, x, m, bias, y, scratch);
+    Ok(())
+}
+
+#[cfg(target_arch = "x86_64")]
+mod imp {
+    use super::{KB, MB, Matrix, NB, round_up};
+    use crate::cpu::Isa;
+    use crate::matmul::rows_to_bf16;
+    use std::arch::asm;
+
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+
+    /// All eight tiles as 16 rows × 64 bytes.
+    #[repr(C, align(64))]
+    struct TileConfig([u8; 64]);
+
+    impl TileConfig {
+        fn full() -> Self {
+            let mut c = [0u8; 64];
+            c[0] = 1; // palette 1
+            for t in 0..8 {
+                c[16 + 2 * t] = 64; // bytes per row (low byte of u16)
+                c[48 + t] = 16; // rows
+            }
+            TileConfig(c)
+        }
+    }
+
+    fn cpu_has_amx_bf16() -> bool {
+        // CPUID.(EAX=7,ECX=0):EDX bit 22 = AMX-BF16, bit 24 = AMX-TILE.
+        let r = std::arch::x86_64::__cpuid_count(7, 0);
+        (r.edx >> 22) & 1 == 1 && (r.edx >> 24) & 1 == 1
+    }
+
+    fn request_permission() -> bool {
+        // SAFETY: arch_prctl with this request only changes the process's XSAVE permissions.
+        unsafe {
+            libc::syscall(
+                libc::SYS_arch_prctl,
+                ARCH_REQ_XCOMP_PERM,
+                XFEATURE_XTILEDATA,
+            ) == 0
+        }
+    }
+
+    /// One 16×16×32 product on known values; true when every element is right.
+    fn self_test() -> bool {
+        #[repr(C, align(64))]
+        struct Buf<const N: usize>([u16; N]);
+        let mut a = Buf([0u16; 16 * 32]);
+        let mut b = Buf([0u16; 16 * 32]);
+        for i in 0..16 {
+            for kk in 0..32 {
+                a.0[i * 32 + kk] = crate::dtype::f32_to_bf16(((i + kk) % 5) as f32 - 2.0);
+            }
+        }
+        for r in 0..16 {
+            for j in 0..16 {
+                for p in 0..2 {
+                    let kk = 2 * r + p;
+                    b.0[r * 32 + 2 * j + p] =
+                        crate::dtype::f32_to_bf16(((j * 3 + kk) % 7) as f32 - 3.0);
+                }
+            }
+        }
+        #[repr(C, align(64))]
+        struct Out([f32; 256]);
+        let mut c = Out([0.0; 256]);
+        let cfg = TileConfig::full();
+        // SAFETY: the tiles are configured before use and the buffers hold 16 rows of 64 bytes.
+        unsafe {
+            asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack));
+            asm!(
+                "tilezero tmm0",
+                "tileloadd tmm4, [{a} + {s}*1]",
+                "tileloadd tmm6, [{b} + {s}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tilestored [{c} + {s}*1], tmm0",
+                "tilerelease",
+                a = in(reg) a.0.as_ptr(),
+                b = in(reg) b.0.as_ptr(),
+                c = in(reg) c.0.as_mut_ptr(),
+                s = in(reg) 64usize,
+                options(nostack),
+            );
+        }
+        for i in 0..16 {
+            for j in 0..16 {
+                let mut want = 0.0f32;
+                for kk in 0..32 {
+                    want += (((i + kk) % 5) as f32 - 2.0) * (((j * 3 + kk) % 7) as f32 - 3.0);
+                }
+                if c.0[i * 16 + j] != want {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    pub(super) fn detect() -> bool {
+        if !cpu_has_amx_bf16() {
+            return false;
+        }
+        // Probe in a child: if tile use faults there, this process is unharmed.
+        // SAFETY: the child only makes syscalls and runs allocation-free code before _exit.
+        let pid = unsafe { libc::fork() };
+        if pid < 0 {
+            return false;
+        }
+        if pid == 0 {
+            let ok = request_permission() && self_test();
+            // SAFETY: _exit ends the child without running the parent's destructors.
+            unsafe { libc::_exit(if ok { 0 } else { 1 }) };
+        }
+        let mut status = 0;
+        // SAFETY: waiting for the child just forked.
+        let waited = unsafe { libc::waitpid(pid, &mut status, 0) };
+        waited == pid
+            && libc::WIFEXITED(status)
+            && libc::WEXITSTATUS(status) == 0
+            && request_permission()
+    }
+
+    pub(super) fn matmul(
+        isa: Isa,
+        w: &Matrix<'_>,
+        x: &[f32],
+        m: usize,
+        bias: Option<&[f32]>,
+        y: &mut [f32],
+        scratch: &mut [u16],
+    ) {
+        let (n, k) = (w.rows(), w.cols());
+        let kp = round_up(k, KB);
+        let mp = round_up(m, MB);
+        let (a, rest) = scratch.split_at_mut(mp * kp);
+        let (rows, panel) = rest.split_at_mut(NB * kp);
+        let panel = &mut panel[..NB * kp];
+
+        // Activations to bf16, zero-padded to whole tiles.
+        for i in 0..mp {
+            let dst = &mut a[i * kp..(i + 1) * kp];
+            if i < m {
+                crate::elementwise::f32_to_bf16_slice(isa, &x[i * k..(i + 1) * k], &mut dst[..k]);
+                dst[k..].fill(0);
+            } else {
+                dst.fill(0);
+            }
+        }
+
+        let cfg = TileConfig::full();
+        // SAFETY: AMX availability was checked by the caller; the config is valid.
+        unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack)) };
+
+        #[repr(C, align(64))]
+        struct CBuf([f32; MB * NB]);
+        let mut cbuf = CBuf([0.0; MB * NB]);
+
+        let mut j0 = 0;
+        while j0 < n {
+            let nv = (n - j0).min(NB);
+            // Weight rows to bf16, then to the VNNI panel: for k-step t and column tile h,
+            // tile row r holds the pairs (w[j, 32t+2r], w[j, 32t+2r+1]) for its 16 columns j.
+            for jj in 0..NB {
+                let dst = &mut rows[jj * kp..(jj + 1) * kp];
+                if jj < nv {
+                    rows_to_bf16(isa, w, j0 + jj, &mut dst[..k]);
+                    dst[k..].fill(0);
+                } else {
+                    dst.fill(0);
+                }
+            }
+            for t in 0..kp / KB {
+                for h in 0..2 {
+                    let tile = &mut panel[(t * 2 + h) * 512..(t * 2 + h + 1) * 512];
+                    for r in 0..16 {
+                        for j in 0..16 {
+                            let src = &rows[(h * 16 + j) * kp + t * KB + 2 * r..];
+                            tile[r * 32 + 2 * j] = src[0];
+                            tile[r * 32 + 2 * j + 1] = src[1];
+                        }
+                    }
+                }
+            }
+            let mut i0 = 0;
+            while i0 < m {
+                let mv = (m - i0).min(MB);
+                let sa = kp * 2;
+                // SAFETY: every tile read lies inside `a` (mp × kp) or `panel` (kp × NB), and
+                // every store inside `cbuf` (MB × NB f32, row stride NB * 4 bytes).
+                unsafe {
+                    asm!(
+                        "tilezero tmm0",
+                        "tilezero tmm1",
+                        "tilezero tmm2",
+                        "tilezero tmm3",
+                        options(nostack)
+                    );
+                    for t in 0..kp / KB {
+                        let a0 = a.as_ptr().add(i0 * kp + t * KB);
+                        let a1 = a0.add(16 * kp);
+                        let b0 = panel.as_ptr().add(t * 2 * 512);
+                        let b1 = b0.add(512);
+                        asm!(
+                            "tileloadd tmm4, [{a0} + {sa}*1]",
+                            "tileloadd tmm5, [{a1} + {sa}*1]",
+                            "tileloadd tmm6, [{b0} + {sb}*1]",
+                            "tileloadd tmm7, [{b1} + {sb}*1]",
+                            "tdpbf16ps tmm0, tmm4, tmm6",
+                            "tdpbf16ps tmm1, tmm4, tmm7",
+                            "tdpbf16ps tmm2, tmm5, tmm6",
+                            "tdpbf16ps tmm3, tmm5, tmm7",
+                            a0 = in(reg) a0,
+                            a1 = in(reg) a1,
+                            b0 = in(reg) b0,
+                            b1 = in(reg) b1,
+                            sa = in(reg) sa,
+                            sb = in(reg) 64usize,
+                            options(nostack),
+                        );
+                    }
+                    let c = cbuf.0.as_mut_ptr();
+                    asm!(
+                        "tilestored [{c0} + {sc}*1], tmm0",
+                        "tilestored [{c1} + {sc}*1], tmm1",
+                        "tilestored [{c2} + {sc}*1], tmm2",
+                        "tilestored [{c3} + {sc}*1], tmm3",
+                        c0 = in(reg) c,
+                        c1 = in(reg) c.add(16),
+                        c2 = in(reg) c.add(16 * NB),
+                        c3 = in(reg) c.add(16 * NB + 16),
+                        sc = in(reg) NB * 4,
+                        options(nostack),
+                    );
+                }
+                for i in 0..mv {
+                    let out = &mut y[(i0 + i) * n + j0..(i0 + i) * n + j0 + nv];
+                    for (jj, o) in out.iter_mut().enumerate() {
+                        *o = cbuf.0[i * NB + jj] + bias.map_or(0.0, |b| b[j0 + jj]);
+                    }
+                }
+                i0 += mv;
+            }
+            j0 += nv;
+        }
+        // SAFETY: releases the tile state configured above.
+        unsafe { asm!("tilerelease", options(nostack)) };
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+mod imp {
+    use super::Matrix;
+    use crate::cpu::Isa;
+
+    pub(super) fn detect() -> bool {
+        false
+    }
+
+    pub(super) fn matmul(
+        _isa: Isa,
+        _w: &Matrix<'_>,
+        _x: &[f32],
+        _m: usize,
+        _bias: Option<&[f32]>,
+        _y: &mut [f32],
+        _scratch: &mut [u16],
+    ) {
+    }
+}

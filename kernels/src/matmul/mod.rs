@@ -1,0 +1,81 @@
+//! Matrix products `Y = X · Wᵀ (+ b)` with f32 activations, f32 accumulation and weights
+//! in any [`DType`](crate::dtype::DType).
+//!
+//! Shapes: `x` is `[m, k]` row-major, `w` is `[n, k]` (PyTorch `[out, in]`), `y` is `[m, n]`.
+//! Up to 4 rows of `x` go through a streaming kernel that reads the weights once (decode);
+//! more rows go through a packed, register-blocked kernel (prefill). [`amx`] adds an AMX
+//! BF16 path for prefill-sized products.
+
+pub mod amx;
+mod matrix;
+pub mod scalar;
+mod simd_impl;
+
+pub use matrix::{Matrix, WeightData};
+
+use crate::cpu::Isa;
+use crate::dispatch::simd_dispatch;
+use crate::error::{KernelError, check_len};
+
+/// Rows of `x` at or below which the weight-streaming kernel is used.
+pub const STREAM_MAX_ROWS: usize = 4;
+
+fn check_shapes(
+    kernel: &'static str,
+    w: &Matrix<'_>,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &[f32],
+) -> Result<(), KernelError> {
+    crate::error::check(kernel, m > 0, "m must be positive")?;
+    check_len(kernel, "x", x.len(), m.saturating_mul(w.cols()))?;
+    check_len(kernel, "y", y.len(), m.saturating_mul(w.rows()))?;
+    if let Some(b) = bias {
+        check_len(kernel, "bias", b.len(), w.rows())?;
+    }
+    Ok(())
+}
+
+simd_dispatch! {
+    fn matmul_dispatch(w: &Matrix<'_>, x: &[f32], m: usize, bias: Option<&[f32]>, y: &mut [f32])
+        = simd_impl::matmul, scalar scalar::matmul;
+}
+
+simd_dispatch! {
+    pub(crate) fn rows_to_bf16(w: &Matrix<'_>, r: usize, out: &mut [u16])
+        = simd_impl::row_to_bf16, scalar scalar::row_to_bf16;
+}
+
+/// Row `r` of `w` expanded and rounded to bfloat16 bits into `out` (`w.cols()` long).
+pub fn row_to_bf16(isa: Isa, w: &Matrix<'_>, r: usize, out: &mut [u16]) -> Result<(), KernelError> {
+    crate::error::check("row_to_bf16", r < w.rows(), "row outside the matrix")?;
+    check_len("row_to_bf16", "out", out.len(), w.cols())?;
+    rows_to_bf16(isa, w, r, out);
+    Ok(())
+}
+
+/// `y[i, j] = Σ_k x[i, k] · w[j, k] (+ bias[j])` for `i < m`, `j < w.rows()`.
+pub fn matmul(
+    isa: Isa,
+    w: &Matrix<'_>,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    check_shapes("matmul", w, x, m, bias, y)?;
+    matmul_dispatch(isa, w, x, m, bias, y);
+    Ok(())
+}
+
+/// `y = W x (+ b)` for one input vector.
+pub fn matvec(
+    isa: Isa,
+    w: &Matrix<'_>,
+    x: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    matmul(isa, w, x, 1, bias, y)
+}

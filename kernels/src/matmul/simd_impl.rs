@@ -1,0 +1,415 @@
+//! Generic SIMD bodies of the matrix products, one per weight element type through
+//! [`RowKind`].
+
+use super::{Matrix, STREAM_MAX_ROWS, WeightData};
+use crate::dtype::{BlockQ4_0, BlockQ8_0, QK, bf16_to_f32, f16_to_f32};
+use crate::simd::Simd;
+
+/// How to turn one stored weight row into f32 vectors.
+trait RowKind: Copy {
+    type Elem: Copy;
+    /// Stored units per row of `cols` values.
+    fn units(cols: usize) -> usize;
+    /// `LANES` values of the row starting at column `k` (`k + LANES <= cols`, `k` a
+    /// multiple of `LANES`).
+    ///
+    /// # Safety
+    /// `row` must point to a whole row.
+    unsafe fn load<S: Simd>(s: S, row: *const Self::Elem, k: usize) -> S::V;
+    /// Columns `k .. cols` (fewer than `LANES`), zero-filled. Only float rows have tails.
+    fn load_tail<S: Simd>(s: S, row: &[Self::Elem], k: usize) -> S::V;
+}
+
+#[derive(Clone, Copy)]
+struct F32Row;
+#[derive(Clone, Copy)]
+struct Bf16Row;
+#[derive(Clone, Copy)]
+struct F16Row;
+#[derive(Clone, Copy)]
+struct Q8Row;
+#[derive(Clone, Copy)]
+struct Q4Row;
+
+fn tail_with<S: Simd, E: Copy>(s: S, row: &[E], k: usize, f: impl Fn(E) -> f32) -> S::V {
+    let mut buf = [0.0f32; 16];
+    let rest = &row[k..];
+    for (b, &e) in buf.iter_mut().zip(rest) {
+        *b = f(e);
+    }
+    s.load_partial(&buf[..rest.len().min(16)])
+}
+
+impl RowKind for F32Row {
+    type Elem = f32;
+    fn units(cols: usize) -> usize {
+        cols
+    }
+    #[inline(always)]
+    unsafe fn load<S: Simd>(s: S, row: *const f32, k: usize) -> S::V {
+        unsafe { s.load(row.add(k)) }
+    }
+    #[inline(always)]
+    fn load_tail<S: Simd>(s: S, row: &[f32], k: usize) -> S::V {
+        s.load_partial(&row[k..])
+    }
+}
+
+impl RowKind for Bf16Row {
+    type Elem = u16;
+    fn units(cols: usize) -> usize {
+        cols
+    }
+    #[inline(always)]
+    unsafe fn load<S: Simd>(s: S, row: *const u16, k: usize) -> S::V {
+        unsafe { s.load_bf16(row.add(k)) }
+    }
+    #[inline(always)]
+    fn load_tail<S: Simd>(s: S, row: &[u16], k: usize) -> S::V {
+        tail_with(s, row, k, bf16_to_f32)
+    }
+}
+
+impl RowKind for F16Row {
+    type Elem = u16;
+    fn units(cols: usize) -> usize {
+        cols
+    }
+    #[inline(always)]
+    unsafe fn load<S: Simd>(s: S, row: *const u16, k: usize) -> S::V {
+        unsafe { s.load_f16(row.add(k)) }
+    }
+    #[inline(always)]
+    fn load_tail<S: Simd>(s: S, row: &[u16], k: usize) -> S::V {
+        tail_with(s, row, k, f16_to_f32)
+    }
+}
+
+impl RowKind for Q8Row {
+    type Elem = BlockQ8_0;
+    fn units(cols: usize) -> usize {
+        cols / QK
+    }
+    #[inline(always)]
+    unsafe fn load<S: Simd>(s: S, row: *const BlockQ8_0, k: usize) -> S::V {
+        unsafe {
+            let blk = row.add(k / QK);
+            let d = s.f16_scalar((*blk).d);
+            let q = s.load_i8((&raw const (*blk).qs as *const i8).add(k % QK));
+            s.mul(q, s.splat(d))
+        }
+    }
+    fn load_tail<S: Simd>(s: S, _row: &[BlockQ8_0], _k: usize) -> S::V {
+        s.zero() // quantized rows are whole blocks; LANES divides 32
+    }
+}
+
+impl RowKind for Q4Row {
+    type Elem = BlockQ4_0;
+    fn units(cols: usize) -> usize {
+        cols / QK
+    }
+    #[inline(always)]
+    unsafe fn load<S: Simd>(s: S, row: *const BlockQ4_0, k: usize) -> S::V {
+        unsafe {
+            let blk = row.add(k / QK);
+            let d = s.f16_scalar((*blk).d);
+            let j = k % QK;
+            let qs = &raw const (*blk).qs as *const u8;
+            let q = if j < QK / 2 {
+                s.load_u4_lo(qs.add(j))
+            } else {
+                s.load_u4_hi(qs.add(j - QK / 2))
+            };
+            s.mul(q, s.splat(d))
+        }
+    }
+    fn load_tail<S: Simd>(s: S, _row: &[BlockQ4_0], _k: usize) -> S::V {
+        s.zero()
+    }
+}
+
+/// Entry point: picks the element type and the kernel shape.
+#[inline(always)]
+pub(crate) fn matmul<S: Simd>(
+    s: S,
+    w: &Matrix<'_>,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    match w.data() {
+        WeightData::F32(d) => run::<S, F32Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
+        WeightData::Bf16(d) => run::<S, Bf16Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
+        WeightData::F16(d) => run::<S, F16Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
+        WeightData::Q8_0(d) => run::<S, Q8Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
+        WeightData::Q4_0(d) => run::<S, Q4Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn run<S: Simd, R: RowKind>(
+    s: S,
+    w: &[R::Elem],
+    n: usize,
+    k: usize,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    if m <= STREAM_MAX_ROWS {
+        match m {
+            1 => stream::<S, R, 1>(s, w, n, k, x, bias, y),
+            2 => stream::<S, R, 2>(s, w, n, k, x, bias, y),
+            3 => stream::<S, R, 3>(s, w, n, k, x, bias, y),
+            _ => stream::<S, R, 4>(s, w, n, k, x, bias, y),
+        }
+    } else {
+        packed::<S, R>(s, w, n, k, x, m, bias, y);
+    }
+}
+
+/// Weight-streaming kernel for `M <= 4` input rows: each weight row is read once and
+/// meets all `M` inputs; 4 weight rows at a time give `4·M` independent accumulators.
+#[inline(always)]
+fn stream<S: Simd, R: RowKind, const M: usize>(
+    s: S,
+    w: &[R::Elem],
+    n: usize,
+    k: usize,
+    x: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    let units = R::units(k);
+    let mut j = 0;
+    while j + 4 <= n {
+        stream_tile::<S, R, M, 4>(s, &w[j * units..(j + 4) * units], j, n, k, x, bias, y);
+        j += 4;
+    }
+    while j < n {
+        stream_tile::<S, R, M, 1>(s, &w[j * units..(j + 1) * units], j, n, k, x, bias, y);
+        j += 1;
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn stream_tile<S: Simd, R: RowKind, const M: usize, const NR: usize>(
+    s: S,
+    w: &[R::Elem],
+    j0: usize,
+    n: usize,
+    k: usize,
+    x: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    let l = S::LANES;
+    let units = R::units(k);
+    let mut acc = [[s.zero(); NR]; M];
+    let mut c = 0;
+    while c + l <= k {
+        let mut wv = [s.zero(); NR];
+        for (r, v) in wv.iter_mut().enumerate() {
+            // SAFETY: row r of the tile is whole and c + LANES <= k.
+            *v = unsafe { R::load(s, w.as_ptr().add(r * units), c) };
+        }
+        for (i, acc_i) in acc.iter_mut().enumerate() {
+            // SAFETY: x has M rows of k values and c + LANES <= k.
+            let xv = unsafe { s.load(x.as_ptr().add(i * k + c)) };
+            for (a, &wr) in acc_i.iter_mut().zip(&wv) {
+                *a = s.fma(xv, wr, *a);
+            }
+        }
+        c += l;
+    }
+    if c < k {
+        for r in 0..NR {
+            let wv = R::load_tail(s, &w[r * units..(r + 1) * units], c);
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                let xv = s.load_partial(&x[i * k + c..(i + 1) * k]);
+                acc_i[r] = s.fma(xv, wv, acc_i[r]);
+            }
+        }
+    }
+    for (i, acc_i) in acc.iter().enumerate() {
+        for (r, &a) in acc_i.iter().enumerate() {
+            let b = bias.map_or(0.0, |b| b[j0 + r]);
+            y[i * n + j0 + r] = s.reduce_add(a) + b;
+        }
+    }
+}
+
+/// Depth of one packed weight panel.
+const KC: usize = 256;
+/// Input rows per register tile of the packed kernel.
+const MR: usize = 6;
+/// Widest panel (two vectors of the widest ISA).
+const MAX_NR: usize = 32;
+
+/// Packed kernel for many input rows: a panel of `2·LANES` weight rows × `KC` columns is
+/// expanded to f32 once, laid out column-major, and reused by every `MR`-row tile of `x`
+/// (broadcast-FMA, no horizontal reductions).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn packed<S: Simd, R: RowKind>(
+    s: S,
+    w: &[R::Elem],
+    n: usize,
+    k: usize,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    let l = S::LANES;
+    let nr = 2 * l;
+    let units = R::units(k);
+    let mut panel = [0.0f32; KC * MAX_NR];
+    let mut row_buf = [0.0f32; KC];
+    let mut j0 = 0;
+    while j0 < n {
+        let nv = (n - j0).min(nr);
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = (k - k0).min(KC);
+            // Expand and transpose the panel: panel[kk * nr + jj] = w[j0 + jj, k0 + kk].
+            for jj in 0..nr {
+                if jj >= nv {
+                    for kk in 0..kc {
+                        panel[kk * nr + jj] = 0.0;
+                    }
+                    continue;
+                }
+                let row = &w[(j0 + jj) * units..(j0 + jj + 1) * units];
+                let mut kk = 0;
+                while kk + l <= kc {
+                    // SAFETY: k0 + kk + LANES <= k; row_buf has KC >= kk + LANES slots.
+                    unsafe {
+                        let v = R::load(s, row.as_ptr(), k0 + kk);
+                        s.store(row_buf.as_mut_ptr().add(kk), v);
+                    }
+                    kk += l;
+                }
+                if kk < kc {
+                    let v = R::load_tail(s, row, k0 + kk);
+                    s.store_partial(&mut row_buf[kk..kc], v);
+                }
+                for kk in 0..kc {
+                    panel[kk * nr + jj] = row_buf[kk];
+                }
+            }
+            let first = k0 == 0;
+            let mut i0 = 0;
+            while i0 < m {
+                let mr = (m - i0).min(MR);
+                let t = TileArgs {
+                    x,
+                    k,
+                    n,
+                    i0,
+                    j0,
+                    k0,
+                    kc,
+                    nv,
+                    first,
+                    bias,
+                };
+                match mr {
+                    6 => packed_tile::<S, 6>(s, &panel, &t, y),
+                    5 => packed_tile::<S, 5>(s, &panel, &t, y),
+                    4 => packed_tile::<S, 4>(s, &panel, &t, y),
+                    3 => packed_tile::<S, 3>(s, &panel, &t, y),
+                    2 => packed_tile::<S, 2>(s, &panel, &t, y),
+                    _ => packed_tile::<S, 1>(s, &panel, &t, y),
+                }
+                i0 += mr;
+            }
+            k0 += kc;
+        }
+        j0 += nv;
+    }
+}
+
+struct TileArgs<'a> {
+    x: &'a [f32],
+    k: usize,
+    n: usize,
+    i0: usize,
+    j0: usize,
+    k0: usize,
+    kc: usize,
+    nv: usize,
+    first: bool,
+    bias: Option<&'a [f32]>,
+}
+
+#[inline(always)]
+fn packed_tile<S: Simd, const R: usize>(s: S, panel: &[f32], t: &TileArgs<'_>, y: &mut [f32]) {
+    let l = S::LANES;
+    let nr = 2 * l;
+    let mut acc = [[s.zero(); 2]; R];
+    for kk in 0..t.kc {
+        // SAFETY: the panel holds kc rows of nr values.
+        let (w0, w1) = unsafe {
+            let p = panel.as_ptr().add(kk * nr);
+            (s.load(p), s.load(p.add(l)))
+        };
+        for (i, a) in acc.iter_mut().enumerate() {
+            let xv = s.splat(t.x[(t.i0 + i) * t.k + t.k0 + kk]);
+            a[0] = s.fma(xv, w0, a[0]);
+            a[1] = s.fma(xv, w1, a[1]);
+        }
+    }
+    let mut buf = [0.0f32; MAX_NR];
+    for (i, a) in acc.iter().enumerate() {
+        let out = &mut y[(t.i0 + i) * t.n + t.j0..(t.i0 + i) * t.n + t.j0 + t.nv];
+        // SAFETY: buf has MAX_NR >= 2 * LANES slots.
+        unsafe {
+            s.store(buf.as_mut_ptr(), a[0]);
+            s.store(buf.as_mut_ptr().add(l), a[1]);
+        }
+        for (jj, o) in out.iter_mut().enumerate() {
+            *o = if t.first {
+                buf[jj] + t.bias.map_or(0.0, |b| b[t.j0 + jj])
+            } else {
+                *o + buf[jj]
+            };
+        }
+    }
+}
+
+/// Row `r` of `w` rounded to bfloat16 into `out` (`out.len() == w.cols()`).
+#[inline(always)]
+pub(crate) fn row_to_bf16<S: Simd>(s: S, w: &Matrix<'_>, r: usize, out: &mut [u16]) {
+    let k = w.cols();
+    match w.data() {
+        WeightData::Bf16(d) => out.copy_from_slice(&d[r * k..(r + 1) * k]),
+        WeightData::F32(d) => expand_bf16::<S, F32Row>(s, &d[r * k..(r + 1) * k], k, out),
+        WeightData::F16(d) => expand_bf16::<S, F16Row>(s, &d[r * k..(r + 1) * k], k, out),
+        WeightData::Q8_0(d) => expand_bf16::<S, Q8Row>(s, &d[r * k / QK..(r + 1) * k / QK], k, out),
+        WeightData::Q4_0(d) => expand_bf16::<S, Q4Row>(s, &d[r * k / QK..(r + 1) * k / QK], k, out),
+    }
+}
+
+#[inline(always)]
+fn expand_bf16<S: Simd, R: RowKind>(s: S, row: &[R::Elem], k: usize, out: &mut [u16]) {
+    let l = S::LANES;
+    let mut c = 0;
+    while c + l <= k {
+        // SAFETY: the row is whole, c + LANES <= k = out.len().
+        unsafe { s.store_bf16(out.as_mut_ptr().add(c), R::load(s, row.as_ptr(), c)) };
+        c += l;
+    }
+    if c < k {
+        let mut buf = [0.0f32; 16];
+        s.store_partial(&mut buf[..k - c], R::load_tail(s, row, c));
+        for (o, &v) in out[c..].iter_mut().zip(&buf) {
+            *o = crate::dtype::f32_to_bf16(v);
+        }
+    }
+}
