@@ -1,6 +1,8 @@
 //! Attention (causal with a cache offset, bidirectional, masked; grouped KV heads) and the
 //! nearest-codebook search, conv1d and upsampling against their scalar twins.
 
+#![allow(clippy::needless_range_loop)] // index loops mirror the formulas under test
+
 mod common;
 
 use common::{Rng, assert_close, simd_isas};

@@ -1,6 +1,8 @@
 //! Every matmul path (streaming and packed, all weight types, every ISA) against the
 //! scalar twin, on random shapes with ragged tails.
 
+#![allow(clippy::needless_range_loop)] // index loops mirror the formulas under test
+
 mod common;
 
 use common::{Rng, assert_close, simd_isas};

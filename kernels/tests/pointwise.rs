@@ -1,5 +1,7 @@
 //! Element-wise kernels, conversions, norms, softmax and RoPE against their scalar twins.
 
+#![allow(clippy::needless_range_loop)] // index loops mirror the formulas under test
+
 mod common;
 
 use common::{Rng, assert_close, simd_isas};
