@@ -1,0 +1,141 @@
+//! `m2tok-model`: convert checkpoints to a model file, list a model file, verify one.
+
+use m2tok_weights::config::AnchorMode;
+use m2tok_weights::convert::{self, ConvertOptions};
+use m2tok_weights::{ModelConfig, ModelFile, WeightsError};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+const USAGE: &str = "usage:
+  m2tok-model convert --m2tok M2TOK.safetensors --out MODEL.gguf
+        [--lm QWEN2_DIR --vision SIGLIP_DIR --projectors PROJ.safetensors --tokenizer tokenizer.json]
+        [--type CLASS=TYPE]... (CLASS: lm embed vision projector m2tok all; TYPE: f32 f16 bf16 q8_0 q4_0)
+        [--chunk-len 8] [--m2tok-heads 8] [--vision-feature-layer -2] [--anchor qpos_now|none]
+        [--text-len 40] [--state-bins 512] [--name NAME]
+  m2tok-model inspect MODEL.gguf
+  m2tok-model verify MODEL.gguf";
+
+fn parse_num<T: std::str::FromStr>(flag: &str, v: &str) -> Result<T, WeightsError> {
+    v.parse()
+        .map_err(|_| WeightsError::Usage(format!("{flag}: {v:?} is not a number")))
+}
+
+fn convert_cmd(args: &[String]) -> Result<(), WeightsError> {
+    let mut m2tok = None;
+    let mut out = None;
+    let mut opts = ConvertOptions::new(PathBuf::new(), PathBuf::new());
+    let mut it = args.iter();
+    while let Some(flag) = it.next() {
+        let mut val = || {
+            it.next()
+                .cloned()
+                .ok_or_else(|| WeightsError::Usage(format!("{flag} needs a value")))
+        };
+        match flag.as_str() {
+            "--m2tok" => m2tok = Some(PathBuf::from(val()?)),
+            "--out" => out = Some(PathBuf::from(val()?)),
+            "--lm" => opts.lm = Some(val()?.into()),
+            "--vision" => opts.vision = Some(val()?.into()),
+            "--projectors" => opts.projectors = Some(val()?.into()),
+            "--tokenizer" => opts.tokenizer = Some(val()?.into()),
+            "--type" => opts.types.set(&val()?)?,
+            "--chunk-len" => opts.chunk_len = parse_num(flag, &val()?)?,
+            "--m2tok-heads" => opts.m2tok_attn_heads = parse_num(flag, &val()?)?,
+            "--vision-feature-layer" => opts.vision_feature_layer = parse_num(flag, &val()?)?,
+            "--text-len" => opts.text_len = parse_num(flag, &val()?)?,
+            "--state-bins" => opts.state_bins = parse_num(flag, &val()?)?,
+            "--name" => opts.name = val()?,
+            "--anchor" => {
+                let v = val()?;
+                opts.anchor = AnchorMode::from_name(&v).ok_or_else(|| {
+                    WeightsError::Usage(format!("--anchor: {v:?} (qpos_now, none)"))
+                })?;
+            }
+            other => {
+                return Err(WeightsError::Usage(format!(
+                    "unknown flag {other:?}\n{USAGE}"
+                )));
+            }
+        }
+    }
+    opts.m2tok =
+        m2tok.ok_or_else(|| WeightsError::Usage(format!("--m2tok is required\n{USAGE}")))?;
+    opts.out = out.ok_or_else(|| WeightsError::Usage(format!("--out is required\n{USAGE}")))?;
+    let report = convert::convert(&opts)?;
+    let mut by_type = std::collections::BTreeMap::new();
+    for (_, t) in &report.written {
+        *by_type.entry(t.name()).or_insert(0usize) += 1;
+    }
+    println!(
+        "wrote {} ({} bytes): {} tensors {:?}",
+        opts.out.display(),
+        report.file_bytes,
+        report.written.len(),
+        by_type
+    );
+    if !report.skipped.is_empty() {
+        println!(
+            "skipped {} source tensors the runtime does not use, e.g. {:?}",
+            report.skipped.len(),
+            &report.skipped[..report.skipped.len().min(4)]
+        );
+    }
+    for n in &report.notes {
+        println!("note: {n}");
+    }
+    Ok(())
+}
+
+fn inspect_cmd(path: &str) -> Result<(), WeightsError> {
+    let f = ModelFile::open(path)?;
+    let h = f.header();
+    println!(
+        "{path}: GGUF v3, {} bytes, alignment {}, data at {}",
+        f.len(),
+        h.alignment,
+        h.data_offset
+    );
+    println!("metadata ({}):", h.metadata.len());
+    for (k, v) in &h.metadata {
+        println!("  {k} = {}", v.summary());
+    }
+    println!("tensors ({}):", h.tensors.len());
+    for t in &h.tensors {
+        println!(
+            "  {:<60} {:<5} {:?} {} bytes @ {}",
+            t.name,
+            t.dtype.name(),
+            t.shape(),
+            t.size,
+            t.offset
+        );
+    }
+    Ok(())
+}
+
+fn verify_cmd(path: &str) -> Result<(), WeightsError> {
+    let cfg: ModelConfig = convert::verify(std::path::Path::new(path))?;
+    println!(
+        "{path}: OK ({:?}; {} tensors with expected shapes, all values finite)",
+        cfg.kind,
+        cfg.expected_tensors().len()
+    );
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let result = match args.first().map(String::as_str) {
+        Some("convert") => convert_cmd(&args[1..]),
+        Some("inspect") if args.len() == 2 => inspect_cmd(&args[1]),
+        Some("verify") if args.len() == 2 => verify_cmd(&args[1]),
+        _ => Err(WeightsError::Usage(USAGE.into())),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("m2tok-model: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
