@@ -4,7 +4,7 @@
 use crate::cpu::Isa;
 use crate::dispatch::simd_dispatch;
 use crate::error::{KernelError, check_len};
-use crate::simd::{self, Simd, map_inplace, zip_map};
+use crate::simd::{self, Simd};
 
 /// `sqrt(2 / π)`, the tanh-GELU constant.
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
@@ -59,18 +59,18 @@ pub mod scalar {
 
 #[inline(always)]
 fn relu_simd<S: Simd>(s: S, x: &mut [f32]) {
-    map_inplace(s, x, |v| s.max(v, s.zero()));
+    simd::map_inplace!(s, x, |v| s.max(v, s.zero()));
 }
 
 #[inline(always)]
 fn silu_simd<S: Simd>(s: S, x: &mut [f32]) {
-    map_inplace(s, x, |v| s.mul(v, simd::sigmoid(s, v)));
+    simd::map_inplace!(s, x, |v| s.mul(v, simd::sigmoid(s, v)));
 }
 
 #[inline(always)]
 fn gelu_tanh_simd<S: Simd>(s: S, x: &mut [f32]) {
     // 0.5 (1 + tanh(u)) == sigmoid(2u): same function, no cancellation near 0.
-    map_inplace(s, x, |v| {
+    simd::map_inplace!(s, x, |v| {
         let v3 = s.mul(s.mul(v, v), v);
         let u = s.mul(
             s.splat(2.0 * SQRT_2_OVER_PI),
@@ -82,7 +82,7 @@ fn gelu_tanh_simd<S: Simd>(s: S, x: &mut [f32]) {
 
 #[inline(always)]
 fn gelu_erf_simd<S: Simd>(s: S, x: &mut [f32]) {
-    map_inplace(s, x, |v| {
+    simd::map_inplace!(s, x, |v| {
         let e = simd::erf(s, s.mul(v, s.splat(std::f32::consts::FRAC_1_SQRT_2)));
         s.mul(s.mul(s.splat(0.5), v), s.add(s.splat(1.0), e))
     });
@@ -90,7 +90,7 @@ fn gelu_erf_simd<S: Simd>(s: S, x: &mut [f32]) {
 
 #[inline(always)]
 fn swiglu_simd<S: Simd>(s: S, gate: &[f32], up: &[f32], out: &mut [f32]) {
-    zip_map(s, gate, up, out, |g, u| {
+    simd::zip_map!(s, gate, up, out, |g, u| {
         s.mul(s.mul(g, simd::sigmoid(s, g)), u)
     });
 }

@@ -189,14 +189,14 @@ fn attention_simd<S: Simd>(
                 let m_new = m.max(bmax);
                 let corr = (m - m_new).exp();
                 if corr != 1.0 {
-                    simd::map_inplace(s, oh, |x| s.mul(x, s.splat(corr)));
+                    simd::map_inplace!(s, oh, |x| s.mul(x, s.splat(corr)));
                 }
                 denom *= corr;
                 m = m_new;
                 // Exponentiate the block's scores in one vector pass where it fits.
                 let sb = &mut scores[..nb];
                 let mv = s.splat(m);
-                simd::map_inplace(s, sb, |x| simd::exp(s, s.sub(x, mv)));
+                simd::map_inplace!(s, sb, |x| simd::exp(s, s.sub(x, mv)));
                 for (&p, &jj) in sb.iter().zip(&idx[..nb]) {
                     denom += p;
                     let vh = &v[jj * kv.pos_stride + g * kv.head_stride..][..d];
@@ -206,7 +206,7 @@ fn attention_simd<S: Simd>(
             }
             if denom > 0.0 {
                 let inv = s.splat(1.0 / denom);
-                simd::map_inplace(s, oh, |x| s.mul(x, inv));
+                simd::map_inplace!(s, oh, |x| s.mul(x, inv));
             }
         }
     }

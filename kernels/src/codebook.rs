@@ -78,7 +78,7 @@ fn l2_normalize_simd<S: Simd>(s: S, x: &mut [f32], dim: usize) {
     for r in x.chunks_exact_mut(dim) {
         let inv = 1.0 / simd::sum_sq(s, r).sqrt().max(NORM_EPS);
         let iv = s.splat(inv);
-        simd::map_inplace(s, r, |v| s.mul(v, iv));
+        simd::map_inplace!(s, r, |v| s.mul(v, iv));
     }
 }
 

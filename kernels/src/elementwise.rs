@@ -3,7 +3,7 @@
 use crate::cpu::Isa;
 use crate::dispatch::simd_dispatch;
 use crate::error::{KernelError, check_len};
-use crate::simd::{Simd, map_inplace};
+use crate::simd::{self, Simd};
 
 /// Scalar twins.
 pub mod scalar {
@@ -26,6 +26,10 @@ pub mod scalar {
         for (a, b) in y.iter_mut().zip(x) {
             *a *= b;
         }
+    }
+    /// Sum of the elements (f64 accumulation).
+    pub fn sum(x: &[f32]) -> f32 {
+        x.iter().map(|&v| v as f64).sum::<f64>() as f32
     }
     /// f32 → bfloat16 bits, nearest even.
     pub fn f32_to_bf16_slice(x: &[f32], out: &mut [u16]) {
@@ -94,7 +98,7 @@ fn mul_simd<S: Simd>(s: S, y: &mut [f32], x: &[f32]) {
 #[inline(always)]
 fn scale_simd<S: Simd>(s: S, y: &mut [f32], k: f32) {
     let kv = s.splat(k);
-    map_inplace(s, y, |v| s.mul(v, kv));
+    simd::map_inplace!(s, y, |v| s.mul(v, kv));
 }
 
 #[inline(always)]
@@ -149,6 +153,15 @@ fn from_f16_simd<S: Simd>(s: S, x: &[u16], out: &mut [f32]) {
     scalar::f16_to_f32_slice(&x[i..], &mut out[i..]);
 }
 
+#[inline(always)]
+fn sum_simd<S: Simd>(s: S, x: &[f32]) -> f32 {
+    crate::simd::sum(s, x)
+}
+
+simd_dispatch! {
+    /// Sum of the elements of `x`.
+    pub fn sum(x: &[f32]) -> f32 = sum_simd, scalar scalar::sum;
+}
 simd_dispatch! { fn add_d(y: &mut [f32], x: &[f32]) = add_simd, scalar scalar::add_inplace; }
 simd_dispatch! { fn mul_d(y: &mut [f32], x: &[f32]) = mul_simd, scalar scalar::mul_inplace; }
 simd_dispatch! { fn scale_d(y: &mut [f32], k: f32) = scale_simd, scalar scalar::scale_inplace; }

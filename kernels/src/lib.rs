@@ -18,6 +18,8 @@ pub mod elementwise;
 pub mod error;
 pub mod matmul;
 pub mod norm;
+pub mod pool;
+pub mod probe;
 pub mod rope;
 pub mod simd;
 pub mod softmax;

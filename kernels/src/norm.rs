@@ -38,7 +38,7 @@ fn rmsnorm_simd<S: Simd>(s: S, x: &[f32], w: &[f32], eps: f32, out: &mut [f32]) 
     for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
         let ms = simd::sum_sq(s, xr) / d as f32;
         let inv = s.splat(1.0 / (ms + eps).sqrt());
-        simd::zip_map(s, xr, w, or, |v, g| s.mul(s.mul(v, inv), g));
+        simd::zip_map!(s, xr, w, or, |v, g| s.mul(s.mul(v, inv), g));
     }
 }
 
@@ -49,7 +49,7 @@ fn layernorm_simd<S: Simd>(s: S, x: &[f32], w: &[f32], b: &[f32], eps: f32, out:
         let mean = simd::sum(s, xr) / d as f32;
         // Two-pass variance: out holds the centred row, then is scaled in place.
         let mv = s.splat(mean);
-        simd::zip_map(s, xr, xr, or, |v, _| s.sub(v, mv));
+        simd::zip_map!(s, xr, xr, or, |v, _same| s.sub(v, mv));
         let var = simd::sum_sq(s, or) / d as f32;
         let inv = s.splat(1.0 / (var + eps).sqrt());
         let l = S::LANES;

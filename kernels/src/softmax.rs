@@ -41,10 +41,10 @@ fn softmax_simd<S: Simd>(s: S, x: &mut [f32]) {
         .iter()
         .fold(s.reduce_max(mv), |a, &b| a.max(b));
     let mvec = s.splat(m);
-    simd::map_inplace(s, x, |v| simd::exp(s, s.sub(v, mvec)));
+    simd::map_inplace!(s, x, |v| simd::exp(s, s.sub(v, mvec)));
     let inv = 1.0 / simd::sum(s, x);
     let iv = s.splat(inv);
-    simd::map_inplace(s, x, |v| s.mul(v, iv));
+    simd::map_inplace!(s, x, |v| s.mul(v, iv));
 }
 
 simd_dispatch! {

@@ -79,3 +79,53 @@ pub fn matvec(
 ) -> Result<(), KernelError> {
     matmul(isa, w, x, 1, bias, y)
 }
+
+/// A `*mut f32` that may cross threads: each thread writes a disjoint part.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: only used to hand disjoint output ranges to pool threads.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+/// [`matmul`] spread over the threads of `pool`: one input row splits the output rows
+/// (weights are read once in all), several input rows split the input rows.
+pub fn matmul_par(
+    pool: &mut crate::pool::ThreadPool,
+    isa: Isa,
+    w: &Matrix<'_>,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    check_shapes("matmul_par", w, x, m, bias, y)?;
+    let t = pool.threads();
+    if t == 1 {
+        matmul_dispatch(isa, w, x, m, bias, y);
+        return Ok(());
+    }
+    let (n, k) = (w.rows(), w.cols());
+    let out = SendPtr(y.as_mut_ptr());
+    let job = |i: usize| {
+        let out = out;
+        if m == 1 {
+            let r = crate::pool::split_range(n, t, 4, i);
+            if r.is_empty() {
+                return;
+            }
+            let Ok(sub) = w.row_range(r.start, r.len()) else { return };
+            // SAFETY: ranges of different threads are disjoint and inside y (len n).
+            let ys = unsafe { std::slice::from_raw_parts_mut(out.0.add(r.start), r.len()) };
+            matmul_dispatch(isa, &sub, x, 1, bias.map(|b| &b[r.clone()]), ys);
+        } else {
+            let r = crate::pool::split_range(m, t, 1, i);
+            if r.is_empty() {
+                return;
+            }
+            // SAFETY: row ranges of different threads are disjoint and inside y (m × n).
+            let ys = unsafe { std::slice::from_raw_parts_mut(out.0.add(r.start * n), r.len() * n) };
+            matmul_dispatch(isa, w, &x[r.start * k..r.end * k], r.len(), bias, ys);
+        }
+    };
+    pool.run(&job).map_err(|_| KernelError::Shape { kernel: "matmul_par", reason: "a pool thread panicked" })
+}

@@ -18,6 +18,24 @@ trait RowKind: Copy {
     unsafe fn load<S: Simd>(s: S, row: *const Self::Elem, k: usize) -> S::V;
     /// Columns `k .. cols` (fewer than `LANES`), zero-filled. Only float rows have tails.
     fn load_tail<S: Simd>(s: S, row: &[Self::Elem], k: usize) -> S::V;
+    /// Whether rows are 32-value blocks with one scale each.
+    const BLOCKED: bool = false;
+    /// Unscaled values of block `b` at offset `j` (`j + LANES <= 32`); blocked kinds only.
+    ///
+    /// # Safety
+    /// `row` must point to a whole row with more than `b` blocks.
+    #[inline(always)]
+    unsafe fn load_unscaled<S: Simd>(s: S, row: *const Self::Elem, b: usize, j: usize) -> S::V {
+        unsafe { Self::load(s, row, b * QK + j) }
+    }
+    /// binary16 bits of the scale of block `b`; blocked kinds only.
+    ///
+    /// # Safety
+    /// `row` must point to a whole row with more than `b` blocks.
+    #[inline(always)]
+    unsafe fn scale_bits(_row: *const Self::Elem, _b: usize) -> u16 {
+        0x3c00 // 1.0
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -102,6 +120,15 @@ impl RowKind for Q8Row {
     fn load_tail<S: Simd>(s: S, _row: &[BlockQ8_0], _k: usize) -> S::V {
         s.zero() // quantized rows are whole blocks; LANES divides 32
     }
+    const BLOCKED: bool = true;
+    #[inline(always)]
+    unsafe fn load_unscaled<S: Simd>(s: S, row: *const BlockQ8_0, b: usize, j: usize) -> S::V {
+        unsafe { s.load_i8((&raw const (*row.add(b)).qs as *const i8).add(j)) }
+    }
+    #[inline(always)]
+    unsafe fn scale_bits(row: *const BlockQ8_0, b: usize) -> u16 {
+        unsafe { (*row.add(b)).d }
+    }
 }
 
 impl RowKind for Q4Row {
@@ -126,6 +153,22 @@ impl RowKind for Q4Row {
     }
     fn load_tail<S: Simd>(s: S, _row: &[BlockQ4_0], _k: usize) -> S::V {
         s.zero()
+    }
+    const BLOCKED: bool = true;
+    #[inline(always)]
+    unsafe fn load_unscaled<S: Simd>(s: S, row: *const BlockQ4_0, b: usize, j: usize) -> S::V {
+        unsafe {
+            let qs = &raw const (*row.add(b)).qs as *const u8;
+            if j < QK / 2 {
+                s.load_u4_lo(qs.add(j))
+            } else {
+                s.load_u4_hi(qs.add(j - QK / 2))
+            }
+        }
+    }
+    #[inline(always)]
+    unsafe fn scale_bits(row: *const BlockQ4_0, b: usize) -> u16 {
+        unsafe { (*row.add(b)).d }
     }
 }
 
@@ -172,6 +215,9 @@ fn run<S: Simd, R: RowKind>(
     }
 }
 
+/// Blocks whose scales are widened together (a multiple of every LANES).
+const SCALE_CHUNK: usize = 64;
+
 /// Weight-streaming kernel for `M <= 4` input rows: each weight row is read once and
 /// meets all `M` inputs; 4 weight rows at a time give `4·M` independent accumulators.
 #[inline(always)]
@@ -211,6 +257,63 @@ fn stream_tile<S: Simd, R: RowKind, const M: usize, const NR: usize>(
     let l = S::LANES;
     let units = R::units(k);
     let mut acc = [[s.zero(); NR]; M];
+    if R::BLOCKED {
+        // Per block: unscaled products summed first, then one scale FMA per row. Scales
+        // are widened to f32 a chunk at a time so the FMA can take them from memory (a
+        // broadcast there costs no shuffle-port slot; the int8 widening already needs it).
+        let per = QK / l;
+        let blocks = k / QK;
+        // Rows of the tile two tiles ahead, fetched while this one computes.
+        let ahead = (2 * NR * units).min(w.len().saturating_sub(NR * units));
+        let mut half = [[0u16; SCALE_CHUNK]; NR];
+        let mut scales = [[0.0f32; SCALE_CHUNK]; NR];
+        let mut b0 = 0;
+        while b0 < blocks {
+            let nb = (blocks - b0).min(SCALE_CHUNK);
+            for r in 0..NR {
+                for (bb, h) in half[r].iter_mut().enumerate().take(nb) {
+                    // SAFETY: row r has `blocks` blocks and b0 + bb < blocks.
+                    *h = unsafe { R::scale_bits(w.as_ptr().add(r * units), b0 + bb) };
+                }
+                let mut c = 0;
+                while c < nb {
+                    // SAFETY: both arrays hold SCALE_CHUNK (a multiple of LANES) values.
+                    unsafe { s.store(scales[r].as_mut_ptr().add(c), s.load_f16(half[r].as_ptr().add(c))) };
+                    c += l;
+                }
+            }
+            for bb in 0..nb {
+                let b = b0 + bb;
+                for r in 0..NR {
+                    s.prefetch(w.as_ptr().wrapping_add(ahead + r * units + b));
+                    let d = s.splat(scales[r][bb]);
+                    let mut qv = [s.zero(); 16];
+                    for (j, q) in qv.iter_mut().enumerate().take(per) {
+                        // SAFETY: row r of the tile has `blocks` blocks, b < blocks, and
+                        // j * LANES + LANES <= 32.
+                        *q = unsafe { R::load_unscaled(s, w.as_ptr().add(r * units), b, j * l) };
+                    }
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        let mut t = s.zero();
+                        for (j, &q) in qv.iter().enumerate().take(per) {
+                            // SAFETY: x row i has k values and b * 32 + (j + 1) * LANES <= k.
+                            let xv = unsafe { s.load(x.as_ptr().add(i * k + b * QK + j * l)) };
+                            t = s.fma(q, xv, t);
+                        }
+                        acc_i[r] = s.fma(t, d, acc_i[r]);
+                    }
+                }
+            }
+            b0 += nb;
+        }
+        for (i, acc_i) in acc.iter().enumerate() {
+            for (r, &a) in acc_i.iter().enumerate() {
+                let b = bias.map_or(0.0, |b| b[j0 + r]);
+                y[i * n + j0 + r] = s.reduce_add(a) + b;
+            }
+        }
+        return;
+    }
     let mut c = 0;
     while c + l <= k {
         let mut wv = [s.zero(); NR];

@@ -22,6 +22,12 @@ pub trait Simd: Copy {
     /// f32 lanes per vector.
     const LANES: usize;
 
+    /// `LANES`, read through a value (lets macros name it without naming the type).
+    #[inline(always)]
+    #[allow(non_snake_case)]
+    fn LANES_OF(self) -> usize {
+        Self::LANES
+    }
     /// All lanes zero.
     fn zero(self) -> Self::V;
     /// All lanes `x`.
@@ -90,6 +96,11 @@ pub trait Simd: Copy {
     /// # Safety
     /// `p` must point to `LANES` readable bytes.
     unsafe fn load_u4_lo(self, p: *const u8) -> Self::V;
+    /// Hints that the cache line holding `p` will be read soon (no fault if invalid).
+    #[inline(always)]
+    fn prefetch<T>(self, p: *const T) {
+        let _ = p;
+    }
     /// Loads `LANES` bytes and converts their high nibbles minus 8 to f32.
     /// # Safety
     /// `p` must point to `LANES` readable bytes.
@@ -175,74 +186,95 @@ pub fn sum_sq<S: Simd>(s: S, a: &[f32]) -> f32 {
     dot(s, a, a)
 }
 
-/// Sum of `a`.
+/// Sum of `a`, four accumulators (enough to stream from memory at full bandwidth).
 #[inline(always)]
 pub fn sum<S: Simd>(s: S, a: &[f32]) -> f32 {
     let l = S::LANES;
-    let mut acc = [s.zero(); 2];
-    let mut chunks = a.chunks_exact(2 * l);
+    let mut acc = [s.zero(); 4];
+    let mut chunks = a.chunks_exact(4 * l);
     for c in &mut chunks {
-        // SAFETY: c has 2 * LANES elements.
-        unsafe {
-            acc[0] = s.add(acc[0], s.load(c.as_ptr()));
-            acc[1] = s.add(acc[1], s.load(c.as_ptr().add(l)));
+        for (j, v) in acc.iter_mut().enumerate() {
+            // SAFETY: c has 4 * LANES elements.
+            *v = s.add(*v, unsafe { s.load(c.as_ptr().add(j * l)) });
         }
     }
     let rest = chunks.remainder();
-    let mut tail = s.zero();
     let mut i = 0;
     while i + l <= rest.len() {
         // SAFETY: [i, i + LANES) lies inside rest.
-        tail = s.add(tail, unsafe { s.load(rest.as_ptr().add(i)) });
+        acc[0] = s.add(acc[0], unsafe { s.load(rest.as_ptr().add(i)) });
         i += l;
     }
     if i < rest.len() {
-        tail = s.add(tail, s.load_partial(&rest[i..]));
+        acc[1] = s.add(acc[1], s.load_partial(&rest[i..]));
     }
-    s.reduce_add(s.add(s.add(acc[0], acc[1]), tail))
+    s.reduce_add(s.add(s.add(acc[0], acc[1]), s.add(acc[2], acc[3])))
 }
 
-/// Applies `f` to `x` in place, lane-wise, with a partial vector for the tail.
-#[inline(always)]
-pub fn map_inplace<S: Simd>(s: S, x: &mut [f32], f: impl Fn(S::V) -> S::V) {
-    let l = S::LANES;
-    let mut chunks = x.chunks_exact_mut(l);
-    for c in &mut chunks {
-        // SAFETY: c has LANES elements.
-        unsafe { s.store(c.as_mut_ptr(), f(s.load(c.as_ptr()))) };
-    }
-    let rest = chunks.into_remainder();
-    if !rest.is_empty() {
-        let v = f(s.load_partial(rest));
-        s.store_partial(rest, v);
-    }
-}
-
-/// `out[i] = f(a[i], b[i])` lane-wise, with a partial vector for the tail.
-#[inline(always)]
-pub fn zip_map<S: Simd>(
-    s: S,
-    a: &[f32],
-    b: &[f32],
-    out: &mut [f32],
-    f: impl Fn(S::V, S::V) -> S::V,
-) {
-    let n = out.len().min(a.len()).min(b.len());
-    let l = S::LANES;
-    let mut i = 0;
-    while i + l <= n {
-        // SAFETY: [i, i + LANES) lies inside all three slices.
-        unsafe {
-            let v = f(s.load(a.as_ptr().add(i)), s.load(b.as_ptr().add(i)));
-            s.store(out.as_mut_ptr().add(i), v);
+/// Applies a lane-wise expression to a slice in place, with a partial vector for the
+/// tail: `map_inplace!(s, x, |v| expr)`.
+///
+/// A macro, not a function taking a closure: a closure body is compiled without the
+/// caller's target features, so the intrinsics in it would not inline.
+#[macro_export]
+#[doc(hidden)]
+macro_rules! map_inplace {
+    ($s:expr, $x:expr, |$v:ident| $body:expr) => {{
+        let s = $s;
+        let x: &mut [f32] = $x;
+        let l = <_ as $crate::simd::Simd>::LANES_OF(s);
+        let n = x.len();
+        let mut i = 0;
+        while i + l <= n {
+            // SAFETY: [i, i + LANES) lies inside x.
+            unsafe {
+                let $v = $crate::simd::Simd::load(s, x.as_ptr().add(i));
+                let r = $body;
+                $crate::simd::Simd::store(s, x.as_mut_ptr().add(i), r);
+            }
+            i += l;
         }
-        i += l;
-    }
-    if i < n {
-        let v = f(s.load_partial(&a[i..n]), s.load_partial(&b[i..n]));
-        s.store_partial(&mut out[i..n], v);
-    }
+        if i < n {
+            let $v = $crate::simd::Simd::load_partial(s, &x[i..]);
+            let r = $body;
+            $crate::simd::Simd::store_partial(s, &mut x[i..], r);
+        }
+    }};
 }
+
+/// `out[i] = expr(a[i], b[i])` lane-wise over the common length, with a partial vector
+/// for the tail: `zip_map!(s, a, b, out, |x, y| expr)`. A macro for the reason given at
+/// [`map_inplace!`].
+#[macro_export]
+#[doc(hidden)]
+macro_rules! zip_map {
+    ($s:expr, $a:expr, $b:expr, $out:expr, |$x:ident, $y:ident| $body:expr) => {{
+        let s = $s;
+        let (a, b): (&[f32], &[f32]) = ($a, $b);
+        let out: &mut [f32] = $out;
+        let l = <_ as $crate::simd::Simd>::LANES_OF(s);
+        let n = out.len().min(a.len()).min(b.len());
+        let mut i = 0;
+        while i + l <= n {
+            // SAFETY: [i, i + LANES) lies inside all three slices.
+            unsafe {
+                let $x = $crate::simd::Simd::load(s, a.as_ptr().add(i));
+                let $y = $crate::simd::Simd::load(s, b.as_ptr().add(i));
+                let r = $body;
+                $crate::simd::Simd::store(s, out.as_mut_ptr().add(i), r);
+            }
+            i += l;
+        }
+        if i < n {
+            let $x = $crate::simd::Simd::load_partial(s, &a[i..n]);
+            let $y = $crate::simd::Simd::load_partial(s, &b[i..n]);
+            let r = $body;
+            $crate::simd::Simd::store_partial(s, &mut out[i..n], r);
+        }
+    }};
+}
+
+pub use crate::{map_inplace, zip_map};
 
 /// Stores the first `out.len() <= LANES` lanes of `v`, full-width when it fits exactly.
 #[inline(always)]

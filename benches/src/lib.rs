@@ -1,0 +1,158 @@
+//! Shared pieces of the bench programs: robust timing (median of samples), this
+//! machine's ceilings measured in the same run, deterministic data, and a table printer.
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+/// Median and spread of one timed operation.
+#[derive(Clone, Copy, Debug)]
+pub struct Timing {
+    /// Median seconds per call.
+    pub median: f64,
+    /// 10th percentile seconds per call.
+    pub p10: f64,
+    /// 90th percentile seconds per call.
+    pub p90: f64,
+}
+
+/// Times `f`: warms up, then takes `samples` samples of enough calls to fill about
+/// `sample_time`, and reports per-call percentiles over the samples.
+pub fn time(samples: usize, sample_time: Duration, mut f: impl FnMut()) -> Timing {
+    let t0 = Instant::now();
+    f();
+    let once = t0.elapsed().max(Duration::from_nanos(50));
+    let reps =
+        ((sample_time.as_secs_f64() / once.as_secs_f64()).ceil() as usize).clamp(1, 1_000_000);
+    for _ in 0..reps.min(3) {
+        f();
+    }
+    let mut per_call: Vec<f64> = (0..samples.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            for _ in 0..reps {
+                f();
+            }
+            t.elapsed().as_secs_f64() / reps as f64
+        })
+        .collect();
+    per_call.sort_by(|a, b| a.total_cmp(b));
+    let q = |p: f64| per_call[((per_call.len() - 1) as f64 * p).round() as usize];
+    Timing {
+        median: q(0.5),
+        p10: q(0.1),
+        p90: q(0.9),
+    }
+}
+
+/// Deterministic values in [-1, 1).
+pub fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// Read bandwidth (bytes/s) with `threads` threads: each sums its part of a buffer much
+/// larger than the last-level cache.
+pub fn read_bandwidth(bytes: usize, threads: usize) -> f64 {
+    let isa = m2tok_kernels::Isa::detect();
+    let buf = values(bytes / 4, 1);
+    let mut pool = m2tok_kernels::pool::ThreadPool::new(threads).expect("spawn threads");
+    let t = time(5, Duration::from_millis(300), || {
+        let job = |i: usize| {
+            let r = m2tok_kernels::pool::split_range(buf.len(), threads, 16, i);
+            black_box(m2tok_kernels::elementwise::sum(isa, black_box(&buf[r])));
+        };
+        pool.run(&job).expect("no panics");
+    });
+    buf.len() as f64 * 4.0 / t.median
+}
+
+/// Copy bandwidth (bytes read + written per second) with `copy_from_slice`.
+pub fn copy_bandwidth(bytes: usize) -> f64 {
+    let src = values(bytes / 4, 2);
+    let mut dst = vec![0.0f32; src.len()];
+    let t = time(5, Duration::from_millis(300), || {
+        dst.copy_from_slice(black_box(&src));
+        black_box(&dst);
+    });
+    2.0 * src.len() as f64 * 4.0 / t.median
+}
+
+/// Peak f32 FLOP/s of one core for `isa`: register-only FMA chains, no memory traffic.
+pub fn peak_flops(isa: m2tok_kernels::Isa) -> f64 {
+    use m2tok_kernels::probe;
+    let iters = 1 << 18;
+    let t = time(7, Duration::from_millis(100), || {
+        black_box(probe::fma_peak(isa, black_box(iters)));
+    });
+    (iters * probe::FMA_CHAINS * probe::lanes(isa) * 2) as f64 / t.median
+}
+
+/// A text table printed in Markdown form.
+#[derive(Default)]
+pub struct Table {
+    header: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+impl Table {
+    /// A table with these column names.
+    pub fn new(cols: &[&str]) -> Self {
+        Table {
+            header: cols.iter().map(|s| s.to_string()).collect(),
+            rows: Vec::new(),
+        }
+    }
+    /// Appends a row.
+    pub fn row(&mut self, cells: Vec<String>) {
+        self.rows.push(cells);
+    }
+    /// Markdown text of the table.
+    pub fn render(&self) -> String {
+        let mut w: Vec<usize> = self.header.iter().map(|h| h.len()).collect();
+        for r in &self.rows {
+            for (i, c) in r.iter().enumerate() {
+                if i < w.len() {
+                    w[i] = w[i].max(c.len());
+                }
+            }
+        }
+        let line = |cells: &[String]| -> String {
+            let parts: Vec<String> = cells
+                .iter()
+                .enumerate()
+                .map(|(i, c)| format!("{:<width$}", c, width = w[i]))
+                .collect();
+            format!("| {} |\n", parts.join(" | "))
+        };
+        let mut s = line(&self.header);
+        s += &format!(
+            "|{}|\n",
+            w.iter()
+                .map(|&n| "-".repeat(n + 2))
+                .collect::<Vec<_>>()
+                .join("|")
+        );
+        for r in &self.rows {
+            s += &line(r);
+        }
+        s
+    }
+}
+
+/// Formats seconds with a unit that keeps three significant digits.
+pub fn fmt_time(s: f64) -> String {
+    if s >= 1.0 {
+        format!("{s:.2} s")
+    } else if s >= 1e-3 {
+        format!("{:.3} ms", s * 1e3)
+    } else {
+        format!("{:.2} µs", s * 1e6)
+    }
+}
