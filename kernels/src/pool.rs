@@ -93,7 +93,9 @@ impl ThreadPool {
         let mut workers = Vec::new();
         for i in 1..threads.max(1) {
             let s = Arc::clone(&shared);
-            let h = std::thread::Builder::new().name(format!("m2tok-kernel-{i}")).spawn(move || worker(s, i))?;
+            let h = std::thread::Builder::new()
+                .name(format!("m2tok-kernel-{i}"))
+                .spawn(move || worker(s, i))?;
             let t = h.thread().clone();
             workers.push((h, t));
         }
@@ -113,11 +115,15 @@ impl ThreadPool {
         }
         // SAFETY: erasing the lifetime is sound because this function does not return
         // before every worker has finished with the closure (remaining == 0 below).
-        let job: Job = unsafe { std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static (dyn Fn(usize) + Sync)>(f) };
+        let job: Job = unsafe {
+            std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static (dyn Fn(usize) + Sync)>(f)
+        };
         // SAFETY: no worker reads `job` now: all finished the previous generation.
         unsafe { *self.shared.job.get() = Some(job) };
         self.shared.panicked.store(false, Ordering::Relaxed);
-        self.shared.remaining.store(self.workers.len(), Ordering::Relaxed);
+        self.shared
+            .remaining
+            .store(self.workers.len(), Ordering::Relaxed);
         self.shared.generation.fetch_add(1, Ordering::Release);
         for (_, t) in &self.workers {
             t.unpark();

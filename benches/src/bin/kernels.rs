@@ -763,10 +763,10 @@ fn main() {
     report += "Times are medians. `× ceiling` = best SIMD time ÷ max(bytes ÷ read bandwidth, flops ÷ FMA peak): 1.00 is the floor.\n\n";
     report += &ctx.table.render();
     println!("{report}");
-    if let Some(path) = out {
-        if let Err(e) = std::fs::write(&path, &report) {
-            eprintln!("kernels: cannot write {path}: {e}");
-            std::process::exit(1);
-        }
+    if let Some(path) = out
+        && let Err(e) = std::fs::write(&path, &report)
+    {
+        eprintln!("kernels: cannot write {path}: {e}");
+        std::process::exit(1);
     }
 }

@@ -87,6 +87,13 @@ struct SendPtr(*mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
+impl SendPtr {
+    /// The pointer; a method so closures capture the whole (Sync) wrapper, not the field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 /// [`matmul`] spread over the threads of `pool`: one input row splits the output rows
 /// (weights are read once in all), several input rows split the input rows.
 pub fn matmul_par(
@@ -107,15 +114,16 @@ pub fn matmul_par(
     let (n, k) = (w.rows(), w.cols());
     let out = SendPtr(y.as_mut_ptr());
     let job = |i: usize| {
-        let out = out;
         if m == 1 {
             let r = crate::pool::split_range(n, t, 4, i);
             if r.is_empty() {
                 return;
             }
-            let Ok(sub) = w.row_range(r.start, r.len()) else { return };
+            let Ok(sub) = w.row_range(r.start, r.len()) else {
+                return;
+            };
             // SAFETY: ranges of different threads are disjoint and inside y (len n).
-            let ys = unsafe { std::slice::from_raw_parts_mut(out.0.add(r.start), r.len()) };
+            let ys = unsafe { std::slice::from_raw_parts_mut(out.get().add(r.start), r.len()) };
             matmul_dispatch(isa, &sub, x, 1, bias.map(|b| &b[r.clone()]), ys);
         } else {
             let r = crate::pool::split_range(m, t, 1, i);
@@ -123,9 +131,13 @@ pub fn matmul_par(
                 return;
             }
             // SAFETY: row ranges of different threads are disjoint and inside y (m × n).
-            let ys = unsafe { std::slice::from_raw_parts_mut(out.0.add(r.start * n), r.len() * n) };
+            let ys =
+                unsafe { std::slice::from_raw_parts_mut(out.get().add(r.start * n), r.len() * n) };
             matmul_dispatch(isa, w, &x[r.start * k..r.end * k], r.len(), bias, ys);
         }
     };
-    pool.run(&job).map_err(|_| KernelError::Shape { kernel: "matmul_par", reason: "a pool thread panicked" })
+    pool.run(&job).map_err(|_| KernelError::Shape {
+        kernel: "matmul_par",
+        reason: "a pool thread panicked",
+    })
 }

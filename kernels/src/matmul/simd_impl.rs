@@ -278,12 +278,16 @@ fn stream_tile<S: Simd, R: RowKind, const M: usize, const NR: usize>(
                 let mut c = 0;
                 while c < nb {
                     // SAFETY: both arrays hold SCALE_CHUNK (a multiple of LANES) values.
-                    unsafe { s.store(scales[r].as_mut_ptr().add(c), s.load_f16(half[r].as_ptr().add(c))) };
+                    unsafe {
+                        s.store(
+                            scales[r].as_mut_ptr().add(c),
+                            s.load_f16(half[r].as_ptr().add(c)),
+                        )
+                    };
                     c += l;
                 }
             }
-            for bb in 0..nb {
-                let b = b0 + bb;
+            for (bb, b) in (b0..b0 + nb).enumerate() {
                 for r in 0..NR {
                     s.prefetch(w.as_ptr().wrapping_add(ahead + r * units + b));
                     let d = s.splat(scales[r][bb]);

@@ -13,7 +13,9 @@ const USAGE: &str = "usage:
         [--chunk-len 8] [--m2tok-heads 8] [--vision-feature-layer -2] [--anchor qpos_now|none]
         [--text-len 40] [--state-bins 512] [--name NAME]
   m2tok-model inspect MODEL.gguf
-  m2tok-model verify MODEL.gguf";
+  m2tok-model verify MODEL.gguf
+  m2tok-model dump MODEL.gguf TENSOR        (values as f32, one per line)
+  m2tok-model fixtures DIR [SEED]           (tiny random checkpoints in the released layouts)";
 
 fn parse_num<T: std::str::FromStr>(flag: &str, v: &str) -> Result<T, WeightsError> {
     v.parse()
@@ -123,12 +125,42 @@ fn verify_cmd(path: &str) -> Result<(), WeightsError> {
     Ok(())
 }
 
+fn dump_cmd(path: &str, tensor: &str) -> Result<(), WeightsError> {
+    use std::io::Write;
+    let f = ModelFile::open(path)?;
+    let vals = f.tensor(tensor)?.to_f32_vec()?;
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    for v in vals {
+        writeln!(out, "{v:e}").map_err(|e| WeightsError::io("<stdout>", e))?;
+    }
+    Ok(())
+}
+
+fn fixtures_cmd(dir: &str, seed: Option<&String>) -> Result<(), WeightsError> {
+    let seed = seed
+        .map(|s| parse_num::<u64>("SEED", s))
+        .transpose()?
+        .unwrap_or(1);
+    let p = m2tok_weights::fixtures::write_tiny_vla(std::path::Path::new(dir), seed)?;
+    println!(
+        "m2tok={} lm={} vision={} projectors={} tokenizer={}",
+        p.m2tok.display(),
+        p.lm.display(),
+        p.vision.display(),
+        p.projectors.display(),
+        p.tokenizer.display()
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let result = match args.first().map(String::as_str) {
         Some("convert") => convert_cmd(&args[1..]),
         Some("inspect") if args.len() == 2 => inspect_cmd(&args[1]),
         Some("verify") if args.len() == 2 => verify_cmd(&args[1]),
+        Some("dump") if args.len() == 3 => dump_cmd(&args[1], &args[2]),
+        Some("fixtures") if (2..=3).contains(&args.len()) => fixtures_cmd(&args[1], args.get(2)),
         _ => Err(WeightsError::Usage(USAGE.into())),
     };
     match result {

@@ -1,0 +1,273 @@
+//! One allocation holding every working buffer of a model, laid out at load time.
+//!
+//! The pattern is faer's scratch query: each stage states what it needs
+//! ([`ArenaLayout::add`]), the arena is allocated once, and stages borrow their buffers
+//! by handle. Buffers are 64-byte aligned (cache lines, AVX-512 vectors) and never
+//! overlap, so several can be borrowed mutably at once.
+
+use std::marker::PhantomData;
+
+/// Alignment of every buffer, bytes.
+pub const ALIGN: usize = 64;
+
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct Line([u8; ALIGN]);
+
+/// Element types a buffer may hold: plain data valid for every bit pattern.
+///
+/// # Safety
+/// Implementors must be `Copy`, have no padding and accept any bit pattern, with an
+/// alignment dividing 64.
+pub unsafe trait Pod: Copy + 'static {}
+// SAFETY: primitive numbers satisfy every requirement.
+unsafe impl Pod for f32 {}
+// SAFETY: as above.
+unsafe impl Pod for u16 {}
+// SAFETY: as above.
+unsafe impl Pod for u32 {}
+// SAFETY: as above.
+unsafe impl Pod for u8 {}
+
+/// Handle of one buffer of `T` in an arena built from the layout that issued it.
+#[derive(Debug)]
+pub struct Buf<T> {
+    index: usize,
+    layout_id: u64,
+    _t: PhantomData<fn() -> T>,
+}
+
+impl<T> Clone for Buf<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Buf<T> {}
+
+/// What went wrong building or using an arena.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ArenaError {
+    /// The layout's total size overflows or the allocation failed.
+    #[error("arena of {bytes} bytes cannot be allocated")]
+    Alloc {
+        /// Bytes asked for (saturated on overflow).
+        bytes: usize,
+    },
+    /// A handle from another layout, or the same buffer twice in one borrow.
+    #[error("buffer handle {0} does not belong to this arena or is borrowed twice")]
+    BadHandle(String),
+}
+
+#[derive(Debug, Clone)]
+struct Entry {
+    name: &'static str,
+    offset: usize,
+    bytes: usize,
+    len: usize,
+}
+
+/// The list of named buffers an arena will hold.
+#[derive(Debug, Clone)]
+pub struct ArenaLayout {
+    id: u64,
+    entries: Vec<Entry>,
+    total: usize,
+    overflow: bool,
+}
+
+impl Default for ArenaLayout {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ArenaLayout {
+    /// An empty layout with a process-unique identity.
+    pub fn new() -> Self {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        let id = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        ArenaLayout {
+            id,
+            entries: Vec::new(),
+            total: 0,
+            overflow: false,
+        }
+    }
+
+    /// Reserves a buffer of `len` values of `T` named `name`.
+    pub fn add<T: Pod>(&mut self, name: &'static str, len: usize) -> Buf<T> {
+        let bytes = len.checked_mul(std::mem::size_of::<T>());
+        let padded = bytes.and_then(|b| b.checked_next_multiple_of(ALIGN));
+        match (padded, bytes) {
+            (Some(p), Some(b)) if self.total.checked_add(p).is_some() => {
+                self.entries.push(Entry {
+                    name,
+                    offset: self.total,
+                    bytes: b,
+                    len,
+                });
+                self.total += p;
+            }
+            _ => {
+                self.overflow = true;
+                self.entries.push(Entry {
+                    name,
+                    offset: 0,
+                    bytes: 0,
+                    len: 0,
+                });
+            }
+        }
+        Buf {
+            index: self.entries.len() - 1,
+            layout_id: self.id,
+            _t: PhantomData,
+        }
+    }
+
+    /// Bytes the arena will allocate.
+    pub fn total_bytes(&self) -> usize {
+        if self.overflow {
+            usize::MAX
+        } else {
+            self.total
+        }
+    }
+
+    /// `(name, bytes)` of every buffer, in order: for start-up logs.
+    pub fn buffers(&self) -> impl Iterator<Item = (&'static str, usize)> + '_ {
+        self.entries.iter().map(|e| (e.name, e.bytes))
+    }
+}
+
+/// The allocated buffers of one layout.
+pub struct Arena {
+    lines: Vec<Line>,
+    layout: ArenaLayout,
+}
+
+impl std::fmt::Debug for Arena {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Arena({} buffers, {} bytes)",
+            self.layout.entries.len(),
+            self.layout.total
+        )
+    }
+}
+
+impl Arena {
+    /// Allocates (zeroed) every buffer of `layout` at once; fails instead of aborting when
+    /// memory is short.
+    pub fn new(layout: ArenaLayout) -> Result<Arena, ArenaError> {
+        let bytes = layout.total_bytes();
+        if layout.overflow {
+            return Err(ArenaError::Alloc { bytes });
+        }
+        let n = bytes / ALIGN;
+        let mut lines = Vec::new();
+        lines
+            .try_reserve_exact(n)
+            .map_err(|_| ArenaError::Alloc { bytes })?;
+        lines.resize(n, Line([0; ALIGN]));
+        Ok(Arena { lines, layout })
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.lines.len() * ALIGN
+    }
+
+    fn entry<T>(&self, b: Buf<T>) -> Result<&Entry, ArenaError> {
+        if b.layout_id != self.layout.id {
+            return Err(ArenaError::BadHandle(format!("#{}", b.index)));
+        }
+        self.layout
+            .entries
+            .get(b.index)
+            .ok_or_else(|| ArenaError::BadHandle(format!("#{}", b.index)))
+    }
+
+    /// Shared view of buffer `b`.
+    pub fn get<T: Pod>(&self, b: Buf<T>) -> Result<&[T], ArenaError> {
+        let e = self.entry(b)?;
+        let base = self.lines.as_ptr() as *const u8;
+        // SAFETY: the entry lies inside the allocation, is 64-byte aligned, and T is Pod.
+        Ok(unsafe { std::slice::from_raw_parts(base.add(e.offset) as *const T, e.len) })
+    }
+
+    /// Mutable view of buffer `b`.
+    pub fn get_mut<T: Pod>(&mut self, b: Buf<T>) -> Result<&mut [T], ArenaError> {
+        let [s] = self.get_many_mut([b])?;
+        Ok(s)
+    }
+
+    /// Mutable views of `N` distinct buffers of one type at once.
+    pub fn get_many_mut<T: Pod, const N: usize>(
+        &mut self,
+        bufs: [Buf<T>; N],
+    ) -> Result<[&mut [T]; N], ArenaError> {
+        for (i, a) in bufs.iter().enumerate() {
+            let e = self.entry(*a)?;
+            if bufs[..i].iter().any(|b| b.index == a.index) {
+                return Err(ArenaError::BadHandle(e.name.to_string()));
+            }
+        }
+        let base = self.lines.as_mut_ptr() as *mut u8;
+        let entries = &self.layout.entries;
+        // SAFETY: entries of distinct buffers never overlap (the layout assigns disjoint
+        // ranges), each lies inside the allocation and is aligned, and T is Pod; the
+        // returned borrows are tied to `&mut self`.
+        Ok(bufs.map(|b| {
+            let e = &entries[b.index];
+            unsafe { std::slice::from_raw_parts_mut(base.add(e.offset) as *mut T, e.len) }
+        }))
+    }
+
+    /// Buffer name, for error messages.
+    pub fn name<T>(&self, b: Buf<T>) -> &'static str {
+        self.entry(b).map_or("?", |e| e.name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn buffers_are_aligned_disjoint_and_typed() {
+        let mut l = ArenaLayout::new();
+        let a = l.add::<f32>("hidden", 896);
+        let b = l.add::<u16>("bf16_scratch", 3);
+        let c = l.add::<f32>("logits", 256);
+        assert_eq!(l.total_bytes(), 896 * 4 + 64 + 1024);
+        let mut arena = Arena::new(l).unwrap();
+        let [x, y] = arena.get_many_mut([a, c]).unwrap();
+        x.fill(1.0);
+        y.fill(2.0);
+        assert_eq!(arena.get(b).unwrap().len(), 3);
+        assert_eq!(arena.get(a).unwrap().as_ptr() as usize % ALIGN, 0);
+        assert_eq!(arena.get(b).unwrap().as_ptr() as usize % ALIGN, 0);
+        assert!(arena.get(a).unwrap().iter().all(|&v| v == 1.0));
+        assert!(arena.get(c).unwrap().iter().all(|&v| v == 2.0));
+        assert!(arena.get_many_mut([a, a]).is_err());
+        assert_eq!(arena.name(c), "logits");
+    }
+
+    #[test]
+    fn foreign_handles_and_huge_layouts_are_errors() {
+        let mut l1 = ArenaLayout::new();
+        let a = l1.add::<f32>("a", 4);
+        let mut l2 = ArenaLayout::new();
+        l2.add::<f32>("b", 4);
+        let arena2 = Arena::new(l2).unwrap();
+        assert!(arena2.get(a).is_err());
+        let mut huge = ArenaLayout::new();
+        huge.add::<f32>("too big", usize::MAX / 2);
+        assert!(matches!(Arena::new(huge), Err(ArenaError::Alloc { .. })));
+        let mut big = ArenaLayout::new();
+        big.add::<u8>("1 PiB", 1 << 50);
+        assert!(matches!(Arena::new(big), Err(ArenaError::Alloc { .. })));
+    }
+}

@@ -1,0 +1,9 @@
+//! The M²Tok VLA runtime. So far: the [`arena`] every model's buffers come from, sized
+//! once at load so that the control loop allocates nothing. The policy, the tokenizer
+//! encode/decode and the daemon build on it (see the issues).
+
+#![warn(missing_docs)]
+
+pub mod arena;
+
+pub use arena::{Arena, ArenaError, ArenaLayout, Buf};

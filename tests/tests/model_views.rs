@@ -1,0 +1,81 @@
+//! A converted model file feeds the kernels directly: tensors are zero-copy views into the
+//! mapping, and products over them match both the scalar twin and the source checkpoint.
+
+use m2tok_kernels::{DType, Isa, matmul};
+use m2tok_weights::convert::{self, ConvertOptions, TypeChoice};
+use m2tok_weights::{ModelFile, fixtures};
+
+fn source_f32(path: &std::path::Path, name: &str) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    st.tensor(name)
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+#[test]
+fn converted_weights_are_views_that_kernels_consume() {
+    let d = m2tok_tests::temp_dir("views");
+    let p = fixtures::write_tiny_vla(&d, 21).unwrap();
+    for (dtype, tol) in [
+        (DType::F32, 1e-5),
+        (DType::BF16, 1e-2),
+        (DType::Q8_0, 1e-2),
+        (DType::Q4_0, 0.15),
+    ] {
+        let mut o = ConvertOptions::new(p.m2tok.clone(), d.join(format!("{}.gguf", dtype.name())));
+        o.lm = Some(p.lm.clone());
+        o.vision = Some(p.vision.clone());
+        o.projectors = Some(p.projectors.clone());
+        o.tokenizer = Some(p.tokenizer.clone());
+        o.types = TypeChoice::all(dtype);
+        convert::convert(&o).unwrap();
+        let f = ModelFile::open(&o.out).unwrap();
+        let name = "model.layers.1.mlp.gate_proj.weight";
+        let t = f.tensor(name).unwrap();
+        assert_eq!(t.dtype(), dtype);
+        let w = t.matrix().unwrap();
+        assert_eq!((w.rows(), w.cols()), (96, 64));
+        let x: Vec<f32> = (0..64)
+            .map(|i| ((i * 37 % 11) as f32 - 5.0) / 5.0)
+            .collect();
+        let mut want = vec![0.0; 96];
+        matmul::scalar::matmul(&w, &x, 1, None, &mut want);
+        for isa in Isa::all_supported() {
+            let mut y = vec![0.0; 96];
+            matmul::matvec(isa, &w, &x, None, &mut y).unwrap();
+            for (a, b) in y.iter().zip(&want) {
+                assert!(
+                    (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                    "{dtype:?} {isa:?}: {a} vs {b}"
+                );
+            }
+        }
+        // Against the checkpoint's own f32 values: the storage type's rounding only.
+        let src = source_f32(&p.lm.join("model.safetensors"), name);
+        let wf = m2tok_kernels::Matrix::f32(&src, 96, 64).unwrap();
+        let mut exact = vec![0.0; 96];
+        matmul::scalar::matmul(&wf, &x, 1, None, &mut exact);
+        let scale = exact.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let worst = want
+            .iter()
+            .zip(&exact)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max)
+            / scale;
+        assert!(
+            worst <= tol,
+            "{dtype:?}: relative error {worst} against the source"
+        );
+        // A conv weight [out, in, k] is a matrix [out, in·k].
+        let conv = f
+            .tensor("encoder.model.1.0.weight")
+            .unwrap()
+            .matrix()
+            .unwrap();
+        assert_eq!((conv.rows(), conv.cols()), (32, 32 * 4));
+    }
+}

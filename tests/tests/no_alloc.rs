@@ -1,0 +1,157 @@
+//! The hot-path kernels, the thread pool and the arena allocate nothing once set up:
+//! a counting global allocator watches many calls.
+
+use m2tok_kernels::attention::{self, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::codebook::{self, CodebookShape};
+use m2tok_kernels::conv::{self, Conv1dShape};
+use m2tok_kernels::dtype::{BlockQ8_0, QK, quantize_row_q8_0};
+use m2tok_kernels::matmul::{self, amx};
+use m2tok_kernels::pool::ThreadPool;
+use m2tok_kernels::{Isa, Matrix, WeightData, activation, elementwise, norm, rope, softmax};
+use m2tok_runtime::{Arena, ArenaLayout};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator, only counting calls.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn kernels_pool_and_arena_do_not_allocate_per_call() {
+    // Set-up: may allocate.
+    let isa = Isa::detect();
+    let amx_ok = amx::is_available();
+    let (n, k) = (64, 96);
+    let wv: Vec<f32> = (0..n * k).map(|i| ((i % 17) as f32 - 8.0) * 0.01).collect();
+    let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];
+    for r in 0..n {
+        quantize_row_q8_0(
+            &wv[r * k..(r + 1) * k],
+            &mut q8[r * k / QK..(r + 1) * k / QK],
+        );
+    }
+    let wf = Matrix::f32(&wv, n, k).unwrap();
+    let wq = Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap();
+    let x: Vec<f32> = (0..8 * k).map(|i| (i % 7) as f32 * 0.1).collect();
+    let mut y = vec![0.0; 8 * n];
+    let mut amx_scratch = vec![0u16; amx::scratch_len(8, k)];
+    let mut pool = ThreadPool::new(2).unwrap();
+    let shape = AttnShape {
+        n_q: 2,
+        n_kv: 20,
+        heads: 4,
+        kv_heads: 2,
+        head_dim: 16,
+    };
+    let q = vec![0.1f32; 2 * 4 * 16];
+    let kc = vec![0.2f32; 20 * 2 * 16];
+    let mut ao = vec![0.0; q.len()];
+    let mask = vec![true; 20];
+    let cshape = CodebookShape {
+        batch: 2,
+        heads: 4,
+        codes: 8,
+        dim: 16,
+    };
+    let mut books = vec![0.3f32; 4 * 8 * 16];
+    let mut codes = vec![0u32; 8];
+    let conv_shape = Conv1dShape {
+        c_in: 8,
+        c_out: 12,
+        kernel: 3,
+        stride: 1,
+        padding: 1,
+        dilation: 1,
+        t_in: 4,
+    };
+    let cw: Vec<f32> = vec![0.1; 12 * 24];
+    let cwm = Matrix::f32(&cw, 12, 24).unwrap();
+    let mut conv_scratch = vec![0.0; conv_shape.scratch_len()];
+    let mut conv_out = vec![0.0; 4 * 12];
+    let mut cos = vec![0.0; 16 * 8];
+    let mut sin = vec![0.0; 16 * 8];
+    rope::rope_tables(1e6, 16, &mut cos, &mut sin).unwrap();
+    let mut layout = ArenaLayout::new();
+    let hb = layout.add::<f32>("hidden", 96);
+    let lb = layout.add::<f32>("logits", 64);
+    let mut arena = Arena::new(layout).unwrap();
+    let mut bf = vec![0u16; k];
+
+    let mut run = || {
+        for m in [1usize, 3, 8] {
+            matmul::matmul(isa, &wf, &x[..m * k], m, None, &mut y[..m * n]).unwrap();
+            matmul::matmul(isa, &wq, &x[..m * k], m, None, &mut y[..m * n]).unwrap();
+            matmul::matmul_par(&mut pool, isa, &wq, &x[..m * k], m, None, &mut y[..m * n]).unwrap();
+        }
+        if amx_ok {
+            amx::matmul_bf16(isa, &wq, &x, 8, None, &mut y, &mut amx_scratch).unwrap();
+        }
+        matmul::row_to_bf16(isa, &wq, 3, &mut bf).unwrap();
+        let vis = Visibility::Masked {
+            mask: &mask,
+            causal_offset: Some(18),
+        };
+        attention::attention(
+            isa,
+            &shape,
+            &q,
+            &kc,
+            &kc,
+            &KvLayout::packed(&shape),
+            &vis,
+            0.25,
+            &mut ao,
+        )
+        .unwrap();
+        codebook::l2_normalize_rows(isa, &mut books, 16).unwrap();
+        codebook::nearest_codes(isa, &cshape, &x[..2 * 4 * 16], &books, &mut codes).unwrap();
+        conv::conv1d(
+            isa,
+            &conv_shape,
+            &x[..32],
+            &cwm,
+            None,
+            &mut conv_out,
+            &mut conv_scratch,
+        )
+        .unwrap();
+        let [h, l] = arena.get_many_mut([hb, lb]).unwrap();
+        h.copy_from_slice(&x[..96]);
+        norm::rmsnorm(isa, &x[..96], &x[96..192], 1e-6, h).unwrap();
+        rope::rope(isa, &mut h[..32], 16, &cos[8..16], &sin[8..16]).unwrap();
+        activation::silu(isa, h);
+        activation::gelu_tanh(isa, h);
+        activation::gelu_erf(isa, h);
+        softmax::softmax(isa, l);
+        elementwise::add_inplace(isa, l, &y[..64]).unwrap();
+    };
+    // Warm-up call (first-use initialisation may allocate), then count.
+    run();
+    let before = ALLOCS.load(Ordering::SeqCst);
+    for _ in 0..200 {
+        run();
+    }
+    let after = ALLOCS.load(Ordering::SeqCst);
+    assert_eq!(
+        after - before,
+        0,
+        "allocations in 200 iterations of the hot path"
+    );
+}

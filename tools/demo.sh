@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The main job on the built-in default, until the daemon exists: build, make the demo
+# model (tiny random checkpoints in the released layouts), convert it with mixed
+# weight types, verify and list it, then print the kernel benchmark table on the real
+# model shapes (also written to target/kernels.md).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+tools/setup.sh
+
+demo=target/demo
+bin=target/release/m2tok-model
+$bin fixtures "$demo" 1
+$bin convert --m2tok "$demo/m2tok.safetensors" --lm "$demo/lm" --vision "$demo/vision" \
+    --projectors "$demo/projectors.safetensors" --tokenizer "$demo/tokenizer.json" \
+    --out "$demo/demo-vla.gguf" --type lm=q8_0 --type vision=bf16
+$bin verify "$demo/demo-vla.gguf"
+$bin inspect "$demo/demo-vla.gguf" | head -n 12
+target/release/kernels --out target/kernels.md

@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# The project's test command (README, .ci/run): formatting, lints, the NEON path's
+# aarch64 build, every Rust test, GGUF conformance against gguf-py, and a quick run of
+# the kernel bench (it verifies each kernel against its scalar twin before timing).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+tools/setup.sh --no-build
+
+cargo fmt --all -- --check
+cargo clippy --workspace --all-targets -- -D warnings
+cargo check -q -p m2tok-kernels --target aarch64-unknown-linux-gnu
+cargo test --workspace
+cargo build -q -p m2tok-weights --bin m2tok-model
+.venv/bin/python tools/check_gguf.py target/debug/m2tok-model target/check_gguf
+cargo run -q --release -p m2tok-benches --bin kernels -- --quick --only pointwise > target/bench-smoke.md
+echo "bench smoke run: $(grep -c '^| ' target/bench-smoke.md) table lines"
