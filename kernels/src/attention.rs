@@ -309,3 +309,151 @@ pub fn attention(
     attention_d(isa, shape, q, k, v, kv, vis, scale, out);
     Ok(())
 }
+
+/// Scratch (f32 elements) that [`attention_gemm`] needs for `shape`.
+pub fn gemm_scratch_len(shape: &AttnShape) -> usize {
+    let group = shape.heads / shape.kv_heads.max(1);
+    let rows = shape.n_q * group;
+    let d = shape.head_dim;
+    rows * d + 2 * shape.n_kv * d + rows * shape.n_kv + rows * d
+}
+
+/// The same attention as [`attention`], computed with matrix products: for each KV head,
+/// the scores of all its query heads and positions are one product `Q·Kᵀ`, each row gets a
+/// max-subtracted softmax over its visible keys (masked keys get exactly zero weight), and
+/// the output is one product `P·V`. Much faster when many queries share the keys
+/// (prefill, vision tower); `scratch` must hold [`gemm_scratch_len`] values.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_gemm(
+    isa: Isa,
+    shape: &AttnShape,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    kv: &KvLayout,
+    vis: &Visibility<'_>,
+    scale: f32,
+    out: &mut [f32],
+    scratch: &mut [f32],
+) -> Result<(), KernelError> {
+    const K: &str = "attention_gemm";
+    // Same argument checks as the online kernel.
+    check(
+        K,
+        shape.n_q > 0 && shape.n_kv > 0 && shape.head_dim > 0,
+        "sizes must be positive",
+    )?;
+    check(
+        K,
+        shape.kv_heads > 0 && shape.heads.is_multiple_of(shape.kv_heads),
+        "heads must be a multiple of kv_heads",
+    )?;
+    let need = gemm_scratch_len(shape);
+    if scratch.len() < need {
+        return Err(KernelError::Len {
+            kernel: K,
+            what: "scratch",
+            got: scratch.len(),
+            expected: need,
+        });
+    }
+    let AttnShape {
+        n_q,
+        n_kv,
+        heads,
+        kv_heads,
+        head_dim: d,
+    } = *shape;
+    let q_len = n_q.checked_mul(heads).and_then(|v| v.checked_mul(d));
+    check(
+        K,
+        q_len == Some(q.len()) && q_len == Some(out.len()),
+        "q/out are not [n_q, heads, head_dim]",
+    )?;
+    let last = (n_kv - 1)
+        .checked_mul(kv.pos_stride)
+        .and_then(|a| {
+            (kv_heads - 1)
+                .checked_mul(kv.head_stride)
+                .and_then(|b| a.checked_add(b))
+        })
+        .and_then(|a| a.checked_add(d));
+    check(
+        K,
+        last.is_some_and(|e| e <= k.len() && e <= v.len()),
+        "k/v are too short for n_kv and their layout",
+    )?;
+    if let Visibility::Masked { mask, .. } = vis {
+        check(K, mask.len() == n_kv, "mask must have n_kv entries")?;
+    }
+    let group = heads / kv_heads;
+    let rows = n_q * group;
+    let (qg, rest) = scratch.split_at_mut(rows * d);
+    let (kg, rest) = rest.split_at_mut(n_kv * d);
+    let (vt, rest) = rest.split_at_mut(n_kv * d);
+    let (sc, rest) = rest.split_at_mut(rows * n_kv);
+    let og = &mut rest[..rows * d];
+    for g in 0..kv_heads {
+        // Row r = i * group + hh holds query position i of query head g * group + hh.
+        for i in 0..n_q {
+            for hh in 0..group {
+                let h = g * group + hh;
+                let src = &q[(i * heads + h) * d..][..d];
+                let dst = &mut qg[(i * group + hh) * d..][..d];
+                for (o, &x) in dst.iter_mut().zip(src) {
+                    *o = x * scale;
+                }
+            }
+        }
+        for j in 0..n_kv {
+            let base = j * kv.pos_stride + g * kv.head_stride;
+            kg[j * d..(j + 1) * d].copy_from_slice(&k[base..base + d]);
+            for (c, &x) in v[base..base + d].iter().enumerate() {
+                vt[c * n_kv + j] = x;
+            }
+        }
+        let km = crate::matmul::Matrix::f32(kg, n_kv, d)?;
+        crate::matmul::matmul(isa, &km, qg, rows, None, sc)?;
+        for r in 0..rows {
+            let (end, mask) = vis.keys(r / group, n_kv);
+            let row = &mut sc[r * n_kv..(r + 1) * n_kv];
+            row[end..].fill(0.0);
+            let live = &mut row[..end];
+            if let Some(mk) = mask {
+                for (s, &keep) in live.iter_mut().zip(mk) {
+                    if !keep {
+                        *s = f32::NEG_INFINITY;
+                    }
+                }
+            }
+            let max = live.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+            if max == f32::NEG_INFINITY {
+                live.fill(0.0);
+                continue;
+            }
+            crate::softmax::softmax(isa, live);
+            if let Some(mk) = mask {
+                for (s, &keep) in live.iter_mut().zip(mk) {
+                    if !keep {
+                        *s = 0.0;
+                    }
+                }
+                // Renormalise: the masked keys' tiny exp(-87) weights were removed.
+                let sum: f32 = live.iter().sum();
+                if sum > 0.0 {
+                    let inv = 1.0 / sum;
+                    live.iter_mut().for_each(|s| *s *= inv);
+                }
+            }
+        }
+        let vm = crate::matmul::Matrix::f32(vt, d, n_kv)?;
+        crate::matmul::matmul(isa, &vm, sc, rows, None, og)?;
+        for i in 0..n_q {
+            for hh in 0..group {
+                let h = g * group + hh;
+                out[(i * heads + h) * d..][..d].copy_from_slice(&og[(i * group + hh) * d..][..d]);
+            }
+        }
+    }
+    Ok(())
+}

@@ -167,3 +167,71 @@ pub fn nearest_codes(
     nearest_d(isa, shape, x, codebooks, out);
     Ok(())
 }
+
+/// Scratch (f32 elements) that [`nearest_codes_gemm`] needs.
+pub fn gemm_scratch_len(shape: &CodebookShape) -> usize {
+    shape.batch * shape.dim + shape.batch * shape.codes
+}
+
+/// [`nearest_codes`] for large batches (dataset encoding): per head, the similarities of
+/// all normalised slices to all codes are one matrix product, then a row argmax (lowest
+/// index on ties). `scratch` must hold [`gemm_scratch_len`] values.
+pub fn nearest_codes_gemm(
+    isa: Isa,
+    shape: &CodebookShape,
+    x: &[f32],
+    codebooks: &[f32],
+    out: &mut [u32],
+    scratch: &mut [f32],
+) -> Result<(), KernelError> {
+    const K: &str = "nearest_codes_gemm";
+    let CodebookShape {
+        batch,
+        heads,
+        codes,
+        dim,
+    } = *shape;
+    check(
+        K,
+        batch > 0 && heads > 0 && codes > 0 && dim > 0,
+        "sizes must be positive",
+    )?;
+    check(K, codes <= u32::MAX as usize, "too many codes")?;
+    check_len(K, "x", x.len(), batch * heads * dim)?;
+    check_len(K, "codebooks", codebooks.len(), heads * codes * dim)?;
+    check_len(K, "out", out.len(), batch * heads)?;
+    let need = gemm_scratch_len(shape);
+    if scratch.len() < need {
+        return Err(KernelError::Len {
+            kernel: K,
+            what: "scratch",
+            got: scratch.len(),
+            expected: need,
+        });
+    }
+    let (units, rest) = scratch.split_at_mut(batch * dim);
+    let sims = &mut rest[..batch * codes];
+    for h in 0..heads {
+        for b in 0..batch {
+            units[b * dim..(b + 1) * dim].copy_from_slice(&x[(b * heads + h) * dim..][..dim]);
+        }
+        l2_d(isa, units, dim);
+        let book = crate::matmul::Matrix::f32(
+            &codebooks[h * codes * dim..(h + 1) * codes * dim],
+            codes,
+            dim,
+        )?;
+        crate::matmul::matmul(isa, &book, units, batch, None, sims)?;
+        for b in 0..batch {
+            let row = &sims[b * codes..(b + 1) * codes];
+            let mut best = (f32::NEG_INFINITY, 0u32);
+            for (c, &v) in row.iter().enumerate() {
+                if v > best.0 {
+                    best = (v, c as u32);
+                }
+            }
+            out[b * heads + h] = best.1;
+        }
+    }
+    Ok(())
+}

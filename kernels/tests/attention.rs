@@ -12,6 +12,39 @@ use m2tok_kernels::conv::{self, Conv1dShape};
 use m2tok_kernels::{Isa, Matrix};
 use proptest::prelude::*;
 
+/// A code choice may differ from the twin's only between codes whose similarities tie
+/// within rounding.
+fn check_codes(
+    shape: &CodebookShape,
+    x: &[f32],
+    books: &[f32],
+    got: &[u32],
+    want: &[u32],
+) -> Result<(), TestCaseError> {
+    let CodebookShape {
+        heads, codes, dim, ..
+    } = *shape;
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        if g != w {
+            let (b, h) = (i / heads, i % heads);
+            let sl = &x[(b * heads + h) * dim..][..dim];
+            let n: f32 = sl.iter().map(|v| v * v).sum::<f32>().sqrt();
+            let sim = |c: u32| -> f32 {
+                books[(h * codes + c as usize) * dim..][..dim]
+                    .iter()
+                    .zip(sl)
+                    .map(|(a, b)| a * b / n)
+                    .sum()
+            };
+            prop_assert!(
+                (sim(g) - sim(w)).abs() < 1e-5,
+                "vector {b} head {h}: {g} vs {w}"
+            );
+        }
+    }
+    Ok(())
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
 
@@ -41,10 +74,17 @@ proptest! {
         let scale = 1.0 / (head_dim as f32).sqrt();
         let mut want = vec![0.0; q.len()];
         attention::scalar::attention(&shape, &q, &k, &v, &layout, &vis, scale, &mut want);
+        let mut scratch = vec![0.0; attention::gemm_scratch_len(&shape)];
+        // Outputs are averages of values: their rounding scales with the values' size.
+        let vmax = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        let atol = 1e-5 + 2e-6 * vmax;
         for isa in simd_isas() {
             let mut got = vec![f32::NAN; q.len()];
             attention::attention(isa, &shape, &q, &k, &v, &layout, &vis, scale, &mut got).unwrap();
-            assert_close("attention", &got, &want, 1e-4, 1e-5);
+            assert_close("attention", &got, &want, 1e-4, atol);
+            let mut got = vec![f32::NAN; q.len()];
+            attention::attention_gemm(isa, &shape, &q, &k, &v, &layout, &vis, scale, &mut got, &mut scratch).unwrap();
+            assert_close("attention_gemm", &got, &want, 1e-4, atol);
         }
     }
 
@@ -60,18 +100,11 @@ proptest! {
         for isa in simd_isas() {
             let mut got = vec![u32::MAX; batch * heads];
             codebook::nearest_codes(isa, &shape, &x, &books, &mut got).unwrap();
-            // A flip is only allowed between codes whose similarities tie within rounding.
-            for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
-                if g != w {
-                    let (b, h) = (i / heads, i % heads);
-                    let sl = &x[(b * heads + h) * dim..][..dim];
-                    let n: f32 = sl.iter().map(|v| v * v).sum::<f32>().sqrt();
-                    let sim = |c: u32| -> f32 {
-                        books[(h * codes + c as usize) * dim..][..dim].iter().zip(sl).map(|(a, b)| a * b / n).sum()
-                    };
-                    prop_assert!((sim(g) - sim(w)).abs() < 1e-5, "vector {b} head {h}: {g} vs {w}");
-                }
-            }
+            check_codes(&shape, &x, &books, &got, &want)?;
+            let mut got_gemm = vec![u32::MAX; batch * heads];
+            let mut scratch = vec![0.0; codebook::gemm_scratch_len(&shape)];
+            codebook::nearest_codes_gemm(isa, &shape, &x, &books, &mut got_gemm, &mut scratch).unwrap();
+            check_codes(&shape, &x, &books, &got_gemm, &want)?;
             let mut normed = books.clone();
             codebook::l2_normalize_rows(isa, &mut normed, dim).unwrap();
             assert_close("l2_normalize", &normed, &books, 1e-5, 1e-6);

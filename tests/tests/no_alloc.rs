@@ -85,6 +85,8 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
     let cwm = Matrix::f32(&cw, 12, 24).unwrap();
     let mut conv_scratch = vec![0.0; conv_shape.scratch_len()];
     let mut conv_out = vec![0.0; 4 * 12];
+    let mut attn_scratch = vec![0.0; attention::gemm_scratch_len(&shape)];
+    let mut code_scratch = vec![0.0; codebook::gemm_scratch_len(&cshape)];
     let mut cos = vec![0.0; 16 * 8];
     let mut sin = vec![0.0; 16 * 8];
     rope::rope_tables(1e6, 16, &mut cos, &mut sin).unwrap();
@@ -120,7 +122,29 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
             &mut ao,
         )
         .unwrap();
+        attention::attention_gemm(
+            isa,
+            &shape,
+            &q,
+            &kc,
+            &kc,
+            &KvLayout::packed(&shape),
+            &vis,
+            0.25,
+            &mut ao,
+            &mut attn_scratch,
+        )
+        .unwrap();
         codebook::l2_normalize_rows(isa, &mut books, 16).unwrap();
+        codebook::nearest_codes_gemm(
+            isa,
+            &cshape,
+            &x[..2 * 4 * 16],
+            &books,
+            &mut codes,
+            &mut code_scratch,
+        )
+        .unwrap();
         codebook::nearest_codes(isa, &cshape, &x[..2 * 4 * 16], &books, &mut codes).unwrap();
         conv::conv1d(
             isa,

@@ -265,7 +265,9 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
     );
 }
 
-/// Times one in-place/out-of-place kernel on every ISA against its twin.
+/// Times one kernel on every ISA against its twin. `fast(isa, buf)` writes its result
+/// into `buf`, which starts as `init` for the checked call and is then reused as it is by
+/// the timed calls (in-place kernels keep transforming it), so timing allocates nothing.
 #[allow(clippy::too_many_arguments)]
 fn simple(
     ctx: &mut Ctx,
@@ -273,22 +275,437 @@ fn simple(
     shape: &str,
     flops: f64,
     bytes: f64,
-    mut twin: impl FnMut() -> Vec<f32>,
-    mut fast: impl FnMut(Isa) -> Vec<f32>,
+    init: Vec<f32>,
+    mut twin: impl FnMut(&mut [f32]),
+    mut fast: impl FnMut(Isa, &mut [f32]),
     note: &str,
 ) {
-    let mut want = Vec::new();
-    let scalar = ctx.t(|| want = twin());
+    let mut want = init.clone();
+    twin(&mut want);
+    let mut tb = init.clone();
+    let scalar = ctx.t(|| twin(black_box(&mut tb)));
     let mut simd = Vec::new();
     for isa in ctx.isas.clone() {
-        let got = fast(isa);
+        let mut got = init.clone();
+        fast(isa, &mut got);
         let err = max_rel_err(&got, &want);
-        let t = ctx.t(|| {
-            black_box(fast(isa));
-        });
+        let t = ctx.t(|| fast(isa, black_box(&mut got)));
         simd.push((isa, t, err));
     }
     row(ctx, kernel, shape, flops, bytes, scalar, &simd, note);
+}
+
+fn conv_rows(ctx: &mut Ctx) {
+    for (label, shape) in [
+        (
+            "M²Tok resnet conv",
+            Conv1dShape {
+                c_in: 512,
+                c_out: 1536,
+                kernel: 3,
+                stride: 1,
+                padding: 1,
+                dilation: 1,
+                t_in: 4,
+            },
+        ),
+        (
+            "M²Tok down conv",
+            Conv1dShape {
+                c_in: 512,
+                c_out: 512,
+                kernel: 4,
+                stride: 2,
+                padding: 1,
+                dilation: 1,
+                t_in: 8,
+            },
+        ),
+    ] {
+        let t_out = shape.t_out().expect("valid");
+        let wv = values(shape.c_out * shape.c_in * shape.kernel, 11);
+        let x = values(shape.t_in * shape.c_in, 12);
+        let b = values(shape.c_out, 13);
+        let w = Matrix::f32(&wv, shape.c_out, shape.c_in * shape.kernel).expect("shape");
+        let mut scratch = vec![0.0; shape.scratch_len()];
+        let flops = 2.0 * (t_out * shape.c_out * shape.c_in * shape.kernel) as f64;
+        let label = format!(
+            "{label} {}→{} k{} s{} T{}",
+            shape.c_in, shape.c_out, shape.kernel, shape.stride, shape.t_in
+        );
+        simple(
+            ctx,
+            "conv1d f32",
+            &label,
+            flops,
+            (wv.len() * 4) as f64,
+            vec![0.0; t_out * shape.c_out],
+            |y| conv::scalar::conv1d(&shape, &x, &w, Some(&b), y),
+            |isa, y| conv::conv1d(isa, &shape, &x, &w, Some(&b), y, &mut scratch).expect("shapes"),
+            "im2col + matmul",
+        );
+    }
+}
+
+fn attention_rows(ctx: &mut Ctx) {
+    let cases: [(&str, AttnShape, u8); 4] = [
+        (
+            "Qwen decode, 358-token cache",
+            AttnShape {
+                n_q: 1,
+                n_kv: 358,
+                heads: 14,
+                kv_heads: 2,
+                head_dim: 64,
+            },
+            1,
+        ),
+        (
+            "Qwen prefill, causal + pad mask",
+            AttnShape {
+                n_q: 317,
+                n_kv: 317,
+                heads: 14,
+                kv_heads: 2,
+                head_dim: 64,
+            },
+            2,
+        ),
+        (
+            "SigLIP, bidirectional",
+            AttnShape {
+                n_q: 256,
+                n_kv: 256,
+                heads: 16,
+                kv_heads: 16,
+                head_dim: 72,
+            },
+            0,
+        ),
+        (
+            "M²Tok, bidirectional",
+            AttnShape {
+                n_q: 2,
+                n_kv: 2,
+                heads: 8,
+                kv_heads: 8,
+                head_dim: 256,
+            },
+            0,
+        ),
+    ];
+    for (label, shape, mode) in cases {
+        let q = values(shape.n_q * shape.heads * shape.head_dim, 14);
+        let k = values(shape.n_kv * shape.kv_heads * shape.head_dim, 15);
+        let v = values(shape.n_kv * shape.kv_heads * shape.head_dim, 16);
+        let layout = KvLayout::packed(&shape);
+        // The prompt's 40 text positions after <s><sot>, of which the last 30 are pads.
+        let mask: Vec<bool> = (0..shape.n_kv).map(|j| !(12..42).contains(&j)).collect();
+        let vis = match mode {
+            0 => Visibility::All,
+            1 => Visibility::Causal {
+                offset: shape.n_kv - 1,
+            },
+            _ => Visibility::Masked {
+                mask: &mask,
+                causal_offset: Some(0),
+            },
+        };
+        let scale = 1.0 / (shape.head_dim as f32).sqrt();
+        let pairs = if mode == 2 {
+            shape.n_q * (shape.n_q + 1) / 2
+        } else {
+            shape.n_q * shape.n_kv
+        };
+        let flops = 4.0 * (pairs * shape.heads * shape.head_dim) as f64;
+        let bytes = ((k.len() + v.len()) * 4) as f64;
+        let name = format!(
+            "{label} ({}q/{}kv heads × {})",
+            shape.heads, shape.kv_heads, shape.head_dim
+        );
+        let twin = |o: &mut [f32]| {
+            attention::scalar::attention(&shape, &q, &k, &v, &layout, &vis, scale, o)
+        };
+        simple(
+            ctx,
+            "attention online",
+            &name,
+            flops,
+            bytes,
+            vec![0.0; q.len()],
+            twin,
+            |isa, o| {
+                attention::attention(isa, &shape, &q, &k, &v, &layout, &vis, scale, o)
+                    .expect("shapes")
+            },
+            "running max, no scratch",
+        );
+        let mut scratch = vec![0.0; attention::gemm_scratch_len(&shape)];
+        simple(
+            ctx,
+            "attention gemm",
+            &name,
+            flops,
+            bytes,
+            vec![0.0; q.len()],
+            twin,
+            |isa, o| {
+                attention::attention_gemm(
+                    isa,
+                    &shape,
+                    &q,
+                    &k,
+                    &v,
+                    &layout,
+                    &vis,
+                    scale,
+                    o,
+                    &mut scratch,
+                )
+                .expect("shapes")
+            },
+            "Q·Kᵀ, row softmax, P·V per KV head",
+        );
+    }
+}
+
+fn codebook_rows(ctx: &mut Ctx, best: Isa) {
+    let as_f32 = |c: &[u32], o: &mut [f32]| o.iter_mut().zip(c).for_each(|(o, &c)| *o = c as f32);
+    for batch in [2usize, 256] {
+        let shape = CodebookShape {
+            batch,
+            heads: 8,
+            codes: 256,
+            dim: 256,
+        };
+        let mut books = values(8 * 256 * 256, 17);
+        codebook::l2_normalize_rows(best, &mut books, 256).expect("shape");
+        let x = values(batch * 8 * 256, 18);
+        let mut codes = vec![0u32; batch * 8];
+        let mut scratch = vec![0.0; codebook::gemm_scratch_len(&shape)];
+        let name = format!("{batch} latents × 8 heads × 256 codes × 256");
+        let flops = 2.0 * (batch * 8 * 256 * 256) as f64;
+        let bytes = (books.len() * 4) as f64;
+        let mut twin_codes = vec![0u32; batch * 8];
+        let mut twin = |o: &mut [f32]| {
+            codebook::scalar::nearest_codes(&shape, &x, &books, &mut twin_codes);
+            as_f32(&twin_codes, o);
+        };
+        simple(
+            ctx,
+            "nearest codes",
+            &name,
+            flops,
+            bytes,
+            vec![0.0; batch * 8],
+            &mut twin,
+            |isa, o| {
+                codebook::nearest_codes(isa, &shape, &x, &books, &mut codes).expect("shapes");
+                as_f32(&codes, o);
+            },
+            "dot per code; err = index mismatch",
+        );
+        simple(
+            ctx,
+            "nearest codes gemm",
+            &name,
+            flops,
+            bytes,
+            vec![0.0; batch * 8],
+            &mut twin,
+            |isa, o| {
+                codebook::nearest_codes_gemm(isa, &shape, &x, &books, &mut codes, &mut scratch)
+                    .expect("shapes");
+                as_f32(&codes, o);
+            },
+            "U·Zᵀ per head; err = index mismatch",
+        );
+    }
+}
+
+fn pointwise_rows(ctx: &mut Ctx) {
+    let (rows, d) = (317, 896);
+    let x = values(rows * d, 19);
+    let w = values(d, 20);
+    let zeros = vec![0.0; rows * d];
+    simple(
+        ctx,
+        "rmsnorm",
+        "317 × 896",
+        3.0 * (rows * d) as f64,
+        (rows * d * 8) as f64,
+        zeros.clone(),
+        |o| norm::scalar::rmsnorm(&x, &w, 1e-6, o),
+        |isa, o| norm::rmsnorm(isa, &x, &w, 1e-6, o).expect("shapes"),
+        "",
+    );
+    let xl = values(256 * 1152, 22);
+    let wl = values(1152, 23);
+    let bl = values(1152, 24);
+    simple(
+        ctx,
+        "layernorm",
+        "256 × 1152",
+        6.0 * (256 * 1152) as f64,
+        (256 * 1152 * 8) as f64,
+        vec![0.0; xl.len()],
+        |o| norm::scalar::layernorm(&xl, &wl, &bl, 1e-6, o),
+        |isa, o| norm::layernorm(isa, &xl, &wl, &bl, 1e-6, o).expect("shapes"),
+        "",
+    );
+    let mut cos = vec![0.0; 317 * 32];
+    let mut sin = vec![0.0; 317 * 32];
+    rope::rope_tables(1e6, 64, &mut cos, &mut sin).expect("shape");
+    let xr = values(317 * 14 * 64, 25);
+    simple(
+        ctx,
+        "rope",
+        "317 pos × 14 heads × 64",
+        6.0 * (317 * 14 * 32) as f64,
+        (xr.len() * 8) as f64,
+        xr.clone(),
+        |o| {
+            o.chunks_exact_mut(14 * 64).enumerate().for_each(|(p, r)| {
+                rope::scalar::rope(
+                    r,
+                    64,
+                    &cos[p * 32..(p + 1) * 32],
+                    &sin[p * 32..(p + 1) * 32],
+                )
+            })
+        },
+        |isa, o| {
+            o.chunks_exact_mut(14 * 64).enumerate().for_each(|(p, r)| {
+                rope::rope(
+                    isa,
+                    r,
+                    64,
+                    &cos[p * 32..(p + 1) * 32],
+                    &sin[p * 32..(p + 1) * 32],
+                )
+                .expect("shapes")
+            })
+        },
+        "in place",
+    );
+    let xa = values(317 * 4864, 26);
+    let ua = values(317 * 4864, 27);
+    simple(
+        ctx,
+        "swiglu",
+        "317 × 4864",
+        0.0,
+        (xa.len() * 12) as f64,
+        vec![0.0; xa.len()],
+        |o| activation::scalar::swiglu(&xa, &ua, o),
+        |isa, o| activation::swiglu(isa, &xa, &ua, o).expect("shapes"),
+        "silu(gate)·up",
+    );
+    let xg = values(256 * 4304, 28);
+    // Applied again and again, GELU and SiLU drive values into subnormals, which are slow
+    // in hardware and never seen in a model: these rows restore the input first.
+    let note = "time includes restoring the input";
+    simple(
+        ctx,
+        "gelu tanh",
+        "256 × 4304",
+        0.0,
+        (xg.len() * 12) as f64,
+        xg.clone(),
+        |o| {
+            o.copy_from_slice(&xg);
+            activation::scalar::gelu_tanh(o)
+        },
+        |isa, o| {
+            o.copy_from_slice(&xg);
+            activation::gelu_tanh(isa, o)
+        },
+        note,
+    );
+    let xe = &xg[..1024];
+    simple(
+        ctx,
+        "gelu erf",
+        "1 × 1024 (projector)",
+        0.0,
+        12.0 * 1024.0,
+        xe.to_vec(),
+        |o| {
+            o.copy_from_slice(xe);
+            activation::scalar::gelu_erf(o)
+        },
+        |isa, o| {
+            o.copy_from_slice(xe);
+            activation::gelu_erf(isa, o)
+        },
+        note,
+    );
+    simple(
+        ctx,
+        "silu",
+        "317 × 4864",
+        0.0,
+        (xa.len() * 12) as f64,
+        xa.clone(),
+        |o| {
+            o.copy_from_slice(&xa);
+            activation::scalar::silu(o)
+        },
+        |isa, o| {
+            o.copy_from_slice(&xa);
+            activation::silu(isa, o)
+        },
+        note,
+    );
+    let xs: Vec<f32> = values(151_936, 29).iter().map(|v| v * 12.0).collect();
+    simple(
+        ctx,
+        "softmax",
+        "151936 (full vocab)",
+        0.0,
+        (xs.len() * 8) as f64,
+        xs,
+        softmax::scalar::softmax,
+        softmax::softmax,
+        "in place",
+    );
+    let xc = values(317 * 896, 30);
+    let mut bits = vec![0u16; xc.len()];
+    let mut twin_bits = vec![0u16; xc.len()];
+    simple(
+        ctx,
+        "f32→bf16",
+        "317 × 896",
+        0.0,
+        (xc.len() * 6) as f64,
+        vec![0.0; xc.len()],
+        |o| {
+            elementwise::scalar::f32_to_bf16_slice(&xc, &mut twin_bits);
+            o.iter_mut()
+                .zip(&twin_bits)
+                .for_each(|(o, &b)| *o = b as f32)
+        },
+        |isa, o| {
+            elementwise::to_bf16(isa, &xc, &mut bits).expect("shapes");
+            o[0] = bits[0] as f32;
+            o[1..]
+                .iter_mut()
+                .zip(&bits[1..])
+                .for_each(|(o, &b)| *o = b as f32)
+        },
+        "bit-exact; includes widening the bits for the check",
+    );
+    simple(
+        ctx,
+        "residual add",
+        "317 × 896",
+        xc.len() as f64,
+        (xc.len() * 12) as f64,
+        xc.clone(),
+        |o| elementwise::scalar::add_inplace(o, &x),
+        |isa, o| elementwise::add_inplace(isa, o, &x).expect("shapes"),
+        "in place",
+    );
 }
 
 fn main() {
@@ -365,382 +782,13 @@ fn main() {
     }
     if want("conv attention codebook") {
         eprintln!("conv, attention, codebook ...");
-        for (label, shape) in [
-            (
-                "M²Tok resnet conv",
-                Conv1dShape {
-                    c_in: 512,
-                    c_out: 1536,
-                    kernel: 3,
-                    stride: 1,
-                    padding: 1,
-                    dilation: 1,
-                    t_in: 4,
-                },
-            ),
-            (
-                "M²Tok down conv",
-                Conv1dShape {
-                    c_in: 512,
-                    c_out: 512,
-                    kernel: 4,
-                    stride: 2,
-                    padding: 1,
-                    dilation: 1,
-                    t_in: 8,
-                },
-            ),
-        ] {
-            let t_out = shape.t_out().expect("valid");
-            let wv = values(shape.c_out * shape.c_in * shape.kernel, 11);
-            let x = values(shape.t_in * shape.c_in, 12);
-            let b = values(shape.c_out, 13);
-            let w = Matrix::f32(&wv, shape.c_out, shape.c_in * shape.kernel).expect("shape");
-            let mut scratch = vec![0.0; shape.scratch_len()];
-            let flops = 2.0 * (t_out * shape.c_out * shape.c_in * shape.kernel) as f64;
-            simple(
-                &mut ctx,
-                "conv1d f32",
-                &format!(
-                    "{label} {}→{} k{} s{} T{}",
-                    shape.c_in, shape.c_out, shape.kernel, shape.stride, shape.t_in
-                ),
-                flops,
-                (wv.len() * 4) as f64,
-                || {
-                    let mut y = vec![0.0; t_out * shape.c_out];
-                    conv::scalar::conv1d(&shape, &x, &w, Some(&b), &mut y);
-                    y
-                },
-                |isa| {
-                    let mut y = vec![0.0; t_out * shape.c_out];
-                    conv::conv1d(isa, &shape, &x, &w, Some(&b), &mut y, &mut scratch)
-                        .expect("shapes");
-                    y
-                },
-                "im2col + matmul",
-            );
-        }
-
-        let attn_cases: [(&str, AttnShape, u8); 4] = [
-            (
-                "Qwen decode, 358-token cache",
-                AttnShape {
-                    n_q: 1,
-                    n_kv: 358,
-                    heads: 14,
-                    kv_heads: 2,
-                    head_dim: 64,
-                },
-                1,
-            ),
-            (
-                "Qwen prefill, causal + pad mask",
-                AttnShape {
-                    n_q: 317,
-                    n_kv: 317,
-                    heads: 14,
-                    kv_heads: 2,
-                    head_dim: 64,
-                },
-                2,
-            ),
-            (
-                "SigLIP, bidirectional",
-                AttnShape {
-                    n_q: 256,
-                    n_kv: 256,
-                    heads: 16,
-                    kv_heads: 16,
-                    head_dim: 72,
-                },
-                0,
-            ),
-            (
-                "M²Tok, bidirectional",
-                AttnShape {
-                    n_q: 2,
-                    n_kv: 2,
-                    heads: 8,
-                    kv_heads: 8,
-                    head_dim: 256,
-                },
-                0,
-            ),
-        ];
-        for (label, shape, mode) in attn_cases {
-            let q = values(shape.n_q * shape.heads * shape.head_dim, 14);
-            let k = values(shape.n_kv * shape.kv_heads * shape.head_dim, 15);
-            let v = values(shape.n_kv * shape.kv_heads * shape.head_dim, 16);
-            let layout = KvLayout::packed(&shape);
-            let mask: Vec<bool> = (0..shape.n_kv)
-                .map(|j| !(2..42).contains(&j) || j < 12)
-                .collect();
-            let vis = match mode {
-                0 => Visibility::All,
-                1 => Visibility::Causal {
-                    offset: shape.n_kv - 1,
-                },
-                _ => Visibility::Masked {
-                    mask: &mask,
-                    causal_offset: Some(0),
-                },
-            };
-            let scale = 1.0 / (shape.head_dim as f32).sqrt();
-            let pairs = match mode {
-                2 => shape.n_q * (shape.n_q + 1) / 2,
-                _ => shape.n_q * shape.n_kv,
-            };
-            let flops = 4.0 * (pairs * shape.heads * shape.head_dim) as f64;
-            simple(
-                &mut ctx,
-                "attention",
-                &format!(
-                    "{label} ({}q/{}kv heads × {})",
-                    shape.heads, shape.kv_heads, shape.head_dim
-                ),
-                flops,
-                ((k.len() + v.len()) * 4) as f64,
-                || {
-                    let mut o = vec![0.0; q.len()];
-                    attention::scalar::attention(&shape, &q, &k, &v, &layout, &vis, scale, &mut o);
-                    o
-                },
-                |isa| {
-                    let mut o = vec![0.0; q.len()];
-                    attention::attention(isa, &shape, &q, &k, &v, &layout, &vis, scale, &mut o)
-                        .expect("shapes");
-                    o
-                },
-                "online softmax",
-            );
-        }
-
-        for batch in [2usize, 256] {
-            let shape = CodebookShape {
-                batch,
-                heads: 8,
-                codes: 256,
-                dim: 256,
-            };
-            let mut books = values(8 * 256 * 256, 17);
-            codebook::l2_normalize_rows(best, &mut books, 256).expect("shape");
-            let x = values(batch * 8 * 256, 18);
-            simple(
-                &mut ctx,
-                "nearest codes",
-                &format!("{batch} latents × 8 heads × 256 codes × 256"),
-                2.0 * (batch * 8 * 256 * 256) as f64,
-                (books.len() * 4) as f64,
-                || {
-                    let mut o = vec![0u32; batch * 8];
-                    codebook::scalar::nearest_codes(&shape, &x, &books, &mut o);
-                    o.iter().map(|&v| v as f32).collect()
-                },
-                |isa| {
-                    let mut o = vec![0u32; batch * 8];
-                    codebook::nearest_codes(isa, &shape, &x, &books, &mut o).expect("shapes");
-                    o.iter().map(|&v| v as f32).collect()
-                },
-                "err = index mismatch",
-            );
-        }
+        conv_rows(&mut ctx);
+        attention_rows(&mut ctx);
+        codebook_rows(&mut ctx, best);
     }
     if want("pointwise") {
         eprintln!("pointwise ...");
-        let (rows, d) = (317, 896);
-        let x = values(rows * d, 19);
-        let w = values(d, 20);
-        simple(
-            &mut ctx,
-            "rmsnorm",
-            "317 × 896",
-            3.0 * (rows * d) as f64,
-            (rows * d * 8) as f64,
-            || {
-                let mut o = vec![0.0; rows * d];
-                norm::scalar::rmsnorm(&x, &w, 1e-6, &mut o);
-                o
-            },
-            |isa| {
-                let mut o = vec![0.0; rows * d];
-                norm::rmsnorm(isa, &x, &w, 1e-6, &mut o).expect("shapes");
-                o
-            },
-            "",
-        );
-        let xl = values(256 * 1152, 22);
-        let wl = values(1152, 23);
-        let bl = values(1152, 24);
-        simple(
-            &mut ctx,
-            "layernorm",
-            "256 × 1152",
-            6.0 * (256 * 1152) as f64,
-            (256 * 1152 * 8) as f64,
-            || {
-                let mut o = vec![0.0; xl.len()];
-                norm::scalar::layernorm(&xl, &wl, &bl, 1e-6, &mut o);
-                o
-            },
-            |isa| {
-                let mut o = vec![0.0; xl.len()];
-                norm::layernorm(isa, &xl, &wl, &bl, 1e-6, &mut o).expect("shapes");
-                o
-            },
-            "",
-        );
-        let mut cos = vec![0.0; 317 * 32];
-        let mut sin = vec![0.0; 317 * 32];
-        rope::rope_tables(1e6, 64, &mut cos, &mut sin).expect("shape");
-        let xr = values(317 * 14 * 64, 25);
-        simple(
-            &mut ctx,
-            "rope",
-            "317 pos × 14 heads × 64",
-            6.0 * (317 * 14 * 32) as f64,
-            (xr.len() * 8) as f64,
-            || {
-                let mut o = xr.clone();
-                for (p, r) in o.chunks_exact_mut(14 * 64).enumerate() {
-                    rope::scalar::rope(
-                        r,
-                        64,
-                        &cos[p * 32..(p + 1) * 32],
-                        &sin[p * 32..(p + 1) * 32],
-                    );
-                }
-                o
-            },
-            |isa| {
-                let mut o = xr.clone();
-                for (p, r) in o.chunks_exact_mut(14 * 64).enumerate() {
-                    rope::rope(
-                        isa,
-                        r,
-                        64,
-                        &cos[p * 32..(p + 1) * 32],
-                        &sin[p * 32..(p + 1) * 32],
-                    )
-                    .expect("shapes");
-                }
-                o
-            },
-            "",
-        );
-        let xa = values(317 * 4864, 26);
-        let ua = values(317 * 4864, 27);
-        simple(
-            &mut ctx,
-            "swiglu",
-            "317 × 4864",
-            0.0,
-            (xa.len() * 12) as f64,
-            || {
-                let mut o = vec![0.0; xa.len()];
-                activation::scalar::swiglu(&xa, &ua, &mut o);
-                o
-            },
-            |isa| {
-                let mut o = vec![0.0; xa.len()];
-                activation::swiglu(isa, &xa, &ua, &mut o).expect("shapes");
-                o
-            },
-            "silu(gate)·up",
-        );
-        let xg = values(256 * 4304, 28);
-        simple(
-            &mut ctx,
-            "gelu tanh",
-            "256 × 4304",
-            0.0,
-            (xg.len() * 8) as f64,
-            || {
-                let mut o = xg.clone();
-                activation::scalar::gelu_tanh(&mut o);
-                o
-            },
-            |isa| {
-                let mut o = xg.clone();
-                activation::gelu_tanh(isa, &mut o);
-                o
-            },
-            "",
-        );
-        simple(
-            &mut ctx,
-            "gelu erf",
-            "1 × 1024 (projector)",
-            0.0,
-            8192.0,
-            || {
-                let mut o = xg[..1024].to_vec();
-                activation::scalar::gelu_erf(&mut o);
-                o
-            },
-            |isa| {
-                let mut o = xg[..1024].to_vec();
-                activation::gelu_erf(isa, &mut o);
-                o
-            },
-            "",
-        );
-        let xs: Vec<f32> = values(151_936, 29).iter().map(|v| v * 12.0).collect();
-        simple(
-            &mut ctx,
-            "softmax",
-            "151936 (full vocab)",
-            0.0,
-            (xs.len() * 8) as f64,
-            || {
-                let mut o = xs.clone();
-                softmax::scalar::softmax(&mut o);
-                o
-            },
-            |isa| {
-                let mut o = xs.clone();
-                softmax::softmax(isa, &mut o);
-                o
-            },
-            "",
-        );
-        let xc = values(317 * 896, 30);
-        simple(
-            &mut ctx,
-            "f32→bf16",
-            "317 × 896",
-            0.0,
-            (xc.len() * 6) as f64,
-            || {
-                let mut o = vec![0u16; xc.len()];
-                elementwise::scalar::f32_to_bf16_slice(&xc, &mut o);
-                o.iter().map(|&v| v as f32).collect()
-            },
-            |isa| {
-                let mut o = vec![0u16; xc.len()];
-                elementwise::to_bf16(isa, &xc, &mut o).expect("shapes");
-                o.iter().map(|&v| v as f32).collect()
-            },
-            "bit-exact",
-        );
-        simple(
-            &mut ctx,
-            "residual add",
-            "317 × 896",
-            (xc.len()) as f64,
-            (xc.len() * 12) as f64,
-            || {
-                let mut o = xc.clone();
-                elementwise::scalar::add_inplace(&mut o, &x);
-                o
-            },
-            |isa| {
-                let mut o = xc.clone();
-                elementwise::add_inplace(isa, &mut o, &x).expect("shapes");
-                o
-            },
-            "",
-        );
+        pointwise_rows(&mut ctx);
     }
     let amx_line = if amx::is_available() {
         "available (probe passed in a child process)"

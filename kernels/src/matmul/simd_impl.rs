@@ -460,16 +460,20 @@ fn packed_tile<S: Simd, const R: usize>(s: S, panel: &[f32], t: &TileArgs<'_>, y
     let l = S::LANES;
     let nr = 2 * l;
     let mut acc = [[s.zero(); 2]; R];
+    // Row pointers of the R inputs at this panel's first column; the caller guarantees
+    // rows i0 .. i0 + R exist and columns k0 .. k0 + kc lie inside them.
+    let xp: [*const f32; R] = std::array::from_fn(|i| t.x[(t.i0 + i) * t.k + t.k0..].as_ptr());
+    let mut p = panel.as_ptr();
     for kk in 0..t.kc {
-        // SAFETY: the panel holds kc rows of nr values.
-        let (w0, w1) = unsafe {
-            let p = panel.as_ptr().add(kk * nr);
-            (s.load(p), s.load(p.add(l)))
-        };
-        for (i, a) in acc.iter_mut().enumerate() {
-            let xv = s.splat(t.x[(t.i0 + i) * t.k + t.k0 + kk]);
-            a[0] = s.fma(xv, w0, a[0]);
-            a[1] = s.fma(xv, w1, a[1]);
+        // SAFETY: the panel holds kc rows of nr values; xp[i] + kk stays inside row i.
+        unsafe {
+            let (w0, w1) = (s.load(p), s.load(p.add(l)));
+            for (i, a) in acc.iter_mut().enumerate() {
+                let xv = s.splat(*xp[i].add(kk));
+                a[0] = s.fma(xv, w0, a[0]);
+                a[1] = s.fma(xv, w1, a[1]);
+            }
+            p = p.add(nr);
         }
     }
     let mut buf = [0.0f32; MAX_NR];
