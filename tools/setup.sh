@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what the project needs on a fresh machine: Rust components, the aarch64
-# target (the NEON path must compile), and the Python venv with tools/requirements.txt.
+# target with a cross linker and qemu (the NEON path is tested under emulation), and the
+# Python venv with tools/requirements.txt.
 # Idempotent. `--no-build` skips the release build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -13,6 +14,15 @@ if command -v rustup >/dev/null 2>&1; then
     rustup component add rustfmt clippy >/dev/null 2>&1 || true
     rustup target list --installed | grep -q aarch64-unknown-linux-gnu \
         || rustup target add aarch64-unknown-linux-gnu
+fi
+
+# The NEON path is tested under emulation: a cross linker and qemu's user mode.
+if ! command -v qemu-aarch64 >/dev/null 2>&1 || ! command -v aarch64-linux-gnu-gcc >/dev/null 2>&1; then
+    if command -v apt-get >/dev/null 2>&1; then
+        apt-get update -qq >/dev/null && apt-get install -y -qq qemu-user gcc-aarch64-linux-gnu libc6-dev-arm64-cross >/dev/null
+    else
+        echo "setup: install qemu-user and an aarch64 cross gcc to test the NEON path" >&2
+    fi
 fi
 
 if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c 'import gguf, numpy, safetensors' 2>/dev/null; then

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The project's test command (README, .ci/run): formatting, lints, the NEON path's
-# aarch64 build, every Rust test, GGUF conformance against gguf-py, and a quick run of
+# The project's test command (README, .ci/run): formatting, lints, the kernel tests on
+# AArch64 under qemu (NEON path), every Rust test, GGUF conformance against gguf-py, and a quick run of
 # the kernel bench (it verifies each kernel against its scalar twin before timing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -8,7 +8,10 @@ tools/setup.sh --no-build
 
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets -- -D warnings
-cargo check -q -p m2tok-kernels --target aarch64-unknown-linux-gnu
+# The kernels' property tests again on AArch64 (NEON path) under qemu.
+CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc \
+CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu" \
+    cargo test -p m2tok-kernels --target aarch64-unknown-linux-gnu
 cargo test --workspace
 cargo build -q -p m2tok-weights --bin m2tok-model
 .venv/bin/python tools/check_gguf.py target/debug/m2tok-model target/check_gguf

@@ -125,3 +125,24 @@ impl Isa {
         self.0.name()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_widest_path_of_this_architecture_is_detected() {
+        let best = Isa::best();
+        #[cfg(target_arch = "aarch64")]
+        assert_eq!(best.kind(), IsaKind::Neon, "NEON is baseline on AArch64");
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            assert_ne!(best.kind(), IsaKind::Scalar);
+        }
+        assert!(Isa::all_supported().any(|i| i == best));
+        assert_eq!(Isa::all_supported().next(), Some(Isa::SCALAR));
+        assert_eq!(IsaKind::from_name("AVX-512"), Some(IsaKind::Avx512));
+        assert_eq!(IsaKind::from_name("sse"), None);
+    }
+}
