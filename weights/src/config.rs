@@ -233,6 +233,9 @@ impl M2TokConfig {
         ] {
             w.set(&p(k), Value::U32(v as u32));
         }
+        // Derived values, recorded so that readers need not know the derivation.
+        w.set(&p("latent_steps"), Value::U32(self.latent_steps() as u32));
+        w.set(&p("tokens_per_arm"), Value::U32(self.tokens_per_arm() as u32));
         w.set(&p("quant_proj.dims"), dims_value(&self.quant_dims));
         w.set(
             &p("post_quant_proj.dims"),
@@ -259,6 +262,12 @@ impl M2TokConfig {
             rms_eps: h.float(&p("rms_eps"))?,
         };
         c.validate()?;
+        for (key, derived) in [("latent_steps", c.latent_steps()), ("tokens_per_arm", c.tokens_per_arm())] {
+            let stored = h.usize_at_most(&p(key), MAX_WIDTH)?;
+            if stored != derived {
+                return Err(invalid("m2tok config", format!("{key} is {stored} but the geometry gives {derived}")));
+            }
+        }
         Ok(c)
     }
 }
