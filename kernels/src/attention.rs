@@ -232,6 +232,72 @@ fn axpy<S: Simd>(s: S, a: S::V, x: &[f32], y: &mut [f32]) {
     }
 }
 
+/// The argument checks both attention forms share: positive sizes, whole head groups,
+/// `q`/`out` of `[n_q, heads, head_dim]`, `k`/`v` long enough for their layout, and a
+/// mask of `n_kv` entries.
+#[allow(clippy::too_many_arguments)]
+fn check_args(
+    kernel: &'static str,
+    shape: &AttnShape,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    kv: &KvLayout,
+    vis: &Visibility<'_>,
+    out: &[f32],
+) -> Result<(), KernelError> {
+    let AttnShape {
+        n_q,
+        n_kv,
+        heads,
+        kv_heads,
+        head_dim,
+    } = *shape;
+    check(
+        kernel,
+        n_q > 0 && n_kv > 0 && head_dim > 0,
+        "sizes must be positive",
+    )?;
+    check(
+        kernel,
+        kv_heads > 0 && heads.is_multiple_of(kv_heads),
+        "heads must be a multiple of kv_heads",
+    )?;
+    let q_len = n_q.checked_mul(heads).and_then(|v| v.checked_mul(head_dim));
+    check(
+        kernel,
+        q_len == Some(q.len()),
+        "q is not [n_q, heads, head_dim]",
+    )?;
+    check(
+        kernel,
+        q_len == Some(out.len()),
+        "out is not [n_q, heads, head_dim]",
+    )?;
+    let last = (n_kv - 1)
+        .checked_mul(kv.pos_stride)
+        .and_then(|a| {
+            (kv_heads - 1)
+                .checked_mul(kv.head_stride)
+                .and_then(|b| a.checked_add(b))
+        })
+        .and_then(|a| a.checked_add(head_dim));
+    check(
+        kernel,
+        last.is_some_and(|e| e <= k.len()),
+        "k is too short for n_kv and its layout",
+    )?;
+    check(
+        kernel,
+        last.is_some_and(|e| e <= v.len()),
+        "v is too short for n_kv and its layout",
+    )?;
+    if let Visibility::Masked { mask, .. } = vis {
+        check(kernel, mask.len() == n_kv, "mask must have n_kv entries")?;
+    }
+    Ok(())
+}
+
 simd_dispatch! {
     fn attention_d(
         shape: &AttnShape,
@@ -260,52 +326,7 @@ pub fn attention(
     scale: f32,
     out: &mut [f32],
 ) -> Result<(), KernelError> {
-    const K: &str = "attention";
-    let AttnShape {
-        n_q,
-        n_kv,
-        heads,
-        kv_heads,
-        head_dim,
-    } = *shape;
-    check(
-        K,
-        n_q > 0 && n_kv > 0 && head_dim > 0,
-        "sizes must be positive",
-    )?;
-    check(
-        K,
-        kv_heads > 0 && heads % kv_heads == 0,
-        "heads must be a multiple of kv_heads",
-    )?;
-    let q_len = n_q.checked_mul(heads).and_then(|v| v.checked_mul(head_dim));
-    check(K, q_len == Some(q.len()), "q is not [n_q, heads, head_dim]")?;
-    check(
-        K,
-        q_len == Some(out.len()),
-        "out is not [n_q, heads, head_dim]",
-    )?;
-    let last = (n_kv - 1)
-        .checked_mul(kv.pos_stride)
-        .and_then(|a| {
-            (kv_heads - 1)
-                .checked_mul(kv.head_stride)
-                .and_then(|b| a.checked_add(b))
-        })
-        .and_then(|a| a.checked_add(head_dim));
-    check(
-        K,
-        last.is_some_and(|e| e <= k.len()),
-        "k is too short for n_kv and its layout",
-    )?;
-    check(
-        K,
-        last.is_some_and(|e| e <= v.len()),
-        "v is too short for n_kv and its layout",
-    )?;
-    if let Visibility::Masked { mask, .. } = vis {
-        check(K, mask.len() == n_kv, "mask must have n_kv entries")?;
-    }
+    check_args("attention", shape, q, k, v, kv, vis, out)?;
     attention_d(isa, shape, q, k, v, kv, vis, scale, out);
     Ok(())
 }
@@ -336,27 +357,8 @@ pub fn attention_gemm(
     out: &mut [f32],
     scratch: &mut [f32],
 ) -> Result<(), KernelError> {
-    const K: &str = "attention_gemm";
-    // Same argument checks as the online kernel.
-    check(
-        K,
-        shape.n_q > 0 && shape.n_kv > 0 && shape.head_dim > 0,
-        "sizes must be positive",
-    )?;
-    check(
-        K,
-        shape.kv_heads > 0 && shape.heads.is_multiple_of(shape.kv_heads),
-        "heads must be a multiple of kv_heads",
-    )?;
-    let need = gemm_scratch_len(shape);
-    if scratch.len() < need {
-        return Err(KernelError::Len {
-            kernel: K,
-            what: "scratch",
-            got: scratch.len(),
-            expected: need,
-        });
-    }
+    check_args("attention_gemm", shape, q, k, v, kv, vis, out)?;
+    crate::error::check_scratch("attention_gemm", scratch.len(), gemm_scratch_len(shape))?;
     let AttnShape {
         n_q,
         n_kv,
@@ -364,28 +366,6 @@ pub fn attention_gemm(
         kv_heads,
         head_dim: d,
     } = *shape;
-    let q_len = n_q.checked_mul(heads).and_then(|v| v.checked_mul(d));
-    check(
-        K,
-        q_len == Some(q.len()) && q_len == Some(out.len()),
-        "q/out are not [n_q, heads, head_dim]",
-    )?;
-    let last = (n_kv - 1)
-        .checked_mul(kv.pos_stride)
-        .and_then(|a| {
-            (kv_heads - 1)
-                .checked_mul(kv.head_stride)
-                .and_then(|b| a.checked_add(b))
-        })
-        .and_then(|a| a.checked_add(d));
-    check(
-        K,
-        last.is_some_and(|e| e <= k.len() && e <= v.len()),
-        "k/v are too short for n_kv and their layout",
-    )?;
-    if let Visibility::Masked { mask, .. } = vis {
-        check(K, mask.len() == n_kv, "mask must have n_kv entries")?;
-    }
     let group = heads / kv_heads;
     let rows = n_q * group;
     let (qg, rest) = scratch.split_at_mut(rows * d);

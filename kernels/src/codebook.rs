@@ -124,6 +124,31 @@ simd_dispatch! {
         = nearest_simd, scalar scalar::nearest_codes;
 }
 
+/// The argument checks both search forms share.
+fn check_search(
+    kernel: &'static str,
+    shape: &CodebookShape,
+    x: &[f32],
+    codebooks: &[f32],
+    out: &[u32],
+) -> Result<(), KernelError> {
+    let CodebookShape {
+        batch,
+        heads,
+        codes,
+        dim,
+    } = *shape;
+    check(
+        kernel,
+        batch > 0 && heads > 0 && codes > 0 && dim > 0,
+        "sizes must be positive",
+    )?;
+    check(kernel, codes <= u32::MAX as usize, "too many codes")?;
+    check_len(kernel, "x", x.len(), batch * heads * dim)?;
+    check_len(kernel, "codebooks", codebooks.len(), heads * codes * dim)?;
+    check_len(kernel, "out", out.len(), batch * heads)
+}
+
 /// L2-normalises each `dim`-long row of `x` in place (`x / max(‖x‖, 1e-12)`); used on
 /// codebooks at load and on selected codes.
 pub fn l2_normalize_rows(isa: Isa, x: &mut [f32], dim: usize) -> Result<(), KernelError> {
@@ -147,23 +172,12 @@ pub fn nearest_codes(
     codebooks: &[f32],
     out: &mut [u32],
 ) -> Result<(), KernelError> {
-    const K: &str = "nearest_codes";
-    let CodebookShape {
-        batch,
-        heads,
-        codes,
-        dim,
-    } = *shape;
+    check_search("nearest_codes", shape, x, codebooks, out)?;
     check(
-        K,
-        batch > 0 && heads > 0 && codes > 0 && dim > 0,
-        "sizes must be positive",
+        "nearest_codes",
+        shape.dim <= MAX_CODE_DIM,
+        "dim exceeds MAX_CODE_DIM",
     )?;
-    check(K, dim <= MAX_CODE_DIM, "dim exceeds MAX_CODE_DIM")?;
-    check(K, codes <= u32::MAX as usize, "too many codes")?;
-    check_len(K, "x", x.len(), batch * heads * dim)?;
-    check_len(K, "codebooks", codebooks.len(), heads * codes * dim)?;
-    check_len(K, "out", out.len(), batch * heads)?;
     nearest_d(isa, shape, x, codebooks, out);
     Ok(())
 }
@@ -184,31 +198,14 @@ pub fn nearest_codes_gemm(
     out: &mut [u32],
     scratch: &mut [f32],
 ) -> Result<(), KernelError> {
-    const K: &str = "nearest_codes_gemm";
+    check_search("nearest_codes_gemm", shape, x, codebooks, out)?;
+    crate::error::check_scratch("nearest_codes_gemm", scratch.len(), gemm_scratch_len(shape))?;
     let CodebookShape {
         batch,
         heads,
         codes,
         dim,
     } = *shape;
-    check(
-        K,
-        batch > 0 && heads > 0 && codes > 0 && dim > 0,
-        "sizes must be positive",
-    )?;
-    check(K, codes <= u32::MAX as usize, "too many codes")?;
-    check_len(K, "x", x.len(), batch * heads * dim)?;
-    check_len(K, "codebooks", codebooks.len(), heads * codes * dim)?;
-    check_len(K, "out", out.len(), batch * heads)?;
-    let need = gemm_scratch_len(shape);
-    if scratch.len() < need {
-        return Err(KernelError::Len {
-            kernel: K,
-            what: "scratch",
-            got: scratch.len(),
-            expected: need,
-        });
-    }
     let (units, rest) = scratch.split_at_mut(batch * dim);
     let sims = &mut rest[..batch * codes];
     for h in 0..heads {

@@ -65,3 +65,21 @@ pub(crate) fn check(
         Err(KernelError::Shape { kernel, reason })
     }
 }
+
+/// Fails unless `scratch` holds at least `need` elements.
+pub(crate) fn check_scratch(
+    kernel: &'static str,
+    got: usize,
+    need: usize,
+) -> Result<(), KernelError> {
+    if got >= need {
+        Ok(())
+    } else {
+        Err(KernelError::Len {
+            kernel,
+            what: "scratch",
+            got,
+            expected: need,
+        })
+    }
+}

@@ -235,7 +235,10 @@ impl M2TokConfig {
         }
         // Derived values, recorded so that readers need not know the derivation.
         w.set(&p("latent_steps"), Value::U32(self.latent_steps() as u32));
-        w.set(&p("tokens_per_arm"), Value::U32(self.tokens_per_arm() as u32));
+        w.set(
+            &p("tokens_per_arm"),
+            Value::U32(self.tokens_per_arm() as u32),
+        );
         w.set(&p("quant_proj.dims"), dims_value(&self.quant_dims));
         w.set(
             &p("post_quant_proj.dims"),
@@ -262,10 +265,16 @@ impl M2TokConfig {
             rms_eps: h.float(&p("rms_eps"))?,
         };
         c.validate()?;
-        for (key, derived) in [("latent_steps", c.latent_steps()), ("tokens_per_arm", c.tokens_per_arm())] {
+        for (key, derived) in [
+            ("latent_steps", c.latent_steps()),
+            ("tokens_per_arm", c.tokens_per_arm()),
+        ] {
             let stored = h.usize_at_most(&p(key), MAX_WIDTH)?;
             if stored != derived {
-                return Err(invalid("m2tok config", format!("{key} is {stored} but the geometry gives {derived}")));
+                return Err(invalid(
+                    "m2tok config",
+                    format!("{key} is {stored} but the geometry gives {derived}"),
+                ));
             }
         }
         Ok(c)

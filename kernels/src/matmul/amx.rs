@@ -10,7 +10,7 @@
 
 use super::Matrix;
 use crate::cpu::Isa;
-use crate::error::{KernelError, check_len};
+use crate::error::KernelError;
 use std::sync::OnceLock;
 
 /// Rows of `x` per AMX block (two 16-row tiles).
@@ -54,21 +54,8 @@ pub fn matmul_bf16(
     scratch: &mut [u16],
 ) -> Result<(), KernelError> {
     const K: &str = "matmul_amx_bf16";
-    crate::error::check(K, m > 0, "m must be positive")?;
-    check_len(K, "x", x.len(), m.saturating_mul(w.cols()))?;
-    check_len(K, "y", y.len(), m.saturating_mul(w.rows()))?;
-    if let Some(b) = bias {
-        check_len(K, "bias", b.len(), w.rows())?;
-    }
-    let need = scratch_len(m, w.cols());
-    if scratch.len() < need {
-        return Err(KernelError::Len {
-            kernel: K,
-            what: "scratch",
-            got: scratch.len(),
-            expected: need,
-        });
-    }
+    super::check_shapes(K, w, x, m, bias, y)?;
+    crate::error::check_scratch(K, scratch.len(), scratch_len(m, w.cols()))?;
     if !is_available() {
         return Err(KernelError::Unsupported {
             kernel: K,

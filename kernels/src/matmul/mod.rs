@@ -20,7 +20,7 @@ use crate::error::{KernelError, check_len};
 /// Rows of `x` at or below which the weight-streaming kernel is used.
 pub const STREAM_MAX_ROWS: usize = 4;
 
-fn check_shapes(
+pub(crate) fn check_shapes(
     kernel: &'static str,
     w: &Matrix<'_>,
     x: &[f32],
