@@ -5,5 +5,10 @@
 #![warn(missing_docs)]
 
 pub mod arena;
+pub mod error;
+pub mod m2tok;
+pub mod npy;
 
 pub use arena::{Arena, ArenaError, ArenaLayout, Buf};
+pub use error::{Result, RuntimeError};
+pub use m2tok::M2Tok;

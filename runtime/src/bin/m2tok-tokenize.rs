@@ -1,0 +1,221 @@
+//! `m2tok-tokenize`: encode a dataset of bimanual action chunks to M²Tok token ids, decode
+//! ids back to chunks, and report reconstruction error, with a converted model file.
+
+use m2tok_kernels::Isa;
+use m2tok_runtime::m2tok::{ARMS, M2Tok};
+use m2tok_runtime::npy::{self, NpyArray};
+use m2tok_runtime::{Result, RuntimeError};
+use m2tok_weights::ModelFile;
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::Instant;
+
+const USAGE: &str = "usage:
+  m2tok-tokenize encode MODEL.gguf CHUNKS.npy IDS.npy     CHUNKS: [N, T, 14] f32 absolute actions → IDS: [N, 2·R·h] u32
+  m2tok-tokenize decode MODEL.gguf IDS.npy DELTAS.npy     → DELTAS: [N, T, 14] f32 in-chunk deltas
+  m2tok-tokenize roundtrip MODEL.gguf CHUNKS.npy          encode + decode, print L1 / max error per arm
+Options: --threads N (default 2).";
+
+fn usage(msg: &str) -> RuntimeError {
+    RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
+}
+
+/// Splits `n` items over `threads` workers, each with its own workspace.
+fn parallel(
+    model: &M2Tok<'_>,
+    n: usize,
+    threads: usize,
+    f: impl Fn(&M2Tok<'_>, &mut m2tok_runtime::m2tok::Workspace, usize) -> Result<()> + Sync,
+) -> Result<()> {
+    let per = n.div_ceil(threads.max(1)).max(1);
+    std::thread::scope(|s| {
+        let handles: Vec<_> = (0..n)
+            .step_by(per)
+            .map(|start| {
+                let f = &f;
+                s.spawn(move || -> Result<()> {
+                    let mut ws = model.workspace()?;
+                    for i in start..(start + per).min(n) {
+                        f(model, &mut ws, i)?;
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        handles.into_iter().try_for_each(|h| {
+            h.join()
+                .unwrap_or_else(|_| Err(RuntimeError::WrongModel("worker thread panicked".into())))
+        })
+    })
+}
+
+struct Cells<T>(std::cell::UnsafeCell<Vec<T>>);
+// SAFETY: workers write disjoint index ranges only.
+unsafe impl<T: Send> Sync for Cells<T> {}
+impl<T> Cells<T> {
+    /// # Safety
+    /// Concurrent callers must use disjoint ranges.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, start: usize, len: usize) -> &mut [T] {
+        unsafe { &mut (&mut *self.0.get())[start..start + len] }
+    }
+}
+
+fn load_chunks(path: &Path, model: &M2Tok<'_>) -> Result<(usize, Vec<f32>)> {
+    let c = model.config();
+    let arr = NpyArray::read(path)?;
+    let want = [c.chunk_len, ARMS * c.action_dim];
+    if arr.shape.len() != 3 || arr.shape[1..] != want {
+        return Err(usage(&format!(
+            "{}: shape {:?}, expected [N, {}, {}]",
+            path.display(),
+            arr.shape,
+            want[0],
+            want[1]
+        )));
+    }
+    let data = arr
+        .to_f32()
+        .ok_or_else(|| usage("chunks must be float32"))?;
+    Ok((arr.shape[0], data))
+}
+
+fn encode_all(model: &M2Tok<'_>, n: usize, chunks: &[f32], threads: usize) -> Result<Vec<u32>> {
+    let c = model.config();
+    let (per_chunk, per_ids) = (
+        c.chunk_len * ARMS * c.action_dim,
+        ARMS * model.tokens_per_arm(),
+    );
+    let ids = Cells(std::cell::UnsafeCell::new(vec![0u32; n * per_ids]));
+    parallel(model, n, threads, |m, ws, i| {
+        // SAFETY: chunk i's ids are written by exactly one worker.
+        let out = unsafe { ids.slice(i * per_ids, per_ids) };
+        m.encode_chunk(ws, &chunks[i * per_chunk..(i + 1) * per_chunk], out)
+    })?;
+    Ok(ids.0.into_inner())
+}
+
+fn decode_all(model: &M2Tok<'_>, n: usize, ids: &[u32], threads: usize) -> Result<Vec<f32>> {
+    let c = model.config();
+    let (per_chunk, per_ids) = (
+        c.chunk_len * ARMS * c.action_dim,
+        ARMS * model.tokens_per_arm(),
+    );
+    let out = Cells(std::cell::UnsafeCell::new(vec![0.0f32; n * per_chunk]));
+    parallel(model, n, threads, |m, ws, i| {
+        // SAFETY: chunk i's values are written by exactly one worker.
+        let o = unsafe { out.slice(i * per_chunk, per_chunk) };
+        m.decode_chunk(ws, &ids[i * per_ids..(i + 1) * per_ids], o)
+    })?;
+    Ok(out.0.into_inner())
+}
+
+fn run(args: &[String]) -> Result<()> {
+    let mut threads = 2;
+    let mut pos = Vec::new();
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        if a == "--threads" {
+            threads = it
+                .next()
+                .and_then(|v| v.parse().ok())
+                .filter(|&t| t > 0)
+                .ok_or_else(|| usage("--threads needs a positive number"))?;
+        } else {
+            pos.push(a.as_str());
+        }
+    }
+    let (cmd, model_path) = match pos.as_slice() {
+        [cmd, model, ..] => (*cmd, *model),
+        _ => return Err(usage("missing arguments")),
+    };
+    let t0 = Instant::now();
+    let file = ModelFile::open(model_path)?;
+    let model = M2Tok::load(&file, Isa::detect())?;
+    let c = model.config().clone();
+    eprintln!(
+        "loaded {model_path} in {:.1} ms",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    let per_ids = ARMS * model.tokens_per_arm();
+    match (cmd, &pos[2..]) {
+        ("encode", [input, output]) => {
+            let (n, chunks) = load_chunks(Path::new(input), &model)?;
+            let t = Instant::now();
+            let ids = encode_all(&model, n, &chunks, threads)?;
+            let s = t.elapsed().as_secs_f64();
+            npy::write_u32(Path::new(output), &[n, per_ids], &ids)?;
+            eprintln!(
+                "encoded {n} chunks in {:.3} s ({:.0} chunks/s, {threads} threads)",
+                s,
+                n as f64 / s
+            );
+        }
+        ("decode", [input, output]) => {
+            let arr = NpyArray::read(Path::new(input))?;
+            if arr.shape.len() != 2 || arr.shape[1] != per_ids {
+                return Err(usage(&format!(
+                    "ids shape {:?}, expected [N, {per_ids}]",
+                    arr.shape
+                )));
+            }
+            let ids = arr.to_u32().ok_or_else(|| usage("ids must be uint32"))?;
+            let n = arr.shape[0];
+            let t = Instant::now();
+            let out = decode_all(&model, n, &ids, threads)?;
+            let s = t.elapsed().as_secs_f64();
+            npy::write_f32(
+                Path::new(output),
+                &[n, c.chunk_len, ARMS * c.action_dim],
+                &out,
+            )?;
+            eprintln!(
+                "decoded {n} chunks in {:.3} s ({:.0} chunks/s, {threads} threads)",
+                s,
+                n as f64 / s
+            );
+        }
+        ("roundtrip", [input]) => {
+            let (n, chunks) = load_chunks(Path::new(input), &model)?;
+            let ids = encode_all(&model, n, &chunks, threads)?;
+            let deltas = decode_all(&model, n, &ids, threads)?;
+            let (t, a) = (c.chunk_len, c.action_dim);
+            for arm in 0..ARMS {
+                let (mut sum, mut max, mut cnt) = (0.0f64, 0.0f32, 0usize);
+                for i in 0..n {
+                    for step in 0..t {
+                        for j in 0..a {
+                            let at =
+                                |s: usize| chunks[i * t * ARMS * a + s * ARMS * a + arm * a + j];
+                            let want = at(step) - at(0);
+                            let e = (deltas[i * t * ARMS * a + step * ARMS * a + arm * a + j]
+                                - want)
+                                .abs();
+                            sum += e as f64;
+                            max = max.max(e);
+                            cnt += 1;
+                        }
+                    }
+                }
+                println!(
+                    "arm {arm}: mean L1 {:.6}, max {:.6} over {n} chunks",
+                    sum / cnt.max(1) as f64,
+                    max
+                );
+            }
+        }
+        _ => return Err(usage("unknown command or wrong argument count")),
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("m2tok-tokenize: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,1 @@
+"""PyTorch reference of the M²Tok action tokenizer (SPEC §1), its trainer and exporter."""
