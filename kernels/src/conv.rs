@@ -87,6 +87,7 @@ pub mod scalar {
 
 fn check_conv(
     shape: &Conv1dShape,
+    items: usize,
     x: &[f32],
     w: &Matrix<'_>,
     bias: Option<&[f32]>,
@@ -95,7 +96,7 @@ fn check_conv(
     const K: &str = "conv1d";
     check(
         K,
-        shape.c_in > 0 && shape.c_out > 0 && shape.kernel > 0,
+        items > 0 && shape.c_in > 0 && shape.c_out > 0 && shape.kernel > 0,
         "sizes must be positive",
     )?;
     check(K, shape.dilation > 0, "dilation must be positive")?;
@@ -103,10 +104,10 @@ fn check_conv(
         kernel: K,
         reason: "input shorter than the kernel span",
     })?;
-    check_len(K, "x", x.len(), shape.t_in * shape.c_in)?;
+    check_len(K, "x", x.len(), items * shape.t_in * shape.c_in)?;
     check_len(K, "weight rows", w.rows(), shape.c_out)?;
     check_len(K, "weight cols", w.cols(), shape.c_in * shape.kernel)?;
-    check_len(K, "y", y.len(), t_out * shape.c_out)?;
+    check_len(K, "y", y.len(), items * t_out * shape.c_out)?;
     if let Some(b) = bias {
         check_len(K, "bias", b.len(), shape.c_out)?;
     }
@@ -125,41 +126,65 @@ pub fn conv1d(
     y: &mut [f32],
     scratch: &mut [f32],
 ) -> Result<(), KernelError> {
-    let t_out = check_conv(shape, x, w, bias, y)?;
+    conv1d_batch(isa, shape, 1, x, w, bias, y, scratch)
+}
+
+/// [`conv1d`] over `items` independent sequences stacked in `x` (`[items, t_in, c_in]`)
+/// and `y` (`[items, t_out, c_out]`): one matrix product for all of them, so the weights
+/// are read once. `scratch` must hold `items ×` [`Conv1dShape::scratch_len`] values.
+#[allow(clippy::too_many_arguments)]
+pub fn conv1d_batch(
+    isa: Isa,
+    shape: &Conv1dShape,
+    items: usize,
+    x: &[f32],
+    w: &Matrix<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    scratch: &mut [f32],
+) -> Result<(), KernelError> {
+    let t_out = check_conv(shape, items, x, w, bias, y)?;
+    let (xi, yo) = (shape.t_in * shape.c_in, t_out * shape.c_out);
     if isa == Isa::SCALAR {
-        scalar::conv1d(shape, x, w, bias, y);
+        for i in 0..items {
+            scalar::conv1d(
+                shape,
+                &x[i * xi..(i + 1) * xi],
+                w,
+                bias,
+                &mut y[i * yo..(i + 1) * yo],
+            );
+        }
         return Ok(());
     }
     let row = shape.c_in * shape.kernel;
-    let need = t_out * row;
-    if scratch.len() < need {
-        return Err(KernelError::Len {
-            kernel: "conv1d",
-            what: "scratch",
-            got: scratch.len(),
-            expected: need,
-        });
-    }
+    let need = items * t_out * row;
+    crate::error::check_scratch("conv1d", scratch.len(), need)?;
     let cols = &mut scratch[..need];
-    for t in 0..t_out {
-        let r = &mut cols[t * row..(t + 1) * row];
-        for j in 0..shape.kernel {
-            match shape.source(t, j) {
-                Some(src) => {
-                    let xs = &x[src * shape.c_in..(src + 1) * shape.c_in];
-                    for (c, &v) in xs.iter().enumerate() {
-                        r[c * shape.kernel + j] = v;
+    for i in 0..items {
+        let xs = &x[i * xi..(i + 1) * xi];
+        for t in 0..t_out {
+            let r = &mut cols[(i * t_out + t) * row..(i * t_out + t + 1) * row];
+            for j in 0..shape.kernel {
+                match shape.source(t, j) {
+                    Some(src) => {
+                        for (c, &v) in xs[src * shape.c_in..(src + 1) * shape.c_in]
+                            .iter()
+                            .enumerate()
+                        {
+                            r[c * shape.kernel + j] = v;
+                        }
                     }
-                }
-                None => {
-                    for c in 0..shape.c_in {
-                        r[c * shape.kernel + j] = 0.0;
+                    None => {
+                        for c in 0..shape.c_in {
+                            r[c * shape.kernel + j] = 0.0;
+                        }
                     }
                 }
             }
         }
     }
-    matmul::matmul(isa, w, cols, t_out, bias, y)
+    matmul::matmul(isa, w, cols, items * t_out, bias, y)
 }
 
 /// Nearest-neighbour upsampling along time by `factor`: `y[t] = x[t / factor]` for rows

@@ -133,6 +133,65 @@ proptest! {
 }
 
 #[test]
+fn conv1d_batch_equals_one_call_per_item() {
+    let shape = Conv1dShape {
+        c_in: 24,
+        c_out: 40,
+        kernel: 3,
+        stride: 1,
+        padding: 1,
+        dilation: 1,
+        t_in: 4,
+    };
+    let items = 5;
+    let mut rng = Rng::new(91);
+    let w = rng.values(40 * 24 * 3);
+    let b = rng.values(40);
+    let x = rng.values(items * 4 * 24);
+    let wm = Matrix::f32(&w, 40, 72).unwrap();
+    let mut want = vec![0.0; items * 4 * 40];
+    for i in 0..items {
+        conv::scalar::conv1d(
+            &shape,
+            &x[i * 96..(i + 1) * 96],
+            &wm,
+            Some(&b),
+            &mut want[i * 160..(i + 1) * 160],
+        );
+    }
+    for isa in Isa::all_supported() {
+        let mut got = vec![f32::NAN; want.len()];
+        let mut scratch = vec![0.0; items * shape.scratch_len()];
+        conv::conv1d_batch(
+            isa,
+            &shape,
+            items,
+            &x,
+            &wm,
+            Some(&b),
+            &mut got,
+            &mut scratch,
+        )
+        .unwrap();
+        assert_close("conv1d_batch", &got, &want, 1e-5, 1e-4);
+    }
+    let mut small = vec![0.0; 3];
+    assert!(
+        conv::conv1d_batch(
+            Isa::detect(),
+            &shape,
+            items,
+            &x,
+            &wm,
+            None,
+            &mut small,
+            &mut []
+        )
+        .is_err()
+    );
+}
+
+#[test]
 fn conv1d_m2tok_shapes_and_definition() {
     // k=4, s=2, p=1 halves time, as in the M²Tok down blocks.
     let shape = Conv1dShape {

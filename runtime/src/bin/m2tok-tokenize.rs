@@ -2,7 +2,7 @@
 //! ids back to chunks, and report reconstruction error, with a converted model file.
 
 use m2tok_kernels::Isa;
-use m2tok_runtime::m2tok::{ARMS, M2Tok};
+use m2tok_runtime::m2tok::{ARMS, M2Tok, Workspace};
 use m2tok_runtime::npy::{self, NpyArray};
 use m2tok_runtime::{Result, RuntimeError};
 use m2tok_weights::ModelFile;
@@ -20,12 +20,16 @@ fn usage(msg: &str) -> RuntimeError {
     RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
 }
 
-/// Splits `n` items over `threads` workers, each with its own workspace.
+/// Bimanual chunks per batch call: the ProcessLayers' weights are read once per batch.
+const BATCH: usize = 32;
+
+/// Splits `n` chunks over `threads` workers, each with its own batch workspace;
+/// `f(model, ws, first, count)` handles chunks `first .. first + count`.
 fn parallel(
     model: &M2Tok<'_>,
     n: usize,
     threads: usize,
-    f: impl Fn(&M2Tok<'_>, &mut m2tok_runtime::m2tok::Workspace, usize) -> Result<()> + Sync,
+    f: impl Fn(&M2Tok<'_>, &mut Workspace, usize, usize) -> Result<()> + Sync,
 ) -> Result<()> {
     let per = n.div_ceil(threads.max(1)).max(1);
     std::thread::scope(|s| {
@@ -34,9 +38,13 @@ fn parallel(
             .map(|start| {
                 let f = &f;
                 s.spawn(move || -> Result<()> {
-                    let mut ws = model.workspace()?;
-                    for i in start..(start + per).min(n) {
-                        f(model, &mut ws, i)?;
+                    let mut ws = model.batch_workspace(ARMS * BATCH)?;
+                    let end = (start + per).min(n);
+                    let mut i = start;
+                    while i < end {
+                        let count = BATCH.min(end - i);
+                        f(model, &mut ws, i, count)?;
+                        i += count;
                     }
                     Ok(())
                 })
@@ -49,10 +57,11 @@ fn parallel(
     })
 }
 
-struct Cells<T>(std::cell::UnsafeCell<Vec<T>>);
-// SAFETY: workers write disjoint index ranges only.
-unsafe impl<T: Send> Sync for Cells<T> {}
-impl<T> Cells<T> {
+/// An output vector that workers fill in disjoint ranges.
+struct Shared<T>(std::cell::UnsafeCell<Vec<T>>);
+// SAFETY: workers write disjoint index ranges only, and the vector is not resized.
+unsafe impl<T: Send> Sync for Shared<T> {}
+impl<T> Shared<T> {
     /// # Safety
     /// Concurrent callers must use disjoint ranges.
     #[allow(clippy::mut_from_ref)]
@@ -86,11 +95,11 @@ fn encode_all(model: &M2Tok<'_>, n: usize, chunks: &[f32], threads: usize) -> Re
         c.chunk_len * ARMS * c.action_dim,
         ARMS * model.tokens_per_arm(),
     );
-    let ids = Cells(std::cell::UnsafeCell::new(vec![0u32; n * per_ids]));
-    parallel(model, n, threads, |m, ws, i| {
-        // SAFETY: chunk i's ids are written by exactly one worker.
-        let out = unsafe { ids.slice(i * per_ids, per_ids) };
-        m.encode_chunk(ws, &chunks[i * per_chunk..(i + 1) * per_chunk], out)
+    let ids = Shared(std::cell::UnsafeCell::new(vec![0u32; n * per_ids]));
+    parallel(model, n, threads, |m, ws, i, count| {
+        // SAFETY: chunks i .. i + count are handled by exactly one worker.
+        let out = unsafe { ids.slice(i * per_ids, count * per_ids) };
+        m.encode_chunks(ws, &chunks[i * per_chunk..(i + count) * per_chunk], out)
     })?;
     Ok(ids.0.into_inner())
 }
@@ -101,11 +110,11 @@ fn decode_all(model: &M2Tok<'_>, n: usize, ids: &[u32], threads: usize) -> Resul
         c.chunk_len * ARMS * c.action_dim,
         ARMS * model.tokens_per_arm(),
     );
-    let out = Cells(std::cell::UnsafeCell::new(vec![0.0f32; n * per_chunk]));
-    parallel(model, n, threads, |m, ws, i| {
-        // SAFETY: chunk i's values are written by exactly one worker.
-        let o = unsafe { out.slice(i * per_chunk, per_chunk) };
-        m.decode_chunk(ws, &ids[i * per_ids..(i + 1) * per_ids], o)
+    let out = Shared(std::cell::UnsafeCell::new(vec![0.0f32; n * per_chunk]));
+    parallel(model, n, threads, |m, ws, i, count| {
+        // SAFETY: chunks i .. i + count are handled by exactly one worker.
+        let o = unsafe { out.slice(i * per_chunk, count * per_chunk) };
+        m.decode_chunks(ws, &ids[i * per_ids..(i + count) * per_ids], o)
     })?;
     Ok(out.0.into_inner())
 }

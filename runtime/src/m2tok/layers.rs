@@ -72,25 +72,28 @@ impl<'a> Conv<'a> {
         self.shape(t_in).t_out().unwrap_or(0)
     }
 
-    /// `y = conv(x)`; `x` is `[t_in, c_in]`, `y` `[t_out, c_out]`.
+    /// `y = conv(x)` for `items` stacked sequences: `x` `[items, t_in, c_in]`, `y`
+    /// `[items, t_out, c_out]`, `scratch` `items ×` the im2col size.
     pub fn forward(
         &self,
         isa: Isa,
+        items: usize,
         t_in: usize,
         x: &[f32],
         y: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<()> {
         let shape = self.shape(t_in);
-        let need = shape.scratch_len();
+        let need = items * shape.scratch_len();
         let t_out = shape.t_out().unwrap_or(0);
-        conv::conv1d(
+        conv::conv1d_batch(
             isa,
             &shape,
-            &x[..t_in * self.c_in],
+            items,
+            &x[..items * t_in * self.c_in],
             &self.w,
             Some(self.b),
-            &mut y[..t_out * self.c_out],
+            &mut y[..items * t_out * self.c_out],
             &mut scratch[..need],
         )?;
         Ok(())
@@ -112,25 +115,28 @@ impl<'a> ResBlock<'a> {
         })
     }
 
-    /// In place on `x` (`[t, c]`), using `a` (`[t, c]`), `h` (`[t, hidden]`) and `scratch`.
+    /// In place on `items` stacked sequences `x` (`[items, t, c]`), using `a` (same size),
+    /// `h` (`[items, t, hidden]`) and `scratch`.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         isa: Isa,
+        items: usize,
         t: usize,
         x: &mut [f32],
         a: &mut [f32],
         h: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<()> {
-        let c = self.c2.c_out;
-        let a = &mut a[..t * c];
-        a.copy_from_slice(&x[..t * c]);
+        let n = items * t * self.c2.c_out;
+        let a = &mut a[..n];
+        a.copy_from_slice(&x[..n]);
         activation::gelu_erf(isa, a);
-        let hid = &mut h[..t * self.c1.c_out];
-        self.c1.forward(isa, t, a, hid, scratch)?;
+        let hid = &mut h[..items * t * self.c1.c_out];
+        self.c1.forward(isa, items, t, a, hid, scratch)?;
         activation::gelu_erf(isa, hid);
-        self.c2.forward(isa, t, hid, a, scratch)?;
-        elementwise::add_inplace(isa, &mut x[..t * c], a)?;
+        self.c2.forward(isa, items, t, hid, a, scratch)?;
+        elementwise::add_inplace(isa, &mut x[..n], a)?;
         Ok(())
     }
 }
@@ -254,22 +260,30 @@ impl<'a> ProcessLayer<'a> {
         })
     }
 
-    /// `y = layer(x)` over `r` positions (`x` `[r, d_in]`, `y` `[r, d_out]`).
+    /// `y = layer(x)` for `items` independent sequences of `r` positions each, stacked
+    /// (`x` `[items·r, d_in]`, `y` `[items·r, d_out]`): the products run over all rows at
+    /// once, attention within each sequence.
     pub fn forward(
         &self,
         isa: Isa,
+        items: usize,
         r: usize,
         x: &[f32],
         y: &mut [f32],
         b: ProcessBuffers<'_>,
     ) -> Result<()> {
+        let rows = items * r;
         let (di, d) = (self.d_in, self.d_out);
-        let xn = &mut b.norm[..r * di];
-        norm::rmsnorm(isa, &x[..r * di], self.norm_in, self.eps, xn)?;
-        let (q, k, v) = (&mut b.q[..r * d], &mut b.k[..r * d], &mut b.v[..r * d]);
-        matmul::matmul(isa, &self.q, xn, r, None, q)?;
-        matmul::matmul(isa, &self.k, xn, r, None, k)?;
-        matmul::matmul(isa, &self.v, xn, r, None, v)?;
+        let xn = &mut b.norm[..rows * di];
+        norm::rmsnorm(isa, &x[..rows * di], self.norm_in, self.eps, xn)?;
+        let (q, k, v) = (
+            &mut b.q[..rows * d],
+            &mut b.k[..rows * d],
+            &mut b.v[..rows * d],
+        );
+        matmul::matmul(isa, &self.q, xn, rows, None, q)?;
+        matmul::matmul(isa, &self.k, xn, rows, None, k)?;
+        matmul::matmul(isa, &self.v, xn, rows, None, v)?;
         let hd = d / self.heads;
         let shape = AttnShape {
             n_q: r,
@@ -278,27 +292,33 @@ impl<'a> ProcessLayer<'a> {
             kv_heads: self.heads,
             head_dim: hd,
         };
+        let layout = KvLayout::packed(&shape);
+        let scale = 1.0 / (hd as f32).sqrt();
         // Attention output goes to `a`, then through o_proj into `y`.
-        let attn = &mut b.a[..r * d];
-        attention::attention(
-            isa,
-            &shape,
-            q,
-            k,
-            v,
-            &KvLayout::packed(&shape),
-            &Visibility::All,
-            1.0 / (hd as f32).sqrt(),
-            attn,
-        )?;
-        let h = &mut y[..r * d];
-        matmul::matmul(isa, &self.o, attn, r, None, h)?;
+        let attn = &mut b.a[..rows * d];
+        for i in 0..items {
+            let s = i * r * d..(i + 1) * r * d;
+            let (qi, ki, vi) = (&q[s.clone()], &k[s.clone()], &v[s.clone()]);
+            attention::attention(
+                isa,
+                &shape,
+                qi,
+                ki,
+                vi,
+                &layout,
+                &Visibility::All,
+                scale,
+                &mut attn[s],
+            )?;
+        }
+        let h = &mut y[..rows * d];
+        matmul::matmul(isa, &self.o, attn, rows, None, h)?;
         // Parallel branch: MLP_a on the same normalised input, added to the attention.
-        self.mlp_input.forward(isa, r, xn, attn, b.g, b.u)?;
+        self.mlp_input.forward(isa, rows, xn, attn, b.g, b.u)?;
         elementwise::add_inplace(isa, h, attn)?;
-        let hn = &mut b.q[..r * d];
+        let hn = &mut b.q[..rows * d];
         norm::rmsnorm(isa, h, self.norm_post, self.eps, hn)?;
-        self.mlp_hidden.forward(isa, r, hn, attn, b.g, b.u)?;
+        self.mlp_hidden.forward(isa, rows, hn, attn, b.g, b.u)?;
         elementwise::add_inplace(isa, h, attn)?;
         Ok(())
     }

@@ -15,11 +15,11 @@ use m2tok_kernels::codebook::{self, CodebookShape};
 use m2tok_kernels::{Isa, activation, conv};
 use m2tok_weights::{M2TokConfig, ModelConfig, ModelFile};
 
+/// Latent vectors from which the codebook search runs as a matrix product.
+const GEMM_SEARCH_MIN: usize = 16;
+
 /// Arms of a bimanual chunk.
 pub const ARMS: usize = 2;
-/// Most values one arm's chunk may have (`chunk_len × action_dim`; the released 8 × 7 is 56),
-/// so per-arm staging stays on the stack.
-pub const MAX_ARM_CHUNK: usize = 1024;
 
 /// The tokenizer's weights, borrowed from the model file, and its normalised codebooks.
 pub struct M2Tok<'a> {
@@ -46,14 +46,20 @@ struct Sizes {
     wide: usize,
 }
 
-/// Working buffers for one encode or decode at a time (one per thread).
+/// Working buffers for encoding or decoding up to `capacity` arm-chunks at a time (one
+/// workspace per thread). The convolution stages run one chunk at a time in the `x`/`y`
+/// buffers; the wide ProcessLayers, which hold most weights, run on all chunks at once in
+/// the batch buffers, so their weights are read once per batch.
 pub struct Workspace {
     arena: Arena,
+    capacity: usize,
     x: Buf<f32>,
     y: Buf<f32>,
     ra: Buf<f32>,
     rh: Buf<f32>,
     scratch: Buf<f32>,
+    bx: Buf<f32>,
+    by: Buf<f32>,
     norm: Buf<f32>,
     q: Buf<f32>,
     k: Buf<f32>,
@@ -61,6 +67,9 @@ pub struct Workspace {
     a: Buf<f32>,
     g: Buf<f32>,
     u: Buf<f32>,
+    code_scratch: Buf<f32>,
+    /// Per-arm deltas of bimanual batches (outside the arena: lent to the batch calls).
+    stage: Vec<f32>,
 }
 
 impl<'a> M2Tok<'a> {
@@ -206,37 +215,44 @@ impl<'a> M2Tok<'a> {
         self.cfg.tokens_per_arm()
     }
 
-    /// The buffers one encode/decode needs, sized from the config.
-    fn workspace_layout(&self) -> (ArenaLayout, [Buf<f32>; 12]) {
-        let s = self.sizes;
-        let mut l = ArenaLayout::new();
-        let f = [
-            l.add::<f32>("x", s.act),
-            l.add::<f32>("y", s.act),
-            l.add::<f32>("res_a", self.cfg.chunk_len * self.cfg.hidden),
-            l.add::<f32>("res_hidden", s.res_hidden),
-            l.add::<f32>("conv_scratch", s.conv_scratch),
-            l.add::<f32>("norm", s.wide),
-            l.add::<f32>("q", s.wide),
-            l.add::<f32>("k", s.wide),
-            l.add::<f32>("v", s.wide),
-            l.add::<f32>("a", s.wide),
-            l.add::<f32>("gate", s.wide),
-            l.add::<f32>("up", s.wide),
-        ];
-        (l, f)
+    /// A workspace for one bimanual chunk (two arm-chunks) at a time, allocated once;
+    /// reuse it for every call.
+    pub fn workspace(&self) -> Result<Workspace> {
+        self.batch_workspace(ARMS)
     }
 
-    /// A workspace for this model (allocated once; reuse it for every call).
-    pub fn workspace(&self) -> Result<Workspace> {
-        let (l, [x, y, ra, rh, scratch, norm, q, k, v, a, g, u]) = self.workspace_layout();
+    /// A workspace for batches of up to `capacity` arm-chunks.
+    pub fn batch_workspace(&self, capacity: usize) -> Result<Workspace> {
+        let (s, c) = (self.sizes, &self.cfg);
+        let cap = capacity.max(1);
+        let latents = cap * c.latent_steps();
+        let mut l = ArenaLayout::new();
+        let x = l.add::<f32>("x", cap * s.act);
+        let y = l.add::<f32>("y", cap * s.act);
+        let ra = l.add::<f32>("res_a", cap * c.chunk_len * c.hidden);
+        let rh = l.add::<f32>("res_hidden", cap * s.res_hidden);
+        let scratch = l.add::<f32>("conv_scratch", cap * s.conv_scratch);
+        let wide = cap * s.wide;
+        let mut b = || l.add::<f32>("batch", wide);
+        let (bx, by, norm, q, k, v, a, g, u) = (b(), b(), b(), b(), b(), b(), b(), b(), b());
+        let search = codebook::gemm_scratch_len(&CodebookShape {
+            batch: latents,
+            heads: c.quant_heads,
+            codes: c.codes,
+            dim: c.code_dim,
+        });
+        let code_scratch = l.add::<f32>("code_scratch", search);
+        let stage = vec![0.0; cap * c.chunk_len * c.action_dim];
         Ok(Workspace {
             arena: Arena::new(l)?,
+            capacity: cap,
             x,
             y,
             ra,
             rh,
             scratch,
+            bx,
+            by,
             norm,
             q,
             k,
@@ -244,17 +260,20 @@ impl<'a> M2Tok<'a> {
             a,
             g,
             u,
+            code_scratch,
+            stage,
         })
     }
 
-    fn process(&self, ws: &mut Workspace, layers: &[ProcessLayer<'_>]) -> Result<()> {
+    fn process(&self, ws: &mut Workspace, layers: &[ProcessLayer<'_>], items: usize) -> Result<()> {
         let r = self.cfg.latent_steps();
         for p in layers {
             let [x, y, norm, q, k, v, a, g, u] = ws
                 .arena
-                .get_many_mut([ws.x, ws.y, ws.norm, ws.q, ws.k, ws.v, ws.a, ws.g, ws.u])?;
+                .get_many_mut([ws.bx, ws.by, ws.norm, ws.q, ws.k, ws.v, ws.a, ws.g, ws.u])?;
             p.forward(
                 self.isa,
+                items,
                 r,
                 x,
                 y,
@@ -268,22 +287,28 @@ impl<'a> M2Tok<'a> {
                     u,
                 },
             )?;
-            std::mem::swap(&mut ws.x, &mut ws.y);
+            std::mem::swap(&mut ws.bx, &mut ws.by);
         }
         Ok(())
     }
 
-    fn res_blocks(&self, ws: &mut Workspace, blocks: &[ResBlock<'_>], t: usize) -> Result<()> {
+    fn res_blocks(
+        &self,
+        ws: &mut Workspace,
+        blocks: &[ResBlock<'_>],
+        items: usize,
+        t: usize,
+    ) -> Result<()> {
         for b in blocks {
             let [x, ra, rh, scratch] = ws.arena.get_many_mut([ws.x, ws.ra, ws.rh, ws.scratch])?;
-            b.forward(self.isa, t, x, ra, rh, scratch)?;
+            b.forward(self.isa, items, t, x, ra, rh, scratch)?;
         }
         Ok(())
     }
 
-    fn conv(&self, ws: &mut Workspace, cv: &Conv<'_>, t_in: usize) -> Result<usize> {
+    fn conv(&self, ws: &mut Workspace, cv: &Conv<'_>, items: usize, t_in: usize) -> Result<usize> {
         let [x, y, scratch] = ws.arena.get_many_mut([ws.x, ws.y, ws.scratch])?;
-        cv.forward(self.isa, t_in, x, y, scratch)?;
+        cv.forward(self.isa, items, t_in, x, y, scratch)?;
         std::mem::swap(&mut ws.x, &mut ws.y);
         Ok(cv.t_out(t_in))
     }
@@ -291,40 +316,61 @@ impl<'a> M2Tok<'a> {
     /// Token ids of one arm's chunk of deltas (`chunk_len × action_dim`, row-major) into
     /// `ids` (`tokens_per_arm` long).
     pub fn encode_arm(&self, ws: &mut Workspace, deltas: &[f32], ids: &mut [u32]) -> Result<()> {
+        self.encode_batch(ws, deltas, ids)
+    }
+
+    /// One arm's chunk of deltas (`chunk_len × action_dim`) from its token ids.
+    pub fn decode_arm(&self, ws: &mut Workspace, ids: &[u32], deltas: &mut [f32]) -> Result<()> {
+        self.decode_batch(ws, ids, deltas)
+    }
+
+    /// Token ids of `items` arm-chunks of deltas at once (`deltas`: `items × chunk_len ×
+    /// action_dim`; `ids`: `items × tokens_per_arm`); `items` at most the workspace's
+    /// capacity.
+    pub fn encode_batch(&self, ws: &mut Workspace, deltas: &[f32], ids: &mut [u32]) -> Result<()> {
         let c = &self.cfg;
-        let n_in = c.chunk_len * c.action_dim;
-        if deltas.len() != n_in {
-            return Err(RuntimeError::WrongSize {
-                what: "action chunk",
-                got: deltas.len(),
-                expected: n_in,
-            });
-        }
-        if ids.len() != self.tokens_per_arm() {
+        let per_in = c.chunk_len * c.action_dim;
+        let items = self.batch_items(ws, deltas.len(), per_in, "action chunks")?;
+        if ids.len() != items * self.tokens_per_arm() {
             return Err(RuntimeError::WrongSize {
                 what: "token ids",
                 got: ids.len(),
-                expected: self.tokens_per_arm(),
+                expected: items * self.tokens_per_arm(),
             });
         }
         check_finite("action chunk", deltas)?;
-        ws.arena.get_mut(ws.x)?[..n_in].copy_from_slice(deltas);
-        let mut t = self.conv(ws, &self.enc_in, c.chunk_len)?;
-        activation::relu(self.isa, &mut ws.arena.get_mut(ws.x)?[..t * c.hidden]);
+        // Convolution stages on all chunks at once, then the latents move to the batch buffer.
+        ws.arena.get_mut(ws.x)?[..items * per_in].copy_from_slice(deltas);
+        let mut t = self.conv(ws, &self.enc_in, items, c.chunk_len)?;
+        activation::relu(
+            self.isa,
+            &mut ws.arena.get_mut(ws.x)?[..items * t * c.hidden],
+        );
         for (d, blocks) in &self.down {
-            t = self.conv(ws, d, t)?;
-            self.res_blocks(ws, blocks, t)?;
+            t = self.conv(ws, d, items, t)?;
+            self.res_blocks(ws, blocks, items, t)?;
         }
-        self.conv(ws, &self.enc_out, t)?;
-        self.process(ws, &self.quant)?;
+        self.conv(ws, &self.enc_out, items, t)?;
+        {
+            let zlen = items * c.latent_steps() * c.hidden;
+            let [x, bx] = ws.arena.get_many_mut([ws.x, ws.bx])?;
+            bx[..zlen].copy_from_slice(&x[..zlen]);
+        }
+        self.process(ws, &self.quant, items)?;
+        let latents = items * c.latent_steps();
         let shape = CodebookShape {
-            batch: c.latent_steps(),
+            batch: latents,
             heads: c.quant_heads,
             codes: c.codes,
             dim: c.code_dim,
         };
-        let z = &ws.arena.get(ws.x)?[..c.latent_steps() * c.quant_heads * c.code_dim];
-        codebook::nearest_codes(self.isa, &shape, z, &self.codebooks, ids)?;
+        let [z, scratch] = ws.arena.get_many_mut([ws.bx, ws.code_scratch])?;
+        let z = &z[..latents * c.quant_heads * c.code_dim];
+        if latents >= GEMM_SEARCH_MIN {
+            codebook::nearest_codes_gemm(self.isa, &shape, z, &self.codebooks, ids, scratch)?;
+        } else {
+            codebook::nearest_codes(self.isa, &shape, z, &self.codebooks, ids)?;
+        }
         // The released quantizer offsets each head's ids by head · codes.
         for (i, id) in ids.iter_mut().enumerate() {
             *id += ((i % c.quant_heads) * c.codes) as u32;
@@ -332,22 +378,18 @@ impl<'a> M2Tok<'a> {
         Ok(())
     }
 
-    /// One arm's chunk of deltas (`chunk_len × action_dim`) from its token ids.
-    pub fn decode_arm(&self, ws: &mut Workspace, ids: &[u32], deltas: &mut [f32]) -> Result<()> {
+    /// Deltas of `items` arm-chunks (`items × chunk_len × action_dim`) from their ids
+    /// (`items × tokens_per_arm`).
+    pub fn decode_batch(&self, ws: &mut Workspace, ids: &[u32], deltas: &mut [f32]) -> Result<()> {
         let c = &self.cfg;
-        if ids.len() != self.tokens_per_arm() {
-            return Err(RuntimeError::WrongSize {
-                what: "token ids",
-                got: ids.len(),
-                expected: self.tokens_per_arm(),
-            });
-        }
+        let per_ids = self.tokens_per_arm();
+        let items = self.batch_items(ws, ids.len(), per_ids, "token ids")?;
         let n_out = c.chunk_len * c.action_dim;
-        if deltas.len() != n_out {
+        if deltas.len() != items * n_out {
             return Err(RuntimeError::WrongSize {
-                what: "action chunk",
+                what: "action chunks",
                 got: deltas.len(),
-                expected: n_out,
+                expected: items * n_out,
             });
         }
         let (h, n, d) = (c.quant_heads, c.codes, c.code_dim);
@@ -365,108 +407,146 @@ impl<'a> M2Tok<'a> {
             }
         }
         {
-            let x = ws.arena.get_mut(ws.x)?;
+            let bx = ws.arena.get_mut(ws.bx)?;
             for (i, &id) in ids.iter().enumerate() {
                 // Rows of head `h` start at h · codes, so the offset id indexes them directly.
-                let row = &self.codebooks[id as usize * d..(id as usize + 1) * d];
-                x[i * d..(i + 1) * d].copy_from_slice(row);
+                bx[i * d..(i + 1) * d]
+                    .copy_from_slice(&self.codebooks[id as usize * d..(id as usize + 1) * d]);
             }
         }
-        self.process(ws, &self.post)?;
+        self.process(ws, &self.post, items)?;
+        {
+            let zlen = items * c.latent_steps() * c.hidden;
+            let [x, bx] = ws.arena.get_many_mut([ws.x, ws.bx])?;
+            x[..zlen].copy_from_slice(&bx[..zlen]);
+        }
         let mut t = c.latent_steps();
         for (blocks, cv) in &self.up {
-            self.res_blocks(ws, blocks, t)?;
+            self.res_blocks(ws, blocks, items, t)?;
             {
+                // Row g of the stack becomes rows 2g and 2g+1: per-sequence nearest upsampling.
+                let rows = items * t;
                 let [x, y] = ws.arena.get_many_mut([ws.x, ws.y])?;
                 conv::upsample_nearest(
-                    &x[..t * c.hidden],
+                    &x[..rows * c.hidden],
                     c.hidden,
                     2,
-                    &mut y[..2 * t * c.hidden],
+                    &mut y[..2 * rows * c.hidden],
                 )?;
                 std::mem::swap(&mut ws.x, &mut ws.y);
             }
-            t = self.conv(ws, cv, 2 * t)?;
+            t = self.conv(ws, cv, items, 2 * t)?;
         }
-        self.conv(ws, &self.dec_out, t)?;
-        deltas.copy_from_slice(&ws.arena.get(ws.x)?[..n_out]);
+        self.conv(ws, &self.dec_out, items, t)?;
+        deltas.copy_from_slice(&ws.arena.get(ws.x)?[..items * n_out]);
         Ok(())
     }
 
-    /// Token ids of a bimanual chunk of absolute actions (`chunk_len × 2·action_dim`):
-    /// each arm becomes in-chunk deltas and is encoded; `ids` holds left then right.
-    pub fn encode_chunk(&self, ws: &mut Workspace, actions: &[f32], ids: &mut [u32]) -> Result<()> {
+    /// Items in a batch input of `len` values, `per` per item, within capacity.
+    fn batch_items(
+        &self,
+        ws: &Workspace,
+        len: usize,
+        per: usize,
+        what: &'static str,
+    ) -> Result<usize> {
+        if len == 0 || !len.is_multiple_of(per) {
+            return Err(RuntimeError::WrongSize {
+                what,
+                got: len,
+                expected: per,
+            });
+        }
+        let items = len / per;
+        if items > ws.capacity {
+            return Err(RuntimeError::WrongSize {
+                what,
+                got: len,
+                expected: ws.capacity * per,
+            });
+        }
+        Ok(items)
+    }
+
+    /// Token ids of `n` bimanual chunks of absolute actions (`n × chunk_len ×
+    /// 2·action_dim`): each arm becomes in-chunk deltas; `ids` is `n × 2·tokens_per_arm`,
+    /// left arm then right per chunk. `2n` must not exceed the workspace's capacity.
+    pub fn encode_chunks(
+        &self,
+        ws: &mut Workspace,
+        actions: &[f32],
+        ids: &mut [u32],
+    ) -> Result<()> {
         let c = &self.cfg;
         let (t, a) = (c.chunk_len, c.action_dim);
-        if actions.len() != t * ARMS * a {
-            return Err(RuntimeError::WrongSize {
-                what: "bimanual chunk",
-                got: actions.len(),
-                expected: t * ARMS * a,
-            });
-        }
-        if ids.len() != ARMS * self.tokens_per_arm() {
+        let per = t * ARMS * a;
+        let chunks = self.batch_items(ws, actions.len(), per, "bimanual chunks")?;
+        self.batch_items(ws, ARMS * chunks * t * a, t * a, "bimanual chunks")?;
+        if ids.len() != chunks * ARMS * self.tokens_per_arm() {
             return Err(RuntimeError::WrongSize {
                 what: "token ids",
                 got: ids.len(),
-                expected: ARMS * self.tokens_per_arm(),
+                expected: chunks * ARMS * self.tokens_per_arm(),
             });
         }
-        check_finite("bimanual chunk", actions)?;
-        let n = self.tokens_per_arm();
-        let mut deltas = [0.0f32; MAX_ARM_CHUNK];
-        let m = t * a;
-        if m > MAX_ARM_CHUNK {
-            return Err(RuntimeError::WrongModel(format!(
-                "chunk of {m} values per arm exceeds {MAX_ARM_CHUNK}"
-            )));
-        }
-        for arm in 0..ARMS {
-            for step in 0..t {
-                for j in 0..a {
-                    deltas[step * a + j] =
-                        actions[step * ARMS * a + arm * a + j] - actions[arm * a + j];
+        check_finite("bimanual chunks", actions)?;
+        let mut stage = std::mem::take(&mut ws.stage);
+        for ch in 0..chunks {
+            let src = &actions[ch * per..(ch + 1) * per];
+            for arm in 0..ARMS {
+                let dst = &mut stage[(ch * ARMS + arm) * t * a..][..t * a];
+                for step in 0..t {
+                    for j in 0..a {
+                        dst[step * a + j] = src[step * ARMS * a + arm * a + j] - src[arm * a + j];
+                    }
                 }
             }
-            self.encode_arm(ws, &deltas[..m], &mut ids[arm * n..(arm + 1) * n])?;
         }
-        Ok(())
+        let r = self.encode_batch(ws, &stage[..chunks * ARMS * t * a], ids);
+        ws.stage = stage;
+        r
     }
 
-    /// In-chunk deltas of both arms (`chunk_len × 2·action_dim`) from `2 · tokens_per_arm`
-    /// ids (left then right).
-    pub fn decode_chunk(&self, ws: &mut Workspace, ids: &[u32], deltas: &mut [f32]) -> Result<()> {
+    /// In-chunk deltas of both arms (`n × chunk_len × 2·action_dim`) from
+    /// `n × 2·tokens_per_arm` ids (left then right per chunk).
+    pub fn decode_chunks(&self, ws: &mut Workspace, ids: &[u32], deltas: &mut [f32]) -> Result<()> {
         let c = &self.cfg;
         let (t, a, n) = (c.chunk_len, c.action_dim, self.tokens_per_arm());
-        if ids.len() != ARMS * n {
+        let chunks = self.batch_items(ws, ids.len(), ARMS * n, "token ids")?;
+        self.batch_items(ws, ARMS * chunks * n, n, "token ids")?;
+        let per = t * ARMS * a;
+        if deltas.len() != chunks * per {
             return Err(RuntimeError::WrongSize {
-                what: "token ids",
-                got: ids.len(),
-                expected: ARMS * n,
-            });
-        }
-        if deltas.len() != t * ARMS * a {
-            return Err(RuntimeError::WrongSize {
-                what: "bimanual chunk",
+                what: "bimanual chunks",
                 got: deltas.len(),
-                expected: t * ARMS * a,
+                expected: chunks * per,
             });
         }
-        let mut arm_out = [0.0f32; MAX_ARM_CHUNK];
-        if t * a > MAX_ARM_CHUNK {
-            return Err(RuntimeError::WrongModel(format!(
-                "chunk of {} values per arm exceeds {MAX_ARM_CHUNK}",
-                t * a
-            )));
-        }
-        for arm in 0..ARMS {
-            self.decode_arm(ws, &ids[arm * n..(arm + 1) * n], &mut arm_out[..t * a])?;
-            for step in 0..t {
-                deltas[step * ARMS * a + arm * a..step * ARMS * a + (arm + 1) * a]
-                    .copy_from_slice(&arm_out[step * a..(step + 1) * a]);
+        let mut stage = std::mem::take(&mut ws.stage);
+        let r = self.decode_batch(ws, ids, &mut stage[..chunks * ARMS * t * a]);
+        if r.is_ok() {
+            for ch in 0..chunks {
+                for arm in 0..ARMS {
+                    let src = &stage[(ch * ARMS + arm) * t * a..][..t * a];
+                    for step in 0..t {
+                        let o = ch * per + step * ARMS * a + arm * a;
+                        deltas[o..o + a].copy_from_slice(&src[step * a..(step + 1) * a]);
+                    }
+                }
             }
         }
-        Ok(())
+        ws.stage = stage;
+        r
+    }
+
+    /// [`M2Tok::encode_chunks`] for one chunk.
+    pub fn encode_chunk(&self, ws: &mut Workspace, actions: &[f32], ids: &mut [u32]) -> Result<()> {
+        self.encode_chunks(ws, actions, ids)
+    }
+
+    /// [`M2Tok::decode_chunks`] for one chunk.
+    pub fn decode_chunk(&self, ws: &mut Workspace, ids: &[u32], deltas: &mut [f32]) -> Result<()> {
+        self.decode_chunks(ws, ids, deltas)
     }
 }
 
