@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The project's test command (README, .ci/run): formatting, lints, the kernel tests on
 # AArch64 under qemu (NEON path), every Rust test, GGUF conformance against gguf-py, and a quick run of
-# the kernel bench (it verifies each kernel against its scalar twin before timing).
+# the kernel bench (it verifies each kernel against its scalar twin before timing), and
+# the Rust M²Tok against its PyTorch reference.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --no-build
@@ -15,5 +16,9 @@ CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linu
 cargo test --workspace
 cargo build -q -p m2tok-weights --bin m2tok-model
 .venv/bin/python tools/check_gguf.py target/debug/m2tok-model target/check_gguf
+# The Rust M²Tok against the PyTorch reference on the same weights (tiny and released widths).
+cargo build -q --release -p m2tok-weights -p m2tok-runtime
+(cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_tiny)
+(cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_released --released --chunks 64)
 cargo run -q --release -p m2tok-benches --bin kernels -- --quick --only pointwise > target/bench-smoke.md
 echo "bench smoke run: $(grep -c '^| ' target/bench-smoke.md) table lines"

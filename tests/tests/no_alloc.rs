@@ -1,4 +1,5 @@
-//! The hot-path kernels, the thread pool and the arena allocate nothing once set up:
+//! The hot-path kernels, the thread pool, the arena and the M²Tok tokenizer allocate
+//! nothing once set up:
 //! a counting global allocator watches many calls.
 
 use m2tok_kernels::attention::{self, AttnShape, KvLayout, Visibility};
@@ -95,6 +96,23 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
     let lb = layout.add::<f32>("logits", 64);
     let mut arena = Arena::new(layout).unwrap();
     let mut bf = vec![0u16; k];
+    // The M²Tok tokenizer on a tiny converted model.
+    let tok_dir = m2tok_tests::temp_dir("noalloc-tok");
+    let tok_src = tok_dir.join("m.safetensors");
+    m2tok_weights::fixtures::write_m2tok(
+        &tok_src,
+        &m2tok_weights::fixtures::tiny_m2tok_config(),
+        5,
+    )
+    .unwrap();
+    let tok_opts = m2tok_weights::convert::ConvertOptions::new(tok_src, tok_dir.join("m.gguf"));
+    m2tok_weights::convert::convert(&tok_opts).unwrap();
+    let tok_file = m2tok_weights::ModelFile::open(&tok_opts.out).unwrap();
+    let tok = m2tok_runtime::M2Tok::load(&tok_file, isa).unwrap();
+    let mut tok_ws = tok.workspace().unwrap();
+    let chunk: Vec<f32> = (0..112).map(|i| (i % 9) as f32 * 0.05).collect();
+    let mut ids = vec![0u32; 32];
+    let mut deltas = vec![0.0f32; 112];
 
     let mut run = || {
         for m in [1usize, 3, 8] {
@@ -165,6 +183,8 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
         activation::gelu_erf(isa, h);
         softmax::softmax(isa, l);
         elementwise::add_inplace(isa, l, &y[..64]).unwrap();
+        tok.encode_chunk(&mut tok_ws, &chunk, &mut ids).unwrap();
+        tok.decode_chunk(&mut tok_ws, &ids, &mut deltas).unwrap();
     };
     // Warm-up call (first-use initialisation may allocate), then count.
     run();
