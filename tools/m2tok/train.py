@@ -1,0 +1,142 @@
+#!/usr/bin/env python3
+"""Train M²Tok on action chunks, as the released recipe does.
+
+Loss = MSE(reconstruction) + VQ loss (0.25·commitment + 1.0·codebook); AdamW (lr 5e-5,
+weight decay 0.01), gradient clipping at 1.0, fp32. Runs unchanged on one process or
+under `torchrun --nproc_per_node N` with DistributedDataParallel (gloo on CPU, nccl on
+GPUs); each step takes the same global batch whatever N is, so curves are comparable.
+
+Data: a `.npy` of absolute bimanual chunks [N, T, 14] (left 7 then right 7); each arm
+becomes in-chunk deltas and one training sample.
+
+usage: python -m m2tok.train --data chunks.npy --out runs/x [--batch 1024] [--epochs 200]
+       [--steps S] [--seed 42] [--tiny] [--log-every 10]
+"""
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
+
+from m2tok.export import export
+from m2tok.model import M2Tok, M2TokConfig, to_deltas
+
+TINY = dict(hidden=32, quant_dims=[32, 64, 64], post_quant_dims=[64, 64, 32], codes=16)
+
+
+def arm_samples(chunks, action_dim=7):
+    """[N, T, 2A] absolute → [2N, T, A] deltas (left arms, then right arms)."""
+    x = torch.from_numpy(np.ascontiguousarray(chunks, dtype=np.float32))
+    return torch.cat([to_deltas(x[..., :action_dim]), to_deltas(x[..., action_dim:2 * action_dim])], 0)
+
+
+def global_batches(n, batch, seed, epoch):
+    """The global batches of one epoch: a seeded permutation cut into full batches."""
+    g = torch.Generator().manual_seed(seed * 1000 + epoch)
+    perm = torch.randperm(n, generator=g)
+    return [perm[i:i + batch] for i in range(0, n - batch + 1, batch)]
+
+
+def setup_distributed():
+    if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1:
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend)
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--batch", type=int, default=1024, help="global batch (split across processes)")
+    ap.add_argument("--epochs", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: all epochs)")
+    ap.add_argument("--seed", type=int, default=42)
+    ap.add_argument("--lr", type=float, default=5e-5)
+    ap.add_argument("--tiny", action="store_true", help="narrow widths for tests")
+    ap.add_argument("--config", type=str, default="", help="JSON overrides of M2TokConfig fields")
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=0)
+    a = ap.parse_args()
+
+    rank, world = setup_distributed()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    if a.batch % world:
+        raise SystemExit(f"global batch {a.batch} is not divisible by {world} processes")
+    torch.manual_seed(a.seed)  # same initial weights on every rank
+    overrides = dict(TINY) if a.tiny else {}
+    overrides.update(json.loads(a.config) if a.config else {})
+    cfg = M2TokConfig(**overrides)
+    model = M2Tok(cfg)
+    net = DDP(model) if world > 1 else model
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01)
+
+    samples = arm_samples(np.load(a.data), cfg.action_dim)
+    local = a.batch // world
+    a.out.mkdir(parents=True, exist_ok=True)
+    log = []
+    step = 0
+    total = a.steps or a.epochs * (len(samples) // a.batch)
+    bar = tqdm(total=total, disable=rank != 0, dynamic_ncols=True)
+    t0 = time.time()
+    for epoch in range(a.epochs):
+        for gb in global_batches(len(samples), a.batch, a.seed, epoch):
+            x = samples[gb[rank * local:(rank + 1) * local]]
+            recon, ids, vq = net(x)
+            rec = F.mse_loss(recon, x)
+            loss = rec + vq
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            step += 1
+            # Global-batch figures: mean loss, and codes used per head across all ranks.
+            stats = torch.tensor([loss.item(), rec.item(), vq.item()])
+            used = torch.zeros(cfg.quant_heads, cfg.codes)
+            flat = (ids - torch.arange(cfg.quant_heads) * cfg.codes).reshape(-1, cfg.quant_heads)
+            for h in range(cfg.quant_heads):
+                used[h, flat[:, h].unique()] = 1
+            if world > 1:
+                dist.all_reduce(stats)
+                stats /= world
+                dist.all_reduce(used, op=dist.ReduceOp.MAX)
+            usage = (used.sum(1) / cfg.codes).tolist()
+            entry = {"step": step, "epoch": epoch, "loss": stats[0].item(), "recon": stats[1].item(),
+                     "vq": stats[2].item(), "usage": usage}
+            log.append(entry)
+            if rank == 0:
+                bar.update(1)
+                bar.set_postfix(loss=f"{entry['loss']:.5f}", use="/".join(f"{u:.2f}" for u in usage))
+                if step % a.log_every == 0 or step == total:
+                    with open(a.out / "log.jsonl", "w") as f:
+                        f.write("".join(json.dumps(e) + "\n" for e in log))
+            if step >= total:
+                break
+        if step >= total:
+            break
+        if rank == 0:
+            torch.save(model.state_dict(), a.out / "checkpoint.pt")
+    if rank == 0:
+        bar.close()
+        with open(a.out / "log.jsonl", "w") as f:
+            f.write("".join(json.dumps(e) + "\n" for e in log))
+        torch.save(model.state_dict(), a.out / "checkpoint.pt")
+        export(model.state_dict(), a.out / "m2tok.safetensors")
+        print(f"trained {step} steps in {time.time() - t0:.1f} s; final loss {log[-1]['loss']:.6f}; "
+              f"checkpoint {a.out / 'checkpoint.pt'}, export {a.out / 'm2tok.safetensors'}")
+    if world > 1:
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()
