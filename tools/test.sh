@@ -22,5 +22,6 @@ cargo build -q --release -p m2tok-weights -p m2tok-runtime
 (cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_released --released --chunks 64)
 # The trainer: two DDP processes (gloo) follow the one-process loss curve.
 (cd tools && ../.venv/bin/python -m m2tok.test_ddp ../target/test_ddp)
+(cd tools && ../.venv/bin/python -m m2tok.test_data ../target/test_data)
 cargo run -q --release -p m2tok-benches --bin kernels -- --quick --only pointwise > target/bench-smoke.md
 echo "bench smoke run: $(grep -c '^| ' target/bench-smoke.md) table lines"
