@@ -26,8 +26,16 @@ def main():
               "--lr", "1e-3", "--threads", "1"]
     py = sys.executable
     subprocess.run([py, "-m", "m2tok.train", "--out", str(work / "one"), *common], check=True, capture_output=True)
-    subprocess.run([py, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                    "-m", "m2tok.train", "--out", str(work / "two"), *common], check=True, capture_output=True)
+    ddp = [py, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "m2tok.train", "--out", str(work / "two"), *common]
+    for attempt in range(2):
+        # One retry: the rendezvous can lose a race for its port on a busy machine.
+        r = subprocess.run(ddp, capture_output=True, text=True)
+        if r.returncode == 0:
+            break
+        print(f"torchrun attempt {attempt + 1} failed:\n{r.stderr[-2000:]}")
+    else:
+        raise SystemExit("test_ddp: 0 passed, 1 failed (torchrun did not complete)")
     one, two = np.array(curve(work / "one")), np.array(curve(work / "two"))
     worst = float(np.max(np.abs(one - two) / np.abs(one)))
     print(f"1 process: {np.round(one[[0, 5, -1]], 6)}  2 processes (DDP, gloo): {np.round(two[[0, 5, -1]], 6)}")

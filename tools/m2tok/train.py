@@ -110,13 +110,15 @@ def main():
                 dist.all_reduce(stats)
                 stats /= world
                 dist.all_reduce(used, op=dist.ReduceOp.MAX)
+            codes_used = used.sum(1).int().tolist()
             usage = (used.sum(1) / cfg.codes).tolist()
             entry = {"step": step, "epoch": epoch, "loss": stats[0].item(), "recon": stats[1].item(),
-                     "vq": stats[2].item(), "usage": usage}
+                     "vq": stats[2].item(), "usage": usage, "codes_used": codes_used}
             log.append(entry)
             if rank == 0:
                 bar.update(1)
-                bar.set_postfix(loss=f"{entry['loss']:.5f}", use="/".join(f"{u:.2f}" for u in usage))
+                # Codes of each head used in this global batch (of cfg.codes).
+                bar.set_postfix(loss=f"{entry['loss']:.5f}", codes="/".join(str(c) for c in codes_used))
                 if step % a.log_every == 0 or step == total:
                     with open(a.out / "log.jsonl", "w") as f:
                         f.write("".join(json.dumps(e) + "\n" for e in log))

@@ -1,0 +1,1 @@
+"""Simulated robots: scripted ALOHA demonstrations in MuJoCo (gym-aloha)."""

@@ -1,0 +1,242 @@
+#!/usr/bin/env python3
+"""Scripted bimanual demonstrations in gym-aloha's MuJoCo ALOHA scenes, recorded as joint
+trajectories and replayed in the joint-space scene.
+
+For each episode: the end-effector (mocap) scene runs a waypoint script for both
+grippers; the measured joint positions and the commanded (normalised) gripper openings
+form a 14-dim joint trajectory at 50 Hz; that trajectory is replayed in the joint-space
+scene with the same object pose, and the episode counts as a success if the task's reward
+is 4 at the **final** step (not at the first step it reaches 4). Successful episodes are
+written in the RDT-style HDF5 layout (`/action`, `/observations/qpos`) that
+`m2tok.data` reads. Images are not rendered (only actions are needed).
+
+usage: aloha_demos.py OUT_DIR [--task transfer_cube|insertion] [--episodes N] [--seed S]
+"""
+import argparse
+import collections
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+from dm_control import mujoco
+from dm_control.rl import control
+from gym_aloha.constants import ASSETS_DIR, DT
+import gym_aloha.tasks.sim as joint_sim
+from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
+from gym_aloha import utils
+import gym_aloha.tasks.sim_end_effector as see
+from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask
+
+EPISODE_STEPS = 400  # 8 s at 50 Hz
+# Height of the cube's, peg's and socket's centres once resting on the table (m).
+RESTING_Z = 0.02
+# Fingertip target below the cube's centre when grasping (m).
+GRASP_DZ = -0.005
+# Insertion: half-distance between the grippers when level, and at the end of the push (m).
+INSERT_GAP = 0.1
+INSERT_END = 0.02
+PEG_Z = 0.01
+PEG_GRASP_Z = 0.015
+SOCKET_Z = 0.022
+
+
+def quat_mul(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def axis_quat(axis, degrees):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    h = np.radians(degrees) / 2
+    return np.concatenate([[np.cos(h)], np.sin(h) * axis])
+
+
+# Waist axes of the two arms in the table plane (m).
+LEFT_BASE = np.array([-0.469, 0.5])
+RIGHT_BASE = np.array([0.469, 0.5])
+
+
+def yaw_towards(target, base, reach_dir):
+    """Rotation about the vertical that turns an arm whose gripper points along
+    `reach_dir`·x at rest towards `target` seen from its waist."""
+    d = np.asarray(target[:2]) - base
+    phi = np.arctan2(d[1], d[0]) - (0.0 if reach_dir > 0 else np.pi)
+    phi = (phi + np.pi) % (2 * np.pi) - np.pi
+    return axis_quat([0, 0, 1], np.degrees(phi))
+
+
+def interpolate(waypoints, t):
+    """Pose (xyz, quat, gripper) at step t along (t, xyz, quat, gripper) waypoints."""
+    for (t0, p0, q0, g0), (t1, p1, q1, g1) in zip(waypoints, waypoints[1:]):
+        if t0 <= t <= t1:
+            f = (t - t0) / max(t1 - t0, 1)
+            q = (1 - f) * q0 + f * (q1 if np.dot(q0, q1) >= 0 else -q1)
+            return (1 - f) * p0 + f * p1, q / np.linalg.norm(q), (1 - f) * g0 + f * g1
+    _, p, q, g = waypoints[-1]
+    return p, q, g
+
+
+def transfer_cube_script(obs):
+    """Right gripper picks the cube from above and lifts it to a meeting point; the left
+    gripper, turned 90° about its axis, takes it there; the right lets go and backs off."""
+    box = obs["env_state"][:3].copy()
+    box[2] = RESTING_Z  # the pose is sampled 3 cm above the table; the cube settles onto it
+    left0, right0 = obs["mocap_pose_left"], obs["mocap_pose_right"]
+    meet = np.array([0.0, 0.5, 0.25])
+    pick_q = quat_mul(yaw_towards(box, RIGHT_BASE, reach_dir=-1), quat_mul(axis_quat([0, 1, 0], -60), right0[3:]))
+    take_q = quat_mul(axis_quat([1, 0, 0], 90), left0[3:])
+    meet_q = quat_mul(axis_quat([0, 1, 0], -60), right0[3:])
+    w = lambda t, p, q, g: (t, np.asarray(p, float), np.asarray(q, float), float(g))
+    left = [w(0, left0[:3], left0[3:], 0), w(100, meet + [-0.1, 0, -0.02], take_q, 1),
+            w(270, meet + [-0.1, 0, -0.02], take_q, 1), w(300, meet + [0.02, 0, -0.02], take_q, 1),
+            w(320, meet + [0.02, 0, -0.02], take_q, 0), w(375, meet + [-0.1, 0, -0.02], take_q, 0),
+            w(400, meet + [-0.1, 0, -0.02], take_q, 0)]
+    right = [w(0, right0[:3], right0[3:], 0), w(90, box + [0, 0, 0.08], pick_q, 1),
+             w(130, box + [0, 0, GRASP_DZ], pick_q, 1), w(170, box + [0, 0, GRASP_DZ], pick_q, 0),
+             # Lift slowly: the closed fingers hold the cube by friction only.
+             w(215, box + [0, 0, 0.12], pick_q, 0), w(270, meet, meet_q, 0), w(320, meet, meet_q, 0),
+             w(340, meet, meet_q, 1), w(375, meet + [0.1, 0, 0], meet_q, 1), w(400, meet + [0.1, 0, 0], meet_q, 1)]
+    return left, right
+
+
+def insertion_script(obs):
+    """Right gripper picks the peg, left picks the socket (each turned towards its object),
+    both lift and come level at a meeting point, then close in along x so the peg enters
+    the socket."""
+    peg, socket = obs["env_state"][:3].copy(), obs["env_state"][7:10].copy()
+    # The socket is grasped at its centre; the thin peg 5 mm above its centre (lower, the
+    # fingers hit the table), so the right gripper stays 5 mm higher to keep the axes level.
+    peg[2], socket[2] = PEG_GRASP_Z, SOCKET_Z
+    level = np.array([0, 0, PEG_GRASP_Z - PEG_Z])
+    left0, right0 = obs["mocap_pose_left"], obs["mocap_pose_right"]
+    meet = np.array([0.0, 0.5, 0.15])
+    # Each gripper turns towards its object to grasp it (the fingers square the object up
+    # in the grasp), and turns back at the meeting point, which brings both parallel to x.
+    right_meet = quat_mul(axis_quat([0, 1, 0], -60), right0[3:])
+    left_meet = quat_mul(axis_quat([0, 1, 0], 60), left0[3:])
+    right_pick = quat_mul(yaw_towards(peg, RIGHT_BASE, reach_dir=-1), right_meet)
+    left_pick = quat_mul(yaw_towards(socket, LEFT_BASE, reach_dir=1), left_meet)
+    w = lambda t, p, q, g: (t, np.asarray(p, float), np.asarray(q, float), float(g))
+    left = [w(0, left0[:3], left0[3:], 0), w(100, socket + [0, 0, 0.08], left_pick, 1),
+            w(140, socket, left_pick, 1), w(170, socket, left_pick, 0),
+            w(210, socket + [0, 0, 0.12], left_pick, 0), w(260, meet + [-INSERT_GAP, 0, 0], left_meet, 0),
+            w(330, meet + [-INSERT_END, 0, 0], left_meet, 0), w(400, meet + [-INSERT_END, 0, 0], left_meet, 0)]
+    right = [w(0, right0[:3], right0[3:], 0), w(100, peg + [0, 0, 0.08], right_pick, 1),
+             w(140, peg, right_pick, 1), w(170, peg, right_pick, 0),
+             w(210, peg + [0, 0, 0.12], right_pick, 0), w(260, meet + level + [INSERT_GAP, 0, 0], right_meet, 0),
+             w(330, meet + level + [INSERT_END, 0, 0], right_meet, 0),
+             w(400, meet + level + [INSERT_END, 0, 0], right_meet, 0)]
+    return left, right
+
+
+def no_image_task(base):
+    class Task(base):
+        def get_observation(self, physics):
+            o = collections.OrderedDict()
+            o["qpos"] = self.get_qpos(physics)
+            o["env_state"] = self.get_env_state(physics)
+            o["mocap_pose_left"] = np.concatenate([physics.data.mocap_pos[0], physics.data.mocap_quat[0]]).copy()
+            o["mocap_pose_right"] = np.concatenate([physics.data.mocap_pos[1], physics.data.mocap_quat[1]]).copy()
+            o["gripper_ctrl"] = physics.data.ctrl.copy()
+            return o
+    return Task()
+
+
+def no_image_joint_task(base):
+    class Task(base):
+        def get_observation(self, physics):
+            o = collections.OrderedDict()
+            o["qpos"] = self.get_qpos(physics)
+            o["env_state"] = self.get_env_state(physics)
+            return o
+    return Task()
+
+
+TASKS = {
+    "transfer_cube": ("bimanual_viperx_end_effector_transfer_cube.xml", TransferCubeEndEffectorTask,
+                      "bimanual_viperx_transfer_cube.xml", TransferCubeTask, transfer_cube_script),
+    "insertion": ("bimanual_viperx_end_effector_insertion.xml", InsertionEndEffectorTask,
+                  "bimanual_viperx_insertion.xml", InsertionTask, insertion_script),
+}
+
+
+def stiffen_welds(physics):
+    # The default weld lets the gripper lag the mocap target by centimetres.
+    physics.model.eq_solref[:] = [0.002, 1.0]
+    physics.model.eq_solimp[:, :3] = [0.95, 0.99, 0.001]
+
+
+def record(task, seed):
+    ee_xml, ee_task, joint_xml, joint_task, script = TASKS[task]
+    # The end-effector tasks sample object poses from an unseeded RNG: make them the seeded
+    # samplers' poses so that an episode is reproducible from its seed.
+    see.sample_box_pose = lambda: utils.sample_box_pose(seed)
+    see.sample_insertion_pose = lambda: utils.sample_insertion_pose(seed)
+    physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / ee_xml))
+    stiffen_welds(physics)
+    env = control.Environment(physics, no_image_task(ee_task), float("inf"), control_timestep=DT,
+                              n_sub_steps=None, flat_observation=False)
+    ts = env.reset()
+    objects = ts.observation["env_state"].copy()
+    left, right = script(ts.observation)
+    qpos, grip = [ts.observation["qpos"]], []
+    ee_rewards = []
+    for t in range(EPISODE_STEPS):
+        pl, ql, gl = interpolate(left, t)
+        pr, qr, gr = interpolate(right, t)
+        ts = env.step(np.concatenate([pl, ql, [gl], pr, qr, [gr]]))
+        qpos.append(ts.observation["qpos"])
+        grip.append([gl, gr])
+        ee_rewards.append(ts.reward)
+    qpos, grip = np.array(qpos[:-1]), np.array(grip)
+    # Joint commands: measured arm joints, commanded normalised gripper openings.
+    commands = qpos.copy()
+    commands[:, 6], commands[:, 13] = grip[:, 0], grip[:, 1]
+
+    joint_sim.BOX_POSE[0] = objects
+    jphys = mujoco.Physics.from_xml_path(str(ASSETS_DIR / joint_xml))
+    jenv = control.Environment(jphys, no_image_joint_task(joint_task), float("inf"), control_timestep=DT,
+                               n_sub_steps=None, flat_observation=False)
+    ts = jenv.reset()
+    measured, rewards = [], []
+    for cmd in commands:
+        measured.append(ts.observation["qpos"])
+        ts = jenv.step(cmd)
+        rewards.append(ts.reward)
+    return {"action": commands.astype(np.float32), "qpos": np.array(measured, np.float32),
+            "objects": objects, "ee_final_reward": ee_rewards[-1], "final_reward": rewards[-1],
+            "max_reward": max(rewards)}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--task", choices=sorted(TASKS), default="transfer_cube")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    summary = []
+    for e in range(a.episodes):
+        ep = record(a.task, a.seed + e)
+        ok = ep["final_reward"] == 4
+        summary.append({"episode": e, "seed": a.seed + e, "success": bool(ok), "final_reward": float(ep["final_reward"]),
+                        "max_reward": float(ep["max_reward"]), "ee_final_reward": float(ep["ee_final_reward"])})
+        print(f"{a.task} episode {e}: final reward {ep['final_reward']} (max {ep['max_reward']}, "
+              f"end-effector run {ep['ee_final_reward']}) {'success' if ok else 'failed'}", flush=True)
+        if ok:
+            with h5py.File(a.out / f"{a.task}_{e:04d}.hdf5", "w") as f:
+                f["action"] = ep["action"]
+                f["observations/qpos"] = ep["qpos"]
+                f.attrs["task"] = a.task
+                f.attrs["seed"] = a.seed + e
+    n_ok = sum(s["success"] for s in summary)
+    (a.out / f"{a.task}_summary.json").write_text(json.dumps(summary, indent=1))
+    print(f"{a.task}: {n_ok}/{a.episodes} successful episodes written to {a.out}")
+
+
+if __name__ == "__main__":
+    main()
