@@ -351,6 +351,10 @@ fn stream_tile<S: Simd, R: RowKind, const M: usize, const NR: usize>(
     }
 }
 
+/// A buffer aligned to a cache line.
+#[repr(C, align(64))]
+struct Aligned<T>(T);
+
 /// Depth of one packed weight panel.
 const KC: usize = 256;
 /// Input rows per register tile of the packed kernel.
@@ -376,8 +380,11 @@ fn packed<S: Simd, R: RowKind>(
     let l = S::LANES;
     let nr = 2 * l;
     let units = R::units(k);
-    let mut panel = [0.0f32; KC * MAX_NR];
-    let mut row_buf = [0.0f32; KC];
+    // Cache-line aligned, so that no vector load of the panel splits two lines.
+    let mut panel_store = Aligned([0.0f32; KC * MAX_NR]);
+    let panel = &mut panel_store.0;
+    let mut row_store = Aligned([0.0f32; KC]);
+    let row_buf = &mut row_store.0;
     let mut j0 = 0;
     while j0 < n {
         let nv = (n - j0).min(nr);
@@ -427,12 +434,12 @@ fn packed<S: Simd, R: RowKind>(
                     bias,
                 };
                 match mr {
-                    6 => packed_tile::<S, 6>(s, &panel, &t, y),
-                    5 => packed_tile::<S, 5>(s, &panel, &t, y),
-                    4 => packed_tile::<S, 4>(s, &panel, &t, y),
-                    3 => packed_tile::<S, 3>(s, &panel, &t, y),
-                    2 => packed_tile::<S, 2>(s, &panel, &t, y),
-                    _ => packed_tile::<S, 1>(s, &panel, &t, y),
+                    6 => packed_tile::<S, 6>(s, panel, &t, y),
+                    5 => packed_tile::<S, 5>(s, panel, &t, y),
+                    4 => packed_tile::<S, 4>(s, panel, &t, y),
+                    3 => packed_tile::<S, 3>(s, panel, &t, y),
+                    2 => packed_tile::<S, 2>(s, panel, &t, y),
+                    _ => packed_tile::<S, 1>(s, panel, &t, y),
                 }
                 i0 += mr;
             }
