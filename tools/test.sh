@@ -12,16 +12,21 @@ cargo clippy --workspace --all-targets -- -D warnings
 # The kernels' property tests again on AArch64 (NEON path) under qemu.
 CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc \
 CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu" \
-    cargo test -p m2tok-kernels --target aarch64-unknown-linux-gnu
-cargo test --workspace
+    cargo test -p m2tok-kernels --target aarch64-unknown-linux-gnu 2>&1 | tee target/test-aarch64.log
+cargo test --workspace 2>&1 | tee target/test-rust.log
 cargo build -q -p m2tok-weights --bin m2tok-model
-.venv/bin/python tools/check_gguf.py target/debug/m2tok-model target/check_gguf
+.venv/bin/python tools/check_gguf.py target/debug/m2tok-model target/check_gguf | tee target/test-python.log
 # The Rust M²Tok against the PyTorch reference on the same weights (tiny and released widths).
 cargo build -q --release -p m2tok-weights -p m2tok-runtime
-(cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_tiny)
-(cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_released --released --chunks 64)
+(cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_tiny) | tee -a target/test-python.log
+(cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_released --released --chunks 64) | tee -a target/test-python.log
 # The trainer: two DDP processes (gloo) follow the one-process loss curve.
-(cd tools && ../.venv/bin/python -m m2tok.test_ddp ../target/test_ddp)
-(cd tools && ../.venv/bin/python -m m2tok.test_data ../target/test_data)
+(cd tools && ../.venv/bin/python -m m2tok.test_ddp ../target/test_ddp) | tee -a target/test-python.log
+(cd tools && ../.venv/bin/python -m m2tok.test_data ../target/test_data) | tee -a target/test-python.log
 cargo run -q --release -p m2tok-benches --bin kernels -- --quick --only pointwise > target/bench-smoke.md
 echo "bench smoke run: $(grep -c '^| ' target/bench-smoke.md) table lines"
+
+# One closing line for everything that ran (each step above stops the script on failure).
+sum_passed() { grep -hoE '(ok\. )?[0-9]+ passed' "$@" | grep -oE '[0-9]+' | awk '{s += $1} END {print s + 0}'; }
+total=$(( $(sum_passed target/test-rust.log target/test-aarch64.log) + $(sum_passed target/test-python.log) ))
+echo "tests: ${total} passed, 0 failed"
