@@ -14,5 +14,6 @@ $bin convert --m2tok "$demo/m2tok.safetensors" --lm "$demo/lm" --vision "$demo/v
     --projectors "$demo/projectors.safetensors" --tokenizer "$demo/tokenizer.json" \
     --out "$demo/demo-vla.gguf" --type lm=q8_0 --type vision=bf16
 $bin verify "$demo/demo-vla.gguf"
-$bin inspect "$demo/demo-vla.gguf" | head -n 12
+$bin inspect "$demo/demo-vla.gguf" > "$demo/inspect.txt"
+head -n 12 "$demo/inspect.txt"
 target/release/kernels --out target/kernels.md

@@ -89,30 +89,41 @@ fn convert_cmd(args: &[String]) -> Result<(), WeightsError> {
 }
 
 fn inspect_cmd(path: &str) -> Result<(), WeightsError> {
+    use std::io::Write;
     let f = ModelFile::open(path)?;
     let h = f.header();
-    println!(
-        "{path}: GGUF v3, {} bytes, alignment {}, data at {}",
-        f.len(),
-        h.alignment,
-        h.data_offset
-    );
-    println!("metadata ({}):", h.metadata.len());
-    for (k, v) in &h.metadata {
-        println!("  {k} = {}", v.summary());
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    let mut listing = || -> std::io::Result<()> {
+        writeln!(
+            out,
+            "{path}: GGUF v3, {} bytes, alignment {}, data at {}",
+            f.len(),
+            h.alignment,
+            h.data_offset
+        )?;
+        writeln!(out, "metadata ({}):", h.metadata.len())?;
+        for (k, v) in &h.metadata {
+            writeln!(out, "  {k} = {}", v.summary())?;
+        }
+        writeln!(out, "tensors ({}):", h.tensors.len())?;
+        for t in &h.tensors {
+            writeln!(
+                out,
+                "  {:<60} {:<5} {:?} {} bytes @ {}",
+                t.name,
+                t.dtype.name(),
+                t.shape(),
+                t.size,
+                t.offset
+            )?;
+        }
+        out.flush()
+    };
+    match listing() {
+        // A reader that stops early (`| head`) is not an error of ours.
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r.map_err(|e| WeightsError::io("<stdout>", e)),
     }
-    println!("tensors ({}):", h.tensors.len());
-    for t in &h.tensors {
-        println!(
-            "  {:<60} {:<5} {:?} {} bytes @ {}",
-            t.name,
-            t.dtype.name(),
-            t.shape(),
-            t.size,
-            t.offset
-        );
-    }
-    Ok(())
 }
 
 fn verify_cmd(path: &str) -> Result<(), WeightsError> {
@@ -130,10 +141,14 @@ fn dump_cmd(path: &str, tensor: &str) -> Result<(), WeightsError> {
     let f = ModelFile::open(path)?;
     let vals = f.tensor(tensor)?.to_f32_vec()?;
     let mut out = std::io::BufWriter::new(std::io::stdout().lock());
-    for v in vals {
-        writeln!(out, "{v:e}").map_err(|e| WeightsError::io("<stdout>", e))?;
+    let written = vals
+        .iter()
+        .try_for_each(|v| writeln!(out, "{v:e}"))
+        .and_then(|_| out.flush());
+    match written {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r.map_err(|e| WeightsError::io("<stdout>", e)),
     }
-    Ok(())
 }
 
 fn fixtures_cmd(dir: &str, seed: Option<&String>) -> Result<(), WeightsError> {
