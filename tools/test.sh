@@ -23,6 +23,7 @@ cargo build -q --release -p m2tok-weights -p m2tok-runtime
 # The trainer: two DDP processes (gloo) follow the one-process loss curve.
 (cd tools && ../.venv/bin/python -m m2tok.test_ddp ../target/test_ddp) | tee -a target/test-python.log
 (cd tools && ../.venv/bin/python -m m2tok.test_data ../target/test_data) | tee -a target/test-python.log
+(cd tools && ../.venv/bin/python -m m2tok.test_baselines) | tee -a target/test-python.log
 cargo run -q --release -p m2tok-benches --bin kernels -- --quick --only pointwise > target/bench-smoke.md
 echo "bench smoke run: $(grep -c '^| ' target/bench-smoke.md) table lines"
 
