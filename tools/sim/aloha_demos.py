@@ -34,8 +34,9 @@ RESTING_Z = 0.02
 # Fingertip target below the cube's centre when grasping (m).
 GRASP_DZ = -0.005
 # Insertion: half-distance between the grippers when level, and at the end of the push (m).
+# With these values 6 of 30 seeds end with the peg on the pin; the rest jam at the socket.
 INSERT_GAP = 0.1
-INSERT_END = 0.02
+INSERT_END = 0.0
 PEG_Z = 0.01
 PEG_GRASP_Z = 0.015
 SOCKET_Z = 0.022
@@ -122,12 +123,12 @@ def insertion_script(obs):
     w = lambda t, p, q, g: (t, np.asarray(p, float), np.asarray(q, float), float(g))
     left = [w(0, left0[:3], left0[3:], 0), w(100, socket + [0, 0, 0.08], left_pick, 1),
             w(140, socket, left_pick, 1), w(170, socket, left_pick, 0),
-            w(210, socket + [0, 0, 0.12], left_pick, 0), w(260, meet + [-INSERT_GAP, 0, 0], left_meet, 0),
-            w(330, meet + [-INSERT_END, 0, 0], left_meet, 0), w(400, meet + [-INSERT_END, 0, 0], left_meet, 0)]
+            w(230, socket + [0, 0, 0.12], left_pick, 0), w(290, meet + [-INSERT_GAP, 0, 0], left_meet, 0),
+            w(350, meet + [-INSERT_END, 0, 0], left_meet, 0), w(400, meet + [-INSERT_END, 0, 0], left_meet, 0)]
     right = [w(0, right0[:3], right0[3:], 0), w(100, peg + [0, 0, 0.08], right_pick, 1),
              w(140, peg, right_pick, 1), w(170, peg, right_pick, 0),
-             w(210, peg + [0, 0, 0.12], right_pick, 0), w(260, meet + level + [INSERT_GAP, 0, 0], right_meet, 0),
-             w(330, meet + level + [INSERT_END, 0, 0], right_meet, 0),
+             w(230, peg + [0, 0, 0.12], right_pick, 0), w(290, meet + level + [INSERT_GAP, 0, 0], right_meet, 0),
+             w(350, meet + level + [INSERT_END, 0, 0], right_meet, 0),
              w(400, meet + level + [INSERT_END, 0, 0], right_meet, 0)]
     return left, right
 
