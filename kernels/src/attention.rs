@@ -46,6 +46,25 @@ impl KvLayout {
     }
 }
 
+/// The inputs of one attention call: queries (`[n_q, heads, head_dim]`), keys and values
+/// (laid out as `kv` says), which keys each query sees, and the score scale (usually
+/// `1/√head_dim`).
+#[derive(Clone, Copy, Debug)]
+pub struct AttnInputs<'a> {
+    /// Queries.
+    pub q: &'a [f32],
+    /// Keys.
+    pub k: &'a [f32],
+    /// Values.
+    pub v: &'a [f32],
+    /// Where keys and values lie.
+    pub kv: KvLayout,
+    /// Which keys each query sees.
+    pub vis: Visibility<'a>,
+    /// Factor applied to every score.
+    pub scale: f32,
+}
+
 /// Which keys each query may see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Visibility<'a> {
@@ -87,21 +106,19 @@ const KEY_BLOCK: usize = 16;
 
 /// Scalar twin: max-subtracted softmax in two passes, f64 scores.
 pub mod scalar {
-    use super::{AttnShape, KvLayout, Visibility};
+    use super::{AttnInputs, AttnShape};
 
     /// Reference attention; arguments as in [`super::attention`], already checked.
     /// Two passes over the keys (maximum, then weighted sum), no buffers.
-    #[allow(clippy::too_many_arguments)]
-    pub fn attention(
-        shape: &AttnShape,
-        q: &[f32],
-        k: &[f32],
-        v: &[f32],
-        kv: &KvLayout,
-        vis: &Visibility<'_>,
-        scale: f32,
-        out: &mut [f32],
-    ) {
+    pub fn attention(shape: &AttnShape, inp: &AttnInputs<'_>, out: &mut [f32]) {
+        let AttnInputs {
+            q,
+            k,
+            v,
+            kv,
+            vis,
+            scale,
+        } = *inp;
         let d = shape.head_dim;
         let group = shape.heads / shape.kv_heads;
         for i in 0..shape.n_q {
@@ -142,18 +159,15 @@ pub mod scalar {
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn attention_simd<S: Simd>(
-    s: S,
-    shape: &AttnShape,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    kv: &KvLayout,
-    vis: &Visibility<'_>,
-    scale: f32,
-    out: &mut [f32],
-) {
+fn attention_simd<S: Simd>(s: S, shape: &AttnShape, inp: &AttnInputs<'_>, out: &mut [f32]) {
+    let AttnInputs {
+        q,
+        k,
+        v,
+        kv,
+        vis,
+        scale,
+    } = *inp;
     let d = shape.head_dim;
     let group = shape.heads / shape.kv_heads;
     let mut scores = [0.0f32; KEY_BLOCK];
@@ -235,17 +249,15 @@ fn axpy<S: Simd>(s: S, a: S::V, x: &[f32], y: &mut [f32]) {
 /// The argument checks both attention forms share: positive sizes, whole head groups,
 /// `q`/`out` of `[n_q, heads, head_dim]`, `k`/`v` long enough for their layout, and a
 /// mask of `n_kv` entries.
-#[allow(clippy::too_many_arguments)]
 fn check_args(
     kernel: &'static str,
     shape: &AttnShape,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    kv: &KvLayout,
-    vis: &Visibility<'_>,
+    inp: &AttnInputs<'_>,
     out: &[f32],
 ) -> Result<(), KernelError> {
+    let AttnInputs {
+        q, k, v, kv, vis, ..
+    } = *inp;
     let AttnShape {
         n_q,
         n_kv,
@@ -301,12 +313,7 @@ fn check_args(
 simd_dispatch! {
     fn attention_d(
         shape: &AttnShape,
-        q: &[f32],
-        k: &[f32],
-        v: &[f32],
-        kv: &KvLayout,
-        vis: &Visibility<'_>,
-        scale: f32,
+        inp: &AttnInputs<'_>,
         out: &mut [f32],
     ) = attention_simd, scalar scalar::attention;
 }
@@ -314,20 +321,14 @@ simd_dispatch! {
 /// Attention of `n_q` queries (`q`, `out`: `[n_q, heads, head_dim]`) over `n_kv` keys and
 /// values laid out as `kv` says, scores scaled by `scale` (usually `1/√head_dim`).
 /// A query with no visible key gets a zero output row.
-#[allow(clippy::too_many_arguments)]
 pub fn attention(
     isa: Isa,
     shape: &AttnShape,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    kv: &KvLayout,
-    vis: &Visibility<'_>,
-    scale: f32,
+    inp: &AttnInputs<'_>,
     out: &mut [f32],
 ) -> Result<(), KernelError> {
-    check_args("attention", shape, q, k, v, kv, vis, out)?;
-    attention_d(isa, shape, q, k, v, kv, vis, scale, out);
+    check_args("attention", shape, inp, out)?;
+    attention_d(isa, shape, inp, out);
     Ok(())
 }
 
@@ -344,20 +345,22 @@ pub fn gemm_scratch_len(shape: &AttnShape) -> usize {
 /// max-subtracted softmax over its visible keys (masked keys get exactly zero weight), and
 /// the output is one product `P·V`. Much faster when many queries share the keys
 /// (prefill, vision tower); `scratch` must hold [`gemm_scratch_len`] values.
-#[allow(clippy::too_many_arguments)]
 pub fn attention_gemm(
     isa: Isa,
     shape: &AttnShape,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    kv: &KvLayout,
-    vis: &Visibility<'_>,
-    scale: f32,
+    inp: &AttnInputs<'_>,
     out: &mut [f32],
     scratch: &mut [f32],
 ) -> Result<(), KernelError> {
-    check_args("attention_gemm", shape, q, k, v, kv, vis, out)?;
+    check_args("attention_gemm", shape, inp, out)?;
+    let AttnInputs {
+        q,
+        k,
+        v,
+        kv,
+        vis,
+        scale,
+    } = *inp;
     crate::error::check_scratch("attention_gemm", scratch.len(), gemm_scratch_len(shape))?;
     let AttnShape {
         n_q,

@@ -6,7 +6,7 @@
 mod common;
 
 use common::{Rng, assert_close, simd_isas};
-use m2tok_kernels::attention::{self, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::attention::{self, AttnInputs, AttnShape, KvLayout, Visibility};
 use m2tok_kernels::codebook::{self, CodebookShape};
 use m2tok_kernels::conv::{self, Conv1dShape};
 use m2tok_kernels::{Isa, Matrix};
@@ -73,17 +73,17 @@ proptest! {
         };
         let scale = 1.0 / (head_dim as f32).sqrt();
         let mut want = vec![0.0; q.len()];
-        attention::scalar::attention(&shape, &q, &k, &v, &layout, &vis, scale, &mut want);
+        attention::scalar::attention(&shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut want);
         let mut scratch = vec![0.0; attention::gemm_scratch_len(&shape)];
         // Outputs are averages of values: their rounding scales with the values' size.
         let vmax = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
         let atol = 1e-5 + 2e-6 * vmax;
         for isa in simd_isas() {
             let mut got = vec![f32::NAN; q.len()];
-            attention::attention(isa, &shape, &q, &k, &v, &layout, &vis, scale, &mut got).unwrap();
+            attention::attention(isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut got).unwrap();
             assert_close("attention", &got, &want, 1e-4, atol);
             let mut got = vec![f32::NAN; q.len()];
-            attention::attention_gemm(isa, &shape, &q, &k, &v, &layout, &vis, scale, &mut got, &mut scratch).unwrap();
+            attention::attention_gemm(isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut got, &mut scratch).unwrap();
             assert_close("attention_gemm", &got, &want, 1e-4, atol);
         }
     }
@@ -253,12 +253,14 @@ fn attention_edge_cases() {
     attention::attention(
         Isa::detect(),
         &shape,
-        &q,
-        &k,
-        &v,
-        &layout,
-        &vis,
-        0.5,
+        &AttnInputs {
+            q: &q,
+            k: &k,
+            v: &v,
+            kv: layout,
+            vis,
+            scale: 0.5,
+        },
         &mut out,
     )
     .unwrap();
@@ -267,12 +269,14 @@ fn attention_edge_cases() {
     attention::attention(
         Isa::detect(),
         &shape,
-        &q,
-        &k,
-        &v,
-        &layout,
-        &Visibility::All,
-        0.5,
+        &AttnInputs {
+            q: &q,
+            k: &k,
+            v: &v,
+            kv: layout,
+            vis: Visibility::All,
+            scale: 0.5,
+        },
         &mut out,
     )
     .unwrap();
@@ -286,12 +290,14 @@ fn attention_edge_cases() {
         attention::attention(
             Isa::detect(),
             &bad,
-            &q,
-            &k,
-            &v,
-            &layout,
-            &Visibility::All,
-            0.5,
+            &AttnInputs {
+                q: &q,
+                k: &k,
+                v: &v,
+                kv: layout,
+                vis: Visibility::All,
+                scale: 0.5
+            },
             &mut out
         )
         .is_err()
@@ -300,12 +306,14 @@ fn attention_edge_cases() {
         attention::attention(
             Isa::detect(),
             &shape,
-            &q,
-            &k[..8],
-            &v,
-            &layout,
-            &Visibility::All,
-            0.5,
+            &AttnInputs {
+                q: &q,
+                k: &k[..8],
+                v: &v,
+                kv: layout,
+                vis: Visibility::All,
+                scale: 0.5
+            },
             &mut out
         )
         .is_err()

@@ -2,7 +2,7 @@
 //! nothing once set up:
 //! a counting global allocator watches many calls.
 
-use m2tok_kernels::attention::{self, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::attention::{self, AttnInputs, AttnShape, KvLayout, Visibility};
 use m2tok_kernels::codebook::{self, CodebookShape};
 use m2tok_kernels::conv::{self, Conv1dShape};
 use m2tok_kernels::dtype::{BlockQ8_0, QK, quantize_row_q8_0};
@@ -131,24 +131,28 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
         attention::attention(
             isa,
             &shape,
-            &q,
-            &kc,
-            &kc,
-            &KvLayout::packed(&shape),
-            &vis,
-            0.25,
+            &AttnInputs {
+                q: &q,
+                k: &kc,
+                v: &kc,
+                kv: KvLayout::packed(&shape),
+                vis,
+                scale: 0.25,
+            },
             &mut ao,
         )
         .unwrap();
         attention::attention_gemm(
             isa,
             &shape,
-            &q,
-            &kc,
-            &kc,
-            &KvLayout::packed(&shape),
-            &vis,
-            0.25,
+            &AttnInputs {
+                q: &q,
+                k: &kc,
+                v: &kc,
+                kv: KvLayout::packed(&shape),
+                vis,
+                scale: 0.25,
+            },
             &mut ao,
             &mut attn_scratch,
         )

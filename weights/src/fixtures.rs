@@ -40,19 +40,13 @@ pub struct FixturePaths {
 /// A small M²Tok config: the released structure with narrow widths.
 pub fn tiny_m2tok_config() -> M2TokConfig {
     M2TokConfig {
-        action_dim: 7,
-        chunk_len: 8,
         hidden: 32,
-        down_blocks: 2,
-        resnet_blocks: 3,
         resnet_width: 96,
         quant_dims: vec![32, 64, 64],
         post_quant_dims: vec![64, 64, 32],
-        attn_heads: 8,
-        quant_heads: 8,
         codes: 16,
         code_dim: 8,
-        rms_eps: 1e-6,
+        ..M2TokConfig::released()
     }
 }
 

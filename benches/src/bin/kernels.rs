@@ -6,7 +6,7 @@
 //! `cargo run --release -p m2tok-benches --bin kernels [-- --quick] [--out FILE]`
 
 use m2tok_benches::{Table, Timing, fmt_time, time, values};
-use m2tok_kernels::attention::{self, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::attention::{self, AttnInputs, AttnShape, KvLayout, Visibility};
 use m2tok_kernels::codebook::{self, CodebookShape};
 use m2tok_kernels::conv::{self, Conv1dShape};
 use m2tok_kernels::dtype::{
@@ -424,7 +424,18 @@ fn attention_rows(ctx: &mut Ctx) {
             shape.heads, shape.kv_heads, shape.head_dim
         );
         let twin = |o: &mut [f32]| {
-            attention::scalar::attention(&shape, &q, &k, &v, &layout, &vis, scale, o)
+            attention::scalar::attention(
+                &shape,
+                &AttnInputs {
+                    q: &q,
+                    k: &k,
+                    v: &v,
+                    kv: layout,
+                    vis,
+                    scale,
+                },
+                o,
+            )
         };
         simple(
             ctx,
@@ -435,8 +446,20 @@ fn attention_rows(ctx: &mut Ctx) {
             vec![0.0; q.len()],
             twin,
             |isa, o| {
-                attention::attention(isa, &shape, &q, &k, &v, &layout, &vis, scale, o)
-                    .expect("shapes")
+                attention::attention(
+                    isa,
+                    &shape,
+                    &AttnInputs {
+                        q: &q,
+                        k: &k,
+                        v: &v,
+                        kv: layout,
+                        vis,
+                        scale,
+                    },
+                    o,
+                )
+                .expect("shapes")
             },
             "running max, no scratch",
         );
@@ -453,12 +476,14 @@ fn attention_rows(ctx: &mut Ctx) {
                 attention::attention_gemm(
                     isa,
                     &shape,
-                    &q,
-                    &k,
-                    &v,
-                    &layout,
-                    &vis,
-                    scale,
+                    &AttnInputs {
+                        q: &q,
+                        k: &k,
+                        v: &v,
+                        kv: layout,
+                        vis,
+                        scale,
+                    },
                     o,
                     &mut scratch,
                 )

@@ -3,7 +3,7 @@
 //! post-norm SwiGLU), each run on time-major activations `[time, channels]`.
 
 use crate::error::Result;
-use m2tok_kernels::attention::{self, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::attention::{self, AttnInputs, AttnShape, KvLayout, Visibility};
 use m2tok_kernels::conv::{self, Conv1dShape};
 use m2tok_kernels::{Isa, Matrix, activation, elementwise, matmul, norm};
 use m2tok_weights::{ModelFile, WeightsError};
@@ -302,12 +302,14 @@ impl<'a> ProcessLayer<'a> {
             attention::attention(
                 isa,
                 &shape,
-                qi,
-                ki,
-                vi,
-                &layout,
-                &Visibility::All,
-                scale,
+                &AttnInputs {
+                    q: qi,
+                    k: ki,
+                    v: vi,
+                    kv: layout,
+                    vis: Visibility::All,
+                    scale,
+                },
                 &mut attn[s],
             )?;
         }
