@@ -25,8 +25,23 @@ def clean_state_dict(obj):
     return out
 
 
-def export(state_dict, path):
-    save_file(clean_state_dict(state_dict), str(path))
+def replicate_shared_codebook(sd, heads):
+    """A shared-codebook M²Tok (the paper's ablation) stores one codebook; the model file
+    has one per head, so write the shared one under every head's key (same decoding)."""
+    key = "quantizer.codebooks.{}.codebook.weight"
+    if key.format(0) in sd and key.format(1) not in sd and heads > 1:
+        for h in range(1, heads):
+            sd[key.format(h)] = sd[key.format(0)].clone()
+    return sd
+
+
+def export(state_dict, path, heads=None):
+    """Write a state dict as safetensors; `heads` (given for a shared-codebook model)
+    replicates its codebook per head."""
+    sd = clean_state_dict(state_dict)
+    if heads:
+        sd = replicate_shared_codebook(sd, heads)
+    save_file(sd, str(path))
 
 
 def main():

@@ -26,6 +26,9 @@ class M2TokConfig:
     quant_heads: int = 8
     codes: int = 256
     rms_eps: float = 1e-6
+    # Ablation of the paper: one codebook shared by all heads (the released model has one
+    # per head). Its state dict then holds only `quantizer.codebooks.0`.
+    shared_codebook: bool = False
 
     @property
     def code_dim(self):
@@ -153,18 +156,20 @@ class Codebook(nn.Module):
 class MultiHeadQuantizer(nn.Module):
     """Cosine nearest code per head on L2-normalised slices and codes; ids offset by head·N."""
 
-    def __init__(self, heads, codes, dim):
+    def __init__(self, heads, codes, dim, shared=False):
         super().__init__()
         self.heads, self.codes, self.dim = heads, codes, dim
-        self.codebooks = nn.ModuleList([Codebook(codes, dim) for _ in range(heads)])
+        self.codebooks = nn.ModuleList([Codebook(codes, dim) for _ in range(1 if shared else heads)])
 
     def normalized_codes(self):
-        return torch.stack([F.normalize(c.codebook.weight, dim=-1) for c in self.codebooks])  # [h, N, d]
+        books = [F.normalize(c.codebook.weight, dim=-1) for c in self.codebooks]
+        return torch.stack(books * (self.heads // len(books)))  # [h, N, d]
 
     def forward(self, f):
         """f: [B, R, h·d] → (quantized [B, R, h·d] with straight-through, ids [B, R, h], vq loss)."""
         b, r, _ = f.shape
         fh = F.normalize(f.view(b, r, self.heads, self.dim), dim=-1)
+        self.last_slices = fh.detach()
         books = self.normalized_codes()
         sims = torch.einsum("brhd,hnd->brhn", fh, books)
         idx = sims.argmax(-1)
@@ -173,6 +178,30 @@ class MultiHeadQuantizer(nn.Module):
         q_st = fh + (q - fh).detach()
         offset = torch.arange(self.heads, device=f.device) * self.codes
         return q_st.reshape(b, r, -1), idx + offset, loss
+
+    @torch.no_grad()
+    def restart_codes(self, ids, idle, after):
+        """Training aid, **not** in the released recipe: re-seed every code that no batch has
+        chosen for `after` steps with a random slice of the last batch (the baselines'
+        residual VQ does the same). `idle` [books, N] counts steps since each code's last
+        use and is updated here. Returns how many codes were re-seeded."""
+        slices = self.last_slices.reshape(-1, self.heads, self.dim)
+        local = (ids - torch.arange(self.heads) * self.codes).reshape(-1, self.heads)
+        restarted = 0
+        for book, cb in enumerate(self.codebooks):
+            heads = range(self.heads) if len(self.codebooks) == 1 else [book]
+            used = torch.zeros(self.codes, dtype=torch.bool)
+            for h in heads:
+                used[local[:, h]] = True
+            idle[book] = torch.where(used, torch.zeros_like(idle[book]), idle[book] + 1)
+            dead = (idle[book] >= after).nonzero().flatten()
+            if len(dead):
+                h = heads[0] if len(heads) == 1 else int(torch.randint(0, self.heads, ()))
+                pick = torch.randint(0, len(slices), (len(dead),))
+                cb.codebook.weight[dead] = slices[pick, h]
+                idle[book][dead] = 0
+                restarted += len(dead)
+        return restarted
 
     def lookup(self, ids):
         """ids [B, R, h] (offset) → normalised codes [B, R, h·d]."""
@@ -187,7 +216,7 @@ class M2Tok(nn.Module):
         self.encoder = Encoder(c)
         self.quant_proj = nn.Sequential(*[ProcessLayer(a, b, c.attn_heads, c.rms_eps)
                                           for a, b in zip(c.quant_dims[:-1], c.quant_dims[1:])])
-        self.quantizer = MultiHeadQuantizer(c.quant_heads, c.codes, c.code_dim)
+        self.quantizer = MultiHeadQuantizer(c.quant_heads, c.codes, c.code_dim, c.shared_codebook)
         self.post_quant_proj = nn.Sequential(*[ProcessLayer(a, b, c.attn_heads, c.rms_eps)
                                                for a, b in zip(c.post_quant_dims[:-1], c.post_quant_dims[1:])])
         self.decoder = Decoder(c)

@@ -32,6 +32,14 @@ def main():
     mean_len = np.mean([len(s) for s in seqs])
     assert mean_len < 56, "BPE must compress below one token per coefficient"
     print(f"fast: mean L1 {np.abs(rec - val).mean():.5f}, {mean_len:.1f} tokens per arm-chunk on average")
+    fn = Fast(scale=10, vocab=1024, normalize=True).fit(train)
+    seqs_n = fn.encode(val)
+    rec_n = fn.decode(seqs_n)
+    # In normalised units the rounding bound is the same; mapped back it scales by the range.
+    bound = (0.05 * np.sqrt(8) + 1e-6) * (fn.hi - fn.lo) / 2
+    assert np.all(np.abs(rec_n - val).max(axis=(0, 1)) <= bound)
+    print(f"fast (normalised): mean L1 {np.abs(rec_n - val).mean():.5f}, "
+          f"{np.mean([len(s) for s in seqs_n]):.1f} tokens per arm-chunk on average")
     try:
         f.decode([seqs[0][:-1]])
         raise AssertionError("a short sequence must be refused")

@@ -9,14 +9,21 @@ GPUs); each step takes the same global batch whatever N is, so curves are compar
 Data: a `.npy` of absolute bimanual chunks [N, T, 14] (left 7 then right 7); each arm
 becomes in-chunk deltas and one training sample.
 
-usage: python -m m2tok.train --data chunks.npy --out runs/x [--batch 1024] [--epochs 200]
-       [--steps S] [--seed 42] [--tiny] [--log-every 10]
+The same loop trains the learned baselines of SPEC §3 (`--model vqbet|vqvla`, see
+`m2tok.vq_baselines`) and the paper's ablations (`--config '{"quant_heads": 1}'`,
+`--config '{"shared_codebook": true}'`), so every row of the reconstruction table sees
+the same data, batches and step budget.
+
+usage: python -m m2tok.train --data chunks.npy --out runs/x [--model m2tok] [--batch 1024]
+       [--epochs 200] [--steps S] [--seed 42] [--tiny] [--config JSON] [--log-every 10]
+writes OUT/{log.jsonl, checkpoint.pt, model.json, m2tok.safetensors (or model.safetensors)}
 """
 import argparse
 import json
 import math
 import os
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +35,7 @@ from tqdm import tqdm
 
 from m2tok.export import export
 from m2tok.model import M2Tok, M2TokConfig, to_deltas
+from m2tok.vq_baselines import VqBet, VqBetConfig, VqVla, VqVlaConfig
 
 TINY = dict(hidden=32, quant_dims=[32, 64, 64], post_quant_dims=[64, 64, 32], codes=16)
 
@@ -36,6 +44,30 @@ def arm_samples(chunks, action_dim=7):
     """[N, T, 2A] absolute → [2N, T, A] deltas (left arms, then right arms)."""
     x = torch.from_numpy(np.ascontiguousarray(chunks, dtype=np.float32))
     return torch.cat([to_deltas(x[..., :action_dim]), to_deltas(x[..., action_dim:2 * action_dim])], 0)
+
+
+MODELS = {"m2tok": (M2Tok, M2TokConfig), "vqbet": (VqBet, VqBetConfig), "vqvla": (VqVla, VqVlaConfig)}
+
+
+def build_model(kind, overrides):
+    """(model, config) of a tokenizer kind with config overrides (a dict)."""
+    cls, cfg_cls = MODELS[kind]
+    cfg = cfg_cls(**overrides)
+    return cls(cfg), cfg
+
+
+def id_groups(kind, cfg):
+    """How many codebooks an id position can come from (heads or RVQ layers); ids of
+    group g are offset by g·codes."""
+    return cfg.quant_heads if kind == "m2tok" else cfg.rvq_layers
+
+
+def load_trained(run_dir):
+    """A trained tokenizer from a run directory (model.json + checkpoint.pt), in eval mode."""
+    meta = json.loads((Path(run_dir) / "model.json").read_text())
+    model, cfg = build_model(meta["model"], meta["config"])
+    model.load_state_dict(torch.load(Path(run_dir) / "checkpoint.pt", map_location="cpu", weights_only=True))
+    return model.eval(), meta
 
 
 def global_batches(n, batch, seed, epoch):
@@ -57,13 +89,17 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--model", choices=sorted(MODELS), default="m2tok")
     ap.add_argument("--batch", type=int, default=1024, help="global batch (split across processes)")
     ap.add_argument("--epochs", type=int, default=200)
     ap.add_argument("--steps", type=int, default=0, help="stop after this many steps (0: all epochs)")
     ap.add_argument("--seed", type=int, default=42)
     ap.add_argument("--lr", type=float, default=5e-5)
     ap.add_argument("--tiny", action="store_true", help="narrow widths for tests")
-    ap.add_argument("--config", type=str, default="", help="JSON overrides of M2TokConfig fields")
+    ap.add_argument("--config", type=str, default="", help="JSON overrides of the model's config fields")
+    ap.add_argument("--codebook-restart", type=int, default=0, metavar="STEPS",
+                    help="M²Tok only, not the released recipe: re-seed codes unused for STEPS steps "
+                         "from the batch (0: off, as released)")
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--threads", type=int, default=0)
     a = ap.parse_args()
@@ -74,16 +110,25 @@ def main():
     if a.batch % world:
         raise SystemExit(f"global batch {a.batch} is not divisible by {world} processes")
     torch.manual_seed(a.seed)  # same initial weights on every rank
-    overrides = dict(TINY) if a.tiny else {}
+    if a.model != "m2tok" and world > 1:
+        raise SystemExit("the RVQ baselines update codebooks by EMA per process; train them on one process")
+    overrides = dict(TINY) if a.tiny and a.model == "m2tok" else {}
     overrides.update(json.loads(a.config) if a.config else {})
-    cfg = M2TokConfig(**overrides)
-    model = M2Tok(cfg)
+    model, cfg = build_model(a.model, overrides)
+    groups = id_groups(a.model, cfg)
+    if a.codebook_restart and (a.model != "m2tok" or world > 1):
+        raise SystemExit("--codebook-restart applies to M²Tok on one process")
+    idle = torch.zeros(len(model.quantizer.codebooks), cfg.codes) if a.codebook_restart else None
     net = DDP(model) if world > 1 else model
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01)
 
     samples = arm_samples(np.load(a.data), cfg.action_dim)
     local = a.batch // world
     a.out.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        (a.out / "model.json").write_text(json.dumps({"model": a.model, "config": asdict(cfg), "lr": a.lr,
+                                                      "batch": a.batch, "seed": a.seed,
+                                                      "codebook_restart": a.codebook_restart}, indent=1))
     log = []
     step = 0
     total = a.steps or a.epochs * (len(samples) // a.batch)
@@ -99,12 +144,13 @@ def main():
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
+            restarted = model.quantizer.restart_codes(ids, idle, a.codebook_restart) if idle is not None else 0
             step += 1
             # Global-batch figures: mean loss, and codes used per head across all ranks.
             stats = torch.tensor([loss.item(), rec.item(), vq.item()])
-            used = torch.zeros(cfg.quant_heads, cfg.codes)
-            flat = (ids - torch.arange(cfg.quant_heads) * cfg.codes).reshape(-1, cfg.quant_heads)
-            for h in range(cfg.quant_heads):
+            used = torch.zeros(groups, cfg.codes)
+            flat = (ids.reshape(-1, groups) - torch.arange(groups) * cfg.codes)
+            for h in range(groups):
                 used[h, flat[:, h].unique()] = 1
             if world > 1:
                 dist.all_reduce(stats)
@@ -113,7 +159,8 @@ def main():
             codes_used = used.sum(1).int().tolist()
             usage = (used.sum(1) / cfg.codes).tolist()
             entry = {"step": step, "epoch": epoch, "loss": stats[0].item(), "recon": stats[1].item(),
-                     "vq": stats[2].item(), "usage": usage, "codes_used": codes_used}
+                     "vq": stats[2].item(), "usage": usage, "codes_used": codes_used,
+                     "restarted": restarted}
             log.append(entry)
             if rank == 0:
                 bar.update(1)
@@ -133,9 +180,11 @@ def main():
         with open(a.out / "log.jsonl", "w") as f:
             f.write("".join(json.dumps(e) + "\n" for e in log))
         torch.save(model.state_dict(), a.out / "checkpoint.pt")
-        export(model.state_dict(), a.out / "m2tok.safetensors")
+        name = "m2tok.safetensors" if a.model == "m2tok" else "model.safetensors"
+        export(model.state_dict(), a.out / name,
+               heads=cfg.quant_heads if a.model == "m2tok" and cfg.shared_codebook else None)
         print(f"trained {step} steps in {time.time() - t0:.1f} s; final loss {log[-1]['loss']:.6f}; "
-              f"checkpoint {a.out / 'checkpoint.pt'}, export {a.out / 'm2tok.safetensors'}")
+              f"checkpoint {a.out / 'checkpoint.pt'}, export {a.out / name}")
     if world > 1:
         dist.destroy_process_group()
 

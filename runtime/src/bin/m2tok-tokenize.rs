@@ -14,6 +14,8 @@ const USAGE: &str = "usage:
   m2tok-tokenize encode MODEL.gguf CHUNKS.npy IDS.npy     CHUNKS: [N, T, 14] f32 absolute actions → IDS: [N, 2·R·h] u32
   m2tok-tokenize decode MODEL.gguf IDS.npy DELTAS.npy     → DELTAS: [N, T, 14] f32 in-chunk deltas
   m2tok-tokenize roundtrip MODEL.gguf CHUNKS.npy          encode + decode, print L1 / max error per arm
+  m2tok-tokenize latency MODEL.gguf IDS.npy              decode one chunk at a time on one thread (the
+                                                         policy's case); print median / p99 µs per chunk
 Options: --threads N (default 2).";
 
 fn usage(msg: &str) -> RuntimeError {
@@ -182,6 +184,36 @@ fn run(args: &[String]) -> Result<()> {
                 "decoded {n} chunks in {:.3} s ({:.0} chunks/s, {threads} threads)",
                 s,
                 n as f64 / s
+            );
+        }
+        ("latency", [input]) => {
+            let arr = NpyArray::read(Path::new(input))?;
+            if arr.shape.len() != 2 || arr.shape[1] != per_ids || arr.shape[0] == 0 {
+                return Err(usage(&format!(
+                    "ids shape {:?}, expected [N > 0, {per_ids}]",
+                    arr.shape
+                )));
+            }
+            let ids = arr.to_u32().ok_or_else(|| usage("ids must be uint32"))?;
+            let mut ws = model.workspace()?;
+            let mut out = vec![0.0f32; c.chunk_len * ARMS * c.action_dim];
+            // Warm the weights into cache as a running policy would have them.
+            for chunk in ids.chunks_exact(per_ids).take(8) {
+                model.decode_chunk(&mut ws, chunk, &mut out)?;
+            }
+            let mut us: Vec<f64> = Vec::with_capacity(arr.shape[0]);
+            for chunk in ids.chunks_exact(per_ids) {
+                let t = Instant::now();
+                model.decode_chunk(&mut ws, chunk, &mut out)?;
+                us.push(t.elapsed().as_secs_f64() * 1e6);
+            }
+            us.sort_by(f64::total_cmp);
+            let pick = |q: f64| us[((us.len() - 1) as f64 * q).round() as usize];
+            println!(
+                "{{\"chunks\": {}, \"median_us\": {:.1}, \"p99_us\": {:.1}, \"threads\": 1}}",
+                us.len(),
+                pick(0.5),
+                pick(0.99)
             );
         }
         ("roundtrip", [input]) => {
