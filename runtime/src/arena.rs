@@ -225,6 +225,28 @@ impl Arena {
         }))
     }
 
+    /// A shared view of buffer `a` and a mutable view of a different buffer `b`, of any
+    /// two element types.
+    pub fn get_ref_mut<A: Pod, B: Pod>(
+        &mut self,
+        a: Buf<A>,
+        b: Buf<B>,
+    ) -> Result<(&[A], &mut [B]), ArenaError> {
+        let (ea, eb) = (self.entry(a)?.clone(), self.entry(b)?.clone());
+        if a.index == b.index {
+            return Err(ArenaError::BadHandle(ea.name.to_string()));
+        }
+        let base = self.lines.as_mut_ptr() as *mut u8;
+        // SAFETY: as in `get_many_mut`: distinct entries are disjoint, inside the
+        // allocation, aligned, and both types are Pod.
+        unsafe {
+            Ok((
+                std::slice::from_raw_parts(base.add(ea.offset) as *const A, ea.len),
+                std::slice::from_raw_parts_mut(base.add(eb.offset) as *mut B, eb.len),
+            ))
+        }
+    }
+
     /// Buffer name, for error messages.
     pub fn name<T>(&self, b: Buf<T>) -> &'static str {
         self.entry(b).map_or("?", |e| e.name)

@@ -34,6 +34,18 @@ pub enum RuntimeError {
         /// Flat index of the first bad value.
         index: usize,
     },
+    /// An input value outside its accepted range.
+    #[error("{what}: value {index} is {value}, outside ±{limit}")]
+    OutOfRange {
+        /// Which input.
+        what: &'static str,
+        /// Flat index of the first bad value.
+        index: usize,
+        /// The value given.
+        value: f32,
+        /// The accepted bound.
+        limit: f32,
+    },
     /// A token id outside what its position can hold.
     #[error("token {index}: id {id} is not a code of head {head} (expected {lo}..{hi})")]
     BadToken {

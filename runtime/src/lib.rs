@@ -8,7 +8,9 @@ pub mod arena;
 pub mod error;
 pub mod m2tok;
 pub mod npy;
+pub mod vla;
 
 pub use arena::{Arena, ArenaError, ArenaLayout, Buf};
 pub use error::{Result, RuntimeError};
 pub use m2tok::M2Tok;
+pub use vla::{Observation, Policy, PolicyOptions};

@@ -13,6 +13,8 @@ pub enum NpyType {
     F32,
     /// `<u4`
     U32,
+    /// `|u1` (camera frames)
+    U8,
 }
 
 impl NpyType {
@@ -20,6 +22,13 @@ impl NpyType {
         match self {
             NpyType::F32 => "<f4",
             NpyType::U32 => "<u4",
+            NpyType::U8 => "|u1",
+        }
+    }
+    fn size(self) -> usize {
+        match self {
+            NpyType::U8 => 1,
+            _ => 4,
         }
     }
 }
@@ -68,11 +77,13 @@ impl NpyArray {
             NpyType::F32
         } else if descr.starts_with("'<u4'") {
             NpyType::U32
+        } else if descr.starts_with("'|u1'") {
+            NpyType::U8
         } else {
             return Err(bad(
                 path,
                 format!(
-                    "dtype {} is not <f4 or <u4",
+                    "dtype {} is not <f4, <u4 or |u1",
                     descr.split(',').next().unwrap_or("")
                 ),
             ));
@@ -99,7 +110,7 @@ impl NpyArray {
             .try_fold(1usize, |a, &d| a.checked_mul(d))
             .ok_or_else(|| bad(path, "size overflows"))?;
         let data = &bytes[start + hlen..];
-        if Some(data.len()) != n.checked_mul(4) {
+        if Some(data.len()) != n.checked_mul(dtype.size()) {
             return Err(bad(
                 path,
                 format!("{} data bytes for {n} elements", data.len()),
@@ -122,6 +133,11 @@ impl NpyArray {
         })
     }
 
+    /// The bytes of a `|u1` array.
+    pub fn as_u8(&self) -> Option<&[u8]> {
+        (self.dtype == NpyType::U8).then_some(&self.data[..])
+    }
+
     /// The values as u32 (fails unless the file holds `<u4`).
     pub fn to_u32(&self) -> Option<Vec<u32>> {
         (self.dtype == NpyType::U32).then(|| {
@@ -133,12 +149,12 @@ impl NpyArray {
     }
 }
 
-/// Writes `data` (4-byte elements) with `shape` as a `.npy` file.
-fn write(
+/// Writes `data` (elements as little-endian bytes) with `shape` as a `.npy` file.
+fn write<const B: usize>(
     path: &Path,
     dtype: NpyType,
     shape: &[usize],
-    data: impl Iterator<Item = [u8; 4]>,
+    data: impl Iterator<Item = [u8; B]>,
 ) -> Result<()> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let tuple = if dims.len() == 1 {
@@ -173,6 +189,11 @@ pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
         shape,
         data.iter().map(|v| v.to_le_bytes()),
     )
+}
+
+/// Writes a u8 array.
+pub fn write_u8(path: &Path, shape: &[usize], data: &[u8]) -> Result<()> {
+    write(path, NpyType::U8, shape, data.iter().map(|v| [*v]))
 }
 
 /// Writes a u32 array.

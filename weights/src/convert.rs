@@ -222,6 +222,8 @@ struct StFile {
 struct Sources {
     files: Vec<StFile>,
     index: BTreeMap<String, usize>,
+    /// Canonical name → name in the sources, for checkpoints saved without a prefix.
+    aliases: BTreeMap<String, String>,
 }
 
 impl Sources {
@@ -229,6 +231,36 @@ impl Sources {
         Sources {
             files: Vec::new(),
             index: BTreeMap::new(),
+            aliases: BTreeMap::new(),
+        }
+    }
+
+    /// A SigLIP tower saved on its own (`SiglipVisionModel.save_pretrained` in recent
+    /// transformers) names its tensors `embeddings.*`/`encoder.*`; the full SigLIP
+    /// checkpoints say `vision_model.embeddings.*`. Both are accepted.
+    fn add_vision_path(&mut self, path: &Path) -> Result<()> {
+        self.add_path(path)?;
+        let bare: Vec<String> = self
+            .index
+            .keys()
+            .filter(|n| {
+                ["embeddings.", "encoder.", "post_layernorm."]
+                    .iter()
+                    .any(|p| n.starts_with(p))
+            })
+            .cloned()
+            .collect();
+        for n in bare {
+            self.aliases.insert(format!("vision_model.{n}"), n);
+        }
+        Ok(())
+    }
+
+    fn resolve<'n>(&'n self, name: &'n str) -> &'n str {
+        if self.index.contains_key(name) {
+            name
+        } else {
+            self.aliases.get(name).map_or(name, String::as_str)
         }
     }
 
@@ -288,6 +320,7 @@ impl Sources {
     }
 
     fn shape(&self, name: &str) -> Option<Vec<usize>> {
+        let name = self.resolve(name);
         self.index
             .get(name)
             .map(|&i| self.files[i].infos[name].shape.clone())
@@ -299,6 +332,7 @@ impl Sources {
 
     /// The tensor's values as f32; rejects unsupported dtypes and non-finite values.
     fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
+        let name = self.resolve(name);
         let &i = self
             .index
             .get(name)
@@ -503,6 +537,29 @@ fn json_f32(j: &serde_json::Value, key: &str, default: f32) -> f32 {
         .map_or(default, |v| v as f32)
 }
 
+/// RoPE base: `rope_theta` (transformers 4) or `rope_parameters.rope_theta` (5); only
+/// the plain rotary embedding is supported.
+fn rope_theta(j: &serde_json::Value, src: &str) -> Result<f32> {
+    let params = j.get("rope_parameters").or_else(|| j.get("rope_scaling"));
+    if let Some(p) = params.filter(|p| !p.is_null()) {
+        let kind = p
+            .get("rope_type")
+            .or_else(|| p.get("type"))
+            .and_then(|v| v.as_str())
+            .unwrap_or("default");
+        if kind != "default" {
+            return Err(input_err(
+                src,
+                format!("rope type {kind:?} is not supported (default only)"),
+            ));
+        }
+        if let Some(t) = p.get("rope_theta").and_then(|v| v.as_f64()) {
+            return Ok(t as f32);
+        }
+    }
+    Ok(json_f32(j, "rope_theta", 10_000.0))
+}
+
 fn qwen2_config(dir: &Path, src: &Sources) -> Result<Qwen2Config> {
     let path = dir.join("config.json");
     let s = path.display().to_string();
@@ -520,7 +577,7 @@ fn qwen2_config(dir: &Path, src: &Sources) -> Result<Qwen2Config> {
         head_dim: json_usize(&j, "head_dim", Some(hidden / heads.max(1)), &s)?,
         intermediate: json_usize(&j, "intermediate_size", None, &s)?,
         rms_eps: json_f32(&j, "rms_norm_eps", 1e-6),
-        rope_theta: json_f32(&j, "rope_theta", 10_000.0),
+        rope_theta: rope_theta(&j, &s)?,
         vocab: embed[0],
         tied_embeddings: j
             .get("tie_word_embeddings")
@@ -649,7 +706,7 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
         (&opts.lm, &opts.vision, &opts.projectors, &opts.tokenizer)
     {
         src.add_path(lm_dir)?;
-        src.add_path(vis_dir)?;
+        src.add_vision_path(vis_dir)?;
         src.add_path(proj)?;
         let text = std::fs::read_to_string(tok).map_err(|e| WeightsError::io(tok, e))?;
         let action_tokens = (config.m2tok.quant_heads * config.m2tok.codes) as u32;
@@ -734,7 +791,7 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
         report.written.push((e.name.clone(), dtype));
     }
     let wanted: std::collections::HashSet<&str> =
-        expected.iter().map(|e| e.name.as_str()).collect();
+        expected.iter().map(|e| src.resolve(&e.name)).collect();
     report.skipped = src
         .names()
         .filter(|n| !wanted.contains(n.as_str()))

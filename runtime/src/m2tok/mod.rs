@@ -205,6 +205,12 @@ impl<'a> M2Tok<'a> {
         Ok(s)
     }
 
+    /// The L2-normalised codebooks, `[heads, codes, code_dim]` (the vectors the VLA's
+    /// conversion module maps to action-token embeddings).
+    pub fn normalized_codebooks(&self) -> &[f32] {
+        &self.codebooks
+    }
+
     /// The config read from the file.
     pub fn config(&self) -> &M2TokConfig {
         &self.cfg

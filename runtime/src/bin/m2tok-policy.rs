@@ -1,0 +1,241 @@
+//! `m2tok-policy`: run VLA policy steps from a model file.
+//!
+//! `step` runs one observation and writes every stage's output as `.npy` (for the
+//! comparison with the PyTorch reference); `bench` times repeated steps and prints each
+//! stage's median and p99.
+
+use m2tok_runtime::npy::{self, NpyArray};
+use m2tok_runtime::vla::{Observation, Policy, PolicyOptions, StepReport};
+use m2tok_runtime::{Result, RuntimeError};
+use m2tok_weights::ModelFile;
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::Instant;
+
+const USAGE: &str = "usage:
+  m2tok-policy step MODEL.gguf IN_DIR OUT_DIR [options]
+      IN_DIR: frame.npy (u8 [H, W, 3]), qpos.npy (f32 [14]), text.npy (u32 [n]);
+      OUT_DIR gets resized, vision, image_embeddings, prefill_hidden, step_logits,
+      action_ids, deltas, chunk, prompt_ids (.npy) and times.json
+  m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
+      random observation of the configured frame size, N steps (default 10), per-stage
+      median and p99 in ms
+options: --threads N (2)  --amx  --no-prefix-cache  --repeat N (step: run N times, keep last)";
+
+fn usage(msg: &str) -> RuntimeError {
+    RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
+}
+
+struct Args {
+    pos: Vec<String>,
+    opts: PolicyOptions,
+    steps: usize,
+    repeat: usize,
+    text_len: usize,
+}
+
+fn parse(args: &[String]) -> Result<Args> {
+    let mut a = Args {
+        pos: Vec::new(),
+        opts: PolicyOptions::default(),
+        steps: 10,
+        repeat: 1,
+        text_len: 12,
+    };
+    let mut it = args.iter();
+    let num = |v: Option<&String>, name: &str| -> Result<usize> {
+        v.and_then(|s| s.parse().ok())
+            .ok_or_else(|| usage(&format!("{name} needs a number")))
+    };
+    while let Some(s) = it.next() {
+        match s.as_str() {
+            "--threads" => a.opts.threads = num(it.next(), "--threads")?.max(1),
+            "--steps" => a.steps = num(it.next(), "--steps")?.max(1),
+            "--repeat" => a.repeat = num(it.next(), "--repeat")?.max(1),
+            "--text-len" => a.text_len = num(it.next(), "--text-len")?,
+            "--amx" => a.opts.amx = true,
+            "--no-prefix-cache" => a.opts.reuse_text_prefix = false,
+            _ => a.pos.push(s.clone()),
+        }
+    }
+    Ok(a)
+}
+
+fn read(dir: &Path, name: &str) -> Result<NpyArray> {
+    NpyArray::read(&dir.join(name))
+}
+
+fn step_cmd(model: &str, input: &Path, out: &Path, mut a: Args) -> Result<()> {
+    let frame = read(input, "frame.npy")?;
+    if frame.shape.len() != 3 || frame.shape[2] != 3 {
+        return Err(usage("frame.npy must be u8 [H, W, 3]"));
+    }
+    a.opts.frame_height = frame.shape[0];
+    a.opts.frame_width = frame.shape[1];
+    let frame_bytes = frame
+        .as_u8()
+        .ok_or_else(|| usage("frame.npy must be uint8"))?;
+    let qpos = read(input, "qpos.npy")?
+        .to_f32()
+        .ok_or_else(|| usage("qpos.npy must be float32"))?;
+    let text = read(input, "text.npy")?
+        .to_u32()
+        .ok_or_else(|| usage("text.npy must be uint32"))?;
+    let file = ModelFile::open(model)?;
+    let t = Instant::now();
+    let mut policy = Policy::load(&file, a.opts.clone())?;
+    eprintln!("loaded in {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+    let mut chunk = vec![0.0f32; policy.chunk_len()];
+    let obs = Observation {
+        frame: frame_bytes,
+        qpos: &qpos,
+        text: &text,
+    };
+    let mut rep = StepReport::default();
+    for _ in 0..a.repeat {
+        rep = policy.step(&obs, &mut chunk)?;
+    }
+    std::fs::create_dir_all(out)
+        .map_err(|e| RuntimeError::Weights(m2tok_weights::WeightsError::io(out, e)))?;
+    let s = policy.stages()?;
+    let lm_h = policy.lm().cfg.hidden;
+    let tokens = s.image_embeddings.len() / lm_h;
+    let rows = |v: &[f32], w: usize| [v.len() / w, w];
+    let vis_w = s.vision.len() / tokens;
+    npy::write_f32(&out.join("vision.npy"), &rows(s.vision, vis_w), s.vision)?;
+    npy::write_f32(
+        &out.join("image_embeddings.npy"),
+        &rows(s.image_embeddings, lm_h),
+        s.image_embeddings,
+    )?;
+    npy::write_f32(&out.join("prefill_hidden.npy"), &[lm_h], s.prefill_hidden)?;
+    let passes = s.action_ids.len();
+    npy::write_f32(
+        &out.join("step_logits.npy"),
+        &[passes, s.step_logits.len() / passes],
+        s.step_logits,
+    )?;
+    npy::write_u32(&out.join("action_ids.npy"), &[passes], s.action_ids)?;
+    npy::write_f32(
+        &out.join("deltas.npy"),
+        &[s.deltas.len() / 14, 14],
+        s.deltas,
+    )?;
+    npy::write_f32(&out.join("chunk.npy"), &[chunk.len() / 14, 14], &chunk)?;
+    npy::write_u32(
+        &out.join("prompt_ids.npy"),
+        &[s.prompt_ids.len()],
+        s.prompt_ids,
+    )?;
+    let side = ((s.resized.len() / 3) as f64).sqrt() as usize;
+    npy::write_u8(&out.join("resized.npy"), &[side, side, 3], s.resized)?;
+    let json = format!(
+        "{{\"total_ms\": {:.3}, \"text_truncated\": {}, \"reused_text_prefix\": {}, \"amx\": {}}}\n",
+        rep.times.total_us / 1e3,
+        rep.text_truncated,
+        rep.reused_text_prefix,
+        policy.uses_amx()
+    );
+    std::fs::write(out.join("times.json"), json)
+        .map_err(|e| RuntimeError::Weights(m2tok_weights::WeightsError::io(out, e)))?;
+    Ok(())
+}
+
+/// Median and 99th percentile of `v` (sorted in place).
+fn med_p99(v: &mut [f64]) -> (f64, f64) {
+    v.sort_by(f64::total_cmp);
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    (at(0.5), at(0.99))
+}
+
+fn bench_cmd(model: &str, a: Args) -> Result<()> {
+    let file = ModelFile::open(model)?;
+    let t = Instant::now();
+    let mut policy = Policy::load(&file, a.opts.clone())?;
+    let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    let mut seed = 0x9e3779b97f4a7c15u64;
+    let mut next = || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        seed
+    };
+    let frame: Vec<u8> = (0..a.opts.frame_width * a.opts.frame_height * 3)
+        .map(|_| (next() >> 56) as u8)
+        .collect();
+    let qpos: Vec<f32> = (0..14)
+        .map(|_| ((next() >> 40) as f32 / (1u64 << 24) as f32) - 0.5)
+        .collect();
+    let base = policy.vla_config().tokens.base_len as u64;
+    let text: Vec<u32> = (0..a.text_len).map(|_| (next() % base) as u32).collect();
+    let obs = Observation {
+        frame: &frame,
+        qpos: &qpos,
+        text: &text,
+    };
+    let mut chunk = vec![0.0f32; policy.chunk_len()];
+    policy.step(&obs, &mut chunk)?; // warm-up
+    let n = a.steps;
+    let mut cols: Vec<Vec<f64>> = vec![Vec::with_capacity(n); 8];
+    for _ in 0..n {
+        let r = policy.step(&obs, &mut chunk)?.times;
+        let d = &r.decode_us[..r.decode_passes];
+        let single: Vec<f64> = d.to_vec();
+        let vals = [
+            r.preprocess_us,
+            r.vision_us,
+            r.projector_us,
+            r.prefill_us,
+            single.iter().sum::<f64>(),
+            single.iter().sum::<f64>() / d.len().max(1) as f64,
+            r.m2tok_us,
+            r.total_us,
+        ];
+        for (c, v) in cols.iter_mut().zip(vals) {
+            c.push(v / 1e3);
+        }
+    }
+    println!(
+        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {}; {n} steps after one warm-up",
+        policy.threads(),
+        if policy.uses_amx() { "on" } else { "off" }
+    );
+    println!("| stage | median ms | p99 ms |\n|---|---|---|");
+    let names = [
+        "preprocess",
+        "vision tower",
+        "image projector",
+        "prefill",
+        "decode (all passes)",
+        "decode (per pass)",
+        "M²Tok decode + anchor",
+        "total",
+    ];
+    for (name, c) in names.iter().zip(cols.iter_mut()) {
+        let (m, p) = med_p99(c);
+        println!("| {name} | {m:.3} | {p:.3} |");
+    }
+    Ok(())
+}
+
+fn run(args: &[String]) -> Result<()> {
+    let a = parse(args)?;
+    match a.pos.clone().as_slice() {
+        [cmd, model, input, out] if cmd == "step" => {
+            step_cmd(model, Path::new(input), Path::new(out), a)
+        }
+        [cmd, model] if cmd == "bench" => bench_cmd(model, a),
+        _ => Err(usage("unknown command or wrong arguments")),
+    }
+}
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("m2tok-policy: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,156 @@
+//! The SigLIP vision tower (Hugging Face `SiglipVisionModel`) up to the stored layers:
+//! patch embedding (a Conv2d with stride = kernel, run as one product over patch rows),
+//! learned position embeddings, then pre-norm encoder layers
+//! `x += out(attn(LN1(x)))`, `x += fc2(gelu_tanh(fc1(LN2(x))))`. The output is the last
+//! stored layer's, without the post-layernorm (`hidden_states[-2]` of the full tower when
+//! the converter kept all but the last layer).
+
+use super::linear::{Compute, Linear, vector};
+use crate::error::Result;
+use m2tok_kernels::attention::{self, AttnInputs, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::{Matrix, activation, elementwise, norm};
+use m2tok_weights::{ModelFile, SiglipConfig};
+
+struct Layer<'a> {
+    ln1_w: &'a [f32],
+    ln1_b: &'a [f32],
+    q: Linear<'a>,
+    k: Linear<'a>,
+    v: Linear<'a>,
+    o: Linear<'a>,
+    ln2_w: &'a [f32],
+    ln2_b: &'a [f32],
+    fc1: Linear<'a>,
+    fc2: Linear<'a>,
+}
+
+/// The tower's weights, borrowed from the model file.
+pub struct Siglip<'a> {
+    /// The config read from the file.
+    pub cfg: SiglipConfig,
+    patch: Linear<'a>,
+    pos: &'a [f32],
+    layers: Vec<Layer<'a>>,
+}
+
+/// Buffers of one tower pass (`tokens` rows each), borrowed from the policy's arena.
+pub struct VisionBuffers<'b> {
+    /// `[tokens, 3 · patch²]` normalised patch rows (input).
+    pub patches: &'b [f32],
+    /// `[tokens, hidden]` residual stream (output).
+    pub x: &'b mut [f32],
+    /// `[tokens, hidden]`.
+    pub xn: &'b mut [f32],
+    /// `[tokens, hidden]` each.
+    pub q: &'b mut [f32],
+    /// See `q`.
+    pub k: &'b mut [f32],
+    /// See `q`.
+    pub v: &'b mut [f32],
+    /// `[tokens, hidden]` attention output.
+    pub a: &'b mut [f32],
+    /// `[tokens, intermediate]`.
+    pub h: &'b mut [f32],
+    /// Attention GEMM scratch.
+    pub attn: &'b mut [f32],
+}
+
+impl<'a> Siglip<'a> {
+    /// Loads the tower (Hugging Face names), checking shapes.
+    pub fn load(f: &'a ModelFile, cfg: SiglipConfig) -> Result<Self> {
+        let (h, i) = (cfg.hidden, cfg.intermediate);
+        let e = "vision_model.embeddings";
+        let pt = f.tensor(&format!("{e}.patch_embedding.weight"))?;
+        pt.expect_shape(&[h, cfg.channels, cfg.patch, cfg.patch])?;
+        let patch = Linear {
+            w: pt.matrix()?,
+            b: Some(vector(f, &format!("{e}.patch_embedding.bias"), h)?),
+        };
+        let pos_t = f.tensor(&format!("{e}.position_embedding.weight"))?;
+        pos_t.expect_shape(&[cfg.tokens(), h])?;
+        let pos = pos_t.as_f32()?;
+        let mut layers = Vec::with_capacity(cfg.layers);
+        for l in 0..cfg.layers {
+            let p = format!("vision_model.encoder.layers.{l}");
+            let lin =
+                |n: &str, o: usize, inp: usize| Linear::load(f, &format!("{p}.{n}"), o, inp, true);
+            let v = |n: &str| vector(f, &format!("{p}.{n}"), h);
+            layers.push(Layer {
+                ln1_w: v("layer_norm1.weight")?,
+                ln1_b: v("layer_norm1.bias")?,
+                q: lin("self_attn.q_proj", h, h)?,
+                k: lin("self_attn.k_proj", h, h)?,
+                v: lin("self_attn.v_proj", h, h)?,
+                o: lin("self_attn.out_proj", h, h)?,
+                ln2_w: v("layer_norm2.weight")?,
+                ln2_b: v("layer_norm2.bias")?,
+                fc1: lin("mlp.fc1", i, h)?,
+                fc2: lin("mlp.fc2", h, i)?,
+            });
+        }
+        Ok(Siglip {
+            cfg,
+            patch,
+            pos,
+            layers,
+        })
+    }
+
+    fn attn_shape(&self) -> AttnShape {
+        let t = self.cfg.tokens();
+        AttnShape {
+            n_q: t,
+            n_kv: t,
+            heads: self.cfg.heads,
+            kv_heads: self.cfg.heads,
+            head_dim: self.cfg.hidden / self.cfg.heads,
+        }
+    }
+
+    /// Attention scratch one pass needs.
+    pub fn attn_scratch_len(&self) -> usize {
+        attention::gemm_scratch_len(&self.attn_shape())
+    }
+
+    /// The patch-embedding matrix (`[hidden, 3 · patch²]`).
+    pub fn patch_matrix(&self) -> &Matrix<'a> {
+        &self.patch.w
+    }
+
+    /// Runs the tower on `b.patches`; the features end in `b.x`.
+    pub fn forward(&self, c: &mut Compute, b: &mut VisionBuffers<'_>) -> Result<()> {
+        let cfg = &self.cfg;
+        let (t, h, i) = (cfg.tokens(), cfg.hidden, cfg.intermediate);
+        let x = &mut b.x[..t * h];
+        self.patch.forward(c, b.patches, t, x)?;
+        elementwise::add_inplace(c.isa, x, self.pos)?;
+        let shape = self.attn_shape();
+        let scale = 1.0 / (shape.head_dim as f32).sqrt();
+        let need = attention::gemm_scratch_len(&shape);
+        for layer in &self.layers {
+            let xn = &mut b.xn[..t * h];
+            norm::layernorm(c.isa, x, layer.ln1_w, layer.ln1_b, cfg.ln_eps, xn)?;
+            layer.q.forward(c, xn, t, b.q)?;
+            layer.k.forward(c, xn, t, b.k)?;
+            layer.v.forward(c, xn, t, b.v)?;
+            let inp = AttnInputs {
+                q: &b.q[..t * h],
+                k: &b.k[..t * h],
+                v: &b.v[..t * h],
+                kv: KvLayout::packed(&shape),
+                vis: Visibility::All,
+                scale,
+            };
+            attention::attention_gemm(c.isa, &shape, &inp, &mut b.a[..t * h], &mut b.attn[..need])?;
+            layer.o.forward(c, b.a, t, xn)?;
+            elementwise::add_inplace(c.isa, x, xn)?;
+            norm::layernorm(c.isa, x, layer.ln2_w, layer.ln2_b, cfg.ln_eps, xn)?;
+            let hb = &mut b.h[..t * i];
+            layer.fc1.forward(c, xn, t, hb)?;
+            activation::gelu_tanh(c.isa, hb);
+            layer.fc2.forward(c, hb, t, xn)?;
+            elementwise::add_inplace(c.isa, x, xn)?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,1 @@
+"""VLA reference (PyTorch + transformers), tiny test models, and the Rust comparison."""

@@ -1,0 +1,157 @@
+#!/usr/bin/env python3
+"""The Rust policy against the PyTorch reference (transformers) on the same tiny random
+weights and the same observations, stage by stage.
+
+For each weight-type combination: convert the checkpoints with `m2tok-model convert`,
+run `m2tok-policy step` on N random observations, run `vla.reference` on the same ones,
+and report per stage the max relative error (max |rust − ref| / max |ref| over the
+stage's tensor), the resized frame's exact agreement, and greedy token agreement. The
+F32 row must reach ≤ 1e-4 at every stage and 100 % token agreement; quantized rows are
+reported (they are compared with the F32 reference, so their errors are the
+quantization's).
+
+usage: python -m vla.compare_rust [--bin target/release] [--obs 8] [--types all]
+       [--out FILE.md] [--keep DIR]
+"""
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vla.make_tiny import make
+from vla.reference import load_dir
+
+TYPES = {
+    "f32": ["all=f32"],
+    "bf16": ["all=bf16", "m2tok=f32"],
+    "vision bf16, lm q8_0": ["all=f32", "vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"],
+    "vision bf16, lm q4_0": ["all=f32", "vision=bf16", "projector=bf16", "lm=q4_0", "embed=q8_0"],
+}
+STAGES = ["vision", "image_embeddings", "prefill_hidden", "step_logits", "deltas", "chunk"]
+REF_NAME = {"image_embeddings": "projector"}
+
+
+def rel(a, b):
+    return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-30))
+
+
+def observation(rng, text_len):
+    frame = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    # Smooth structure too, so the resize's antialiasing matters, not only noise.
+    yy, xx = np.mgrid[0:480, 0:640]
+    frame[..., 0] = ((np.sin(xx / 23.0) + np.cos(yy / 17.0)) * 60 + 128).astype(np.uint8)
+    qpos = rng.uniform(-2.0, 2.0, 14).astype(np.float32)
+    qpos[rng.integers(0, 14)] = 3.5  # beyond the state range: must clip to the last bin
+    text = rng.integers(0, 200, text_len).astype(np.uint32)
+    return frame, qpos, text
+
+
+def run_rust(bin_dir, gguf, obs, work):
+    frame, qpos, text = obs
+    inp, out = work / "in", work / "out"
+    inp.mkdir(exist_ok=True)
+    np.save(inp / "frame.npy", frame)
+    np.save(inp / "qpos.npy", qpos)
+    np.save(inp / "text.npy", text)
+    subprocess.run([str(bin_dir / "m2tok-policy"), "step", str(gguf), str(inp), str(out), "--threads", "1"],
+                   check=True, stderr=subprocess.DEVNULL)
+    return {p.stem: np.load(p) for p in out.glob("*.npy")}
+
+
+def compare(ref, rust):
+    row = {"resized_exact": None}
+    for s in STAGES:
+        r = ref[REF_NAME.get(s, s)]
+        if s == "step_logits":
+            # Logits after the first disagreeing token follow another prefix: compare
+            # only the passes up to and including the first mismatch.
+            same = rust["action_ids"] == ref["action_ids"]
+            upto = int(np.argmin(same)) + 1 if not same.all() else len(same)
+            row[s] = rel(rust[s][:upto], r[:upto])
+        else:
+            row[s] = rel(rust[s].reshape(r.shape), r)
+    row["agree"] = float((rust["action_ids"] == ref["action_ids"]).mean())
+    row["prompt_ids_equal"] = bool((rust["prompt_ids"].astype(np.int64) == ref["prompt_ids"]).all())
+    return row
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bin", type=Path, default=Path("target/release"))
+    ap.add_argument("--obs", type=int, default=8)
+    ap.add_argument("--types", default="all", help="comma-separated keys of TYPES, or all")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--keep", type=Path, default=None)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    names = list(TYPES) if a.types == "all" else a.types.split(",")
+    tmp = tempfile.TemporaryDirectory()
+    work = a.keep or Path(tmp.name)
+    work.mkdir(parents=True, exist_ok=True)
+    ckpt = make(work / "ckpt", seed=0)
+    ref = load_dir(ckpt)
+    rng = np.random.default_rng(7)
+    # Text lengths cover padding, exactly full, and truncation (41 > 40 slots).
+    lengths = [9, 40, 41, 1, 17, 33, 5, 23]
+    observations = [observation(rng, lengths[i % len(lengths)]) for i in range(a.obs)]
+    refs = []
+    for o in observations:
+        from vla.reference import pil_bicubic
+        r = ref.step(*o)
+        r["resized"] = pil_bicubic(o[0], 224)
+        refs.append(r)
+    rows, failures = [], []
+    for name in names:
+        gguf = work / f"{name.replace(' ', '_').replace(',', '')}.gguf"
+        cmd = [str(a.bin / "m2tok-model"), "convert", "--m2tok", str(ckpt / "m2tok.safetensors"), "--lm",
+               str(ckpt / "lm"), "--vision", str(ckpt / "vision"), "--projectors",
+               str(ckpt / "projectors.safetensors"), "--tokenizer", str(ckpt / "tokenizer.json"),
+               "--out", str(gguf)]
+        for t in TYPES[name]:
+            cmd += ["--type", t]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        per = []
+        for o, r in zip(observations, refs):
+            rust = run_rust(a.bin, gguf, o, work)
+            c = compare(r, rust)
+            c["resized_exact"] = bool((rust["resized"] == r["resized"]).all())
+            per.append(c)
+        agg = {"types": name, "bytes": gguf.stat().st_size, "obs": len(per)}
+        for s in STAGES:
+            agg[s] = max(p[s] for p in per)
+        agg["agree"] = float(np.mean([p["agree"] for p in per]))
+        agg["resized_exact"] = all(p["resized_exact"] for p in per)
+        agg["prompt_ids_equal"] = all(p["prompt_ids_equal"] for p in per)
+        rows.append(agg)
+        if name == "f32":
+            bad = [s for s in STAGES if agg[s] > 1e-4]
+            if bad or agg["agree"] < 1.0 or not agg["resized_exact"] or not agg["prompt_ids_equal"]:
+                failures.append(f"f32: stages over 1e-4: {bad}; agreement {agg['agree']:.4f}; "
+                                f"resize exact {agg['resized_exact']}; prompt ids equal {agg['prompt_ids_equal']}")
+    lines = [f"Rust policy vs PyTorch/transformers reference, tiny random VLA, {a.obs} observations "
+             "(max relative error per stage = max|rust − ref| / max|ref|; token agreement over all "
+             "action tokens):", "",
+             "| weights | file bytes | resize exact | prompt ids | vision | projector | prefill hidden "
+             "| step logits | deltas | chunk | token agreement |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['types']} | {r['bytes']} | {'yes' if r['resized_exact'] else 'NO'} "
+                     f"| {'equal' if r['prompt_ids_equal'] else 'DIFFER'} | "
+                     + " | ".join(f"{r[s]:.2e}" for s in STAGES) + f" | {100 * r['agree']:.2f} % |")
+    text = "\n".join(lines)
+    print(text)
+    if a.out:
+        a.out.write_text(text + "\n")
+        a.out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+    if failures:
+        print("FAILED: " + "; ".join(failures), file=sys.stderr)
+        sys.exit(1)
+    print("vla compare: 1 passed, 0 failed")
+
+
+if __name__ == "__main__":
+    main()

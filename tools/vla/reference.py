@@ -1,0 +1,200 @@
+"""PyTorch reference of one VLA policy step (SPEC §2), with Hugging Face transformers'
+`Qwen2ForCausalLM` and `SiglipVisionModel`, the projectors and M²Tok: the semantics the
+Rust `Policy` must reproduce, stage by stage.
+
+One step: RGB frame (u8, H × W × 3) → PIL bicubic resize to the tower's size (as
+`SiglipImageProcessor` does: u8 result, then ×1/255, then (x − mean) / std) → SigLIP up to
+`hidden_states[-2]` → image projector → prompt → Qwen2.5 prefill with a KV cache → greedy
+decoding of the answer with forced specials and head-restricted action logits, each action
+token fed back through the conversion module → M²Tok decoder for both arms → anchor.
+
+Prompt (ids; the image positions carry projected vision features instead of embeddings):
+  <s> <sot> text[text_len] <eot> <left_arm_sost> state[7] <left_arm_eost>
+  <right_arm_sost> state[7] <right_arm_eost> <soi> image[tokens] <eoi>
+Text is truncated to `text_len` ids (the first ones are kept) or right-padded with <pad>;
+pads are masked out of attention (keys), and positions run 0, 1, 2, ... over every slot,
+pads included (what transformers does given an attention mask and no position ids).
+*(inferred)* SPEC's total of 317 prompt positions implies 38 text slots; its "40 tokens"
+gives 319. `text_len` is a config value; both are served.
+
+Answer: [<left_arm_soa> a(h0) … a(h7) <left_arm_eoa>] × R, the same for the right arm,
+then </s>. Specials are forced; at the slot of head i only the ids act_base + i·codes …
++ codes − 1 are eligible. The embedding of a generated action token is the action
+projector applied to the L2-normalised code vector of (head i, code).
+"""
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from PIL import Image
+
+
+@dataclass
+class Specials:
+    base_len: int
+    state_bins: int
+    action_tokens: int
+
+    NAMES = ("bos", "eos", "pad", "soi", "eoi", "sot", "eot", "left_soa", "left_eoa", "right_soa",
+             "right_eoa", "left_sost", "left_eost", "right_sost", "right_eost")
+
+    def __getattr__(self, name):
+        if name in Specials.NAMES:
+            return self.base_len + Specials.NAMES.index(name)
+        raise AttributeError(name)
+
+    @property
+    def state_base(self):
+        return self.base_len + len(Specials.NAMES)
+
+    @property
+    def act_base(self):
+        return self.state_base + self.state_bins
+
+    @property
+    def vocab_size(self):
+        return self.act_base + self.action_tokens
+
+
+def mlp(dims):
+    """nn.Sequential(Linear, GELU, Linear, GELU, Linear): keys 0, 2, 4."""
+    layers = []
+    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(dims) - 2:
+            layers.append(nn.GELU())
+    return nn.Sequential(*layers)
+
+
+def pil_bicubic(frame, size):
+    """u8 [H, W, 3] → u8 [size, size, 3], PIL's BICUBIC as SiglipImageProcessor resizes."""
+    return np.asarray(Image.fromarray(frame, "RGB").resize((size, size), Image.BICUBIC, reducing_gap=None))
+
+
+def preprocess(frame, size, mean, std):
+    """u8 frame → float32 [3, size, size] pixel values."""
+    x = pil_bicubic(frame, size).astype(np.float32) * np.float32(1 / 255)
+    x = (x - np.array(mean, np.float32)) / np.array(std, np.float32)
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
+
+
+def state_bins(qpos, bins, lo, hi):
+    """Absolute joints → bin indices: clip to [lo, hi], `bins` uniform bins."""
+    q = np.clip(np.asarray(qpos, np.float64), lo, hi)
+    return np.minimum(np.floor((q - lo) / (hi - lo) * bins).astype(np.int64), bins - 1)
+
+
+class ReferencePolicy:
+    """The VLA of SPEC §2 around transformers' models; `step` returns every stage."""
+
+    def __init__(self, lm, vision, image_projector, action_projector, m2tok, specials: Specials,
+                 text_len=40, state_range=(-3.0, 3.0), mean=(0.5,) * 3, std=(0.5,) * 3, dtype=torch.float32):
+        self.lm, self.vision = lm.eval().to(dtype), vision.eval().to(dtype)
+        self.image_projector = image_projector.eval().to(dtype)
+        self.action_projector = action_projector.eval().to(dtype)
+        self.m2tok = m2tok.eval()
+        self.t, self.text_len, self.state_range = specials, text_len, state_range
+        self.mean, self.std, self.dtype = mean, std, dtype
+        c = m2tok.config
+        self.heads, self.codes, self.latent_steps = c.quant_heads, c.codes, c.latent_steps
+        self.codebooks = m2tok.quantizer.normalized_codes().detach()  # [h, N, d]
+
+    def prompt_ids(self, text_ids, qpos):
+        t = self.t
+        text = [int(i) for i in text_ids][:self.text_len]
+        pads = self.text_len - len(text)
+        bins = state_bins(qpos, t.state_bins, *self.state_range) + t.state_base
+        n_img = self.vision.config.image_size // self.vision.config.patch_size
+        ids = [t.bos, t.sot] + text + [t.pad] * pads + [t.eot, t.left_sost] + bins[:7].tolist() + \
+              [t.left_eost, t.right_sost] + bins[7:].tolist() + [t.right_eost, t.soi]
+        img_at = len(ids)
+        ids += [t.pad] * (n_img * n_img) + [t.eoi]
+        mask = [1] * len(ids)
+        for i in range(2 + len(text), 2 + self.text_len):
+            mask[i] = 0
+        return ids, img_at, mask
+
+    def action_embedding(self, head, code):
+        return self.action_projector(self.codebooks[head, code].to(self.dtype))
+
+    @torch.no_grad()
+    def step(self, frame, qpos, text_ids):
+        t, lm = self.t, self.lm
+        cfg = self.vision.config
+        pix = preprocess(frame, cfg.image_size, self.mean, self.std)
+        out = {"pixels": pix.numpy()}
+        hs = self.vision(pixel_values=pix[None].to(self.dtype), output_hidden_states=True).hidden_states
+        feats = hs[-2][0]
+        out["vision"] = feats.float().numpy()
+        img = self.image_projector(feats)
+        out["projector"] = img.float().numpy()
+        ids, img_at, mask = self.prompt_ids(text_ids, qpos)
+        ids.append(t.left_soa)
+        mask.append(1)
+        out["prompt_ids"] = np.array(ids, np.int64)
+        embed = lm.get_input_embeddings()
+        x = embed(torch.tensor(ids)[None])
+        x[0, img_at:img_at + len(img)] = img
+        mask_t = torch.tensor(mask)[None]
+        res = lm(inputs_embeds=x, attention_mask=mask_t, use_cache=True, output_hidden_states=True)
+        past = res.past_key_values
+        out["prefill_hidden"] = res.hidden_states[-1][0, -1].float().numpy()  # after the final norm
+        logits = res.logits[0, -1]
+        out["prefill_logits"] = logits[t.act_base:t.act_base + self.codes].float().numpy()
+        chosen, step_logits = [], []
+        arms = (("left", t.left_soa, t.left_eoa), ("right", t.right_soa, t.right_eoa))
+        groups = [(arm, s) for arm in arms for s in range(self.latent_steps)]
+        for g, (arm, _) in enumerate(groups):
+            for h in range(self.heads):
+                lo = t.act_base + h * self.codes
+                row = logits[lo:lo + self.codes].float()
+                step_logits.append(row.numpy())
+                code = int(row.argmax())
+                chosen.append(h * self.codes + code)
+                last_group = g == len(groups) - 1
+                if h == self.heads - 1 and last_group:
+                    break  # the rest of the answer is forced and feeds nothing
+                e = self.action_embedding(h, code)[None, None]
+                if h == self.heads - 1:
+                    # Forced: this arm's <eoa>, then the next group's <soa>.
+                    nxt = groups[g + 1][0][1]
+                    e = torch.cat([e, embed(torch.tensor([[arm[2], nxt]]))], 1)
+                mask_t = torch.cat([mask_t, torch.ones(1, e.shape[1], dtype=mask_t.dtype)], 1)
+                res = lm(inputs_embeds=e, attention_mask=mask_t, past_key_values=past, use_cache=True)
+                past, logits = res.past_key_values, res.logits[0, -1]
+        out["action_ids"] = np.array(chosen, np.int64)  # head·codes + code, left arm first
+        out["step_logits"] = np.stack(step_logits)
+        n = self.latent_steps * self.heads
+        ids_t = torch.tensor(chosen).view(2, n)
+        deltas = self.m2tok.decode(ids_t).numpy()  # [2, T, 7]
+        out["deltas"] = np.concatenate([deltas[0], deltas[1]], -1)
+        out["chunk"] = out["deltas"] + np.asarray(qpos, np.float32)[None]
+        return out
+
+
+def load_dir(d, dtype=torch.float32):
+    """A ReferencePolicy from a directory `make_tiny` wrote."""
+    import json
+    from safetensors.torch import load_file
+    from transformers import Qwen2ForCausalLM, SiglipVisionModel
+
+    from m2tok.model import M2Tok, M2TokConfig
+
+    d = Path(d)
+    meta = json.loads((d / "vla.json").read_text())
+    lm = Qwen2ForCausalLM.from_pretrained(d / "lm", dtype=torch.float32)
+    vision = SiglipVisionModel.from_pretrained(d / "vision", dtype=torch.float32)
+    proj = load_file(d / "projectors.safetensors")
+    img = mlp(meta["image_dims"])
+    img.load_state_dict({k.removeprefix("image_projector."): v for k, v in proj.items()
+                         if k.startswith("image_projector.")})
+    act = mlp(meta["action_dims"])
+    act.load_state_dict({k.removeprefix("action_projector."): v for k, v in proj.items()
+                         if k.startswith("action_projector.")})
+    m2 = M2Tok(M2TokConfig(**meta["m2tok"]))
+    m2.load_state_dict(load_file(d / "m2tok.safetensors"))
+    sp = Specials(meta["base_len"], meta["state_bins"], m2.config.quant_heads * m2.config.codes)
+    return ReferencePolicy(lm, vision, img, act, m2, sp, text_len=meta["text_len"], dtype=dtype)
