@@ -2,7 +2,7 @@
 # The project's test command (README, .ci/run): formatting, lints, the kernel tests on
 # AArch64 under qemu (NEON path), every Rust test, GGUF conformance against gguf-py, and a quick run of
 # the kernel bench (it verifies each kernel against its scalar twin before timing), and
-# the Rust M²Tok against its PyTorch reference.
+# the Rust M²Tok and the Rust VLA policy against their PyTorch references.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --no-build
@@ -24,6 +24,10 @@ cargo build -q --release -p m2tok-weights -p m2tok-runtime
 (cd tools && ../.venv/bin/python -m m2tok.test_ddp ../target/test_ddp) | tee -a target/test-python.log
 (cd tools && ../.venv/bin/python -m m2tok.test_data ../target/test_data) | tee -a target/test-python.log
 (cd tools && ../.venv/bin/python -m m2tok.test_baselines) | tee -a target/test-python.log
+(cd tools && ../.venv/bin/python -m m2tok.test_vq ../target/release ../target/test_vq) | tee -a target/test-python.log
+# The Rust policy against transformers' Qwen2 + SigLIP (tiny random weights), stage by stage.
+(cd tools && ../.venv/bin/python -m vla.compare_rust --bin ../target/release --obs 8 \
+    --out ../target/vla_compare.md) 2>/dev/null | tee -a target/test-python.log
 cargo run -q --release -p m2tok-benches --bin kernels -- --quick --only pointwise > target/bench-smoke.md
 echo "bench smoke run: $(grep -c '^| ' target/bench-smoke.md) table lines"
 

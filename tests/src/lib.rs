@@ -7,3 +7,5 @@ pub fn temp_dir(name: &str) -> std::path::PathBuf {
     std::fs::create_dir_all(&d).expect("create a temporary directory");
     d
 }
+
+pub mod vla;

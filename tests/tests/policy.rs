@@ -1,0 +1,194 @@
+//! The VLA policy on a converted tiny model: every weight-type combination runs, steps
+//! are deterministic, the text-prefix cache changes no output, long instructions are
+//! truncated, and bad input is refused with the policy left usable.
+
+use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
+use m2tok_runtime::RuntimeError;
+use m2tok_tests::temp_dir;
+use m2tok_tests::vla::{FRAME, observation, tiny_vla};
+use m2tok_weights::ModelFile;
+
+fn options(reuse: bool) -> PolicyOptions {
+    PolicyOptions {
+        frame_width: FRAME.0,
+        frame_height: FRAME.1,
+        threads: 2,
+        reuse_text_prefix: reuse,
+        ..PolicyOptions::default()
+    }
+}
+
+fn run(policy: &mut Policy<'_>, obs: &(Vec<u8>, Vec<f32>, Vec<u32>)) -> Vec<f32> {
+    let mut chunk = vec![0.0; policy.chunk_len()];
+    policy
+        .step(
+            &Observation {
+                frame: &obs.0,
+                qpos: &obs.1,
+                text: &obs.2,
+            },
+            &mut chunk,
+        )
+        .expect("a valid observation");
+    chunk
+}
+
+#[test]
+fn every_weight_type_combination_runs() {
+    let d = temp_dir("policy-types");
+    for (name, types) in [
+        ("f32", vec![]),
+        ("bf16", vec!["all=bf16", "m2tok=f32"]),
+        ("f16", vec!["all=f16", "m2tok=f32"]),
+        ("q8", vec!["vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"]),
+        ("q4", vec!["vision=bf16", "projector=bf16", "lm=q4_0", "embed=q4_0"]),
+    ] {
+        let path = tiny_vla(&d, name, &types);
+        let file = ModelFile::open(&path).unwrap();
+        let mut p = Policy::load(&file, options(true)).unwrap();
+        let obs = observation(1, 7);
+        let chunk = run(&mut p, &obs);
+        assert_eq!(chunk.len(), 8 * 14);
+        assert!(chunk.iter().all(|v| v.is_finite()), "{name}: non-finite chunk");
+        let ids = p.stages().unwrap().action_ids.to_vec();
+        let codes = 16u32; // tiny M²Tok
+        for (slot, &id) in ids.iter().enumerate() {
+            let head = slot as u32 % 8;
+            assert!(
+                (head * codes..(head + 1) * codes).contains(&id),
+                "{name}: slot {slot} produced id {id} outside head {head}"
+            );
+        }
+    }
+}
+
+#[test]
+fn steps_are_deterministic_and_the_prefix_cache_is_exact() {
+    let d = temp_dir("policy-prefix");
+    let path = tiny_vla(&d, "f32", &[]);
+    let file = ModelFile::open(&path).unwrap();
+    let mut cached = Policy::load(&file, options(true)).unwrap();
+    let mut plain = Policy::load(&file, options(false)).unwrap();
+    let a = observation(2, 9);
+    // Same instruction, new frame and joints: the cached policy reuses the text prefix.
+    let mut b = observation(3, 9);
+    b.2 = a.2.clone();
+    for obs in [&a, &b, &a] {
+        let x = run(&mut cached, obs);
+        let y = run(&mut plain, obs);
+        assert_eq!(x, y, "the text-prefix cache changed the chunk");
+    }
+    let mut chunk = vec![0.0; cached.chunk_len()];
+    let rep = cached
+        .step(
+            &Observation {
+                frame: &b.0,
+                qpos: &b.1,
+                text: &b.2,
+            },
+            &mut chunk,
+        )
+        .unwrap();
+    assert!(rep.reused_text_prefix);
+    assert!(rep.prefill_positions < cached.layout().prefill_len());
+    // A different instruction must not reuse it.
+    let c = observation(4, 9);
+    let rep = cached
+        .step(
+            &Observation {
+                frame: &c.0,
+                qpos: &c.1,
+                text: &c.2,
+            },
+            &mut chunk,
+        )
+        .unwrap();
+    assert!(!rep.reused_text_prefix);
+    assert_eq!(chunk, run(&mut plain, &c));
+}
+
+#[test]
+fn long_instructions_are_truncated_to_the_text_slots() {
+    let d = temp_dir("policy-truncate");
+    let path = tiny_vla(&d, "f32", &[]);
+    let file = ModelFile::open(&path).unwrap();
+    let mut p = Policy::load(&file, options(false)).unwrap();
+    let slots = p.layout().text_len;
+    let long = observation(5, slots + 7);
+    let mut cut = long.clone();
+    cut.2.truncate(slots);
+    let mut chunk = vec![0.0; p.chunk_len()];
+    let rep = p
+        .step(
+            &Observation {
+                frame: &long.0,
+                qpos: &long.1,
+                text: &long.2,
+            },
+            &mut chunk,
+        )
+        .unwrap();
+    assert!(rep.text_truncated);
+    assert_eq!(chunk, run(&mut p, &cut));
+}
+
+#[test]
+fn bad_input_is_refused_and_the_policy_stays_usable() {
+    let d = temp_dir("policy-bad");
+    let path = tiny_vla(&d, "f32", &[]);
+    let file = ModelFile::open(&path).unwrap();
+    let mut p = Policy::load(&file, options(true)).unwrap();
+    let good = observation(6, 5);
+    let want = run(&mut p, &good);
+    let mut chunk = vec![0.0; p.chunk_len()];
+    let mut try_step = |frame: &[u8], qpos: &[f32], text: &[u32], out: &mut [f32]| {
+        p.step(&Observation { frame, qpos, text }, out).map(|_| ())
+    };
+    let mut nan = good.1.clone();
+    nan[3] = f32::NAN;
+    assert!(matches!(
+        try_step(&good.0, &nan, &good.2, &mut chunk),
+        Err(RuntimeError::NonFinite { index: 3, .. })
+    ));
+    let mut inf = good.1.clone();
+    inf[0] = f32::INFINITY;
+    assert!(try_step(&good.0, &inf, &good.2, &mut chunk).is_err());
+    let mut far = good.1.clone();
+    far[13] = 40.0;
+    assert!(matches!(
+        try_step(&good.0, &far, &good.2, &mut chunk),
+        Err(RuntimeError::OutOfRange { index: 13, .. })
+    ));
+    assert!(matches!(
+        try_step(&good.0, &good.1[..13], &good.2, &mut chunk),
+        Err(RuntimeError::WrongSize { .. })
+    ));
+    assert!(matches!(
+        try_step(&good.0[..good.0.len() - 3], &good.1, &good.2, &mut chunk),
+        Err(RuntimeError::WrongSize { .. })
+    ));
+    assert!(matches!(
+        try_step(&good.0, &good.1, &[5, 1_000_000], &mut chunk),
+        Err(RuntimeError::BadToken { index: 1, .. })
+    ));
+    let mut short = vec![0.0; 10];
+    assert!(try_step(&good.0, &good.1, &good.2, &mut short).is_err());
+    // Still usable, and unchanged by the refused calls.
+    assert_eq!(run(&mut p, &good), want);
+}
+
+#[test]
+fn an_action_tokenizer_file_is_not_a_policy() {
+    let d = temp_dir("policy-kind");
+    let src = d.join("m2tok.safetensors");
+    m2tok_weights::fixtures::write_m2tok(&src, &m2tok_weights::fixtures::tiny_m2tok_config(), 3)
+        .unwrap();
+    let mut o = m2tok_weights::convert::ConvertOptions::new(src, d.join("tok.gguf"));
+    o.types = m2tok_weights::convert::TypeChoice::all(m2tok_kernels::DType::F32);
+    m2tok_weights::convert::convert(&o).unwrap();
+    let file = ModelFile::open(d.join("tok.gguf")).unwrap();
+    assert!(matches!(
+        Policy::load(&file, options(true)),
+        Err(RuntimeError::WrongModel(_))
+    ));
+}
