@@ -36,7 +36,9 @@ pub fn observation(seed: u64, text_len: usize) -> (Vec<u8>, Vec<f32>, Vec<u32>) 
         s ^= s << 17;
         s
     };
-    let frame = (0..FRAME.0 * FRAME.1 * 3).map(|_| (next() >> 56) as u8).collect();
+    let frame = (0..FRAME.0 * FRAME.1 * 3)
+        .map(|_| (next() >> 56) as u8)
+        .collect();
     let qpos = (0..14)
         .map(|_| ((next() >> 40) as f32 / (1u64 << 24) as f32) * 3.0 - 1.5)
         .collect();

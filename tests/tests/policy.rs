@@ -2,8 +2,8 @@
 //! are deterministic, the text-prefix cache changes no output, long instructions are
 //! truncated, and bad input is refused with the policy left usable.
 
-use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
 use m2tok_runtime::RuntimeError;
+use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
 use m2tok_tests::temp_dir;
 use m2tok_tests::vla::{FRAME, observation, tiny_vla};
 use m2tok_weights::ModelFile;
@@ -40,8 +40,14 @@ fn every_weight_type_combination_runs() {
         ("f32", vec![]),
         ("bf16", vec!["all=bf16", "m2tok=f32"]),
         ("f16", vec!["all=f16", "m2tok=f32"]),
-        ("q8", vec!["vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"]),
-        ("q4", vec!["vision=bf16", "projector=bf16", "lm=q4_0", "embed=q4_0"]),
+        (
+            "q8",
+            vec!["vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"],
+        ),
+        (
+            "q4",
+            vec!["vision=bf16", "projector=bf16", "lm=q4_0", "embed=q4_0"],
+        ),
     ] {
         let path = tiny_vla(&d, name, &types);
         let file = ModelFile::open(&path).unwrap();
@@ -49,7 +55,10 @@ fn every_weight_type_combination_runs() {
         let obs = observation(1, 7);
         let chunk = run(&mut p, &obs);
         assert_eq!(chunk.len(), 8 * 14);
-        assert!(chunk.iter().all(|v| v.is_finite()), "{name}: non-finite chunk");
+        assert!(
+            chunk.iter().all(|v| v.is_finite()),
+            "{name}: non-finite chunk"
+        );
         let ids = p.stages().unwrap().action_ids.to_vec();
         let codes = 16u32; // tiny M²Tok
         for (slot, &id) in ids.iter().enumerate() {

@@ -47,7 +47,9 @@ fn policy_steps_do_not_allocate() {
                 ..PolicyOptions::default()
             };
             let mut p = Policy::load(&file, opts).unwrap();
-            let obs: Vec<_> = (0..4).map(|i| observation(10 + i, 3 + 5 * i as usize)).collect();
+            let obs: Vec<_> = (0..4)
+                .map(|i| observation(10 + i, 3 + 5 * i as usize))
+                .collect();
             let mut bad_q = obs[0].1.clone();
             bad_q[2] = f32::NAN;
             let mut chunk = vec![0.0; p.chunk_len()];
@@ -80,7 +82,11 @@ fn policy_steps_do_not_allocate() {
                 assert!(r.is_err());
             }
             let after = ALLOCS.load(Ordering::SeqCst);
-            assert_eq!(after - before, 0, "{name} (AMX {amx}): allocations in 40 steps");
+            assert_eq!(
+                after - before,
+                0,
+                "{name} (AMX {amx}): allocations in 40 steps"
+            );
         }
     }
 }

@@ -95,6 +95,13 @@ def main():
     work.mkdir(parents=True, exist_ok=True)
     ckpt = make(work / "ckpt", seed=0)
     ref = load_dir(ckpt)
+    # The reference runs the tower's layers itself (skipping the unused last one); it
+    # must equal transformers' own hidden_states[-2].
+    with torch.no_grad():
+        pix = torch.randn(1, 3, 224, 224)
+        own = ref.vision_features(pix)
+        hf = ref.vision(pixel_values=pix, output_hidden_states=True).hidden_states[-2][0]
+    assert torch.equal(own, hf), "reference vision path differs from hidden_states[-2]"
     rng = np.random.default_rng(7)
     # Text lengths cover padding, exactly full, and truncation (41 > 40 slots).
     lengths = [9, 40, 41, 1, 17, 33, 5, 23]

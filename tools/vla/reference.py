@@ -22,6 +22,7 @@ then </s>. Specials are forced; at the slot of head i only the ids act_base + i�
 + codes − 1 are eligible. The embedding of a generated action token is the action
 projector applied to the L2-normalised code vector of (head i, code).
 """
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,14 +123,27 @@ class ReferencePolicy:
 
     @torch.no_grad()
     def step(self, frame, qpos, text_ids):
+        """Every stage's output, and `times` (seconds per stage; `decode` per pass)."""
         t, lm = self.t, self.lm
         cfg = self.vision.config
+        clock = [time.perf_counter()]
+        times = {}
+
+        def mark(name):
+            clock.append(time.perf_counter())
+            times[name] = clock[-1] - clock[-2]
+
         pix = preprocess(frame, cfg.image_size, self.mean, self.std)
-        out = {"pixels": pix.numpy()}
-        hs = self.vision(pixel_values=pix[None].to(self.dtype), output_hidden_states=True).hidden_states
-        feats = hs[-2][0]
+        out = {"pixels": pix.numpy(), "times": times}
+        mark("preprocess")
+        # The tower's last layer is skipped as the Rust file omits it: hidden_states[-2] is
+        # the output of layer L-1; running the full tower and discarding layer L would
+        # time work the VLA does not need.
+        feats = self.vision_features(pix[None].to(self.dtype))
+        mark("vision")
         out["vision"] = feats.float().numpy()
         img = self.image_projector(feats)
+        mark("projector")
         out["projector"] = img.float().numpy()
         ids, img_at, mask = self.prompt_ids(text_ids, qpos)
         ids.append(t.left_soa)
@@ -141,6 +155,8 @@ class ReferencePolicy:
         mask_t = torch.tensor(mask)[None]
         res = lm(inputs_embeds=x, attention_mask=mask_t, use_cache=True, output_hidden_states=True)
         past = res.past_key_values
+        mark("prefill")
+        times["decode"] = []
         out["prefill_hidden"] = res.hidden_states[-1][0, -1].float().numpy()  # after the final norm
         logits = res.logits[0, -1]
         out["prefill_logits"] = logits[t.act_base:t.act_base + self.codes].float().numpy()
@@ -165,14 +181,28 @@ class ReferencePolicy:
                 mask_t = torch.cat([mask_t, torch.ones(1, e.shape[1], dtype=mask_t.dtype)], 1)
                 res = lm(inputs_embeds=e, attention_mask=mask_t, past_key_values=past, use_cache=True)
                 past, logits = res.past_key_values, res.logits[0, -1]
+                clock.append(time.perf_counter())
+                times["decode"].append(clock[-1] - clock[-2])
         out["action_ids"] = np.array(chosen, np.int64)  # head·codes + code, left arm first
         out["step_logits"] = np.stack(step_logits)
         n = self.latent_steps * self.heads
         ids_t = torch.tensor(chosen).view(2, n)
+        clock.append(time.perf_counter())
         deltas = self.m2tok.decode(ids_t).numpy()  # [2, T, 7]
         out["deltas"] = np.concatenate([deltas[0], deltas[1]], -1)
         out["chunk"] = out["deltas"] + np.asarray(qpos, np.float32)[None]
+        mark("m2tok")
+        times["total"] = clock[-1] - clock[0]
         return out
+
+    def vision_features(self, pix):
+        """`hidden_states[-2]` of the tower: the embeddings and all layers but the last."""
+        vm = getattr(self.vision, "vision_model", self.vision)
+        x = vm.embeddings(pix)
+        for layer in vm.encoder.layers[:-1]:
+            x = layer(x, None)
+            x = x[0] if isinstance(x, tuple) else x
+        return x[0]
 
 
 def load_dir(d, dtype=torch.float32):

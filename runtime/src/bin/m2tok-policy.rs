@@ -176,18 +176,16 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
     let mut chunk = vec![0.0f32; policy.chunk_len()];
     policy.step(&obs, &mut chunk)?; // warm-up
     let n = a.steps;
-    let mut cols: Vec<Vec<f64>> = vec![Vec::with_capacity(n); 8];
+    let mut cols: Vec<Vec<f64>> = (0..8).map(|_| Vec::with_capacity(n)).collect();
     for _ in 0..n {
         let r = policy.step(&obs, &mut chunk)?.times;
-        let d = &r.decode_us[..r.decode_passes];
-        let single: Vec<f64> = d.to_vec();
         let vals = [
             r.preprocess_us,
             r.vision_us,
             r.projector_us,
             r.prefill_us,
-            single.iter().sum::<f64>(),
-            single.iter().sum::<f64>() / d.len().max(1) as f64,
+            r.decode_total_us,
+            r.decode_total_us / r.decode_passes.max(1) as f64,
             r.m2tok_us,
             r.total_us,
         ];

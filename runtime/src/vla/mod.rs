@@ -48,6 +48,9 @@ pub struct PolicyOptions {
     /// Keep the keys/values of `<s> <sot> text <eot>` while the instruction is unchanged
     /// (exact: those positions see nothing that changes).
     pub reuse_text_prefix: bool,
+    /// KV-cache positions beyond the M²Tok answer's, for [`Policy::bench_answer`] runs
+    /// with longer answers (0 in production).
+    pub extra_positions: usize,
     /// Largest |joint value| accepted, radians; larger values are refused as bad input.
     pub joint_abs_max: f32,
     /// Kernel instruction set.
@@ -62,6 +65,7 @@ impl Default for PolicyOptions {
             threads: 2,
             amx: false,
             reuse_text_prefix: true,
+            extra_positions: 0,
             joint_abs_max: 2.0 * std::f32::consts::PI,
             isa: Isa::detect(),
         }
@@ -94,8 +98,10 @@ pub struct StageTimes {
     pub prefill_us: f64,
     /// Each decode pass after the prefill (`decode_passes` of them).
     pub decode_us: [f64; MAX_PASSES],
-    /// Decode passes made.
+    /// Decode passes recorded in `decode_us` (at most [`MAX_PASSES`]).
     pub decode_passes: usize,
+    /// All decode passes together.
+    pub decode_total_us: f64,
     /// M²Tok decoder and anchor.
     pub m2tok_us: f64,
     /// Whole step.
@@ -111,6 +117,7 @@ impl Default for StageTimes {
             prefill_us: 0.0,
             decode_us: [0.0; MAX_PASSES],
             decode_passes: 0,
+            decode_total_us: 0.0,
             m2tok_us: 0.0,
             total_us: 0.0,
         }
@@ -247,7 +254,7 @@ impl<'a> Policy<'a> {
         let layout = PromptLayout::new(vla.text_len, vis_cfg.tokens());
         // The prefill, then per group: heads single-token passes, the last of which is
         // replaced by a three-token pass (code, <eoa>, next <soa>) except in the last group.
-        let positions = layout.prefill_len() + groups * (heads + 2);
+        let positions = layout.prefill_len() + (groups * (heads + 2)).max(opts.extra_positions);
         if positions > lm_cfg.max_positions {
             return Err(wrong(format!(
                 "a step needs {positions} positions, the LM has {}",
@@ -445,8 +452,91 @@ impl<'a> Policy<'a> {
             });
         }
         let mut rep = StepReport::default();
+        self.front(obs, &mut rep)?;
         let b = self.b;
+        let n = self.layout.prefill_len();
+        let h = self.lm.cfg.hidden;
 
+        // Decode: the answer's action tokens, specials forced.
+        let tk = self.vla.tokens.clone();
+        let (heads, codes, groups) = (self.heads, self.codes, self.groups);
+        let r = groups / ARMS;
+        let mut pos = n;
+        let mut pass = 0;
+        for g in 0..groups {
+            for hd in 0..heads {
+                let t = Instant::now();
+                let slot = g * heads + hd;
+                let first = tk.act_base as usize + hd * codes;
+                let code = {
+                    let [hidden, logits] = self.arena.get_many_mut([b.hidden, b.logits])?;
+                    let row = &mut logits[slot * codes..(slot + 1) * codes];
+                    self.lm.logits(&mut self.compute, hidden, first, row)?;
+                    argmax(row).ok_or(RuntimeError::NonFinite {
+                        what: "action logits",
+                        index: slot,
+                    })?
+                };
+                let id = (hd * codes + code) as u32;
+                self.arena.get_mut(b.ids)?[slot] = id;
+                if g == groups - 1 && hd == heads - 1 {
+                    rep.times.decode_us[pass] = us(t);
+                    pass += 1;
+                    break;
+                }
+                let mut count = 1;
+                {
+                    let [x, actions] = self.arena.get_many_mut([b.lx, b.actions])?;
+                    x[..h].copy_from_slice(&actions[id as usize * h..(id as usize + 1) * h]);
+                    if hd == heads - 1 {
+                        let arm = g / r;
+                        let eoa = if arm == 0 { tk.left_eoa } else { tk.right_eoa };
+                        let next_soa = if (g + 1) / r == 0 {
+                            tk.left_soa
+                        } else {
+                            tk.right_soa
+                        };
+                        self.lm.embed_token(eoa, &mut x[h..2 * h])?;
+                        self.lm.embed_token(next_soa, &mut x[2 * h..3 * h])?;
+                        count = 3;
+                    }
+                }
+                self.visible[pos..pos + count].fill(true);
+                self.lm_pass(pos, count)?;
+                pos += count;
+                rep.times.decode_us[pass] = us(t);
+                pass += 1;
+            }
+        }
+        rep.times.decode_passes = pass;
+        rep.times.decode_total_us = rep.times.decode_us[..pass].iter().sum();
+
+        // M²Tok decoder for both arms, then the anchor.
+        let t = Instant::now();
+        {
+            let (ids, deltas) = self.arena.get_ref_mut(b.ids, b.deltas)?;
+            self.m2tok.decode_chunk(&mut self.m2ws, ids, deltas)?;
+            let per = ARMS * self.m2tok.config().action_dim;
+            let s = self.vla.action_scale;
+            for (row_out, row_d) in chunk.chunks_exact_mut(per).zip(deltas.chunks_exact(per)) {
+                for j in 0..per {
+                    let anchor = match self.vla.anchor {
+                        AnchorMode::QposNow => obs.qpos[j],
+                        AnchorMode::None => 0.0,
+                    };
+                    row_out[j] = anchor + s * row_d[j];
+                }
+            }
+        }
+        rep.times.m2tok_us = us(t);
+        rep.times.total_us = us(t_start);
+        Ok(rep)
+    }
+
+    /// Preprocess, vision tower, image projector, prompt and prefill; leaves the final-norm
+    /// hidden state of the prefill's last position in `hidden`.
+    fn front(&mut self, obs: &Observation<'_>, rep: &mut StepReport) -> Result<()> {
+        let b = self.b;
         // Preprocess.
         let t = Instant::now();
         {
@@ -538,77 +628,60 @@ impl<'a> Policy<'a> {
         self.text_len_cached = Some(kept);
         rep.times.prefill_us = us(t);
 
-        // Decode: the answer's action tokens, specials forced.
-        let tk = self.vla.tokens.clone();
-        let (heads, codes, groups) = (self.heads, self.codes, self.groups);
-        let r = groups / ARMS;
-        let mut pos = n;
-        let mut pass = 0;
-        for g in 0..groups {
-            for hd in 0..heads {
-                let t = Instant::now();
-                let slot = g * heads + hd;
-                let first = tk.act_base as usize + hd * codes;
-                let code = {
-                    let [hidden, logits] = self.arena.get_many_mut([b.hidden, b.logits])?;
-                    let row = &mut logits[slot * codes..(slot + 1) * codes];
-                    self.lm.logits(&mut self.compute, hidden, first, row)?;
-                    argmax(row).ok_or(RuntimeError::NonFinite {
-                        what: "action logits",
-                        index: slot,
-                    })?
-                };
-                let id = (hd * codes + code) as u32;
-                self.arena.get_mut(b.ids)?[slot] = id;
-                if g == groups - 1 && hd == heads - 1 {
-                    rep.times.decode_us[pass] = us(t);
-                    pass += 1;
-                    break;
-                }
-                let mut count = 1;
-                {
-                    let [x, actions] = self.arena.get_many_mut([b.lx, b.actions])?;
-                    x[..h].copy_from_slice(&actions[id as usize * h..(id as usize + 1) * h]);
-                    if hd == heads - 1 {
-                        let arm = g / r;
-                        let eoa = if arm == 0 { tk.left_eoa } else { tk.right_eoa };
-                        let next_soa = if (g + 1) / r == 0 {
-                            tk.left_soa
-                        } else {
-                            tk.right_soa
-                        };
-                        self.lm.embed_token(eoa, &mut x[h..2 * h])?;
-                        self.lm.embed_token(next_soa, &mut x[2 * h..3 * h])?;
-                        count = 3;
-                    }
-                }
-                self.visible[pos..pos + count].fill(true);
-                self.lm_pass(pos, count)?;
-                pos += count;
-                rep.times.decode_us[pass] = us(t);
-                pass += 1;
-            }
-        }
-        rep.times.decode_passes = pass;
+        Ok(())
+    }
 
-        // M²Tok decoder for both arms, then the anchor.
-        let t = Instant::now();
-        {
-            let (ids, deltas) = self.arena.get_ref_mut(b.ids, b.deltas)?;
-            self.m2tok.decode_chunk(&mut self.m2ws, ids, deltas)?;
-            let per = ARMS * self.m2tok.config().action_dim;
-            let s = self.vla.action_scale;
-            for (row_out, row_d) in chunk.chunks_exact_mut(per).zip(deltas.chunks_exact(per)) {
-                for j in 0..per {
-                    let anchor = match self.vla.anchor {
-                        AnchorMode::QposNow => obs.qpos[j],
-                        AnchorMode::None => 0.0,
-                    };
-                    row_out[j] = anchor + s * row_d[j];
-                }
+    /// Runs the step's front (preprocess, vision, projector, prefill), then `tokens`
+    /// plain greedy decode passes over `logit_rows` output rows each, feeding every chosen
+    /// token back: the loop of a tokenizer with another answer length (binning, FAST, the
+    /// RVQ baselines), for latency tables. The policy needs `extra_positions ≥ tokens`.
+    pub fn bench_answer(
+        &mut self,
+        obs: &Observation<'_>,
+        tokens: usize,
+        logit_rows: usize,
+    ) -> Result<StepReport> {
+        let t_start = Instant::now();
+        self.check(obs)?;
+        let n = self.layout.prefill_len();
+        if n + tokens > self.positions {
+            return Err(RuntimeError::WrongSize {
+                what: "benchmark answer tokens",
+                got: tokens,
+                expected: self.positions - n,
+            });
+        }
+        let rows = logit_rows
+            .min(self.lm.lm_head.rows())
+            .min(self.heads * self.codes);
+        let mut rep = StepReport::default();
+        self.front(obs, &mut rep)?;
+        let (b, h) = (self.b, self.lm.cfg.hidden);
+        let first = self.vla.tokens.act_base as usize;
+        let t_all = Instant::now();
+        for i in 0..tokens {
+            let t = Instant::now();
+            let code = {
+                let [hidden, logits] = self.arena.get_many_mut([b.hidden, b.logits])?;
+                let row = &mut logits[..rows];
+                self.lm.logits(&mut self.compute, hidden, first, row)?;
+                argmax(row).ok_or(RuntimeError::NonFinite {
+                    what: "logits",
+                    index: i,
+                })?
+            };
+            if i + 1 < tokens {
+                self.lm
+                    .embed_token((first + code) as u32, &mut self.arena.get_mut(b.lx)?[..h])?;
+                self.visible[n + i] = true;
+                self.lm_pass(n + i, 1)?;
+            }
+            if i < MAX_PASSES {
+                rep.times.decode_us[i] = us(t);
             }
         }
-        rep.times.m2tok_us = us(t);
+        rep.times.decode_passes = tokens.min(MAX_PASSES);
+        rep.times.decode_total_us = us(t_all);
         rep.times.total_us = us(t_start);
         Ok(rep)
     }

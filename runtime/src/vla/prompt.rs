@@ -77,15 +77,10 @@ pub fn fill(
     let kept = text.len().min(layout.text_len);
     ids[0] = t.bos;
     ids[1] = t.sot;
-    for i in 0..layout.text_len {
-        let slot = layout.text_at + i;
-        if i < kept {
-            ids[slot] = text[i];
-        } else {
-            ids[slot] = t.pad;
-            visible[slot] = false;
-        }
-    }
+    let slots = layout.text_at..layout.text_at + layout.text_len;
+    ids[slots.clone()].fill(t.pad);
+    ids[layout.text_at..layout.text_at + kept].copy_from_slice(&text[..kept]);
+    visible[layout.text_at + kept..slots.end].fill(false);
     let mut p = layout.text_at + layout.text_len;
     let mut put = |id: u32, p: &mut usize| {
         ids[*p] = id;
