@@ -188,6 +188,61 @@ mod imp {
             && request_permission()
     }
 
+    #[cfg(test)]
+    /// Scalar twin of [`vnni_tile_avx512`]: tile row `r` holds, for each of the 16 source
+    /// rows `j`, the pair of values `(src[j][2r], src[j][2r + 1])` (bf16 bits).
+    pub(super) fn vnni_tile_scalar(src: &[u16], stride: usize, tile: &mut [u16]) {
+        for r in 0..16 {
+            for j in 0..16 {
+                tile[r * 32 + 2 * j] = src[j * stride + 2 * r];
+                tile[r * 32 + 2 * j + 1] = src[j * stride + 2 * r + 1];
+            }
+        }
+    }
+
+    /// The VNNI repack of one B tile as a 16 × 16 transpose of 32-bit pairs.
+    ///
+    /// # Safety
+    /// AVX-512F must be available; `src` must be readable for 16 rows of `stride` u16
+    /// with 32 values from each row start, `dst` writable for 512 u16.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn vnni_tile_avx512(src: *const u16, stride: usize, dst: *mut u16) {
+        use std::arch::x86_64::*;
+        // SAFETY: bounds as the caller promises; unaligned loads and stores.
+        unsafe {
+            let mut a = [_mm512_setzero_si512(); 16];
+            for (i, v) in a.iter_mut().enumerate() {
+                *v = _mm512_loadu_si512(src.add(i * stride) as *const __m512i);
+            }
+            // Rows pairwise interleaved by 32 bits, then by 64 bits: register 4i + q then
+            // holds, in each 128-bit lane L, column 4L + q of rows 4i .. 4i + 3.
+            let mut b = [_mm512_setzero_si512(); 16];
+            for i in 0..8 {
+                b[2 * i] = _mm512_unpacklo_epi32(a[2 * i], a[2 * i + 1]);
+                b[2 * i + 1] = _mm512_unpackhi_epi32(a[2 * i], a[2 * i + 1]);
+            }
+            let mut c = [_mm512_setzero_si512(); 16];
+            for i in 0..4 {
+                c[4 * i] = _mm512_unpacklo_epi64(b[4 * i], b[4 * i + 2]);
+                c[4 * i + 1] = _mm512_unpackhi_epi64(b[4 * i], b[4 * i + 2]);
+                c[4 * i + 2] = _mm512_unpacklo_epi64(b[4 * i + 1], b[4 * i + 3]);
+                c[4 * i + 3] = _mm512_unpackhi_epi64(b[4 * i + 1], b[4 * i + 3]);
+            }
+            // A 4 × 4 transpose of 128-bit lanes finishes each output row 4L + q.
+            let d = dst as *mut __m512i;
+            for q in 0..4 {
+                let d0 = _mm512_shuffle_i32x4::<0x44>(c[q], c[4 + q]);
+                let d1 = _mm512_shuffle_i32x4::<0xEE>(c[q], c[4 + q]);
+                let d2 = _mm512_shuffle_i32x4::<0x44>(c[8 + q], c[12 + q]);
+                let d3 = _mm512_shuffle_i32x4::<0xEE>(c[8 + q], c[12 + q]);
+                _mm512_storeu_si512(d.add(q), _mm512_shuffle_i32x4::<0x88>(d0, d2));
+                _mm512_storeu_si512(d.add(4 + q), _mm512_shuffle_i32x4::<0xDD>(d0, d2));
+                _mm512_storeu_si512(d.add(8 + q), _mm512_shuffle_i32x4::<0x88>(d1, d3));
+                _mm512_storeu_si512(d.add(12 + q), _mm512_shuffle_i32x4::<0xDD>(d1, d3));
+            }
+        }
+    }
+
     pub(super) fn matmul(
         isa: Isa,
         w: &Matrix<'_>,
@@ -240,13 +295,10 @@ mod imp {
             for t in 0..kp / KB {
                 for h in 0..2 {
                     let tile = &mut panel[(t * 2 + h) * 512..(t * 2 + h + 1) * 512];
-                    for r in 0..16 {
-                        for j in 0..16 {
-                            let src = &rows[(h * 16 + j) * kp + t * KB + 2 * r..];
-                            tile[r * 32 + 2 * j] = src[0];
-                            tile[r * 32 + 2 * j + 1] = src[1];
-                        }
-                    }
+                    let src = &rows[h * 16 * kp + t * KB..];
+                    // SAFETY: AMX CPUs have AVX-512F; `src` holds 16 rows of stride kp
+                    // from offset t·KB with 32 values each, `tile` holds 512 values.
+                    unsafe { vnni_tile_avx512(src.as_ptr(), kp, tile.as_mut_ptr()) };
                 }
             }
             let mut i0 = 0;
@@ -333,5 +385,27 @@ mod imp {
         _y: &mut [f32],
         _scratch: &mut [u16],
     ) {
+    }
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::imp::{vnni_tile_avx512, vnni_tile_scalar};
+
+    #[test]
+    fn vnni_repack_matches_its_scalar_twin() {
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        for stride in [32usize, 40, 96, 928] {
+            let src: Vec<u16> = (0..16 * stride + 32)
+                .map(|i| (i * 7919 % 65521) as u16)
+                .collect();
+            let (mut want, mut got) = (vec![0u16; 512], vec![0u16; 512]);
+            vnni_tile_scalar(&src, stride, &mut want);
+            // SAFETY: AVX-512F checked; src holds 16 rows of `stride` plus 32 values.
+            unsafe { vnni_tile_avx512(src.as_ptr(), stride, got.as_mut_ptr()) };
+            assert_eq!(want, got, "stride {stride}");
+        }
     }
 }
