@@ -8,6 +8,7 @@ pub mod arena;
 pub mod error;
 pub mod m2tok;
 pub mod npy;
+pub mod robot;
 pub mod text;
 pub mod vla;
 

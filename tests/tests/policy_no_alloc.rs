@@ -1,5 +1,6 @@
-//! The VLA policy step allocates nothing after load: a counting global allocator watches
-//! many steps (alone in this test binary, so no other test's allocations are counted).
+//! The VLA policy step and the robot output tick allocate nothing after start-up: a
+//! counting global allocator watches many steps and ticks (one test in this binary, so no
+//! other test's allocations are counted).
 
 use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
 use m2tok_tests::temp_dir;

@@ -6,7 +6,7 @@
 //!
 //! usage: vla_latency --model NAME=FILE.gguf ... [--torch NAME=FILE.json ...]
 //!        [--steps 5] [--threads 2] [--fast-len 69.2] [--baselines-on NAME] [--out FILE.md]
-//!        [--no-amx-row NAME]
+//!        [--no-amx-row NAME]   (that model also without AMX, and without text-prefix reuse)
 
 use m2tok_benches::{peak_flops, read_bandwidth};
 use m2tok_kernels::Isa;
@@ -230,7 +230,8 @@ fn main() {
         out,
         "# One VLA policy step, full-size shapes (Qwen2.5-0.5B + SigLIP so400m + released M²Tok, random weights)\n\n\
          Machine ceilings measured in this run: read bandwidth {:.1} GB/s (2 threads; {:.1} with 1), \
-         f32 FMA peak {:.0} GFLOP/s ({}). {} threads, AMX BF16 for products of ≥ 32 rows unless marked. \
+         f32 FMA peak {:.0} GFLOP/s ({}). {} threads; AMX BF16 for products of ≥ 32 rows, and the \
+         instruction's keys/values kept between steps (the same instruction every step), unless marked. \
          Cells: median / p99 in ms over {} steps after one warm-up; frame 640×480, 12 text ids.\n",
         bw / 1e9,
         bw1 / 1e9,
@@ -252,17 +253,19 @@ fn main() {
     let mut columns: Vec<(String, Samples)> = Vec::new();
     let mut floors = String::new();
     let mut baselines = String::new();
-    let mut runs: Vec<(String, PathBuf, bool)> = a
+    // (label, file, AMX, text-prefix reuse)
+    let mut runs: Vec<(String, PathBuf, bool, bool)> = a
         .models
         .iter()
-        .map(|(n, p)| (n.clone(), p.clone(), true))
+        .map(|(n, p)| (n.clone(), p.clone(), true, true))
         .collect();
     if let Some(n) = &a.no_amx_row
         && let Some((_, p)) = a.models.iter().find(|(m, _)| m == n)
     {
-        runs.push((format!("{n}, AMX off"), p.clone(), false));
+        runs.push((format!("{n}, AMX off"), p.clone(), false, true));
+        runs.push((format!("{n}, no prefix reuse"), p.clone(), true, false));
     }
-    for (name, path, amx) in &runs {
+    for (name, path, amx, reuse) in &runs {
         let file = match ModelFile::open(path) {
             Ok(f) => f,
             Err(e) => {
@@ -280,6 +283,7 @@ fn main() {
         let opts = PolicyOptions {
             threads: a.threads,
             amx: *amx,
+            reuse_text_prefix: *reuse,
             extra_positions: 8 * 14 + 8,
             ..PolicyOptions::default()
         };
