@@ -8,6 +8,8 @@
 
 #![warn(missing_docs)]
 
+pub mod client;
 pub mod msg;
 
-pub use msg::{ChunkMsg, Header, HealthMsg, LayoutError, ObservationMsg};
+pub use client::{Client, ClientError, monotonic_ns, service_names};
+pub use msg::{ChunkMsg, Header, HealthMsg, Kind, LayoutError, ObservationMsg};

@@ -1,6 +1,8 @@
 //! Message layouts. Sizes are fixed at compile time (shared memory holds whole messages);
 //! the camera frame has a maximum size and the observation says which part is used.
 
+use iceoryx2::prelude::ZeroCopySend;
+
 /// `"M2TK"` little-endian: every message's first four bytes.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"M2TK");
 /// Bumped whenever a layout below changes.
@@ -35,7 +37,7 @@ pub enum Kind {
 
 /// The first 12 bytes of every message.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
 pub struct Header {
     /// [`MAGIC`].
     pub magic: u32,
@@ -108,7 +110,8 @@ impl Header {
 /// One observation from the robot: sequence number, capture time, joints, instruction,
 /// camera frame. Written in place into shared memory by the client.
 #[repr(C)]
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, ZeroCopySend)]
+#[type_name("M2TokObservation")]
 pub struct ObservationMsg {
     /// Layout check.
     pub header: Header,
@@ -133,7 +136,8 @@ pub struct ObservationMsg {
 
 /// One action chunk from the daemon.
 #[repr(C)]
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("M2TokChunk")]
 pub struct ChunkMsg {
     /// Layout check.
     pub header: Header,
@@ -155,7 +159,8 @@ pub struct ChunkMsg {
 
 /// Daemon health, published at a fixed rate.
 #[repr(C)]
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("M2TokHealth")]
 pub struct HealthMsg {
     /// Layout check.
     pub header: Header,
@@ -173,6 +178,23 @@ pub struct HealthMsg {
     pub bad_inputs: u64,
     /// Last step's stage times, µs.
     pub last_stage_us: [f32; STAGES],
+}
+
+impl core::fmt::Debug for ObservationMsg {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        // The frame is 900 KB: print only its geometry.
+        f.debug_struct("ObservationMsg")
+            .field("header", &self.header)
+            .field("seq", &self.seq)
+            .field("capture_ns", &self.capture_ns)
+            .field(
+                "frame",
+                &format_args!("{}×{}", self.frame_width, self.frame_height),
+            )
+            .field("qpos", &self.qpos)
+            .field("instruction_len", &self.instruction_len)
+            .finish()
+    }
 }
 
 impl ObservationMsg {
