@@ -12,7 +12,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --sim
-dir=${RECON_DIR:-target/recon}
+dir=$(realpath -m "${RECON_DIR:-target/recon}")
 mkdir -p "$dir"
 if [ ! -f "$dir/aloha/transfer_cube_summary.json" ]; then
     MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/aloha" --task transfer_cube --episodes 100 --seed 0
@@ -21,8 +21,8 @@ if [ ! -f "$dir/aloha/insertion_summary.json" ]; then
     MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/aloha" --task insertion --episodes 40 --seed 1000
 fi
 if [ ! -f "$dir/chunks/train.npy" ]; then
-    (cd tools && ../.venv/bin/python -m m2tok.data "../$dir/chunks" ../"$dir"/aloha/*.hdf5)
+    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/aloha/*.hdf5)
 fi
-(cd tools && ../.venv/bin/python -m m2tok.recon_table train --data "../$dir/chunks" --runs "../$dir/runs" --quiet)
-(cd tools && ../.venv/bin/python -m m2tok.recon_table table --data "../$dir/chunks" --runs "../$dir/runs" \
+(cd tools && ../.venv/bin/python -m m2tok.recon_table train --data "$dir/chunks" --runs "$dir/runs" --quiet)
+(cd tools && ../.venv/bin/python -m m2tok.recon_table table --data "$dir/chunks" --runs "$dir/runs" \
     --out ../benches/results/recon.md --rust-bin ../target/release)

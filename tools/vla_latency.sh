@@ -7,10 +7,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh
-dir=${LATENCY_DIR:-target/fullvla}
+dir=$(realpath -m "${LATENCY_DIR:-target/fullvla}")
 steps=${STEPS:-5}
 if [ ! -f "$dir/vla.json" ]; then
-    (cd tools && ../.venv/bin/python -m vla.make_tiny "$(realpath -m "../$dir")" --full)
+    (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir" --full)
 fi
 conv() {
     name=$1; shift
@@ -23,8 +23,8 @@ conv bf16 --type all=bf16 --type m2tok=bf16
 conv q8 --type all=bf16 --type m2tok=bf16 --type lm=q8_0 --type embed=q8_0
 conv q4 --type all=bf16 --type m2tok=bf16 --type lm=q4_0 --type embed=q8_0
 for dt in f32 bf16; do
-    (cd tools && ../.venv/bin/python -m vla.latency_torch "$(realpath "../$dir")" --dtype $dt --steps 3 \
-        --out "$(realpath -m "../$dir/torch_$dt.json")") 2>/dev/null
+    (cd tools && ../.venv/bin/python -m vla.latency_torch "$dir" --dtype $dt --steps 3 \
+        --out "$dir/torch_$dt.json") 2>/dev/null
 done
 fast=$(.venv/bin/python -c "import json; r={x['name']: x for x in json.load(open('benches/results/recon.json'))['rows']}; print(r['fast']['tokens_per_chunk'])" 2>/dev/null || echo 69.2)
 target/release/vla_latency --steps "$steps" \

@@ -5,6 +5,7 @@
 #![warn(missing_docs)]
 
 pub mod arena;
+pub mod daemon;
 pub mod error;
 pub mod m2tok;
 pub mod npy;

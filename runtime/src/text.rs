@@ -20,24 +20,7 @@ fn bad(reason: impl Into<String>) -> RuntimeError {
     RuntimeError::WrongModel(format!("tokenizer.json: {}", reason.into()))
 }
 
-/// GPT-2's map from bytes to printable characters (the byte-level alphabet).
-fn byte_alphabet() -> [char; 256] {
-    let mut map = ['\0'; 256];
-    let mut next = 256u32;
-    for b in 0..256u32 {
-        let printable = (b'!' as u32..=b'~' as u32).contains(&b)
-            || (0xA1..=0xAC).contains(&b)
-            || (0xAE..=0xFF).contains(&b);
-        map[b as usize] = if printable {
-            char::from_u32(b).unwrap_or('\0')
-        } else {
-            let c = char::from_u32(next).unwrap_or('\0');
-            next += 1;
-            c
-        };
-    }
-    map
-}
+use m2tok_weights::tokenizer_json::byte_level_alphabet as byte_alphabet;
 
 /// A loaded byte-level BPE tokenizer.
 pub struct TextTokenizer {

@@ -111,6 +111,23 @@ def rust_row(run, val, rust_bin, work):
     return np.load(ids), np.load(rec), lat, gguf.stat().st_size
 
 
+@torch.no_grad()
+def mismatch_gap(model, x, rust_ids, n):
+    """Largest cosine-similarity gap between PyTorch's and Rust's code over every token."""
+    c = model.config
+    sims = []
+    for i in range(0, len(x), 512):
+        lat = model.latent(x[i:i + 512])
+        f = torch.nn.functional.normalize(lat.view(len(lat), -1, c.quant_heads, c.code_dim), dim=-1)
+        sims.append(torch.einsum("brhd,hnd->brhn", f, model.quantizer.normalized_codes()))
+    sims = torch.cat(sims).reshape(len(x), -1, c.codes)  # [2n, R·h, codes]
+    rust = torch.from_numpy(np.concatenate([rust_ids[:, :rust_ids.shape[1] // 2],
+                                            rust_ids[:, rust_ids.shape[1] // 2:]], 0).astype(np.int64)) % c.codes
+    best = sims.max(-1).values
+    chosen = sims.gather(-1, rust[..., None])[..., 0]
+    return float((best - chosen).max())
+
+
 def evaluate(name, row, train_arms, val_arms, a, work):
     """One row's reconstruction of the validation arms and its costs."""
     res = {"name": name, "label": row["label"]}
@@ -156,6 +173,10 @@ def evaluate(name, row, train_arms, val_arms, a, work):
             # Rust ids are per bimanual chunk: left arm's R·h then right arm's.
             tid = np.concatenate([ids[:n].numpy(), ids[n:].numpy()], 1)
             res["rust_token_agreement"] = float((rids == tid).mean())
+            # Each mismatch explained: how much more similar (cosine) PyTorch's code is than
+            # the one Rust chose, for the same latent; ~1e-7 means a tie at f32 precision
+            # (the Rust search sums in another order).
+            res["mismatch_max_cosine_gap"] = mismatch_gap(model, x, rids, n) if (rids != tid).any() else 0.0
             res["rust_vs_torch_max_abs"] = float(np.abs(rrec - to_bimanual(rec)).max())
             res["rust_decode_us"] = lat["median_us"]
             res["rust_decode_p99_us"] = lat["p99_us"]
@@ -204,11 +225,16 @@ def render(results, meta):
     rust = [r for r in results if "rust_token_agreement" in r]
     if rust:
         out += ["", "Rust runtime against PyTorch on the same weights (F32 model files):", "",
-                "| tokenizer | token agreement | max abs diff of decoded actions | decode p99 µs | model file |",
-                "|---|---|---|---|---|"]
+                "| tokenizer | token agreement | largest cosine gap of a mismatch | max abs diff of decoded actions "
+                "| decode p99 µs | model file |",
+                "|---|---|---|---|---|---|"]
         for r in rust:
-            out.append(f"| {r['name']} | {100 * r['rust_token_agreement']:.3f} % | {r['rust_vs_torch_max_abs']:.2e} "
+            out.append(f"| {r['name']} | {100 * r['rust_token_agreement']:.3f} % | {r.get('mismatch_max_cosine_gap', 0):.1e} "
+                       f"| {r['rust_vs_torch_max_abs']:.2e} "
                        f"| {r['rust_decode_p99_us']:.0f} | {r['model_file_bytes'] / 1e6:.1f} MB |")
+        out += ["", "A mismatch is a tie: the two codes' cosine similarities to the latent differ by at most the "
+                "gap shown (f32 rounding; the Rust search sums in another order). Near-duplicate codes, "
+                "left by collapse and restarts, make such ties frequent in the short runs."]
     out += ["", "Codes used per head / RVQ layer in the last training batch:", ""]
     for r in results:
         if "codes_used_last" in r:

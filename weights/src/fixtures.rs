@@ -81,11 +81,30 @@ fn write_text(path: &Path, text: &str) -> Result<()> {
     std::fs::write(path, text).map_err(|e| WeightsError::io(path, e))
 }
 
-/// A byte-level BPE `tokenizer.json` with `base` plain tokens and no merges.
-pub fn tiny_tokenizer_json(base: usize) -> String {
-    let vocab: Vec<String> = (0..base).map(|i| format!("\"t{i}\": {i}")).collect();
+/// Tokens of [`tiny_tokenizer_json`] before the VLA's appended ones.
+pub const TINY_BASE_TOKENS: usize = 260;
+
+/// A byte-level BPE `tokenizer.json`: the 256 byte tokens, three merges (`th`, `the`,
+/// ` the`) and `<|endoftext|>`, with Qwen's kind of pre-tokenizer (byte level), so the
+/// runtime's text tokenizer runs on it.
+pub fn tiny_tokenizer_json() -> String {
+    let alphabet = crate::tokenizer_json::byte_level_alphabet();
+    let esc = |c: char| match c {
+        '"' => "\\\"".to_string(),
+        '\\' => "\\\\".to_string(),
+        c => c.to_string(),
+    };
+    let mut vocab: Vec<String> = alphabet
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| format!("\"{}\": {i}", esc(c)))
+        .collect();
+    let sp = alphabet[b' ' as usize];
+    vocab.push("\"th\": 256".into());
+    vocab.push("\"the\": 257".into());
+    vocab.push(format!("\"{sp}the\": 258"));
     format!(
-        r#"{{"version":"1.0","added_tokens":[{{"id":{base},"content":"<|endoftext|>","special":true}}],"model":{{"type":"BPE","vocab":{{{}}},"merges":[]}}}}"#,
+        r#"{{"version":"1.0","added_tokens":[{{"id":259,"content":"<|endoftext|>","special":true}}],"normalizer":null,"pre_tokenizer":{{"type":"ByteLevel","add_prefix_space":false,"trim_offsets":false,"use_regex":false}},"model":{{"type":"BPE","vocab":{{{}}},"merges":["t h","th e","{sp} the"]}}}}"#,
         vocab.join(",")
     )
 }
@@ -110,10 +129,10 @@ pub fn write_tiny_vla(dir: &Path, seed: u64) -> Result<FixturePaths> {
     };
     write_safetensors(&paths.m2tok, &manifest::m2tok(&m2), &mut rng, 0.2)?;
 
-    // 100 base tokens + 1 added; the VLA appends 15 specials, 512 state and 128 action tokens.
-    let base = 101;
+    // 259 base tokens + 1 added; the VLA appends 15 specials, 512 state and 128 action tokens.
+    let base = TINY_BASE_TOKENS;
     let vocab = base + SPECIAL_TOKEN_NAMES.len() + 512 + m2.quant_heads * m2.codes;
-    write_text(&paths.tokenizer, &tiny_tokenizer_json(100))?;
+    write_text(&paths.tokenizer, &tiny_tokenizer_json())?;
     let lm = crate::Qwen2Config {
         hidden: 64,
         layers: 2,

@@ -81,3 +81,25 @@ pub fn special_tokens(text: &str, state_bins: u32, action_tokens: u32) -> Result
         action_tokens,
     ))
 }
+
+/// GPT-2's map from bytes to printable characters, the alphabet of byte-level BPE
+/// vocabularies (Qwen's among them): printable Latin-1 bytes map to themselves, the rest
+/// to U+0100 onwards in byte order.
+pub fn byte_level_alphabet() -> [char; 256] {
+    let mut map = ['\0'; 256];
+    let mut next = 256u32;
+    for b in 0..256u32 {
+        let printable = (b'!' as u32..=b'~' as u32).contains(&b)
+            || (0xA1..=0xAC).contains(&b)
+            || (0xAE..=0xFF).contains(&b);
+        let code = if printable {
+            b
+        } else {
+            next += 1;
+            next - 1
+        };
+        map[b as usize] = char::from_u32(code).unwrap_or('\0');
+    }
+    map
+}
+

@@ -80,8 +80,9 @@ fn vla_file_carries_every_config_and_the_tokenizer() {
     let cfg = convert::verify(&o.out).unwrap();
     assert_eq!(cfg.kind, ModelKind::Vla);
     let vla = cfg.vla.as_ref().unwrap();
-    assert_eq!(vla.tokens.bos, 101, "<s> follows the base tokenizer");
-    assert_eq!(vla.tokens.act_base, 101 + 15 + 512);
+    let base = m2tok_weights::fixtures::TINY_BASE_TOKENS as u32;
+    assert_eq!(vla.tokens.bos, base, "<s> follows the base tokenizer");
+    assert_eq!(vla.tokens.act_base, base + 15 + 512);
     assert_eq!(vla.anchor, AnchorMode::None);
     assert_eq!(cfg.vision.as_ref().unwrap().layers, 2);
     let f = ModelFile::open(&o.out).unwrap();

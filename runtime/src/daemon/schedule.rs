@@ -1,0 +1,161 @@
+//! Executing chunks asynchronously: the chunk being played and the one that replaces it.
+//!
+//! Step `k` of a chunk is the target for control tick `capture_tick + k`, where
+//! `capture_tick` is the tick at which its observation was taken. A chunk that arrives at
+//! tick `t` is therefore `t − capture_tick` actions late (the delay counted in consumed
+//! actions, not wall time); its steps before the current tick are in the past and skipped.
+//! With [`Overlap::Switch`] the new chunk takes over at once; with [`Overlap::Blend`] the
+//! first overlapping steps mix the old and new targets with fixed weights.
+
+use super::config::Overlap;
+use m2tok_client::msg::{CHUNK_STEPS, JOINTS};
+
+/// One control target: 14 joint values.
+pub type Target = [f32; JOINTS];
+
+#[derive(Clone, Copy, Debug)]
+struct Playing {
+    actions: [Target; CHUNK_STEPS],
+    capture_tick: u64,
+    obs_seq: u64,
+}
+
+impl Playing {
+    fn at(&self, tick: u64) -> Option<&Target> {
+        tick.checked_sub(self.capture_tick)
+            .and_then(|k| self.actions.get(k as usize))
+    }
+}
+
+/// What happened to an offered chunk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Offer {
+    /// Taken; `delay` actions of it were already in the past.
+    Taken {
+        /// Consumed actions between its observation and its arrival.
+        delay: u64,
+    },
+    /// Every step was already in the past: dropped (a deadline miss).
+    TooLate {
+        /// See `Taken::delay`.
+        delay: u64,
+    },
+    /// Older than the chunk already playing: ignored.
+    Older,
+}
+
+/// Plays chunks at the control rate; allocation-free.
+#[derive(Clone, Debug)]
+pub struct ChunkPlayer {
+    overlap: Overlap,
+    tick: u64,
+    current: Option<Playing>,
+    previous: Option<Playing>,
+    switched_at: u64,
+}
+
+impl ChunkPlayer {
+    /// A player with this overlap policy, at tick 0.
+    pub fn new(overlap: Overlap) -> Self {
+        ChunkPlayer {
+            overlap,
+            tick: 0,
+            current: None,
+            previous: None,
+            switched_at: 0,
+        }
+    }
+
+    /// The tick the next [`ChunkPlayer::next`] call plays.
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    /// Sequence number of the observation behind the chunk playing.
+    pub fn playing_seq(&self) -> Option<u64> {
+        self.current.map(|c| c.obs_seq)
+    }
+
+    /// Offers a new chunk whose observation was captured at `capture_tick`.
+    pub fn offer(&mut self, actions: &[Target; CHUNK_STEPS], obs_seq: u64, capture_tick: u64) -> Offer {
+        if self.current.is_some_and(|c| obs_seq <= c.obs_seq) {
+            return Offer::Older;
+        }
+        let delay = self.tick.saturating_sub(capture_tick);
+        if delay >= CHUNK_STEPS as u64 {
+            return Offer::TooLate { delay };
+        }
+        self.previous = self.current;
+        self.current = Some(Playing {
+            actions: *actions,
+            capture_tick,
+            obs_seq,
+        });
+        self.switched_at = self.tick;
+        Offer::Taken { delay }
+    }
+
+    /// The target of this tick, then advances one tick; `None` once the playing chunk has
+    /// run out (the caller holds).
+    pub fn next(&mut self) -> Option<Target> {
+        let t = self.tick;
+        self.tick += 1;
+        let cur = self.current?;
+        let new = *cur.at(t)?;
+        if let (Overlap::Blend(w), Some(prev)) = (&self.overlap, &self.previous) {
+            let i = (t - self.switched_at) as usize;
+            if let (Some(&wi), Some(old)) = (w.get(i), prev.at(t)) {
+                let mut out = [0.0; JOINTS];
+                for j in 0..JOINTS {
+                    out[j] = wi * new[j] + (1.0 - wi) * old[j];
+                }
+                return Some(out);
+            }
+        }
+        Some(new)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chunk(base: f32) -> [Target; CHUNK_STEPS] {
+        let mut c = [[0.0; JOINTS]; CHUNK_STEPS];
+        for (k, row) in c.iter_mut().enumerate() {
+            *row = [base + k as f32; JOINTS];
+        }
+        c
+    }
+
+    #[test]
+    fn switch_skips_the_past_and_holds_when_out() {
+        let mut p = ChunkPlayer::new(Overlap::Switch);
+        assert_eq!(p.next(), None);
+        // Captured at tick 0, arrives at tick 3: 3 actions late.
+        p.tick = 3;
+        assert_eq!(p.offer(&chunk(100.0), 1, 0), Offer::Taken { delay: 3 });
+        assert_eq!(p.next().unwrap()[0], 103.0);
+        assert_eq!(p.next().unwrap()[0], 104.0);
+        assert_eq!(p.offer(&chunk(0.0), 1, 0), Offer::Older);
+        assert_eq!(p.offer(&chunk(200.0), 2, 5), Offer::Taken { delay: 0 });
+        for k in 0..8 {
+            assert_eq!(p.next().unwrap()[0], 200.0 + k as f32);
+        }
+        assert_eq!(p.next(), None);
+        assert_eq!(p.offer(&chunk(300.0), 3, 1), Offer::TooLate { delay: 13 });
+    }
+
+    #[test]
+    fn blend_mixes_the_overlap_with_fixed_weights() {
+        let mut p = ChunkPlayer::new(Overlap::Blend(vec![0.25, 0.75]));
+        p.offer(&chunk(0.0), 1, 0);
+        p.next();
+        p.next(); // tick 2 next
+        p.offer(&chunk(100.0), 2, 2);
+        // tick 2: old step 2 = 2, new step 0 = 100 → 0.25·100 + 0.75·2
+        assert!((p.next().unwrap()[5] - (25.0 + 1.5)).abs() < 1e-5);
+        assert!((p.next().unwrap()[5] - (0.75 * 101.0 + 0.25 * 3.0)).abs() < 1e-4);
+        assert_eq!(p.next().unwrap()[5], 102.0);
+    }
+}

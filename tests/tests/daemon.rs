@@ -1,0 +1,152 @@
+//! The daemon end to end, in-process, over real iceoryx2 shared memory with the tiny
+//! model: observations in, chunks out equal to the policy's own output for the same
+//! observation, bad input answered with an error flag while serving goes on, a message of
+//! another layout refused, health published, clean stop.
+
+use iceoryx2::prelude::*;
+use m2tok_client::msg::JOINTS;
+use m2tok_client::{Client, ClientError, Header, HealthMsg, Kind, ObservationMsg, service_names};
+use m2tok_runtime::daemon::{self, config::DaemonConfig, error_code};
+use m2tok_runtime::text::TextTokenizer;
+use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
+use m2tok_tests::temp_dir;
+use m2tok_tests::vla::{FRAME, observation, tiny_vla};
+use m2tok_weights::ModelFile;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+fn connect(prefix: &str) -> Client {
+    let t = Instant::now();
+    loop {
+        match Client::connect(prefix) {
+            Ok(c) => return c,
+            Err(ClientError::DaemonAbsent(_)) if t.elapsed() < Duration::from_secs(20) => {
+                std::thread::sleep(Duration::from_millis(20))
+            }
+            Err(e) => panic!("connect: {e}"),
+        }
+    }
+}
+
+#[test]
+fn daemon_serves_chunks_refuses_bad_input_and_stops() {
+    let d = temp_dir("daemon");
+    let model = tiny_vla(&d, "f32", &[]);
+    let prefix = format!("m2tok-daemon-test-{}", std::process::id());
+    let cfg = DaemonConfig::from_json(&format!(
+        r#"{{"model": "{}", "prefix": "{prefix}", "control_hz": 100, "frame_width": {}, "frame_height": {},
+            "threads": 1, "amx": false, "deadline_ms": 5000, "stale_ms": 5000}}"#,
+        model.display(),
+        FRAME.0,
+        FRAME.1
+    ))
+    .unwrap();
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|s| {
+        let daemon = s.spawn(|| daemon::run(&cfg, &stop));
+        let mut client = connect(&prefix);
+
+        // The reference: the same policy in this process.
+        let file = ModelFile::open(&model).unwrap();
+        let opts = PolicyOptions {
+            frame_width: FRAME.0,
+            frame_height: FRAME.1,
+            threads: 1,
+            ..PolicyOptions::default()
+        };
+        let mut policy = Policy::load(&file, opts).unwrap();
+        let tok = TextTokenizer::from_model_file(&file).unwrap();
+        let text = "pick up the cube";
+        let ids = tok.encode(text).unwrap();
+        let (frame, qpos, _) = observation(21, 0);
+        let mut want = vec![0.0; policy.chunk_len()];
+        policy
+            .step(&Observation { frame: &frame, qpos: &qpos, text: &ids }, &mut want)
+            .unwrap();
+
+        let fill = |m: &mut ObservationMsg, q: &[f32]| {
+            m.frame_width = FRAME.0 as u32;
+            m.frame_height = FRAME.1 as u32;
+            m.qpos.copy_from_slice(q);
+            m.instruction[..text.len()].copy_from_slice(text.as_bytes());
+            m.instruction_len = text.len() as u32;
+            m.frame[..frame.len()].copy_from_slice(&frame);
+        };
+        let seq = client.send_observation(|m| fill(m, &qpos)).unwrap();
+        let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
+        assert_eq!(c.error, 0);
+        let got: Vec<f32> = c.actions.iter().flatten().copied().collect();
+        assert_eq!(got, want, "the daemon's chunk differs from the policy's");
+        assert!(c.stage_us[6] > 0.0 && c.published_ns >= c.received_ns);
+
+        // NaN joints: an error chunk, and the daemon keeps serving.
+        let mut bad = qpos.clone();
+        bad[4] = f32::NAN;
+        let seq = client.send_observation(|m| fill(m, &bad)).unwrap();
+        let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
+        assert_eq!(c.error, error_code::BAD_INPUT);
+        let seq = client.send_observation(|m| fill(m, &qpos)).unwrap();
+        let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
+        assert_eq!((c.error, c.actions[0][0]), (0, want[0]));
+
+        // A frame larger than the message allows: refused as a bad message.
+        let seq = client
+            .send_observation(|m| {
+                fill(m, &qpos);
+                m.frame_width = 10_000;
+            })
+            .unwrap();
+        let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
+        assert_eq!(c.error, error_code::BAD_MESSAGE);
+
+        // A publisher with another layout version: its message is refused too.
+        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+        let [obs_name, _, health_name] = service_names(&prefix);
+        let svc = node
+            .service_builder(&obs_name.as_str().try_into().unwrap())
+            .publish_subscribe::<ObservationMsg>()
+            .open()
+            .unwrap();
+        let raw = svc.publisher_builder().create().unwrap();
+        let mut smp = raw.loan_uninit().unwrap();
+        // SAFETY: all-zero bytes are a valid ObservationMsg.
+        let mut smp = unsafe {
+            std::ptr::write_bytes(smp.payload_mut().as_mut_ptr(), 0, 1);
+            smp.assume_init()
+        };
+        let m = smp.payload_mut();
+        fill(m, &qpos);
+        m.seq = 1000;
+        m.header = Header::new(Kind::Observation, ObservationMsg::SIZE);
+        m.header.version += 1;
+        smp.send().unwrap();
+        let c = client.wait_chunk(1000, Duration::from_secs(20)).unwrap();
+        assert_eq!(c.error, error_code::BAD_MESSAGE);
+
+        // Health: heartbeats advance, steps and refusals are counted.
+        let hs = node
+            .service_builder(&health_name.as_str().try_into().unwrap())
+            .publish_subscribe::<HealthMsg>()
+            .open()
+            .unwrap()
+            .subscriber_builder()
+            .create()
+            .unwrap();
+        let t = Instant::now();
+        let mut beats = Vec::new();
+        while beats.len() < 3 && t.elapsed() < Duration::from_secs(10) {
+            if let Some(h) = hs.receive().unwrap() {
+                h.header.check(Kind::Health, HealthMsg::SIZE).unwrap();
+                beats.push(*h.payload());
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(beats.len() >= 2 && beats[1].heartbeat > beats[0].heartbeat);
+        let last = beats.last().unwrap();
+        assert!(last.steps >= 2 && last.bad_inputs >= 3, "{last:?}");
+        let _ = JOINTS;
+
+        stop.store(true, Ordering::Relaxed);
+        daemon.join().unwrap().unwrap();
+    });
+}
