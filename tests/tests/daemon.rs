@@ -61,7 +61,14 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         let (frame, qpos, _) = observation(21, 0);
         let mut want = vec![0.0; policy.chunk_len()];
         policy
-            .step(&Observation { frame: &frame, qpos: &qpos, text: &ids }, &mut want)
+            .step(
+                &Observation {
+                    frame: &frame,
+                    qpos: &qpos,
+                    text: &ids,
+                },
+                &mut want,
+            )
             .unwrap();
 
         let fill = |m: &mut ObservationMsg, q: &[f32]| {

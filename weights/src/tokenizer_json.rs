@@ -102,4 +102,3 @@ pub fn byte_level_alphabet() -> [char; 256] {
     }
     map
 }
-

@@ -60,9 +60,14 @@ fn limits_from(j: &Json) -> Result<ArmLimits, String> {
     let mut l = ArmLimits::piper();
     let arr = |k: &str, dst: &mut [f32; 7]| -> Result<(), String> {
         if let Some(v) = j.get(k) {
-            let a = v.as_array().filter(|a| a.len() == 7).ok_or_else(|| bad(format!("{k} must list 7 numbers")))?;
+            let a = v
+                .as_array()
+                .filter(|a| a.len() == 7)
+                .ok_or_else(|| bad(format!("{k} must list 7 numbers")))?;
             for (d, x) in dst.iter_mut().zip(a) {
-                *d = x.as_f64().ok_or_else(|| bad(format!("{k}: not a number")))? as f32;
+                *d = x
+                    .as_f64()
+                    .ok_or_else(|| bad(format!("{k}: not a number")))? as f32;
             }
         }
         Ok(())
@@ -81,18 +86,31 @@ impl DaemonConfig {
         let num = |k: &str, d: f64| -> Result<f64, String> {
             match j.get(k) {
                 None => Ok(d),
-                Some(v) => v.as_f64().filter(|x| x.is_finite() && *x > 0.0).ok_or_else(|| bad(format!("{k} must be a positive number"))),
+                Some(v) => v
+                    .as_f64()
+                    .filter(|x| x.is_finite() && *x > 0.0)
+                    .ok_or_else(|| bad(format!("{k} must be a positive number"))),
             }
         };
-        let model = j["model"].as_str().ok_or_else(|| bad("model (path) is required"))?;
-        let overlap = match j.get("overlap").and_then(|v| v.as_str()).unwrap_or("switch") {
+        let model = j["model"]
+            .as_str()
+            .ok_or_else(|| bad("model (path) is required"))?;
+        let overlap = match j
+            .get("overlap")
+            .and_then(|v| v.as_str())
+            .unwrap_or("switch")
+        {
             "switch" => Overlap::Switch,
             "blend" => {
                 let w: Vec<f32> = j["blend_weights"]
                     .as_array()
                     .ok_or_else(|| bad("overlap \"blend\" needs blend_weights"))?
                     .iter()
-                    .map(|x| x.as_f64().map(|v| v as f32).filter(|v| (0.0..=1.0).contains(v)))
+                    .map(|x| {
+                        x.as_f64()
+                            .map(|v| v as f32)
+                            .filter(|v| (0.0..=1.0).contains(v))
+                    })
                     .collect::<Option<_>>()
                     .ok_or_else(|| bad("blend_weights must be numbers in [0, 1]"))?;
                 if w.is_empty() || w.len() > 8 {
@@ -104,11 +122,20 @@ impl DaemonConfig {
         };
         let arms = match j.get("arms") {
             None => vec![
-                ArmConfig { iface: None, limits: ArmLimits::piper() },
-                ArmConfig { iface: None, limits: ArmLimits::piper() },
+                ArmConfig {
+                    iface: None,
+                    limits: ArmLimits::piper(),
+                },
+                ArmConfig {
+                    iface: None,
+                    limits: ArmLimits::piper(),
+                },
             ],
             Some(a) => {
-                let a = a.as_array().filter(|a| a.len() == 2).ok_or_else(|| bad("arms must list 2 arms (left, right)"))?;
+                let a = a
+                    .as_array()
+                    .filter(|a| a.len() == 2)
+                    .ok_or_else(|| bad("arms must list 2 arms (left, right)"))?;
                 a.iter()
                     .map(|x| {
                         Ok(ArmConfig {
@@ -121,7 +148,11 @@ impl DaemonConfig {
         };
         let c = DaemonConfig {
             model: PathBuf::from(model),
-            prefix: j.get("prefix").and_then(|v| v.as_str()).unwrap_or("m2tok").to_string(),
+            prefix: j
+                .get("prefix")
+                .and_then(|v| v.as_str())
+                .unwrap_or("m2tok")
+                .to_string(),
             control_hz: num("control_hz", 50.0)?,
             frame_width: num("frame_width", 640.0)? as usize,
             frame_height: num("frame_height", 480.0)? as usize,
@@ -133,7 +164,9 @@ impl DaemonConfig {
             overlap,
             arms,
         };
-        if c.frame_width > m2tok_client::msg::MAX_FRAME_WIDTH || c.frame_height > m2tok_client::msg::MAX_FRAME_HEIGHT {
+        if c.frame_width > m2tok_client::msg::MAX_FRAME_WIDTH
+            || c.frame_height > m2tok_client::msg::MAX_FRAME_HEIGHT
+        {
             return Err(bad("frame size exceeds the message's maximum (640 × 480)"));
         }
         Ok(c)
@@ -147,12 +180,18 @@ mod tests {
     #[test]
     fn defaults_and_errors() {
         let c = DaemonConfig::from_json(r#"{"model": "m.gguf"}"#).unwrap();
-        assert_eq!((c.control_hz, c.prefix.as_str(), c.overlap.clone()), (50.0, "m2tok", Overlap::Switch));
+        assert_eq!(
+            (c.control_hz, c.prefix.as_str(), c.overlap.clone()),
+            (50.0, "m2tok", Overlap::Switch)
+        );
         assert_eq!(c.arms.len(), 2);
         assert!(DaemonConfig::from_json("{}").is_err());
         assert!(DaemonConfig::from_json(r#"{"model": "m", "control_hz": -1}"#).is_err());
         assert!(DaemonConfig::from_json(r#"{"model": "m", "overlap": "blend"}"#).is_err());
-        let b = DaemonConfig::from_json(r#"{"model": "m", "overlap": "blend", "blend_weights": [0.25, 0.5, 0.75]}"#).unwrap();
+        let b = DaemonConfig::from_json(
+            r#"{"model": "m", "overlap": "blend", "blend_weights": [0.25, 0.5, 0.75]}"#,
+        )
+        .unwrap();
         assert_eq!(b.overlap, Overlap::Blend(vec![0.25, 0.5, 0.75]));
         assert!(DaemonConfig::from_json(r#"{"model": "m", "frame_width": 1920}"#).is_err());
         let arms = r#"{"model": "m", "arms": [{"can": "can0", "min": [0,0,0,0,0,0,0], "max": [1,1,1,1,1,1,1]}, {}]}"#;

@@ -18,7 +18,9 @@ use crate::vla::{Observation, Policy, PolicyOptions};
 use config::DaemonConfig;
 use iceoryx2::prelude::*;
 use m2tok_client::msg::{CHUNK_STEPS, JOINTS, STAGES};
-use m2tok_client::{ChunkMsg, Header, HealthMsg, Kind, ObservationMsg, monotonic_ns, service_names};
+use m2tok_client::{
+    ChunkMsg, Header, HealthMsg, Kind, ObservationMsg, monotonic_ns, service_names,
+};
 use schedule::{ChunkPlayer, Offer};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -105,14 +107,8 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
         .publish_subscribe::<ChunkMsg>()
         .open_or_create()
         .map_err(ipc)?;
-    let health_svc = node
-        .service_builder(&name(&health_name)?)
-        .publish_subscribe::<HealthMsg>()
-        .open_or_create()
-        .map_err(ipc)?;
     let observations = obs_svc.subscriber_builder().create().map_err(ipc)?;
     let chunks = chunk_svc.publisher_builder().create().map_err(ipc)?;
-    let health = health_svc.publisher_builder().create().map_err(ipc)?;
     startup.ipc_ms = t2.elapsed().as_secs_f64() * 1e3;
 
     let mut arms = Vec::new();
@@ -149,7 +145,24 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
 
     std::thread::scope(|s| -> Result<(), String> {
         // Control loop.
-        let control = s.spawn(|| control_loop(cfg, &mut arms, &handoff, &stats, &health, &done, start_ns, period_ns));
+        let (health_name, handoff, stats, done, arms) =
+            (&health_name, &handoff, &stats, &done, &mut arms);
+        let control = s.spawn(move || {
+            // iceoryx2 ports stay on the thread that made them: the control loop has its
+            // own node for the health service.
+            let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
+            let health = node
+                .service_builder(&health_name.as_str().try_into().map_err(ipc)?)
+                .publish_subscribe::<HealthMsg>()
+                .open_or_create()
+                .map_err(ipc)?
+                .publisher_builder()
+                .create()
+                .map_err(ipc)?;
+            control_loop(
+                cfg, arms, handoff, stats, &health, done, start_ns, period_ns,
+            )
+        });
 
         // Inference loop (this thread).
         let mut chunk = vec![0.0f32; policy.chunk_len()];
@@ -217,7 +230,9 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
                                     t.m2tok_us as f32,
                                     t.total_us as f32,
                                 ];
-                                for (row, src) in out.actions.iter_mut().zip(chunk.chunks_exact(JOINTS)) {
+                                for (row, src) in
+                                    out.actions.iter_mut().zip(chunk.chunks_exact(JOINTS))
+                                {
                                     row.copy_from_slice(src);
                                 }
                                 stats.steps.fetch_add(1, Ordering::Relaxed);
@@ -262,7 +277,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
 fn clean_dead_nodes() {
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
-            let _ = view.remove_stale_resources();
+            let _ = view.try_remove_stale_resources();
         }
         CallbackProgression::Continue
     });
@@ -298,7 +313,8 @@ fn control_loop(
             std::thread::sleep(Duration::from_nanos(due - now));
         }
         let now = monotonic_ns();
-        jitter[(ticks as usize) % JITTER_RING] = ((now.saturating_sub(due)) / 1000).min(u32::MAX as u64) as u32;
+        jitter[(ticks as usize) % JITTER_RING] =
+            ((now.saturating_sub(due)) / 1000).min(u32::MAX as u64) as u32;
         // A fresh chunk from the inference loop?
         let mut stale = false;
         if let Ok(mut h) = handoff.try_lock()
@@ -314,7 +330,7 @@ fn control_loop(
             }
         }
         let late = last_chunk_ns == 0 || now.saturating_sub(last_chunk_ns) > deadline_ns;
-        let target = match player.next() {
+        let target = match player.advance() {
             Some(t) => {
                 hold_target = t;
                 t

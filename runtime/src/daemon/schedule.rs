@@ -66,7 +66,7 @@ impl ChunkPlayer {
         }
     }
 
-    /// The tick the next [`ChunkPlayer::next`] call plays.
+    /// The tick the next [`ChunkPlayer::advance`] call plays.
     pub fn tick(&self) -> u64 {
         self.tick
     }
@@ -77,7 +77,12 @@ impl ChunkPlayer {
     }
 
     /// Offers a new chunk whose observation was captured at `capture_tick`.
-    pub fn offer(&mut self, actions: &[Target; CHUNK_STEPS], obs_seq: u64, capture_tick: u64) -> Offer {
+    pub fn offer(
+        &mut self,
+        actions: &[Target; CHUNK_STEPS],
+        obs_seq: u64,
+        capture_tick: u64,
+    ) -> Offer {
         if self.current.is_some_and(|c| obs_seq <= c.obs_seq) {
             return Offer::Older;
         }
@@ -97,7 +102,7 @@ impl ChunkPlayer {
 
     /// The target of this tick, then advances one tick; `None` once the playing chunk has
     /// run out (the caller holds).
-    pub fn next(&mut self) -> Option<Target> {
+    pub fn advance(&mut self) -> Option<Target> {
         let t = self.tick;
         self.tick += 1;
         let cur = self.current?;
@@ -131,18 +136,18 @@ mod tests {
     #[test]
     fn switch_skips_the_past_and_holds_when_out() {
         let mut p = ChunkPlayer::new(Overlap::Switch);
-        assert_eq!(p.next(), None);
+        assert_eq!(p.advance(), None);
         // Captured at tick 0, arrives at tick 3: 3 actions late.
         p.tick = 3;
         assert_eq!(p.offer(&chunk(100.0), 1, 0), Offer::Taken { delay: 3 });
-        assert_eq!(p.next().unwrap()[0], 103.0);
-        assert_eq!(p.next().unwrap()[0], 104.0);
+        assert_eq!(p.advance().unwrap()[0], 103.0);
+        assert_eq!(p.advance().unwrap()[0], 104.0);
         assert_eq!(p.offer(&chunk(0.0), 1, 0), Offer::Older);
         assert_eq!(p.offer(&chunk(200.0), 2, 5), Offer::Taken { delay: 0 });
         for k in 0..8 {
-            assert_eq!(p.next().unwrap()[0], 200.0 + k as f32);
+            assert_eq!(p.advance().unwrap()[0], 200.0 + k as f32);
         }
-        assert_eq!(p.next(), None);
+        assert_eq!(p.advance(), None);
         assert_eq!(p.offer(&chunk(300.0), 3, 1), Offer::TooLate { delay: 13 });
     }
 
@@ -150,12 +155,12 @@ mod tests {
     fn blend_mixes_the_overlap_with_fixed_weights() {
         let mut p = ChunkPlayer::new(Overlap::Blend(vec![0.25, 0.75]));
         p.offer(&chunk(0.0), 1, 0);
-        p.next();
-        p.next(); // tick 2 next
+        p.advance();
+        p.advance(); // tick 2 next
         p.offer(&chunk(100.0), 2, 2);
         // tick 2: old step 2 = 2, new step 0 = 100 → 0.25·100 + 0.75·2
-        assert!((p.next().unwrap()[5] - (25.0 + 1.5)).abs() < 1e-5);
-        assert!((p.next().unwrap()[5] - (0.75 * 101.0 + 0.25 * 3.0)).abs() < 1e-4);
-        assert_eq!(p.next().unwrap()[5], 102.0);
+        assert!((p.advance().unwrap()[5] - (25.0 + 1.5)).abs() < 1e-5);
+        assert!((p.advance().unwrap()[5] - (0.75 * 101.0 + 0.25 * 3.0)).abs() < 1e-4);
+        assert_eq!(p.advance().unwrap()[5], 102.0);
     }
 }
