@@ -259,14 +259,22 @@ mod imp {
         let (rows, panel) = rest.split_at_mut(NB * kp);
         let panel = &mut panel[..NB * kp];
 
-        // Activations to bf16, zero-padded to whole tiles.
+        // Activations to bf16, zero-padded to whole tiles, laid out tile by tile: tile
+        // (row block ib, k-step t) is 16 rows × 32 values, contiguous (1 KiB), so every
+        // tile load reads one contiguous block instead of 16 rows a whole row apart.
+        let steps = kp / KB;
         for i in 0..mp {
-            let dst = &mut a[i * kp..(i + 1) * kp];
+            let row = &mut rows[..kp];
             if i < m {
-                crate::elementwise::f32_to_bf16_slice(isa, &x[i * k..(i + 1) * k], &mut dst[..k]);
-                dst[k..].fill(0);
+                crate::elementwise::f32_to_bf16_slice(isa, &x[i * k..(i + 1) * k], &mut row[..k]);
+                row[k..].fill(0);
             } else {
-                dst.fill(0);
+                row.fill(0);
+            }
+            let (ib, r) = (i / 16, i % 16);
+            for t in 0..steps {
+                let at = (ib * steps + t) * 512 + r * KB;
+                a[at..at + KB].copy_from_slice(&row[t * KB..(t + 1) * KB]);
             }
         }
 
@@ -304,7 +312,7 @@ mod imp {
             let mut i0 = 0;
             while i0 < m {
                 let mv = (m - i0).min(MB);
-                let sa = kp * 2;
+                let sa = 64usize;
                 // SAFETY: every tile read lies inside `a` (mp × kp) or `panel` (kp × NB), and
                 // every store inside `cbuf` (MB × NB f32, row stride NB * 4 bytes).
                 unsafe {
@@ -316,8 +324,8 @@ mod imp {
                         options(nostack)
                     );
                     for t in 0..kp / KB {
-                        let a0 = a.as_ptr().add(i0 * kp + t * KB);
-                        let a1 = a0.add(16 * kp);
+                        let a0 = a.as_ptr().add(((i0 / 16) * steps + t) * 512);
+                        let a1 = a.as_ptr().add(((i0 / 16 + 1) * steps + t) * 512);
                         let b0 = panel.as_ptr().add(t * 2 * 512);
                         let b1 = b0.add(512);
                         asm!(
