@@ -27,6 +27,8 @@ cargo build -q --release -p m2tok-weights -p m2tok-runtime
 (cd tools && ../.venv/bin/python -m m2tok.test_vq ../target/release ../target/test_vq) | tee -a target/test-python.log
 # The Rust text tokenizer against transformers' on Qwen's tokenizer.json.
 (cd tools && ../.venv/bin/python -m vla.test_text_tokenizer ../target/release) 2>/dev/null | tee -a target/test-python.log
+# The daemon with the Python client: layouts, chunks equal to the policy's, bad input, a dead client.
+(cd tools && ../.venv/bin/python -m client.test_client ../target/release ../target/test_client) 2>/dev/null | tee -a target/test-python.log
 # The Rust policy against transformers' Qwen2 + SigLIP (tiny random weights), stage by stage.
 (cd tools && ../.venv/bin/python -m vla.compare_rust --bin ../target/release --obs 8 \
     --out ../target/vla_compare.md) 2>/dev/null | tee -a target/test-python.log
