@@ -1,22 +1,33 @@
 #!/usr/bin/env bash
-# The main job on the built-in default, until the daemon exists: build, make the demo
-# model (tiny random checkpoints in the released layouts), convert it with mixed
-# weight types, verify and list it, run policy steps on it, then print the kernel benchmark table on the real
-# model shapes (also written to target/kernels.md).
+# The main job on the built-in default: the policy daemon on the demo model (tiny random
+# checkpoints in the released layouts, converted with mixed weight types) and a simulated
+# robot (gym-aloha's MuJoCo TransferCube scene) in closed loop over shared memory. Prints
+# per-stage latency (median, p99), IPC latency, missed deadlines, and the daemon's
+# control-tick lateness. With random weights the robot does not solve the task: this
+# proves the plumbing (frames in, chunks out, timing, no drops).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-tools/setup.sh
+tools/setup.sh --sim
 
 demo=target/demo
-bin=target/release/m2tok-model
-$bin fixtures "$demo" 1
-$bin convert --m2tok "$demo/m2tok.safetensors" --lm "$demo/lm" --vision "$demo/vision" \
+bin=target/release
+$bin/m2tok-model fixtures "$demo" 1 >/dev/null
+$bin/m2tok-model convert --m2tok "$demo/m2tok.safetensors" --lm "$demo/lm" --vision "$demo/vision" \
     --projectors "$demo/projectors.safetensors" --tokenizer "$demo/tokenizer.json" \
     --out "$demo/demo-vla.gguf" --type lm=q8_0 --type vision=bf16
-$bin verify "$demo/demo-vla.gguf"
-$bin inspect "$demo/demo-vla.gguf" > "$demo/inspect.txt"
-head -n 12 "$demo/inspect.txt"
-# The policy step on the demo model: a 640×480 frame, 14 joints and an instruction in,
-# an 8 × 14 chunk out; per-stage median and p99 over 20 steps.
-target/release/m2tok-policy bench "$demo/demo-vla.gguf" --steps 20
-target/release/kernels --out target/kernels.md
+$bin/m2tok-model verify "$demo/demo-vla.gguf"
+
+prefix="m2tok-demo-$$"
+cat > "$demo/m2tokd.json" <<JSON
+{"model": "$demo/demo-vla.gguf", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
+ "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch"}
+JSON
+$bin/m2tokd "$demo/m2tokd.json" 2> "$demo/m2tokd.log" &
+daemon=$!
+trap 'kill -INT $daemon 2>/dev/null || true' EXIT
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" --episodes 2 --steps 250 \
+    --json "$demo/closed_loop.json" 2> >(grep -v -e GLFW -e warnings.warn -e "config" >&2)
+kill -INT $daemon
+wait $daemon || true
+trap - EXIT
+grep -e "ready in" -e "control ticks" "$demo/m2tokd.log"

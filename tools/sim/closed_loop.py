@@ -1,0 +1,165 @@
+#!/usr/bin/env python3
+"""The simulated robot in closed loop with the daemon: gym-aloha's MuJoCo TransferCube
+scene (joint space, 50 Hz) publishes its top camera frame (640×480) and joint state
+through the Python client, and applies the chunks it gets back, asynchronously: while a
+chunk plays out at the control rate the next observation is already being served; a
+chunk that arrives `d` ticks after its observation is entered at its step `d`.
+
+Reports per episode: success (reward 4 at the final step), chunks received, deadline
+misses (a chunk whose steps were all in the past on arrival, or no chunk at all when the
+playing one ran out), observation-to-chunk latency, the daemon's per-stage times, and
+IPC time. With the demo model this proves the plumbing; success needs a trained policy.
+
+usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--prefix m2tok] [--episodes 2]
+       [--steps 200] [--instruction TEXT] [--seed 0] [--json OUT.json]
+"""
+import argparse
+import collections
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from dm_control import mujoco
+from dm_control.rl import control
+from gym_aloha.constants import ASSETS_DIR, DT
+import gym_aloha.tasks.sim as joint_sim
+from gym_aloha import utils
+from gym_aloha.tasks.sim import TransferCubeTask
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from client.m2tok_client import Client, DaemonAbsent  # noqa: E402
+
+# Joint ranges of the ViperX arms in the scene (rad; grippers normalised 0..1): the robot
+# side clips what it is sent, as a driver would.
+LOW = np.array([-3.14, -1.85, -1.76, -3.14, -1.87, -3.14, 0.0] * 2)
+HIGH = np.array([3.14, 1.26, 1.61, 3.14, 2.23, 3.14, 1.0] * 2)
+STAGES = ["preprocess", "vision", "projector", "prefill", "decode", "m2tok", "total"]
+
+
+class FastTask(TransferCubeTask):
+    """The joint-space task without its three per-step renders: the loop renders the top
+    camera only when it sends an observation."""
+
+    def get_observation(self, physics):
+        o = collections.OrderedDict()
+        o["qpos"] = self.get_qpos(physics)
+        o["env_state"] = self.get_env_state(physics)
+        return o
+
+
+def make_env(seed):
+    joint_sim.BOX_POSE[0] = utils.sample_box_pose(seed)  # the cube's pose for this episode
+    physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / "bimanual_viperx_transfer_cube.xml"))
+    physics.model.vis.quality.shadowsize = 0  # rendering is the slow part: no shadows
+    task = FastTask(random=seed)
+    return control.Environment(physics, task, time_limit=float("inf"), control_timestep=DT,
+                               n_sub_steps=None, flat_observation=False), physics
+
+
+def connect(prefix, timeout):
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return Client(prefix)
+        except DaemonAbsent:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.1)
+
+
+def pct(v, q):
+    return float(np.percentile(v, q)) if len(v) else float("nan")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--prefix", default="m2tok")
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--instruction", default="transfer the cube to the other arm")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--connect-timeout", type=float, default=60)
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    client = connect(a.prefix, a.connect_timeout)
+    period = DT  # 50 Hz
+    results = []
+    latency_ms, ipc_in_us, ipc_out_us, stage = [], [], [], {s: [] for s in STAGES}
+    for ep in range(a.episodes):
+        env, physics = make_env(a.seed + ep)
+        ts = env.reset()
+        qpos = np.asarray(ts.observation["qpos"], np.float32)
+        playing, play_from, sent_tick = None, 0, {}
+        chunks = misses = 0
+        pending = None
+        t0 = time.monotonic()
+        reward = 0
+        render_s = []
+        for tick in range(a.steps):
+            due = t0 + tick * period
+            now = time.monotonic()
+            if now < due:
+                time.sleep(due - now)
+            if pending is None:
+                tr = time.perf_counter()
+                frame = physics.render(height=480, width=640, camera_id="top")
+                render_s.append(time.perf_counter() - tr)
+                pending = client.send_observation(frame, qpos, a.instruction)
+                sent_tick[pending] = tick
+            c = client.latest_chunk()
+            if c is not None and c.obs_seq == pending:
+                pending = None
+                if c.error == 0:
+                    recv = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+                    delay = tick - sent_tick[c.obs_seq]
+                    chunks += 1
+                    latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
+                    ipc_in_us.append((c.received_ns - c.obs_capture_ns) / 1e3)
+                    ipc_out_us.append((recv - c.published_ns) / 1e3)
+                    for i, s in enumerate(STAGES):
+                        stage[s].append(c.stage_us[i] / 1e3)
+                    if delay < 8:
+                        playing, play_from = np.ctypeslib.as_array(c.actions).copy(), tick - delay
+                    else:
+                        misses += 1
+            k = tick - play_from
+            if playing is not None and k < 8:
+                action = np.clip(playing[k], LOW, HIGH)
+            else:
+                if playing is not None and k == 8:
+                    misses += 1  # ran out before the next chunk arrived
+                action = np.clip(qpos, LOW, HIGH)  # hold
+            ts = env.step(action)
+            qpos = np.asarray(ts.observation["qpos"], np.float32)
+            reward = ts.reward or 0
+        wall = time.monotonic() - t0
+        res = {"episode": ep, "success": bool(reward == 4), "final_reward": float(reward), "ticks": a.steps,
+               "chunks": chunks, "misses": misses, "wall_s": round(wall, 2),
+               "render_ms_p50": round(1e3 * pct(render_s, 50), 1)}
+        results.append(res)
+        print(f"episode {ep}: {'success' if res['success'] else 'no success'} (final reward {reward}), "
+              f"{a.steps} ticks in {wall:.1f} s, {chunks} chunks, {misses} deadline misses, "
+              f"render {res['render_ms_p50']} ms", flush=True)
+    summary = {
+        "episodes": results,
+        "observation_to_chunk_ms": {"p50": pct(latency_ms, 50), "p99": pct(latency_ms, 99)},
+        "ipc_in_us": {"p50": pct(ipc_in_us, 50), "p99": pct(ipc_in_us, 99)},
+        "ipc_out_us": {"p50": pct(ipc_out_us, 50), "p99": pct(ipc_out_us, 99)},
+        "stages_ms": {s: {"p50": pct(v, 50), "p99": pct(v, 99)} for s, v in stage.items()},
+    }
+    print("| stage | median ms | p99 ms |\n|---|---|---|")
+    for s in STAGES:
+        print(f"| {s} | {summary['stages_ms'][s]['p50']:.2f} | {summary['stages_ms'][s]['p99']:.2f} |")
+    print(f"observation → chunk: p50 {summary['observation_to_chunk_ms']['p50']:.2f} ms, "
+          f"p99 {summary['observation_to_chunk_ms']['p99']:.2f} ms; IPC observation in p50 "
+          f"{summary['ipc_in_us']['p50']:.0f} µs / p99 {summary['ipc_in_us']['p99']:.0f} µs, chunk out p50 "
+          f"{summary['ipc_out_us']['p50']:.0f} µs / p99 {summary['ipc_out_us']['p99']:.0f} µs; "
+          f"deadline misses {sum(r['misses'] for r in results)}")
+    if a.json:
+        a.json.write_text(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()
