@@ -9,3 +9,33 @@ pub fn temp_dir(name: &str) -> std::path::PathBuf {
 }
 
 pub mod vla;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+/// A global allocator that counts allocations (and reallocations) and forwards them to
+/// the system allocator. A test binary installs it with
+/// `#[global_allocator] static A: m2tok_tests::Counting = m2tok_tests::Counting;`.
+pub struct Counting;
+
+// SAFETY: forwards to the system allocator, only counting calls.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+/// Allocations counted so far in this process.
+pub fn allocations() -> usize {
+    ALLOCS.load(Ordering::SeqCst)
+}

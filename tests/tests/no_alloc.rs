@@ -10,29 +10,9 @@ use m2tok_kernels::matmul::{self, amx};
 use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{Isa, Matrix, WeightData, activation, elementwise, norm, rope, softmax};
 use m2tok_runtime::{Arena, ArenaLayout};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
 
 #[test]
 fn kernels_pool_and_arena_do_not_allocate_per_call() {
@@ -192,11 +172,11 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
     };
     // Warm-up call (first-use initialisation may allocate), then count.
     run();
-    let before = ALLOCS.load(Ordering::SeqCst);
+    let before = m2tok_tests::allocations();
     for _ in 0..200 {
         run();
     }
-    let after = ALLOCS.load(Ordering::SeqCst);
+    let after = m2tok_tests::allocations();
     assert_eq!(
         after - before,
         0,

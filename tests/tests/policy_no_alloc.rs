@@ -6,29 +6,9 @@ use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
 use m2tok_tests::temp_dir;
 use m2tok_tests::vla::{FRAME, observation, tiny_vla};
 use m2tok_weights::ModelFile;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
 
 #[test]
 fn policy_steps_do_not_allocate() {
@@ -67,7 +47,7 @@ fn policy_steps_do_not_allocate() {
                 .unwrap();
             };
             step(&mut p, 0, &mut chunk); // warm-up
-            let before = ALLOCS.load(Ordering::SeqCst);
+            let before = m2tok_tests::allocations();
             for i in 0..40 {
                 step(&mut p, i, &mut chunk);
                 // Refused input allocates nothing either.
@@ -82,7 +62,7 @@ fn policy_steps_do_not_allocate() {
                 );
                 assert!(r.is_err());
             }
-            let after = ALLOCS.load(Ordering::SeqCst);
+            let after = m2tok_tests::allocations();
             assert_eq!(
                 after - before,
                 0,
@@ -90,4 +70,63 @@ fn policy_steps_do_not_allocate() {
             );
         }
     }
+
+    // The Piper output: safety filter + four frames per tick, feedback polling.
+    let mut fds = [0; 2];
+    // SAFETY: socketpair writes two new descriptors into `fds`.
+    let r = unsafe { libc::socketpair(libc::AF_UNIX, libc::SOCK_SEQPACKET, 0, fds.as_mut_ptr()) };
+    assert_eq!(r, 0, "socketpair");
+    use std::os::fd::FromRawFd;
+    // SAFETY: fresh descriptors, owned from here on.
+    let (a, b) = unsafe {
+        (
+            std::os::fd::OwnedFd::from_raw_fd(fds[0]),
+            std::os::fd::OwnedFd::from_raw_fd(fds[1]),
+        )
+    };
+    let mut arm = m2tok_runtime::robot::PiperArm::on_socket(
+        socketcan::CanSocket::from(a),
+        "pair",
+        m2tok_runtime::robot::ArmLimits::piper(),
+    )
+    .unwrap();
+    let fake = socketcan::CanSocket::from(b);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let drain = std::thread::spawn(move || {
+        use socketcan::Socket;
+        let mut n = 0u64;
+        loop {
+            match fake.read_frame_timeout(std::time::Duration::from_millis(50)) {
+                Ok(_) => n += 1,
+                // Stop only once everything sent has been read.
+                Err(_) if stop2.load(std::sync::atomic::Ordering::Relaxed) => return n,
+                Err(_) => {}
+            }
+        }
+    });
+    let mut target = [0.0f32, 1.0, -1.0, 0.0, 0.0, 0.0, 0.5];
+    arm.tick(&target, false, false).unwrap();
+    let before = m2tok_tests::allocations();
+    for i in 0..2000 {
+        target[0] = (i as f32 * 0.01).sin();
+        // A full queue (the fake falling behind on a loaded machine) is a transient,
+        // reported error: wait and send the tick again.
+        while let Err(e) = arm.tick(&target, false, false) {
+            assert!(
+                matches!(e, m2tok_runtime::robot::RobotError::TxFull { .. }),
+                "{e}"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        arm.poll_feedback().unwrap();
+        if i % 10 == 0 {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+    }
+    let after = m2tok_tests::allocations();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let received = drain.join().unwrap();
+    assert_eq!(after - before, 0, "allocations in 2000 Piper ticks");
+    assert!(received >= 4 * 2000, "the fake arm got {received} frames");
 }

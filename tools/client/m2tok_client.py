@@ -132,3 +132,16 @@ class Client:
                 return c
             time.sleep(0.0002)
         raise TimeoutError(f"no chunk for observation {seq} within {timeout} s")
+
+
+def connect(prefix="m2tok", timeout=30.0):
+    """A Client, retrying while the daemon is still starting; DaemonAbsent after `timeout` s."""
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return Client(prefix)
+        except DaemonAbsent:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.05)
+

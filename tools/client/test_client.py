@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from client.m2tok_client import ChunkMsg, Client, DaemonAbsent, Header, HealthMsg, ObservationMsg
+from client.m2tok_client import ChunkMsg, Client, DaemonAbsent, Header, HealthMsg, ObservationMsg, connect
 
 
 def check_layout(bin_dir):
@@ -43,17 +43,6 @@ def check_layout(bin_dir):
             assert (field.offset, field.size) == (r["offset"], r["size"]), f"{name}: {field.offset}/{field.size} vs {r}"
         n += 1
     print(f"layout: {n} fields and sizes equal to the Rust messages")
-
-
-def connect(prefix, timeout=30.0):
-    end = time.monotonic() + timeout
-    while True:
-        try:
-            return Client(prefix)
-        except DaemonAbsent:
-            if time.monotonic() > end:
-                raise
-            time.sleep(0.05)
 
 
 DEAD_CLIENT = """

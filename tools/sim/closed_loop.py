@@ -29,7 +29,7 @@ from gym_aloha import utils
 from gym_aloha.tasks.sim import TransferCubeTask
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from client.m2tok_client import Client, DaemonAbsent  # noqa: E402
+from client.m2tok_client import connect  # noqa: E402
 
 # Joint ranges of the ViperX arms in the scene (rad; grippers normalised 0..1): the robot
 # side clips what it is sent, as a driver would.
@@ -56,17 +56,6 @@ def make_env(seed):
     task = FastTask(random=seed)
     return control.Environment(physics, task, time_limit=float("inf"), control_timestep=DT,
                                n_sub_steps=None, flat_observation=False), physics
-
-
-def connect(prefix, timeout):
-    end = time.monotonic() + timeout
-    while True:
-        try:
-            return Client(prefix)
-        except DaemonAbsent:
-            if time.monotonic() > end:
-                raise
-            time.sleep(0.1)
 
 
 def pct(v, q):

@@ -21,6 +21,7 @@
 use super::ARM_DOF;
 use super::safety::{ArmLimits, HoldReason, SafetyFilter, TickOutcome};
 use socketcan::{CanFrame, CanSocket, EmbeddedFrame, Frame, Socket, StandardId};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Frame ids.
@@ -57,10 +58,17 @@ pub enum RobotError {
     /// The CAN bus failed (interface down, peer gone); nothing was sent.
     #[error("CAN bus {iface}: {source}")]
     Bus {
-        /// Interface name.
-        iface: String,
+        /// Interface name (shared, so reporting an error allocates nothing).
+        iface: Arc<str>,
         /// The I/O error.
         source: std::io::Error,
+    },
+    /// The interface's transmit queue is full (a transient condition: the frame was not
+    /// sent; the next tick sends fresh targets).
+    #[error("CAN bus {iface}: transmit queue full, frame dropped")]
+    TxFull {
+        /// Interface name.
+        iface: Arc<str>,
     },
     /// A configuration value is unusable.
     #[error("robot config: {0}")]
@@ -160,7 +168,7 @@ impl PiperFeedback {
 /// One Piper arm on one CAN interface, behind its safety filter.
 pub struct PiperArm {
     sock: CanSocket,
-    iface: String,
+    iface: Arc<str>,
     filter: SafetyFilter,
     gripper_max_mm: f32,
     effort_mnm: u16,
@@ -172,7 +180,7 @@ impl PiperArm {
     /// Opens the arm on interface `iface` (e.g. `can0`).
     pub fn open(iface: &str, limits: ArmLimits) -> Result<Self, RobotError> {
         let sock = CanSocket::open(iface).map_err(|e| RobotError::Bus {
-            iface: iface.to_string(),
+            iface: iface.into(),
             source: e,
         })?;
         Self::on_socket(sock, iface, limits)
@@ -183,12 +191,12 @@ impl PiperArm {
     pub fn on_socket(sock: CanSocket, name: &str, limits: ArmLimits) -> Result<Self, RobotError> {
         limits.validate().map_err(RobotError::Config)?;
         sock.set_nonblocking(true).map_err(|e| RobotError::Bus {
-            iface: name.to_string(),
+            iface: name.into(),
             source: e,
         })?;
         Ok(PiperArm {
             sock,
-            iface: name.to_string(),
+            iface: name.into(),
             filter: SafetyFilter::new(limits),
             gripper_max_mm: 70.0,
             effort_mnm: 1000,
@@ -198,9 +206,18 @@ impl PiperArm {
     }
 
     fn send(&mut self, f: &CanFrame) -> Result<(), RobotError> {
-        self.sock.write_frame(f).map_err(|e| RobotError::Bus {
-            iface: self.iface.clone(),
-            source: e,
+        self.sock.write_frame(f).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::WouldBlock || e.raw_os_error() == Some(libc::ENOBUFS)
+            {
+                RobotError::TxFull {
+                    iface: self.iface.clone(),
+                }
+            } else {
+                RobotError::Bus {
+                    iface: self.iface.clone(),
+                    source: e,
+                }
+            }
         })?;
         self.sent += 1;
         Ok(())
