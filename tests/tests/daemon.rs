@@ -42,8 +42,17 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
     ))
     .unwrap();
     let stop = AtomicBool::new(false);
+    /// Stops the daemon when the test body ends, also by a failed assertion (the scope
+    /// would otherwise wait for the daemon thread for ever).
+    struct StopOnDrop<'a>(&'a AtomicBool);
+    impl Drop for StopOnDrop<'_> {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Relaxed);
+        }
+    }
     std::thread::scope(|s| {
         let daemon = s.spawn(|| daemon::run(&cfg, &stop));
+        let _stop = StopOnDrop(&stop);
         let mut client = connect(&prefix);
 
         // The reference: the same policy in this process.
