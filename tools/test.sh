@@ -17,7 +17,7 @@ cargo test --workspace 2>&1 | tee target/test-rust.log
 cargo build -q -p m2tok-weights --bin m2tok-model
 .venv/bin/python tools/check_gguf.py target/debug/m2tok-model target/check_gguf | tee target/test-python.log
 # The Rust M²Tok against the PyTorch reference on the same weights (tiny and released widths).
-cargo build -q --release -p m2tok-weights -p m2tok-runtime
+cargo build -q --release -p m2tok-weights -p m2tok-runtime -p m2tok-client
 (cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_tiny) | tee -a target/test-python.log
 (cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_released --released --chunks 64) | tee -a target/test-python.log
 # The trainer: two DDP processes (gloo) follow the one-process loss curve.
