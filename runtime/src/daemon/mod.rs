@@ -69,7 +69,7 @@ pub struct Startup {
     pub ipc_ms: f64,
 }
 
-/// Runs the daemon until `stop` is set or the process is asked to terminate.
+/// Runs the daemon until `stop` is set (m2tokd sets it on SIGINT/SIGTERM).
 pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
     let t0 = Instant::now();
     let file = m2tok_weights::ModelFile::open(&cfg.model).map_err(|e| e.to_string())?;
@@ -93,7 +93,12 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
     startup.policy_ms = t1.elapsed().as_secs_f64() * 1e3;
 
     let t2 = Instant::now();
-    let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
+    // Termination is the caller's `stop` flag (m2tokd sets it from SIGINT/SIGTERM):
+    // iceoryx2's own signal check (`Node::wait`) allocates on every call.
+    let node = NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(ipc)?;
     let [obs_name, chunk_name, health_name] = service_names(&cfg.prefix);
     let name = |n: &str| -> Result<ServiceName, String> { n.try_into().map_err(ipc) };
     let obs_svc = node
@@ -150,7 +155,10 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
         let control = s.spawn(move || {
             // iceoryx2 ports stay on the thread that made them: the control loop has its
             // own node for the health service.
-            let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
+            let node = NodeBuilder::new()
+                .signal_handling_mode(SignalHandlingMode::Disabled)
+                .create::<ipc::Service>()
+                .map_err(ipc)?;
             let health = node
                 .service_builder(&health_name.as_str().try_into().map_err(ipc)?)
                 .publish_subscribe::<HealthMsg>()
@@ -170,7 +178,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
         let mut last_text = [0u8; m2tok_client::msg::MAX_INSTRUCTION_BYTES];
         let mut last_len = usize::MAX;
         let mut last_clean = Instant::now();
-        while !stop.load(Ordering::Relaxed) && node.wait(Duration::ZERO).is_ok() {
+        while !stop.load(Ordering::Relaxed) {
             // The newest observation; older ones are dropped unprocessed.
             let mut newest = None;
             while let Ok(Some(sample)) = observations.receive() {
