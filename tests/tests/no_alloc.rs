@@ -108,35 +108,16 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
             mask: &mask,
             causal_offset: Some(18),
         };
-        attention::attention(
-            isa,
-            &shape,
-            &AttnInputs {
-                q: &q,
-                k: &kc,
-                v: &kc,
-                kv: KvLayout::packed(&shape),
-                vis,
-                scale: 0.25,
-            },
-            &mut ao,
-        )
-        .unwrap();
-        attention::attention_gemm(
-            isa,
-            &shape,
-            &AttnInputs {
-                q: &q,
-                k: &kc,
-                v: &kc,
-                kv: KvLayout::packed(&shape),
-                vis,
-                scale: 0.25,
-            },
-            &mut ao,
-            &mut attn_scratch,
-        )
-        .unwrap();
+        let inp = AttnInputs {
+            q: &q,
+            k: &kc,
+            v: &kc,
+            kv: KvLayout::packed(&shape),
+            vis,
+            scale: 0.25,
+        };
+        attention::attention(isa, &shape, &inp, &mut ao).unwrap();
+        attention::attention_gemm(isa, &shape, &inp, &mut ao, &mut attn_scratch).unwrap();
         codebook::l2_normalize_rows(isa, &mut books, 16).unwrap();
         codebook::nearest_codes_gemm(
             isa,
