@@ -7,7 +7,7 @@
 
 use crate::cpu::Isa;
 use crate::dispatch::simd_dispatch;
-use crate::error::{KernelError, check};
+use crate::error::{KernelError, check, check_len};
 use crate::simd::{self, Simd};
 
 /// Sizes of one attention call.
@@ -255,6 +255,16 @@ fn check_args(
     inp: &AttnInputs<'_>,
     out: &[f32],
 ) -> Result<(), KernelError> {
+    check_inputs(kernel, shape, inp, Some(out.len()))
+}
+
+/// [`check_args`] with the output's length checked only when given.
+fn check_inputs(
+    kernel: &'static str,
+    shape: &AttnShape,
+    inp: &AttnInputs<'_>,
+    out_len: Option<usize>,
+) -> Result<(), KernelError> {
     let AttnInputs {
         q, k, v, kv, vis, ..
     } = *inp;
@@ -283,7 +293,7 @@ fn check_args(
     )?;
     check(
         kernel,
-        q_len == Some(out.len()),
+        out_len.is_none_or(|n| q_len == Some(n)),
         "out is not [n_q, heads, head_dim]",
     )?;
     let last = (n_kv - 1)
@@ -352,7 +362,53 @@ pub fn attention_gemm(
     out: &mut [f32],
     scratch: &mut [f32],
 ) -> Result<(), KernelError> {
+    let mut product = |w: &crate::matmul::Matrix<'_>, x: &[f32], m: usize, y: &mut [f32]| {
+        crate::matmul::matmul(isa, w, x, m, None, y)
+    };
+    attention_gemm_with(isa, shape, inp, out, scratch, &mut product)
+}
+
+/// A matrix product `y = x · wᵀ` for `m` rows of `x`, as [`crate::matmul::matmul`] computes
+/// it; [`attention_gemm_with`] takes one so callers can supply threads or AMX.
+pub type Product<'p> = dyn FnMut(&crate::matmul::Matrix<'_>, &[f32], usize, &mut [f32]) -> Result<(), KernelError>
+    + 'p;
+
+/// [`attention_gemm`] with the two products per KV head done by `product` (for example a
+/// threaded or AMX product); everything else is the same code.
+pub fn attention_gemm_with(
+    isa: Isa,
+    shape: &AttnShape,
+    inp: &AttnInputs<'_>,
+    out: &mut [f32],
+    scratch: &mut [f32],
+    product: &mut Product<'_>,
+) -> Result<(), KernelError> {
     check_args("attention_gemm", shape, inp, out)?;
+    attention_gemm_heads(isa, shape, inp, 0..shape.kv_heads, out, scratch, product)
+}
+
+/// [`attention_gemm_with`] for the KV heads `kv_heads` only (so threads can split the
+/// heads): `out` is `[n_q, kv_heads.len() · group · head_dim]`, the columns of the query
+/// heads of those KV heads, which for all KV heads is the whole `[n_q, heads, head_dim]`.
+pub fn attention_gemm_heads(
+    isa: Isa,
+    shape: &AttnShape,
+    inp: &AttnInputs<'_>,
+    kv_heads: std::ops::Range<usize>,
+    out: &mut [f32],
+    scratch: &mut [f32],
+    product: &mut Product<'_>,
+) -> Result<(), KernelError> {
+    const K: &str = "attention_gemm";
+    check_inputs(K, shape, inp, None)?;
+    check(
+        K,
+        kv_heads.end <= shape.kv_heads,
+        "KV heads outside the shape",
+    )?;
+    let group = shape.heads / shape.kv_heads;
+    let width = kv_heads.len() * group * shape.head_dim;
+    check_len(K, "out", out.len(), shape.n_q * width)?;
     let AttnInputs {
         q,
         k,
@@ -361,22 +417,22 @@ pub fn attention_gemm(
         vis,
         scale,
     } = *inp;
-    crate::error::check_scratch("attention_gemm", scratch.len(), gemm_scratch_len(shape))?;
+    crate::error::check_scratch(K, scratch.len(), gemm_scratch_len(shape))?;
     let AttnShape {
         n_q,
         n_kv,
         heads,
-        kv_heads,
         head_dim: d,
+        ..
     } = *shape;
-    let group = heads / kv_heads;
+    let first = kv_heads.start;
     let rows = n_q * group;
     let (qg, rest) = scratch.split_at_mut(rows * d);
     let (kg, rest) = rest.split_at_mut(n_kv * d);
     let (vt, rest) = rest.split_at_mut(n_kv * d);
     let (sc, rest) = rest.split_at_mut(rows * n_kv);
     let og = &mut rest[..rows * d];
-    for g in 0..kv_heads {
+    for g in kv_heads {
         // Row r = i * group + hh holds query position i of query head g * group + hh.
         for i in 0..n_q {
             for hh in 0..group {
@@ -396,7 +452,7 @@ pub fn attention_gemm(
             }
         }
         let km = crate::matmul::Matrix::f32(kg, n_kv, d)?;
-        crate::matmul::matmul(isa, &km, qg, rows, None, sc)?;
+        product(&km, qg, rows, sc)?;
         for r in 0..rows {
             let (end, mask) = vis.keys(r / group, n_kv);
             let row = &mut sc[r * n_kv..(r + 1) * n_kv];
@@ -430,11 +486,11 @@ pub fn attention_gemm(
             }
         }
         let vm = crate::matmul::Matrix::f32(vt, d, n_kv)?;
-        crate::matmul::matmul(isa, &vm, sc, rows, None, og)?;
+        product(&vm, sc, rows, og)?;
         for i in 0..n_q {
             for hh in 0..group {
-                let h = g * group + hh;
-                out[(i * heads + h) * d..][..d].copy_from_slice(&og[(i * group + hh) * d..][..d]);
+                let h = (g - first) * group + hh;
+                out[i * width + h * d..][..d].copy_from_slice(&og[(i * group + hh) * d..][..d]);
             }
         }
     }

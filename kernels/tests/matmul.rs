@@ -210,6 +210,8 @@ fn amx_bf16_matches_rounded_reference() {
         (64, 32, 896, DType::BF16),
         (5, 17, 64, DType::Q8_0),
         (40, 3, 96, DType::Q4_0),
+        (97, 130, 1150, DType::BF16),
+        (16, 64, 32, DType::F32),
     ] {
         let mut rng = Rng::new((m * n * k) as u64);
         let wv = rng.values(n * k);
@@ -241,5 +243,30 @@ fn amx_bf16_matches_rounded_reference() {
         )
         .unwrap();
         check_against_reference(&wm, &xr, m, &got, &want, 1e-5);
+        // Both threads: packing split by row blocks, panels split by columns; the
+        // per-element sums are the same, so the result must be bit-equal.
+        let mut pool = m2tok_kernels::pool::ThreadPool::new(2).unwrap();
+        let mut scratch = vec![0u16; amx::scratch_len_par(m, k, 2)];
+        let mut par = vec![f32::NAN; m * n];
+        amx::matmul_bf16_par(
+            &mut pool,
+            Isa::detect(),
+            &w,
+            &x,
+            m,
+            Some(&bias),
+            &mut par,
+            &mut scratch,
+        )
+        .unwrap();
+        let differ = par
+            .iter()
+            .zip(&got)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert_eq!(
+            differ, 0,
+            "{m}×{k}→{n} on 2 threads: {differ} elements differ"
+        );
     }
 }

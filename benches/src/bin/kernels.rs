@@ -247,10 +247,28 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
                 .expect("shapes");
             black_box(&y);
         });
+        let mut pool = ThreadPool::new(2).expect("threads");
+        let mut scratch2 = vec![0u16; amx::scratch_len_par(m, k, 2)];
+        let t2 = ctx.t(|| {
+            amx::matmul_bf16_par(
+                &mut pool,
+                isa,
+                &w,
+                black_box(&x),
+                m,
+                None,
+                &mut y,
+                &mut scratch2,
+            )
+            .expect("shapes");
+            black_box(&y);
+        });
         note = format!(
-            "AMX bf16: {} = {} GFLOP/s, err {err:.1e} (bf16 operands)",
+            "AMX bf16: {} = {} GFLOP/s (2 threads {} = {}), err {err:.1e} (bf16 operands)",
             fmt_time(t.median),
-            gfs(flops, t.median)
+            gfs(flops, t.median),
+            fmt_time(t2.median),
+            gfs(flops, t2.median)
         );
     }
     row(

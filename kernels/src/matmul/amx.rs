@@ -36,10 +36,25 @@ pub fn is_available() -> bool {
     })
 }
 
+/// Packed-activation part of the scratch: `m` rows of depth `k` as whole bf16 tiles.
+fn packed_a_len(m: usize, k: usize) -> usize {
+    round_up(m, MB) * round_up(k, KB)
+}
+
+/// Per-thread part of the scratch: one weight panel (bf16 rows, then its VNNI form).
+fn panel_len(k: usize) -> usize {
+    2 * NB * round_up(k, KB)
+}
+
 /// Scratch (`u16` elements) that [`matmul_bf16`] needs for `m` rows of depth `k`.
 pub fn scratch_len(m: usize, k: usize) -> usize {
-    let kp = round_up(k, KB);
-    round_up(m, MB) * kp + 2 * NB * kp
+    scratch_len_par(m, k, 1)
+}
+
+/// Scratch (`u16` elements) that [`matmul_bf16_par`] needs for `m` rows of depth `k` on
+/// `threads` threads: the packed activations once, plus one weight panel per thread.
+pub fn scratch_len_par(m: usize, k: usize, threads: usize) -> usize {
+    packed_a_len(m, k) + threads.max(1) * panel_len(k)
 }
 
 /// `y = x · wᵀ (+ bias)` through AMX BF16 tiles; shapes as in [`super::matmul`].
@@ -56,14 +71,113 @@ pub fn matmul_bf16(
     const K: &str = "matmul_amx_bf16";
     super::check_shapes(K, w, x, m, bias, y)?;
     crate::error::check_scratch(K, scratch.len(), scratch_len(m, w.cols()))?;
-    if !is_available() {
-        return Err(KernelError::Unsupported {
-            kernel: K,
-            reason: "no usable AMX-BF16",
-        });
-    }
-    imp::matmul(isa, w, x, m, bias, y, scratch);
+    check_available(K)?;
+    let k = w.cols();
+    let (a, panel) = scratch.split_at_mut(packed_a_len(m, k));
+    imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
+    let panels = w.rows().div_ceil(NB);
+    // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
+    unsafe { imp::panels(isa, w, a, m, bias, y.as_mut_ptr(), 0..panels, panel) };
     Ok(())
+}
+
+/// [`matmul_bf16`] on every thread of `pool`: the threads first pack the activations
+/// (row blocks split), then take disjoint ranges of 32-row weight panels. Two threads on
+/// one core's AMX unit overlap one thread's weight streaming with the other's tiles.
+/// `scratch` must hold at least [`scratch_len_par`]`(m, k, pool.threads())` elements.
+#[allow(clippy::too_many_arguments)] // matmul_bf16 plus the pool: one argument more than clippy likes
+pub fn matmul_bf16_par(
+    pool: &mut crate::pool::ThreadPool,
+    isa: Isa,
+    w: &Matrix<'_>,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    scratch: &mut [u16],
+) -> Result<(), KernelError> {
+    const K: &str = "matmul_amx_bf16_par";
+    let t = pool.threads();
+    super::check_shapes(K, w, x, m, bias, y)?;
+    let k = w.cols();
+    crate::error::check_scratch(K, scratch.len(), scratch_len_par(m, k, t))?;
+    check_available(K)?;
+    if t == 1 {
+        return matmul_bf16(isa, w, x, m, bias, y, scratch);
+    }
+    let (a, panels_scratch) = scratch.split_at_mut(packed_a_len(m, k));
+    let blocks = round_up(m, MB) / 16;
+    let per = 16 * round_up(k, KB);
+    let a_ptr = SendPtr(a.as_mut_ptr());
+    let pack = |i: usize| {
+        let r = crate::pool::split_range(blocks, t, 1, i);
+        if r.is_empty() {
+            return;
+        }
+        // SAFETY: each thread gets its own range of 16-row blocks inside `a`.
+        let part = unsafe {
+            std::slice::from_raw_parts_mut(a_ptr.get().add(r.start * per), r.len() * per)
+        };
+        let rows = m.saturating_sub(r.start * 16).min(r.len() * 16);
+        let xs = x.get(r.start * 16 * k..).unwrap_or(&[]);
+        imp::pack_a(isa, xs, rows, k, part, 0..r.len());
+    };
+    pool.run(&pack).map_err(|_| panicked(K))?;
+    let a: &[u16] = a;
+    let n_panels = w.rows().div_ceil(NB);
+    let pl = panel_len(k);
+    let ps = SendPtr(panels_scratch.as_mut_ptr());
+    let out = SendPtr(y.as_mut_ptr());
+    let work = |i: usize| {
+        let r = crate::pool::split_range(n_panels, t, 1, i);
+        if r.is_empty() {
+            return;
+        }
+        // SAFETY: thread i owns panel scratch i; the panel ranges are disjoint, so the
+        // threads write disjoint columns of `y`.
+        unsafe {
+            let panel = std::slice::from_raw_parts_mut(ps.get().add(i * pl), pl);
+            imp::panels(isa, w, a, m, bias, out.get(), r, panel);
+        }
+    };
+    pool.run(&work).map_err(|_| panicked(K))
+}
+
+fn panicked(kernel: &'static str) -> KernelError {
+    KernelError::Shape {
+        kernel,
+        reason: "a pool thread panicked",
+    }
+}
+
+fn check_available(kernel: &'static str) -> Result<(), KernelError> {
+    if is_available() {
+        Ok(())
+    } else {
+        Err(KernelError::Unsupported {
+            kernel,
+            reason: "no usable AMX-BF16",
+        })
+    }
+}
+
+/// A pointer handed to pool threads, each of which uses a disjoint part.
+struct SendPtr<T>(*mut T);
+impl<T> Clone for SendPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SendPtr<T> {}
+// SAFETY: only used to hand disjoint ranges to pool threads.
+unsafe impl<T> Send for SendPtr<T> {}
+unsafe impl<T> Sync for SendPtr<T> {}
+
+impl<T> SendPtr<T> {
+    /// The pointer; a method so closures capture the whole (Sync) wrapper, not the field.
+    fn get(self) -> *mut T {
+        self.0
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -243,40 +357,63 @@ mod imp {
         }
     }
 
-    pub(super) fn matmul(
+    /// Packs 16-row blocks `blocks` of `x` (`m` valid rows of depth `k`, relative to the
+    /// first block) as bf16 tiles: tile (block b, k-step t) is 16 rows × 32 values,
+    /// contiguous (1 KiB) at `(b · steps + t) · 512`, rows past `m` and depth past `k` zero,
+    /// so every tile load reads one contiguous block.
+    pub(super) fn pack_a(
         isa: Isa,
-        w: &Matrix<'_>,
         x: &[f32],
         m: usize,
+        k: usize,
+        a: &mut [u16],
+        blocks: std::ops::Range<usize>,
+    ) {
+        let steps = round_up(k, KB) / KB;
+        for b in blocks {
+            for r in 0..16 {
+                let i = b * 16 + r;
+                for t in 0..steps {
+                    let at = (b * steps + t) * 512 + r * KB;
+                    let dst = &mut a[at..at + KB];
+                    if i < m {
+                        let (lo, hi) = (t * KB, ((t + 1) * KB).min(k));
+                        crate::elementwise::f32_to_bf16_slice(
+                            isa,
+                            &x[i * k + lo..i * k + hi],
+                            &mut dst[..hi - lo],
+                        );
+                        dst[hi - lo..].fill(0);
+                    } else {
+                        dst.fill(0);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Runs the weight panels `panels` (32 weight rows each) against the packed
+    /// activations `a` and writes their columns of `y` (`m × w.rows()`, plus bias).
+    ///
+    /// # Safety
+    /// AMX must be available (checked by the caller); `y` must be valid for `m · w.rows()`
+    /// f32 and no other thread may touch the columns of these panels meanwhile.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn panels(
+        isa: Isa,
+        w: &Matrix<'_>,
+        a: &[u16],
+        m: usize,
         bias: Option<&[f32]>,
-        y: &mut [f32],
+        y: *mut f32,
+        panels: std::ops::Range<usize>,
         scratch: &mut [u16],
     ) {
         let (n, k) = (w.rows(), w.cols());
         let kp = round_up(k, KB);
-        let mp = round_up(m, MB);
-        let (a, rest) = scratch.split_at_mut(mp * kp);
-        let (rows, panel) = rest.split_at_mut(NB * kp);
-        let panel = &mut panel[..NB * kp];
-
-        // Activations to bf16, zero-padded to whole tiles, laid out tile by tile: tile
-        // (row block ib, k-step t) is 16 rows × 32 values, contiguous (1 KiB), so every
-        // tile load reads one contiguous block instead of 16 rows a whole row apart.
         let steps = kp / KB;
-        for i in 0..mp {
-            let row = &mut rows[..kp];
-            if i < m {
-                crate::elementwise::f32_to_bf16_slice(isa, &x[i * k..(i + 1) * k], &mut row[..k]);
-                row[k..].fill(0);
-            } else {
-                row.fill(0);
-            }
-            let (ib, r) = (i / 16, i % 16);
-            for t in 0..steps {
-                let at = (ib * steps + t) * 512 + r * KB;
-                a[at..at + KB].copy_from_slice(&row[t * KB..(t + 1) * KB]);
-            }
-        }
+        let (rows, panel) = scratch.split_at_mut(NB * kp);
+        let panel = &mut panel[..NB * kp];
 
         let cfg = TileConfig::full();
         // SAFETY: AMX availability was checked by the caller; the config is valid.
@@ -286,8 +423,8 @@ mod imp {
         struct CBuf([f32; MB * NB]);
         let mut cbuf = CBuf([0.0; MB * NB]);
 
-        let mut j0 = 0;
-        while j0 < n {
+        for p in panels {
+            let j0 = p * NB;
             let nv = (n - j0).min(NB);
             // Weight rows to bf16, then to the VNNI panel: for k-step t and column tile h,
             // tile row r holds the pairs (w[j, 32t+2r], w[j, 32t+2r+1]) for its 16 columns j.
@@ -300,7 +437,7 @@ mod imp {
                     dst.fill(0);
                 }
             }
-            for t in 0..kp / KB {
+            for t in 0..steps {
                 for h in 0..2 {
                     let tile = &mut panel[(t * 2 + h) * 512..(t * 2 + h + 1) * 512];
                     let src = &rows[h * 16 * kp + t * KB..];
@@ -312,7 +449,6 @@ mod imp {
             let mut i0 = 0;
             while i0 < m {
                 let mv = (m - i0).min(MB);
-                let sa = 64usize;
                 // SAFETY: every tile read lies inside `a` (mp × kp) or `panel` (kp × NB), and
                 // every store inside `cbuf` (MB × NB f32, row stride NB * 4 bytes).
                 unsafe {
@@ -323,26 +459,27 @@ mod imp {
                         "tilezero tmm3",
                         options(nostack)
                     );
-                    for t in 0..kp / KB {
-                        let a0 = a.as_ptr().add(((i0 / 16) * steps + t) * 512);
-                        let a1 = a.as_ptr().add(((i0 / 16 + 1) * steps + t) * 512);
+                    let a0s = a.as_ptr().add((i0 / 16) * steps * 512);
+                    let a1s = a0s.add(steps * 512);
+                    for t in 0..steps {
+                        let a0 = a0s.add(t * 512);
+                        let a1 = a1s.add(t * 512);
                         let b0 = panel.as_ptr().add(t * 2 * 512);
                         let b1 = b0.add(512);
                         asm!(
-                            "tileloadd tmm4, [{a0} + {sa}*1]",
-                            "tileloadd tmm5, [{a1} + {sa}*1]",
-                            "tileloadd tmm6, [{b0} + {sb}*1]",
-                            "tileloadd tmm7, [{b1} + {sb}*1]",
+                            "tileloadd tmm4, [{a0} + {s}*1]",
+                            "tileloadd tmm6, [{b0} + {s}*1]",
                             "tdpbf16ps tmm0, tmm4, tmm6",
+                            "tileloadd tmm7, [{b1} + {s}*1]",
                             "tdpbf16ps tmm1, tmm4, tmm7",
+                            "tileloadd tmm5, [{a1} + {s}*1]",
                             "tdpbf16ps tmm2, tmm5, tmm6",
                             "tdpbf16ps tmm3, tmm5, tmm7",
                             a0 = in(reg) a0,
                             a1 = in(reg) a1,
                             b0 = in(reg) b0,
                             b1 = in(reg) b1,
-                            sa = in(reg) sa,
-                            sb = in(reg) 64usize,
+                            s = in(reg) 64usize,
                             options(nostack),
                         );
                     }
@@ -361,14 +498,22 @@ mod imp {
                     );
                 }
                 for i in 0..mv {
-                    let out = &mut y[(i0 + i) * n + j0..(i0 + i) * n + j0 + nv];
-                    for (jj, o) in out.iter_mut().enumerate() {
-                        *o = cbuf.0[i * NB + jj] + bias.map_or(0.0, |b| b[j0 + jj]);
+                    // SAFETY: row i0 + i < m, columns j0 .. j0 + nv < n: inside `y`, and
+                    // these columns belong to this call's panels only.
+                    let out =
+                        unsafe { std::slice::from_raw_parts_mut(y.add((i0 + i) * n + j0), nv) };
+                    let c = &cbuf.0[i * NB..i * NB + nv];
+                    match bias {
+                        Some(b) => {
+                            for ((o, &cv), &bv) in out.iter_mut().zip(c).zip(&b[j0..j0 + nv]) {
+                                *o = cv + bv;
+                            }
+                        }
+                        None => out.copy_from_slice(c),
                     }
                 }
                 i0 += mv;
             }
-            j0 += nv;
         }
         // SAFETY: releases the tile state configured above.
         unsafe { asm!("tilerelease", options(nostack)) };
@@ -384,13 +529,27 @@ mod imp {
         false
     }
 
-    pub(super) fn matmul(
+    pub(super) fn pack_a(
         _isa: Isa,
-        _w: &Matrix<'_>,
         _x: &[f32],
         _m: usize,
+        _k: usize,
+        _a: &mut [u16],
+        _blocks: std::ops::Range<usize>,
+    ) {
+    }
+
+    /// # Safety
+    /// Never called: AMX is unavailable off x86-64.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn panels(
+        _isa: Isa,
+        _w: &Matrix<'_>,
+        _a: &[u16],
+        _m: usize,
         _bias: Option<&[f32]>,
-        _y: &mut [f32],
+        _y: *mut f32,
+        _panels: std::ops::Range<usize>,
         _scratch: &mut [u16],
     ) {
     }

@@ -2,6 +2,8 @@
 //! instruction set, thread pool, and the optional AMX path for prefill-sized products.
 
 use crate::error::Result;
+use m2tok_kernels::KernelError;
+use m2tok_kernels::attention::{self, AttnInputs, AttnShape};
 use m2tok_kernels::matmul::{self, amx};
 use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{Isa, Matrix};
@@ -31,17 +33,167 @@ impl Compute {
         b: Option<&[f32]>,
         y: &mut [f32],
     ) -> Result<()> {
+        Ok(self.product(w, x, m, b, y)?)
+    }
+
+    /// [`Compute::matmul`] with the kernels' error type (what attention's hook needs).
+    fn product(
+        &mut self,
+        w: &Matrix<'_>,
+        x: &[f32],
+        m: usize,
+        b: Option<&[f32]>,
+        y: &mut [f32],
+    ) -> std::result::Result<(), KernelError> {
         let (n, k) = (w.rows(), w.cols());
         let (x, y) = (&x[..m * k], &mut y[..m * n]);
         if m >= Self::AMX_MIN_ROWS
             && let Some(scratch) = self.amx.as_mut()
-            && scratch.len() >= amx::scratch_len(m, k)
+            && scratch.len() >= amx::scratch_len_par(m, k, self.pool.threads())
         {
-            amx::matmul_bf16(self.isa, w, x, m, b, y, scratch)?;
-            return Ok(());
+            return amx::matmul_bf16_par(&mut self.pool, self.isa, w, x, m, b, y, scratch);
         }
-        matmul::matmul_par(&mut self.pool, self.isa, w, x, m, b, y)?;
+        matmul::matmul_par(&mut self.pool, self.isa, w, x, m, b, y)
+    }
+
+    /// Attention scratch (f32) that [`Compute::attention`] needs on `threads` threads: per
+    /// thread, the per-head buffers and the output columns of its share of the KV heads.
+    pub fn attention_scratch_len(shape: &AttnShape, threads: usize) -> usize {
+        let t = threads.max(1);
+        t * Self::attention_part_len(shape, t)
+    }
+
+    fn attention_part_len(shape: &AttnShape, threads: usize) -> usize {
+        let group = shape.heads / shape.kv_heads.max(1);
+        let heads_each = shape.kv_heads.div_ceil(threads);
+        attention::gemm_scratch_len(shape) + shape.n_q * heads_each * group * shape.head_dim
+    }
+
+    /// AMX scratch (u16) each thread of [`Compute::attention`] needs for its products.
+    pub fn attention_amx_len(shape: &AttnShape) -> usize {
+        let group = shape.heads / shape.kv_heads.max(1);
+        amx::scratch_len(shape.n_q * group, shape.n_kv.max(shape.head_dim))
+    }
+
+    /// Attention through matrix products ([`attention::attention_gemm_heads`]): the pool's
+    /// threads split the KV heads, and each head's two products go through AMX when it is
+    /// on (scores and probabilities then round to bfloat16, like every AMX product).
+    /// `scratch` must hold [`Compute::attention_scratch_len`] for the pool's threads.
+    pub fn attention(
+        &mut self,
+        shape: &AttnShape,
+        inp: &AttnInputs<'_>,
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) -> Result<()> {
+        let isa = self.isa;
+        let t = self.pool.threads().min(shape.kv_heads).max(1);
+        let part = Self::attention_part_len(shape, t);
+        let need = t * part;
+        if scratch.len() < need {
+            return Err(KernelError::Len {
+                kernel: "attention",
+                what: "scratch",
+                got: scratch.len(),
+                expected: need,
+            }
+            .into());
+        }
+        let amx_each = Self::attention_amx_len(shape);
+        let amx = match self.amx.as_mut() {
+            Some(a) if a.len() >= t * amx_each => Some(SharedMut(a.as_mut_ptr())),
+            _ => None,
+        };
+        let scr = SharedMut(scratch.as_mut_ptr());
+        let failed = std::sync::atomic::AtomicBool::new(false);
+        let job = |i: usize| {
+            if i >= t {
+                return;
+            }
+            let heads = m2tok_kernels::pool::split_range(shape.kv_heads, t, 1, i);
+            if heads.is_empty() {
+                return;
+            }
+            // SAFETY: thread i uses only part i of the scratch buffers, which hold t parts.
+            let (mine, amx_mine) = unsafe {
+                (
+                    std::slice::from_raw_parts_mut(scr.get().add(i * part), part),
+                    amx.map(|a| {
+                        std::slice::from_raw_parts_mut(a.get().add(i * amx_each), amx_each)
+                    }),
+                )
+            };
+            let (work, compact) = mine.split_at_mut(attention::gemm_scratch_len(shape));
+            let mut amx_mine = amx_mine;
+            let mut product = |w: &Matrix<'_>, x: &[f32], m: usize, y: &mut [f32]| match amx_mine
+                .as_deref_mut()
+            {
+                Some(a) if m >= Self::AMX_MIN_ROWS => amx::matmul_bf16(isa, w, x, m, None, y, a),
+                _ => matmul::matmul(isa, w, x, m, None, y),
+            };
+            let group = shape.heads / shape.kv_heads;
+            let width = heads.len() * group * shape.head_dim;
+            let r = attention::attention_gemm_heads(
+                isa,
+                shape,
+                inp,
+                heads,
+                &mut compact[..shape.n_q * width],
+                work,
+                &mut product,
+            );
+            if r.is_err() {
+                failed.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        };
+        self.pool.run(&job).map_err(|_| KernelError::Shape {
+            kernel: "attention",
+            reason: "a pool thread panicked",
+        })?;
+        if failed.into_inner() {
+            return Err(KernelError::Shape {
+                kernel: "attention",
+                reason: "shapes or scratch do not fit the attention",
+            }
+            .into());
+        }
+        // Each thread's output columns are one contiguous run per query row.
+        let group = shape.heads / shape.kv_heads;
+        let row = shape.heads * shape.head_dim;
+        let out = &mut out[..shape.n_q * row];
+        for i in 0..t {
+            let heads = m2tok_kernels::pool::split_range(shape.kv_heads, t, 1, i);
+            let width = heads.len() * group * shape.head_dim;
+            let at = heads.start * group * shape.head_dim;
+            let compact =
+                &scratch[i * part + attention::gemm_scratch_len(shape)..][..shape.n_q * width];
+            for (q, src) in compact
+                .chunks_exact(width.max(1))
+                .enumerate()
+                .take(shape.n_q)
+            {
+                out[q * row + at..q * row + at + width].copy_from_slice(src);
+            }
+        }
         Ok(())
+    }
+}
+
+/// A pointer handed to pool threads, each of which uses its own part of the buffer.
+struct SharedMut<T>(*mut T);
+impl<T> Clone for SharedMut<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SharedMut<T> {}
+// SAFETY: the threads use disjoint parts (see `Compute::attention`).
+unsafe impl<T> Send for SharedMut<T> {}
+unsafe impl<T> Sync for SharedMut<T> {}
+impl<T> SharedMut<T> {
+    /// The pointer; a method so closures capture the whole (Sync) wrapper.
+    fn get(self) -> *mut T {
+        self.0
     }
 }
 
@@ -88,4 +240,91 @@ pub fn vector<'a>(f: &'a ModelFile, name: &str, len: usize) -> Result<&'a [f32]>
     let t = f.tensor(name)?;
     t.expect_shape(&[len])?;
     Ok(t.as_f32()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use m2tok_kernels::attention::{KvLayout, Visibility};
+
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The threaded attention (KV heads split over the pool, outputs merged) against the
+    /// one-thread kernel: bit-equal without AMX, close with it.
+    #[test]
+    fn threaded_attention_matches_the_kernel() {
+        let isa = Isa::detect();
+        for (n_q, n_kv, heads, kv_heads, d, causal) in [
+            (37, 37, 6, 3, 24, true),
+            (40, 45, 14, 2, 64, true),
+            (33, 33, 5, 5, 72, false),
+        ] {
+            let shape = AttnShape {
+                n_q,
+                n_kv,
+                heads,
+                kv_heads,
+                head_dim: d,
+            };
+            let q = values(n_q * heads * d, 1);
+            let k = values(n_kv * kv_heads * d, 2);
+            let v = values(n_kv * kv_heads * d, 3);
+            let mask: Vec<bool> = (0..n_kv).map(|j| j % 7 != 3).collect();
+            let vis = if causal {
+                Visibility::Masked {
+                    mask: &mask,
+                    causal_offset: Some(n_kv - n_q),
+                }
+            } else {
+                Visibility::All
+            };
+            let inp = AttnInputs {
+                q: &q,
+                k: &k,
+                v: &v,
+                kv: KvLayout::packed(&shape),
+                vis,
+                scale: 1.0 / (d as f32).sqrt(),
+            };
+            let mut want = vec![0.0; n_q * heads * d];
+            let mut s1 = vec![0.0; attention::gemm_scratch_len(&shape)];
+            attention::attention_gemm(isa, &shape, &inp, &mut want, &mut s1).unwrap();
+            for amx_on in [false, true] {
+                if amx_on && !amx::is_available() {
+                    continue;
+                }
+                let mut c = Compute {
+                    isa,
+                    pool: ThreadPool::new(2).unwrap(),
+                    amx: amx_on.then(|| vec![0u16; 2 * Compute::attention_amx_len(&shape)]),
+                };
+                let mut got = vec![f32::NAN; n_q * heads * d];
+                let mut s2 = vec![0.0; Compute::attention_scratch_len(&shape, 2)];
+                c.attention(&shape, &inp, &mut got, &mut s2).unwrap();
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                if amx_on {
+                    assert!(worst < 3e-2, "{shape:?} AMX: max abs error {worst}");
+                } else {
+                    assert_eq!(worst, 0.0, "{shape:?}: threaded result differs");
+                    assert!(got.iter().all(|x| x.is_finite()));
+                }
+            }
+        }
+    }
 }

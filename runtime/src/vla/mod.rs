@@ -288,7 +288,10 @@ impl<'a> Policy<'a> {
             vv: l.add::<f32>("vision_v", t_img * hv),
             va: l.add::<f32>("vision_attn_out", t_img * hv),
             vh: l.add::<f32>("vision_mlp", t_img * vi),
-            vattn: l.add::<f32>("vision_attn_scratch", vision.attn_scratch_len()),
+            vattn: l.add::<f32>(
+                "vision_attn_scratch",
+                vision.attn_scratch_len(opts.threads.max(1)),
+            ),
             pa: l.add::<f32>("proj_a", t_img.max(heads * codes) * pw),
             pb: l.add::<f32>("proj_b", t_img.max(heads * codes) * pw),
             img: l.add::<f32>("image_embeddings", t_img * h),
@@ -298,7 +301,10 @@ impl<'a> Policy<'a> {
             la: l.add::<f32>("lm_attn_out", n * qw),
             lg: l.add::<f32>("lm_gate", n * iw),
             lu: l.add::<f32>("lm_up", n * iw),
-            lattn: l.add::<f32>("lm_attn_scratch", lm.attn_scratch_len(n, positions)),
+            lattn: l.add::<f32>(
+                "lm_attn_scratch",
+                lm.attn_scratch_len(n, positions, opts.threads.max(1)),
+            ),
             kcache: l.add::<f32>("k_cache", lm_cfg.layers * positions * kvw),
             vcache: l.add::<f32>("v_cache", lm_cfg.layers * positions * kvw),
             cos: l.add::<f32>("rope_cos", positions * lm_cfg.head_dim / 2),
@@ -320,7 +326,12 @@ impl<'a> Policy<'a> {
         let amx_scratch = if opts.amx && amx::is_available() {
             let rows = n.max(t_img).max(heads * codes);
             let depth = [per, hv, vi, h, qw, iw, pw].into_iter().max().unwrap_or(0);
-            Some(vec![0u16; amx::scratch_len(rows, depth)])
+            let t = opts.threads.max(1);
+            let attn = vision.attn_amx_len().max(lm.attn_amx_len(n, positions));
+            Some(vec![
+                0u16;
+                amx::scratch_len_par(rows, depth, t).max(t * attn)
+            ])
         } else {
             None
         };

@@ -118,9 +118,14 @@ impl<'a> Qwen2<'a> {
         })
     }
 
-    /// Attention scratch for `n` queries over up to `positions` keys.
-    pub fn attn_scratch_len(&self, n: usize, positions: usize) -> usize {
-        attention::gemm_scratch_len(&self.attn_shape(n, positions))
+    /// Attention scratch for `n` queries over up to `positions` keys on `threads` threads.
+    pub fn attn_scratch_len(&self, n: usize, positions: usize, threads: usize) -> usize {
+        Compute::attention_scratch_len(&self.attn_shape(n, positions), threads)
+    }
+
+    /// AMX scratch each thread's attention products need (`n` queries, `positions` keys).
+    pub fn attn_amx_len(&self, n: usize, positions: usize) -> usize {
+        Compute::attention_amx_len(&self.attn_shape(n, positions))
     }
 
     fn attn_shape(&self, n_q: usize, n_kv: usize) -> AttnShape {
@@ -219,8 +224,8 @@ impl<'a> Qwen2<'a> {
             };
             let a = &mut b.a[..n * qw];
             if n >= GEMM_ATTN_MIN {
-                let need = attention::gemm_scratch_len(&shape);
-                attention::attention_gemm(c.isa, &shape, &inp, a, &mut b.attn[..need])?;
+                let need = Compute::attention_scratch_len(&shape, c.pool.threads());
+                c.attention(&shape, &inp, a, &mut b.attn[..need])?;
             } else {
                 attention::attention(c.isa, &shape, &inp, a)?;
             }

@@ -7,7 +7,7 @@
 
 use super::linear::{Compute, Linear, vector};
 use crate::error::Result;
-use m2tok_kernels::attention::{self, AttnInputs, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::attention::{AttnInputs, AttnShape, KvLayout, Visibility};
 use m2tok_kernels::{Matrix, activation, elementwise, norm};
 use m2tok_weights::{ModelFile, SiglipConfig};
 
@@ -107,9 +107,14 @@ impl<'a> Siglip<'a> {
         }
     }
 
-    /// Attention scratch one pass needs.
-    pub fn attn_scratch_len(&self) -> usize {
-        attention::gemm_scratch_len(&self.attn_shape())
+    /// Attention scratch one pass needs on `threads` threads.
+    pub fn attn_scratch_len(&self, threads: usize) -> usize {
+        Compute::attention_scratch_len(&self.attn_shape(), threads)
+    }
+
+    /// AMX scratch each thread's attention products need.
+    pub fn attn_amx_len(&self) -> usize {
+        Compute::attention_amx_len(&self.attn_shape())
     }
 
     /// The patch-embedding matrix (`[hidden, 3 · patch²]`).
@@ -126,7 +131,7 @@ impl<'a> Siglip<'a> {
         elementwise::add_inplace(c.isa, x, self.pos)?;
         let shape = self.attn_shape();
         let scale = 1.0 / (shape.head_dim as f32).sqrt();
-        let need = attention::gemm_scratch_len(&shape);
+        let need = Compute::attention_scratch_len(&shape, c.pool.threads());
         for layer in &self.layers {
             let xn = &mut b.xn[..t * h];
             norm::layernorm(c.isa, x, layer.ln1_w, layer.ln1_b, cfg.ln_eps, xn)?;
@@ -141,7 +146,7 @@ impl<'a> Siglip<'a> {
                 vis: Visibility::All,
                 scale,
             };
-            attention::attention_gemm(c.isa, &shape, &inp, &mut b.a[..t * h], &mut b.attn[..need])?;
+            c.attention(&shape, &inp, &mut b.a[..t * h], &mut b.attn[..need])?;
             layer.o.forward(c, b.a, t, xn)?;
             elementwise::add_inplace(c.isa, x, xn)?;
             norm::layernorm(c.isa, x, layer.ln2_w, layer.ln2_b, cfg.ln_eps, xn)?;
