@@ -5,7 +5,7 @@
 
 use iceoryx2::prelude::*;
 use m2tok_client::msg::JOINTS;
-use m2tok_client::{Client, ClientError, Header, HealthMsg, Kind, ObservationMsg, service_names};
+use m2tok_client::{Client, ClientError, Header, Kind, ObservationMsg, service_names};
 use m2tok_runtime::daemon::{self, config::DaemonConfig, error_code};
 use m2tok_runtime::text::TextTokenizer;
 use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
@@ -117,9 +117,9 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
 
         // A publisher with another layout version: its message is refused too.
         let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
-        let [obs_name, _, health_name] = service_names(&prefix);
+        let names = service_names(&prefix);
         let svc = node
-            .service_builder(&obs_name.as_str().try_into().unwrap())
+            .service_builder(&names.observation.as_str().try_into().unwrap())
             .publish_subscribe::<ObservationMsg>()
             .open()
             .unwrap();
@@ -140,26 +140,25 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         assert_eq!(c.error, error_code::BAD_MESSAGE);
 
         // Health: heartbeats advance, steps and refusals are counted.
-        let hs = node
-            .service_builder(&health_name.as_str().try_into().unwrap())
-            .publish_subscribe::<HealthMsg>()
-            .open()
-            .unwrap()
-            .subscriber_builder()
-            .create()
-            .unwrap();
         let t = Instant::now();
-        let mut beats = Vec::new();
+        let mut beats: Vec<m2tok_client::HealthMsg> = Vec::new();
         while beats.len() < 3 && t.elapsed() < Duration::from_secs(10) {
-            if let Some(h) = hs.receive().unwrap() {
-                h.header.check(Kind::Health, HealthMsg::SIZE).unwrap();
-                beats.push(*h.payload());
+            if let Some(h) = client.health().unwrap()
+                && beats.last().is_none_or(|b| b.heartbeat < h.heartbeat)
+            {
+                beats.push(h);
             }
-            std::thread::sleep(Duration::from_millis(5));
+            std::thread::sleep(Duration::from_millis(15));
         }
         assert!(beats.len() >= 2 && beats[1].heartbeat > beats[0].heartbeat);
         let last = beats.last().unwrap();
         assert!(last.steps >= 2 && last.bad_inputs >= 3, "{last:?}");
+
+        // A second daemon on the same prefix is refused with a clear error.
+        match daemon::run(&cfg, &AtomicBool::new(true)) {
+            Err(daemon::DaemonError::PrefixTaken { .. }) => {}
+            other => panic!("expected PrefixTaken, got {other:?}"),
+        }
         let _ = JOINTS;
 
         stop.store(true, Ordering::Relaxed);

@@ -4,7 +4,10 @@
 
 use iceoryx2::prelude::*;
 use m2tok_client::msg::{CHUNK_STEPS, JOINTS};
-use m2tok_client::{ChunkMsg, Client, ClientError, Header, Kind, ObservationMsg, service_names};
+use m2tok_client::{
+    ChunkMsg, Client, ClientError, ENTRY_KEY, Header, HealthMsg, Kind, ObservationMsg,
+    service_names,
+};
 use std::time::Duration;
 
 fn prefix(name: &str) -> String {
@@ -23,21 +26,58 @@ fn connecting_without_a_daemon_is_a_clear_error() {
 #[test]
 fn observation_in_and_chunk_out_through_shared_memory() {
     let p = prefix("roundtrip");
-    let [obs_name, chunk_name, _] = service_names(&p);
-    // The daemon's side: create both services.
+    let names = service_names(&p);
+    let name = |n: &str| -> ServiceName { n.try_into().unwrap() };
+    let chunk0 = ChunkMsg {
+        header: Header::new(Kind::Chunk, ChunkMsg::SIZE),
+        error: 0,
+        obs_seq: 0,
+        obs_capture_ns: 0,
+        received_ns: 0,
+        published_ns: 0,
+        stage_us: [0.0; 7],
+        actions: [[0.0; JOINTS]; CHUNK_STEPS],
+    };
+    // The daemon's side: the observation service, the chunk and health boards, the event.
     let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
     let obs = node
-        .service_builder(&obs_name.as_str().try_into().unwrap())
+        .service_builder(&name(&names.observation))
         .publish_subscribe::<ObservationMsg>()
         .open_or_create()
         .unwrap();
-    let chunk = node
-        .service_builder(&chunk_name.as_str().try_into().unwrap())
-        .publish_subscribe::<ChunkMsg>()
-        .open_or_create()
-        .unwrap();
     let sub = obs.subscriber_builder().create().unwrap();
-    let publ = chunk.publisher_builder().create().unwrap();
+    let chunk_board = node
+        .service_builder(&name(&names.chunk))
+        .blackboard_creator::<u64>()
+        .add::<ChunkMsg>(ENTRY_KEY, chunk0)
+        .create()
+        .unwrap();
+    // SAFETY: all-zero bytes are a valid HealthMsg (the client reads it as "no health yet").
+    let health0: HealthMsg = unsafe { std::mem::zeroed() };
+    let _health_board = node
+        .service_builder(&name(&names.health))
+        .blackboard_creator::<u64>()
+        .add::<HealthMsg>(ENTRY_KEY, health0)
+        .create()
+        .unwrap();
+    let ready = node
+        .service_builder(&name(&names.chunk_ready))
+        .event()
+        .open_or_create()
+        .unwrap()
+        .notifier_builder()
+        .create()
+        .unwrap();
+    let obs_ready = node
+        .service_builder(&name(&names.observation_ready))
+        .event()
+        .open_or_create()
+        .unwrap()
+        .listener_builder()
+        .create()
+        .unwrap();
+    let writer = chunk_board.writer_builder().create().unwrap();
+    let entry = writer.entry::<ChunkMsg>(&ENTRY_KEY).unwrap();
 
     let mut client = Client::connect(&p).unwrap();
     let seq = client
@@ -54,6 +94,13 @@ fn observation_in_and_chunk_out_through_shared_memory() {
         })
         .unwrap();
     assert_eq!(seq, 1);
+    // The client announced it.
+    assert!(
+        obs_ready
+            .timed_wait(|_| {}, Duration::from_secs(1))
+            .unwrap()
+            > 0
+    );
     let got = loop {
         if let Some(s) = sub.receive().unwrap() {
             break *s.payload();
@@ -68,26 +115,28 @@ fn observation_in_and_chunk_out_through_shared_memory() {
     assert!(frame.iter().enumerate().all(|(i, &b)| b == (i % 251) as u8));
     assert!(got.capture_ns > 0);
 
+    assert_eq!(client.latest_chunk().unwrap().map(|c| c.obs_seq), None);
+    assert!(client.health().unwrap().is_none());
+
     // A chunk with another layout version is refused by the client.
-    let mut bad = publ.loan_uninit().unwrap();
     let mut c = ChunkMsg {
-        header: Header::new(Kind::Chunk, ChunkMsg::SIZE),
-        error: 0,
         obs_seq: 1,
         obs_capture_ns: got.capture_ns,
-        received_ns: 0,
-        published_ns: 0,
-        stage_us: [0.0; 7],
+        published_ns: 1,
         actions: [[0.5; JOINTS]; CHUNK_STEPS],
+        ..chunk0
     };
     c.header.version += 1;
-    bad.payload_mut().write(c);
-    // SAFETY: the payload was written just above.
-    unsafe { bad.assume_init() }.send().unwrap();
+    entry.update_with_copy(c);
     assert!(matches!(client.latest_chunk(), Err(ClientError::Layout(_))));
 
+    // Written in place into the board, announced by the event.
     c.header = Header::new(Kind::Chunk, ChunkMsg::SIZE);
-    publ.send_copy(c).unwrap();
+    let mut cell = entry.loan_uninit();
+    cell.value_mut().write(c);
+    // SAFETY: the value was written just above.
+    let _entry = unsafe { cell.assume_init_and_update() };
+    ready.notify().unwrap();
     let back = client.wait_chunk(seq, Duration::from_secs(2)).unwrap();
     assert_eq!(back.obs_seq, 1);
     assert_eq!(back.actions[7][13], 0.5);

@@ -2,7 +2,11 @@
 `runtime/client/src/msg.rs` (field for field; `test_client.py` checks every offset and
 size against the Rust layout) and a small API over iceoryx2's Python bindings:
 `connect`, `send_observation` (written in place into a loaned sample), `latest_chunk`,
-`wait_chunk`.
+`wait_chunk`, `health`.
+
+Observations go publish-subscribe; chunks and health are blackboard entries (key 0) that
+the daemon overwrites in place with the newest value (see runtime/client/src/client.rs for
+why), and the `PREFIX/chunk_ready` event fires after each chunk.
 """
 import ctypes
 import time
@@ -16,6 +20,7 @@ MAX_FRAME_WIDTH, MAX_FRAME_HEIGHT = 640, 480
 MAX_FRAME_BYTES = MAX_FRAME_WIDTH * MAX_FRAME_HEIGHT * 3
 MAX_INSTRUCTION_BYTES = 256
 KIND_OBSERVATION, KIND_CHUNK, KIND_HEALTH = 1, 2, 3
+ENTRY_KEY = 0  # the blackboard key of the chunk and of the health entry
 
 
 class Header(ctypes.Structure):
@@ -80,14 +85,36 @@ class Client:
     def __init__(self, prefix="m2tok"):
         self.node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
 
-        def open_service(name, t):
-            try:
-                return self.node.service_builder(iox2.ServiceName.new(name)).publish_subscribe(t).open()
-            except Exception as e:  # the bindings raise their own error types
-                raise DaemonAbsent(f"no m2tok daemon serves {name!r}: is it running? ({e})") from None
+        def absent(name, e):
+            return DaemonAbsent(f"no m2tok daemon serves {name!r}: is it running (with this layout)? ({e})")
 
-        self.obs_pub = open_service(f"{prefix}/observation", ObservationMsg).publisher_builder().create()
-        self.chunk_sub = open_service(f"{prefix}/chunk", ChunkMsg).subscriber_builder().create()
+        def service(name):
+            return self.node.service_builder(iox2.ServiceName.new(name))
+
+        def board_entry(name, t):
+            try:
+                board = service(name).blackboard_opener(ctypes.c_uint64).open()
+                reader = board.reader_builder().create()
+                return reader, reader.entry(ctypes.c_uint64(ENTRY_KEY), t)
+            except Exception as e:  # the bindings raise their own error types
+                raise absent(name, e) from None
+
+        try:
+            obs = service(f"{prefix}/observation").publish_subscribe(ObservationMsg).open()
+        except Exception as e:
+            raise absent(f"{prefix}/observation", e) from None
+        self.obs_pub = obs.publisher_builder().create()
+        try:
+            self.obs_ready = service(f"{prefix}/observation_ready").event().open().notifier_builder().create()
+        except Exception as e:
+            raise absent(f"{prefix}/observation_ready", e) from None
+        self._chunk_reader, self.chunk_entry = board_entry(f"{prefix}/chunk", ChunkMsg)
+        self._health_reader, self.health_entry = board_entry(f"{prefix}/health", HealthMsg)
+        try:
+            ready = service(f"{prefix}/chunk_ready").event().open()
+        except Exception as e:
+            raise absent(f"{prefix}/chunk_ready", e) from None
+        self.chunk_ready = ready.listener_builder().create()
         self.seq = 0
         self.latest = None
 
@@ -110,28 +137,39 @@ class Client:
         buf = frame.tobytes()
         ctypes.memmove(msg.frame, buf, min(len(buf), MAX_FRAME_BYTES))
         sample.assume_init().send()
+        self.obs_ready.notify()  # wakes the daemon at once instead of at its next poll
         return self.seq
 
     def latest_chunk(self):
-        """Drains received chunks; the newest one seen so far (a ChunkMsg copy) or None."""
-        while True:
-            s = self.chunk_sub.receive()
-            if s is None:
-                return self.latest
-            c = ChunkMsg.from_buffer_copy(s.payload().contents)
-            check_header(c.header, KIND_CHUNK, ctypes.sizeof(ChunkMsg))
-            if self.latest is None or c.obs_seq >= self.latest.obs_seq:
-                self.latest = c
+        """The newest chunk the daemon has written (a ChunkMsg copy), or None before its first."""
+        c = self.chunk_entry.get().decode_as(ChunkMsg)
+        if c.published_ns == 0:
+            return self.latest
+        check_header(c.header, KIND_CHUNK, ctypes.sizeof(ChunkMsg))
+        if self.latest is None or c.obs_seq >= self.latest.obs_seq:
+            self.latest = c
+        return self.latest
 
     def wait_chunk(self, seq, timeout=5.0):
         """The first chunk answering observation `seq` or later; TimeoutError past `timeout` s."""
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
+        while True:
             c = self.latest_chunk()
             if c is not None and c.obs_seq >= seq:
                 return c
-            time.sleep(0.0002)
-        raise TimeoutError(f"no chunk for observation {seq} within {timeout} s")
+            left = end - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"no chunk for observation {seq} within {timeout} s")
+            # Blocks until the daemon's chunk_ready event; the cap bounds a lost wake-up.
+            self.chunk_ready.timed_wait(iox2.Duration.from_secs_f64(min(left, 0.01)))
+
+    def health(self):
+        """The daemon's newest HealthMsg copy, or None before its control loop's first tick."""
+        h = self.health_entry.get().decode_as(HealthMsg)
+        if h.heartbeat == 0 and h.now_ns == 0:
+            return None
+        check_header(h.header, KIND_HEALTH, ctypes.sizeof(HealthMsg))
+        return h
 
 
 def connect(prefix="m2tok", timeout=30.0):

@@ -117,6 +117,11 @@ def main():
         seq = client.send_observation(frame, qpos, text)
         assert client.wait_chunk(seq, timeout=30).error == 0
         print("python client: a client that died holding a sample did not stop the daemon")
+        time.sleep(0.1)  # health is written every control tick (20 ms)
+        h = client.health()
+        assert h is not None and h.heartbeat > 0 and h.steps >= 3 and h.bad_inputs >= 1, \
+            (h.heartbeat, h.steps, h.bad_inputs)
+        print(f"python client: health read (heartbeat {h.heartbeat}, {h.steps} steps, {h.bad_inputs} refused)")
 
         # IPC overhead: observation publish → daemon receive, and chunk publish → our receive.
         ipc_in, ipc_out, compute = [], [], []
@@ -129,7 +134,7 @@ def main():
             compute.append(c.stage_us[6])
         p = lambda v, q: float(np.percentile(v, q))
         print(f"IPC per message: observation in p50 {p(ipc_in, 50):.0f} µs / p99 {p(ipc_in, 99):.0f} µs; "
-              f"chunk out p50 {p(ipc_out, 50):.0f} µs / p99 {p(ipc_out, 99):.0f} µs (includes Python's polling); "
+              f"chunk out p50 {p(ipc_out, 50):.0f} µs / p99 {p(ipc_out, 99):.0f} µs (Python woken by the chunk_ready event); "
               f"policy step p50 {p(compute, 50):.0f} µs")
     finally:
         daemon.send_signal(signal.SIGINT)

@@ -1,26 +1,57 @@
 //! The robot-side API: connect to a running daemon's services, write observations in place
-//! into loaned shared-memory samples, read the newest chunk or wait for one.
+//! into loaned shared-memory samples, read the newest chunk or wait for one, read health.
+//!
+//! Observations go publish-subscribe (client → daemon). Chunks and health come back as
+//! blackboard entries (daemon → clients): the daemon writes the newest value in place into
+//! shared memory and every reader sees it, which is what a robot wants of a chunk (only the
+//! newest one matters), and it is the one iceoryx2 0.10 sending path that allocates
+//! nothing per message (a publisher's `loan` allocates its sample's shared state on the
+//! heap). An event (`PREFIX/chunk_ready`) fires after each chunk, so waiting is blocking,
+//! not polling.
 
-use crate::msg::{ChunkMsg, Header, Kind, LayoutError, ObservationMsg};
+use crate::msg::{ChunkMsg, Header, HealthMsg, Kind, LayoutError, ObservationMsg};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::reader::{EntryHandle, Reader};
 use iceoryx2::prelude::*;
 use std::time::{Duration, Instant};
 
-/// Service names under a prefix (the daemon's config names the prefix).
-pub fn service_names(prefix: &str) -> [String; 3] {
-    [
-        format!("{prefix}/observation"),
-        format!("{prefix}/chunk"),
-        format!("{prefix}/health"),
-    ]
+/// The blackboard key of the chunk and of the health entry (each board holds one entry).
+pub const ENTRY_KEY: u64 = 0;
+
+/// The daemon's service names under a prefix (the daemon's config names the prefix).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ServiceNames {
+    /// Publish-subscribe of [`ObservationMsg`], clients → daemon.
+    pub observation: String,
+    /// Event a client notifies after each observation it sends (wakes the daemon).
+    pub observation_ready: String,
+    /// Blackboard with the newest [`ChunkMsg`] at [`ENTRY_KEY`].
+    pub chunk: String,
+    /// Event notified after every chunk written.
+    pub chunk_ready: String,
+    /// Blackboard with the newest [`HealthMsg`] at [`ENTRY_KEY`].
+    pub health: String,
+}
+
+/// The service names under `prefix`.
+pub fn service_names(prefix: &str) -> ServiceNames {
+    ServiceNames {
+        observation: format!("{prefix}/observation"),
+        observation_ready: format!("{prefix}/observation_ready"),
+        chunk: format!("{prefix}/chunk"),
+        chunk_ready: format!("{prefix}/chunk_ready"),
+        health: format!("{prefix}/health"),
+    }
 }
 
 /// What can go wrong on the client side.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    /// No daemon serves these services (not started, or gone).
-    #[error("no m2tok daemon serves {0:?}: is it running?")]
+    /// No daemon serves these services (not started, or gone), or it serves them with
+    /// other message types.
+    #[error("no m2tok daemon serves {0:?}: is it running (with this layout)?")]
     DaemonAbsent(String),
     /// The shared-memory transport failed.
     #[error("iceoryx2: {0}")]
@@ -44,16 +75,25 @@ fn ipc(e: impl std::fmt::Debug) -> ClientError {
 
 /// A connection to the daemon.
 pub struct Client {
-    _node: Node<ipc::Service>,
     observations: Publisher<ipc::Service, ObservationMsg, ()>,
-    chunks: Subscriber<ipc::Service, ChunkMsg, ()>,
+    observation_ready: Notifier<ipc::Service>,
+    chunk: EntryHandle<ipc::Service, u64, ChunkMsg>,
+    chunk_ready: Listener<ipc::Service>,
+    health: EntryHandle<ipc::Service, u64, HealthMsg>,
+    // The ports above hold the readers' and the node's shared state; these keep the
+    // readers themselves registered.
+    _readers: (Reader<ipc::Service, u64>, Reader<ipc::Service, u64>),
+    _node: Node<ipc::Service>,
     latest: Option<ChunkMsg>,
     seq: u64,
 }
 
 /// `CLOCK_MONOTONIC` now, ns (the clock every timestamp in the messages uses).
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc_timespec();
+    let mut ts = Timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime writes one timespec.
     unsafe { clock_gettime(1, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -64,12 +104,6 @@ struct Timespec {
     tv_sec: i64,
     tv_nsec: i64,
 }
-fn libc_timespec() -> Timespec {
-    Timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    }
-}
 unsafe extern "C" {
     fn clock_gettime(clock: i32, ts: *mut Timespec) -> i32;
 }
@@ -79,24 +113,55 @@ impl Client {
     /// [`ClientError::DaemonAbsent`] when no daemon has created the services.
     pub fn connect(prefix: &str) -> Result<Self, ClientError> {
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
-        let [obs_name, chunk_name, _] = service_names(prefix);
-        let open = |name: &str| -> Result<ServiceName, ClientError> {
-            name.try_into()
-                .map_err(|e| ClientError::Ipc(format!("service name {name:?}: {e:?}")))
+        let names = service_names(prefix);
+        let name = |n: &str| -> Result<ServiceName, ClientError> {
+            n.try_into()
+                .map_err(|e| ClientError::Ipc(format!("service name {n:?}: {e:?}")))
         };
+        let absent = |n: &str| ClientError::DaemonAbsent(n.to_string());
         let obs = node
-            .service_builder(&open(&obs_name)?)
+            .service_builder(&name(&names.observation)?)
             .publish_subscribe::<ObservationMsg>()
             .open()
-            .map_err(|_| ClientError::DaemonAbsent(obs_name.clone()))?;
-        let chunk = node
-            .service_builder(&open(&chunk_name)?)
-            .publish_subscribe::<ChunkMsg>()
-            .open()
-            .map_err(|_| ClientError::DaemonAbsent(chunk_name.clone()))?;
+            .map_err(|_| absent(&names.observation))?;
+        let board = |n: &str| {
+            node.service_builder(&name(n)?)
+                .blackboard_opener::<u64>()
+                .open()
+                .map_err(|_| absent(n))?
+                .reader_builder()
+                .create()
+                .map_err(ipc)
+        };
+        let chunk_reader = board(&names.chunk)?;
+        let health_reader = board(&names.health)?;
+        let chunk = chunk_reader
+            .entry::<ChunkMsg>(&ENTRY_KEY)
+            .map_err(|_| absent(&names.chunk))?;
+        let health = health_reader
+            .entry::<HealthMsg>(&ENTRY_KEY)
+            .map_err(|_| absent(&names.health))?;
+        let event = |n: &str| {
+            node.service_builder(&name(n)?)
+                .event()
+                .open()
+                .map_err(|_| absent(n))
+        };
+        let chunk_ready = event(&names.chunk_ready)?
+            .listener_builder()
+            .create()
+            .map_err(ipc)?;
+        let observation_ready = event(&names.observation_ready)?
+            .notifier_builder()
+            .create()
+            .map_err(ipc)?;
         Ok(Client {
             observations: obs.publisher_builder().create().map_err(ipc)?,
-            chunks: chunk.subscriber_builder().create().map_err(ipc)?,
+            observation_ready,
+            chunk,
+            chunk_ready,
+            health,
+            _readers: (chunk_reader, health_reader),
             _node: node,
             latest: None,
             seq: 0,
@@ -126,22 +191,25 @@ impl Client {
         msg.header = Header::new(Kind::Observation, ObservationMsg::SIZE);
         msg.seq = self.seq;
         sample.send().map_err(ipc)?;
+        // The sample is delivered; the event only wakes the daemon sooner than its poll.
+        let _ = self.observation_ready.notify();
         Ok(self.seq)
     }
 
-    /// Drains received chunks and returns the newest one seen so far.
+    /// The newest chunk the daemon has written, or `None` before its first one.
     pub fn latest_chunk(&mut self) -> Result<Option<ChunkMsg>, ClientError> {
-        while let Some(s) = self.chunks.receive().map_err(ipc)? {
-            let c = *s.payload();
-            c.header.check(Kind::Chunk, ChunkMsg::SIZE)?;
-            if self.latest.is_none_or(|l| c.obs_seq >= l.obs_seq) {
-                self.latest = Some(c);
-            }
+        let c = *self.chunk.get();
+        if c.published_ns == 0 {
+            return Ok(self.latest);
+        }
+        c.header.check(Kind::Chunk, ChunkMsg::SIZE)?;
+        if self.latest.is_none_or(|l| c.obs_seq >= l.obs_seq) {
+            self.latest = Some(c);
         }
         Ok(self.latest)
     }
 
-    /// Waits until a chunk answering observation `seq` (or a later one) arrives.
+    /// Waits until a chunk answering observation `seq` (or a later one) is written.
     pub fn wait_chunk(&mut self, seq: u64, timeout: Duration) -> Result<ChunkMsg, ClientError> {
         let t = Instant::now();
         loop {
@@ -150,10 +218,25 @@ impl Client {
             {
                 return Ok(c);
             }
-            if t.elapsed() > timeout {
+            let left = timeout.saturating_sub(t.elapsed());
+            if left.is_zero() {
                 return Err(ClientError::Timeout { seq, timeout });
             }
-            std::thread::sleep(Duration::from_micros(200));
+            // The cap bounds the wait should a notification be lost with a dying daemon.
+            self.chunk_ready
+                .timed_wait(|_| {}, left.min(Duration::from_millis(10)))
+                .map_err(ipc)?;
         }
+    }
+
+    /// The daemon's newest health record (heartbeat, counters, last stage times), or
+    /// `None` before its control loop's first tick.
+    pub fn health(&self) -> Result<Option<HealthMsg>, ClientError> {
+        let h = *self.health.get();
+        if h.heartbeat == 0 && h.now_ns == 0 {
+            return Ok(None);
+        }
+        h.header.check(Kind::Health, HealthMsg::SIZE)?;
+        Ok(Some(h))
     }
 }

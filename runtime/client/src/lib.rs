@@ -11,5 +11,5 @@
 pub mod client;
 pub mod msg;
 
-pub use client::{Client, ClientError, monotonic_ns, service_names};
+pub use client::{Client, ClientError, ENTRY_KEY, ServiceNames, monotonic_ns, service_names};
 pub use msg::{ChunkMsg, Header, HealthMsg, Kind, LayoutError, ObservationMsg};

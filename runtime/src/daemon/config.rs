@@ -40,8 +40,15 @@ pub struct DaemonConfig {
     pub threads: usize,
     /// AMX BF16 for prefill-sized products.
     pub amx: bool,
-    /// Lock the weights in memory.
+    /// Lock the weights, then every mapped page (`mlockall`), in memory.
     pub mlock: bool,
+    /// Pin the control loop's thread to this CPU.
+    pub control_cpu: Option<usize>,
+    /// Run the control loop's thread in `SCHED_FIFO` at this priority (1..=99).
+    pub control_priority: Option<i32>,
+    /// A refused real-time setting (pinning, priority, mlock) stops the daemon instead of
+    /// being logged.
+    pub rt_strict: bool,
     /// A chunk older than this (since its observation's capture) is late: hold.
     pub deadline_ms: f64,
     /// An observation older than this when it arrives is stale: hold.
@@ -90,6 +97,16 @@ impl DaemonConfig {
                     .as_f64()
                     .filter(|x| x.is_finite() && *x > 0.0)
                     .ok_or_else(|| bad(format!("{k} must be a positive number"))),
+            }
+        };
+        let opt_int = |k: &str, lo: i64, hi: i64| -> Result<Option<i64>, String> {
+            match j.get(k) {
+                None | Some(Json::Null) => Ok(None),
+                Some(v) => v
+                    .as_i64()
+                    .filter(|x| (lo..=hi).contains(x))
+                    .map(Some)
+                    .ok_or_else(|| bad(format!("{k} must be an integer in {lo}..={hi}"))),
             }
         };
         let model = j["model"]
@@ -159,6 +176,12 @@ impl DaemonConfig {
             threads: num("threads", 2.0)? as usize,
             amx: j.get("amx").and_then(|v| v.as_bool()).unwrap_or(true),
             mlock: j.get("mlock").and_then(|v| v.as_bool()).unwrap_or(false),
+            control_cpu: opt_int("control_cpu", 0, 4095)?.map(|v| v as usize),
+            control_priority: opt_int("control_priority", 1, 99)?.map(|v| v as i32),
+            rt_strict: j
+                .get("rt_strict")
+                .and_then(|v| v.as_bool())
+                .unwrap_or(false),
             deadline_ms: num("deadline_ms", 1000.0)?,
             stale_ms: num("stale_ms", 500.0)?,
             overlap,
@@ -198,5 +221,19 @@ mod tests {
         let a = DaemonConfig::from_json(arms).unwrap();
         assert_eq!(a.arms[0].iface.as_deref(), Some("can0"));
         assert_eq!(a.arms[0].limits.max[3], 1.0);
+        let rt = DaemonConfig::from_json(
+            r#"{"model": "m", "control_cpu": 1, "control_priority": 80, "rt_strict": true}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            (rt.control_cpu, rt.control_priority, rt.rt_strict),
+            (Some(1), Some(80), true)
+        );
+        assert_eq!(
+            (c.control_cpu, c.control_priority, c.rt_strict),
+            (None, None, false)
+        );
+        assert!(DaemonConfig::from_json(r#"{"model": "m", "control_priority": 0}"#).is_err());
+        assert!(DaemonConfig::from_json(r#"{"model": "m", "control_cpu": -1}"#).is_err());
     }
 }

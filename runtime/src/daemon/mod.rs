@@ -1,32 +1,79 @@
 //! The policy daemon `m2tokd`: observations in over iceoryx2, the policy on the newest one,
 //! chunks out over iceoryx2 and to the arms at the control rate, health published.
 //!
-//! Two loops on two threads. The inference loop takes the newest observation, checks it,
-//! re-tokenizes the instruction only when its text changed, runs [`Policy::step`] and
-//! publishes the chunk (written in place into a loaned sample). The control loop ticks at
-//! `control_hz`, plays chunks through the [`ChunkPlayer`], passes every target through
-//! each arm's safety filter and streams it, and publishes health. Neither allocates after
-//! start-up (re-tokenizing a new instruction aside); a refused observation gets a chunk
-//! with its error flag set, and the daemon goes on serving.
+//! Two loops on two threads, sharing only a [`Shared`] handoff and counters. The inference
+//! loop ([`inference::InferenceLoop`]) serves the newest observation; the control loop
+//! ([`control::ControlLoop`]) ticks at `control_hz`, optionally pinned and in
+//! `SCHED_FIFO` ([`realtime`]). Neither allocates after start-up (re-tokenizing a new
+//! instruction aside); dead clients' resources are cleaned by a housekeeping thread, off
+//! both loops. A refused observation gets a chunk with its error flag set, and the daemon
+//! goes on serving.
 
 pub mod config;
+pub mod control;
+pub mod inference;
+pub mod realtime;
 pub mod schedule;
 
-use crate::robot::{PiperArm, TickOutcome};
+use crate::robot::RobotError;
 use crate::text::TextTokenizer;
-use crate::vla::{Observation, Policy, PolicyOptions};
+use crate::vla::{Policy, PolicyOptions};
 use config::DaemonConfig;
+use control::ControlLoop;
 use iceoryx2::prelude::*;
+use inference::InferenceLoop;
+use m2tok_client::monotonic_ns;
 use m2tok_client::msg::{CHUNK_STEPS, JOINTS, STAGES};
-use m2tok_client::{
-    ChunkMsg, Header, HealthMsg, Kind, ObservationMsg, monotonic_ns, service_names,
-};
-use schedule::{ChunkPlayer, Offer};
-use std::sync::Mutex;
+use realtime::RtError;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// Error codes in [`ChunkMsg::error`].
+/// Why the daemon could not start or had to stop.
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    /// The model file could not be opened or the policy not built from it.
+    #[error("model: {0}")]
+    Model(String),
+    /// The shared-memory transport failed.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    /// The services under the prefix exist already.
+    #[error(
+        "services under {prefix:?} exist already: is another m2tokd serving this prefix? ({detail})"
+    )]
+    PrefixTaken {
+        /// The config's prefix.
+        prefix: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// An arm could not be opened or enabled.
+    #[error(transparent)]
+    Robot(#[from] RobotError),
+    /// A real-time setting was refused and `rt_strict` is set.
+    #[error("real-time setting: {0}")]
+    Realtime(#[from] RtError),
+    /// The model's chunk does not fit the chunk message.
+    #[error(
+        "the model's chunk has {got} values; the chunk message holds {want} (8 steps × 14 joints)"
+    )]
+    ChunkShape {
+        /// Values per chunk of the model.
+        got: usize,
+        /// Values per chunk message.
+        want: usize,
+    },
+    /// A loop's thread panicked.
+    #[error("the {0} thread panicked")]
+    Panicked(&'static str),
+}
+
+fn ipc(e: impl std::fmt::Debug) -> DaemonError {
+    DaemonError::Ipc(format!("{e:?}"))
+}
+
+/// Error codes in [`m2tok_client::ChunkMsg::error`].
 pub mod error_code {
     /// The observation's layout or fields were invalid.
     pub const BAD_MESSAGE: u32 = 1;
@@ -54,8 +101,36 @@ struct Stats {
     deadline_misses: AtomicU64,
 }
 
-fn ipc(e: impl std::fmt::Debug) -> String {
-    format!("iceoryx2: {e:?}")
+/// What the two loops share: the newest chunk and the counters. Made once at start.
+pub struct Shared {
+    handoff: Mutex<Handoff>,
+    stats: Stats,
+}
+
+impl Shared {
+    /// No chunk yet, counters at zero.
+    pub fn new() -> Arc<Self> {
+        Arc::new(Shared {
+            handoff: Mutex::new(Handoff {
+                actions: [[0.0; JOINTS]; CHUNK_STEPS],
+                obs_seq: 0,
+                capture_ns: 0,
+                stage_us: [0.0; STAGES],
+                fresh: false,
+            }),
+            stats: Stats::default(),
+        })
+    }
+
+    /// Policy steps run, observations refused, chunks that came too late to play.
+    pub fn counters(&self) -> (u64, u64, u64) {
+        let s = &self.stats;
+        (
+            s.steps.load(Ordering::Relaxed),
+            s.bad_inputs.load(Ordering::Relaxed),
+            s.deadline_misses.load(Ordering::Relaxed),
+        )
+    }
 }
 
 /// Start-up timings, ms.
@@ -63,24 +138,17 @@ fn ipc(e: impl std::fmt::Debug) -> String {
 pub struct Startup {
     /// Opening (mapping) the model file.
     pub map_ms: f64,
-    /// Building the policy (configs, weights views, arena).
+    /// Building the policy (configs, weights views, arena) and the text tokenizer.
     pub policy_ms: f64,
-    /// Creating the shared-memory services.
+    /// Creating the shared-memory services and opening the arms.
     pub ipc_ms: f64,
 }
 
-/// Runs the daemon until `stop` is set (m2tokd sets it on SIGINT/SIGTERM).
-pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
-    let t0 = Instant::now();
-    let file = m2tok_weights::ModelFile::open(&cfg.model).map_err(|e| e.to_string())?;
-    if cfg.mlock {
-        file.lock_in_memory().map_err(|e| e.to_string())?;
-    }
-    let mut startup = Startup {
-        map_ms: t0.elapsed().as_secs_f64() * 1e3,
-        ..Startup::default()
-    };
-    let t1 = Instant::now();
+/// Opens the policy and its tokenizer from the model file with the config's options.
+pub fn load_policy<'f>(
+    cfg: &DaemonConfig,
+    file: &'f m2tok_weights::ModelFile,
+) -> Result<(Policy<'f>, TextTokenizer), DaemonError> {
     let opts = PolicyOptions {
         frame_width: cfg.frame_width,
         frame_height: cfg.frame_height,
@@ -88,308 +156,172 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), String> {
         amx: cfg.amx,
         ..PolicyOptions::default()
     };
-    let mut policy = Policy::load(&file, opts).map_err(|e| e.to_string())?;
-    let tokenizer = TextTokenizer::from_model_file(&file).map_err(|e| e.to_string())?;
+    let policy = Policy::load(file, opts).map_err(|e| DaemonError::Model(e.to_string()))?;
+    let tokenizer =
+        TextTokenizer::from_model_file(file).map_err(|e| DaemonError::Model(e.to_string()))?;
+    Ok((policy, tokenizer))
+}
+
+/// Applies a real-time setting: a refusal is an error under `rt_strict`, else a warning.
+fn apply_rt(cfg: &DaemonConfig, r: Result<(), RtError>) -> Result<(), DaemonError> {
+    match r {
+        Err(e) if cfg.rt_strict => Err(e.into()),
+        Err(e) => {
+            eprintln!("m2tokd: warning: {e}; going on without it (set rt_strict to refuse)");
+            Ok(())
+        }
+        Ok(()) => Ok(()),
+    }
+}
+
+/// The control thread's real-time settings from the config.
+fn control_thread_rt(cfg: &DaemonConfig) -> Result<(), DaemonError> {
+    if let Some(cpu) = cfg.control_cpu {
+        apply_rt(cfg, realtime::pin_current_thread(cpu))?;
+    }
+    if let Some(p) = cfg.control_priority {
+        apply_rt(cfg, realtime::set_fifo_priority(p))?;
+    }
+    apply_rt(cfg, realtime::tight_timer_slack())
+}
+
+/// Runs the daemon until `stop` is set (m2tokd sets it on SIGINT/SIGTERM).
+pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
+    let t0 = Instant::now();
+    let file = m2tok_weights::ModelFile::open(&cfg.model)
+        .map_err(|e| DaemonError::Model(e.to_string()))?;
+    if cfg.mlock {
+        let r = file.lock_in_memory().map_err(|e| RtError::Refused {
+            what: "mlock of the weights",
+            source: std::io::Error::other(e.to_string()),
+        });
+        apply_rt(cfg, r)?;
+    }
+    let mut startup = Startup {
+        map_ms: t0.elapsed().as_secs_f64() * 1e3,
+        ..Startup::default()
+    };
+    let t1 = Instant::now();
+    let (policy, tokenizer) = load_policy(cfg, &file)?;
     startup.policy_ms = t1.elapsed().as_secs_f64() * 1e3;
 
     let t2 = Instant::now();
-    // Termination is the caller's `stop` flag (m2tokd sets it from SIGINT/SIGTERM):
-    // iceoryx2's own signal check (`Node::wait`) allocates on every call.
-    let node = NodeBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(ipc)?;
-    let [obs_name, chunk_name, health_name] = service_names(&cfg.prefix);
-    let name = |n: &str| -> Result<ServiceName, String> { n.try_into().map_err(ipc) };
-    let obs_svc = node
-        .service_builder(&name(&obs_name)?)
-        .publish_subscribe::<ObservationMsg>()
-        .subscriber_max_buffer_size(2)
-        .open_or_create()
-        .map_err(ipc)?;
-    let chunk_svc = node
-        .service_builder(&name(&chunk_name)?)
-        .publish_subscribe::<ChunkMsg>()
-        .open_or_create()
-        .map_err(ipc)?;
-    let observations = obs_svc.subscriber_builder().create().map_err(ipc)?;
-    let chunks = chunk_svc.publisher_builder().create().map_err(ipc)?;
-    startup.ipc_ms = t2.elapsed().as_secs_f64() * 1e3;
-
-    let mut arms = Vec::new();
-    for a in &cfg.arms {
-        arms.push(match &a.iface {
-            Some(iface) => Some(PiperArm::open(iface, a.limits).map_err(|e| e.to_string())?),
-            None => None,
-        });
-    }
-    for arm in arms.iter_mut().flatten() {
-        arm.enable(50).map_err(|e| e.to_string())?;
-    }
-    eprintln!(
-        "m2tokd: ready in {:.1} ms (map {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {obs_name} → {chunk_name}, health on {health_name}; {} Hz control, AMX {}",
-        t0.elapsed().as_secs_f64() * 1e3,
-        startup.map_ms,
-        startup.policy_ms,
-        startup.ipc_ms,
-        cfg.control_hz,
-        if policy.uses_amx() { "on" } else { "off" }
-    );
-
-    let handoff = Mutex::new(Handoff {
-        actions: [[0.0; JOINTS]; CHUNK_STEPS],
-        obs_seq: 0,
-        capture_ns: 0,
-        stage_us: [0.0; STAGES],
-        fresh: false,
-    });
-    let stats = Stats::default();
+    // Services of a daemon that died under this prefix would block ours.
+    clean_dead_nodes();
+    let shared = Shared::new();
     let start_ns = monotonic_ns();
-    let period_ns = (1e9 / cfg.control_hz) as u64;
     let done = AtomicBool::new(false);
+    let (opened_tx, opened_rx) = std::sync::mpsc::sync_channel::<bool>(1);
 
-    std::thread::scope(|s| -> Result<(), String> {
-        // Control loop.
-        let (health_name, handoff, stats, done, arms) =
-            (&health_name, &handoff, &stats, &done, &mut arms);
-        let control = s.spawn(move || {
-            // iceoryx2 ports stay on the thread that made them: the control loop has its
-            // own node for the health service.
-            let node = NodeBuilder::new()
-                .signal_handling_mode(SignalHandlingMode::Disabled)
-                .create::<ipc::Service>()
-                .map_err(ipc)?;
-            let health = node
-                .service_builder(&health_name.as_str().try_into().map_err(ipc)?)
-                .publish_subscribe::<HealthMsg>()
-                .open_or_create()
-                .map_err(ipc)?
-                .publisher_builder()
-                .create()
-                .map_err(ipc)?;
-            control_loop(
-                cfg, arms, handoff, stats, &health, done, start_ns, period_ns,
+    std::thread::scope(|s| -> Result<(), DaemonError> {
+        let (done, shared_c) = (&done, shared.clone());
+        let control = std::thread::Builder::new()
+            .name("m2tokd-control".into())
+            .spawn_scoped(
+                s,
+                move || -> Result<Option<control::Lateness>, DaemonError> {
+                    let opened = control_thread_rt(cfg)
+                        .and_then(|()| ControlLoop::open(cfg, shared_c, start_ns));
+                    let mut ctl = match opened {
+                        Ok(c) => {
+                            let _ = opened_tx.send(true);
+                            c
+                        }
+                        Err(e) => {
+                            let _ = opened_tx.send(false);
+                            return Err(e);
+                        }
+                    };
+                    ctl.run(done);
+                    ctl.shutdown();
+                    Ok(ctl.lateness())
+                },
             )
-        });
+            .map_err(|e| DaemonError::Ipc(format!("spawning the control thread: {e}")))?;
+        let join_control = |control: std::thread::ScopedJoinHandle<'_, _>| match control.join() {
+            Ok(r) => r,
+            Err(_) => Err(DaemonError::Panicked("control")),
+        };
+        // The health board exists before the observation service, so a client that
+        // connects finds every service.
+        if opened_rx.recv() != Ok(true) {
+            return join_control(control).map(|_| ());
+        }
+        let mut inference =
+            match InferenceLoop::open(&cfg.prefix, policy, tokenizer, shared.clone()) {
+                Ok(l) => l,
+                Err(e) => {
+                    done.store(true, Ordering::Relaxed);
+                    let _ = join_control(control);
+                    return Err(e);
+                }
+            };
+        startup.ipc_ms = t2.elapsed().as_secs_f64() * 1e3;
+        if cfg.mlock {
+            apply_rt(cfg, realtime::lock_all_memory())?;
+        }
+        eprintln!(
+            "m2tokd: ready in {:.1} ms (map {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}",
+            t0.elapsed().as_secs_f64() * 1e3,
+            startup.map_ms,
+            startup.policy_ms,
+            startup.ipc_ms,
+            m2tok_client::service_names(&cfg.prefix).observation,
+            m2tok_client::service_names(&cfg.prefix).chunk,
+            m2tok_client::service_names(&cfg.prefix).health,
+            cfg.control_hz,
+            cfg.control_cpu
+                .map_or(String::new(), |c| format!(" on CPU {c}")),
+            cfg.control_priority
+                .map_or(String::new(), |p| format!(", SCHED_FIFO {p}")),
+            if inference.uses_amx() { "on" } else { "off" }
+        );
 
-        // Inference loop (this thread).
-        let mut chunk = vec![0.0f32; policy.chunk_len()];
-        let mut text_ids: Vec<u32> = Vec::with_capacity(1024);
-        let mut last_text = [0u8; m2tok_client::msg::MAX_INSTRUCTION_BYTES];
-        let mut last_len = usize::MAX;
-        let mut last_clean = Instant::now();
-        while !stop.load(Ordering::Relaxed) {
-            // The newest observation; older ones are dropped unprocessed.
-            let mut newest = None;
-            while let Ok(Some(sample)) = observations.receive() {
-                newest = Some(sample);
-            }
-            let Some(sample) = newest else {
-                std::thread::sleep(Duration::from_micros(200));
-                if last_clean.elapsed() > Duration::from_secs(1) {
+        let housekeeping = std::thread::Builder::new()
+            .name("m2tokd-housekeeping".into())
+            .spawn_scoped(s, || {
+                // Dead clients' shared memory is found and removed here, where the
+                // allocations that listing nodes makes stay off both loops.
+                while !done.load(Ordering::Relaxed) {
+                    for _ in 0..10 {
+                        if done.load(Ordering::Relaxed) {
+                            return;
+                        }
+                        std::thread::sleep(Duration::from_millis(100));
+                    }
                     clean_dead_nodes();
-                    last_clean = Instant::now();
                 }
-                continue;
-            };
-            let received_ns = monotonic_ns();
-            let msg: &ObservationMsg = sample.payload();
-            let mut out = ChunkMsg {
-                header: Header::new(Kind::Chunk, ChunkMsg::SIZE),
-                error: 0,
-                obs_seq: msg.seq,
-                obs_capture_ns: msg.capture_ns,
-                received_ns,
-                published_ns: 0,
-                stage_us: [0.0; STAGES],
-                actions: [[0.0; JOINTS]; CHUNK_STEPS],
-            };
-            match msg.validate() {
-                Err(_) => out.error = error_code::BAD_MESSAGE,
-                Ok((frame, text)) => {
-                    let tb = text.as_bytes();
-                    if tb.len() != last_len || tb != &last_text[..tb.len()] {
-                        // A new instruction: tokenized once, outside the control loop.
-                        match tokenizer.encode(text) {
-                            Ok(ids) => {
-                                text_ids.clear();
-                                text_ids.extend_from_slice(&ids);
-                                last_text[..tb.len()].copy_from_slice(tb);
-                                last_len = tb.len();
-                            }
-                            Err(_) => out.error = error_code::BAD_TEXT,
-                        }
-                    }
-                    if out.error == 0 {
-                        let obs = Observation {
-                            frame,
-                            qpos: &msg.qpos,
-                            text: &text_ids,
-                        };
-                        match policy.step(&obs, &mut chunk) {
-                            Ok(rep) => {
-                                let t = &rep.times;
-                                out.stage_us = [
-                                    t.preprocess_us as f32,
-                                    t.vision_us as f32,
-                                    t.projector_us as f32,
-                                    t.prefill_us as f32,
-                                    t.decode_total_us as f32,
-                                    t.m2tok_us as f32,
-                                    t.total_us as f32,
-                                ];
-                                for (row, src) in
-                                    out.actions.iter_mut().zip(chunk.chunks_exact(JOINTS))
-                                {
-                                    row.copy_from_slice(src);
-                                }
-                                stats.steps.fetch_add(1, Ordering::Relaxed);
-                            }
-                            Err(_) => out.error = error_code::BAD_INPUT,
-                        }
-                    }
-                }
-            }
-            if out.error != 0 {
-                stats.bad_inputs.fetch_add(1, Ordering::Relaxed);
-            }
-            drop(sample);
-            out.published_ns = monotonic_ns();
-            if out.error == 0
-                && let Ok(mut h) = handoff.lock()
-            {
-                h.actions = out.actions;
-                h.obs_seq = out.obs_seq;
-                h.capture_ns = out.obs_capture_ns;
-                h.stage_us = out.stage_us;
-                h.fresh = true;
-            }
-            if let Ok(s) = chunks.loan_uninit() {
-                let _ = s.write_payload(out).send();
+            })
+            .map_err(|e| DaemonError::Ipc(format!("spawning housekeeping: {e}")))?;
+
+        while !stop.load(Ordering::Relaxed) {
+            if inference.cycle() == inference::Cycle::Idle {
+                // Woken by a client's event; the timeout keeps `stop` checked and serves
+                // a client that publishes without notifying.
+                inference.wait_for_observation(Duration::from_millis(2));
             }
         }
         done.store(true, Ordering::Relaxed);
-        match control.join() {
-            Ok(r) => r,
-            Err(_) => Err("control loop panicked".into()),
+        let _ = housekeeping.join();
+        let lateness = join_control(control)?;
+        let (steps, bad, misses) = shared.counters();
+        if let Some(l) = lateness {
+            eprintln!(
+                "m2tokd: {} control ticks; lateness p50 {} µs, p99 {} µs, max {} µs; {steps} steps, {misses} deadline misses, {bad} bad inputs",
+                l.ticks, l.p50_us, l.p99_us, l.max_us
+            );
         }
-    })?;
-    for arm in arms.iter_mut().flatten() {
-        let _ = arm.disable();
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 /// Removes the shared-memory resources of nodes whose process died (a client killed
 /// mid-sample), so the services keep working for the others.
-fn clean_dead_nodes() {
+pub fn clean_dead_nodes() {
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
             let _ = view.try_remove_stale_resources();
         }
         CallbackProgression::Continue
     });
-}
-
-/// Control-tick jitter samples kept (a ring), for the health report and the exit summary.
-const JITTER_RING: usize = 1 << 16;
-
-#[allow(clippy::too_many_arguments)]
-fn control_loop(
-    cfg: &DaemonConfig,
-    arms: &mut [Option<PiperArm>],
-    handoff: &Mutex<Handoff>,
-    stats: &Stats,
-    health: &iceoryx2::port::publisher::Publisher<ipc::Service, HealthMsg, ()>,
-    done: &AtomicBool,
-    start_ns: u64,
-    period_ns: u64,
-) -> Result<(), String> {
-    let mut player = ChunkPlayer::new(cfg.overlap.clone());
-    let mut jitter = vec![0u32; JITTER_RING]; // µs late per tick
-    let mut ticks = 0u64;
-    let mut last_stage = [0.0f32; STAGES];
-    let mut last_chunk_ns = 0u64;
-    let mut state = 0u32;
-    let deadline_ns = (cfg.deadline_ms * 1e6) as u64;
-    let stale_ns = (cfg.stale_ms * 1e6) as u64;
-    let mut hold_target = [0.0f32; JOINTS];
-    while !done.load(Ordering::Relaxed) {
-        let due = start_ns + ticks * period_ns;
-        let now = monotonic_ns();
-        if now < due {
-            std::thread::sleep(Duration::from_nanos(due - now));
-        }
-        let now = monotonic_ns();
-        jitter[(ticks as usize) % JITTER_RING] =
-            ((now.saturating_sub(due)) / 1000).min(u32::MAX as u64) as u32;
-        // A fresh chunk from the inference loop?
-        let mut stale = false;
-        if let Ok(mut h) = handoff.try_lock()
-            && h.fresh
-        {
-            h.fresh = false;
-            let capture_tick = h.capture_ns.saturating_sub(start_ns) / period_ns;
-            stale = now.saturating_sub(h.capture_ns) > stale_ns;
-            last_stage = h.stage_us;
-            last_chunk_ns = now;
-            if let Offer::TooLate { .. } = player.offer(&h.actions, h.obs_seq, capture_tick) {
-                stats.deadline_misses.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-        let late = last_chunk_ns == 0 || now.saturating_sub(last_chunk_ns) > deadline_ns;
-        let target = match player.advance() {
-            Some(t) => {
-                hold_target = t;
-                t
-            }
-            None => hold_target,
-        };
-        let mut holding = late || stale;
-        for (i, arm) in arms.iter_mut().enumerate() {
-            if let Some(arm) = arm {
-                let mut t7 = [0.0f32; 7];
-                t7.copy_from_slice(&target[i * 7..(i + 1) * 7]);
-                match arm.tick(&t7, late, stale) {
-                    Ok(TickOutcome::Hold(_)) => holding = true,
-                    Ok(_) => {}
-                    Err(_) => holding = true, // bus gone: the arm keeps its last target
-                }
-                let _ = arm.poll_feedback();
-            }
-        }
-        state = if holding { 1 } else { 0 };
-        if ticks.is_multiple_of(5)
-            && let Ok(s) = health.loan_uninit()
-        {
-            let _ = s
-                .write_payload(HealthMsg {
-                    header: Header::new(Kind::Health, HealthMsg::SIZE),
-                    state,
-                    heartbeat: ticks,
-                    now_ns: now,
-                    steps: stats.steps.load(Ordering::Relaxed),
-                    deadline_misses: stats.deadline_misses.load(Ordering::Relaxed),
-                    bad_inputs: stats.bad_inputs.load(Ordering::Relaxed),
-                    last_stage_us: last_stage,
-                })
-                .send();
-        }
-        ticks += 1;
-    }
-    let n = (ticks as usize).min(JITTER_RING);
-    let j = &mut jitter[..n];
-    j.sort_unstable();
-    if n > 0 {
-        eprintln!(
-            "m2tokd: {ticks} control ticks; lateness p50 {} µs, p99 {} µs, max {} µs; {} steps, {} deadline misses, {} bad inputs; last state {state}",
-            j[n / 2],
-            j[(n * 99) / 100],
-            j[n - 1],
-            stats.steps.load(Ordering::Relaxed),
-            stats.deadline_misses.load(Ordering::Relaxed),
-            stats.bad_inputs.load(Ordering::Relaxed)
-        );
-    }
-    Ok(())
 }

@@ -1,0 +1,137 @@
+//! The daemon's two loops allocate nothing after start-up: a counting global allocator
+//! watches many observation → chunk cycles of the inference loop (good and refused
+//! observations, idle polls) and many control ticks, over real iceoryx2 shared memory with
+//! a client in this process. The client's own calls happen outside the counted windows
+//! (it is another process in real use); one test in this binary, so no other test's
+//! allocations are counted.
+
+use m2tok_client::{Client, ObservationMsg, monotonic_ns};
+use m2tok_runtime::daemon::config::DaemonConfig;
+use m2tok_runtime::daemon::control::ControlLoop;
+use m2tok_runtime::daemon::inference::{Cycle, InferenceLoop};
+use m2tok_runtime::daemon::{Shared, error_code, load_policy};
+use m2tok_tests::temp_dir;
+use m2tok_tests::vla::{FRAME, observation, tiny_vla};
+use m2tok_weights::ModelFile;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+#[global_allocator]
+static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
+
+#[test]
+fn daemon_cycles_and_ticks_do_not_allocate() {
+    let d = temp_dir("daemon-no-alloc");
+    for (name, types, amx) in [
+        ("f32", vec![], false),
+        ("q8", vec!["vision=bf16", "lm=q8_0", "embed=q8_0"], true),
+    ] {
+        let model = tiny_vla(&d, name, &types);
+        let prefix = format!("m2tok-noalloc-{}-{name}", std::process::id());
+        let cfg = DaemonConfig::from_json(&format!(
+            r#"{{"model": "{}", "prefix": "{prefix}", "control_hz": 200, "frame_width": {}, "frame_height": {},
+                "threads": 2, "amx": {amx}, "deadline_ms": 5000, "stale_ms": 5000}}"#,
+            model.display(),
+            FRAME.0,
+            FRAME.1
+        ))
+        .unwrap();
+        let file = ModelFile::open(&model).unwrap();
+        let shared = Shared::new();
+        let mut ctl = ControlLoop::open(&cfg, shared.clone(), monotonic_ns()).unwrap();
+        let (policy, tokenizer) = load_policy(&cfg, &file).unwrap();
+        let mut inf = InferenceLoop::open(&cfg.prefix, policy, tokenizer, shared.clone()).unwrap();
+        let mut client = Client::connect(&prefix).unwrap();
+
+        let text = "fold the towel";
+        let obs: Vec<_> = (0..3).map(|i| observation(40 + i, 0)).collect();
+        let send = |client: &mut Client, i: usize, nan: bool| {
+            let (frame, qpos, _) = &obs[i % obs.len()];
+            client
+                .send_observation(|m: &mut ObservationMsg| {
+                    m.frame_width = FRAME.0 as u32;
+                    m.frame_height = FRAME.1 as u32;
+                    m.qpos.copy_from_slice(qpos);
+                    if nan {
+                        m.qpos[3] = f32::NAN;
+                    }
+                    m.instruction[..text.len()].copy_from_slice(text.as_bytes());
+                    m.instruction_len = text.len() as u32;
+                    m.frame[..frame.len()].copy_from_slice(frame);
+                })
+                .unwrap()
+        };
+        // Warm-up: the first instruction is tokenized, the first notify connects the
+        // event's listeners, the first ticks take a chunk.
+        for i in 0..2 {
+            let seq = send(&mut client, i, false);
+            assert_eq!(
+                inf.cycle(),
+                Cycle::Served {
+                    obs_seq: seq,
+                    error: 0
+                }
+            );
+            ctl.tick(monotonic_ns());
+            client.wait_chunk(seq, Duration::from_secs(5)).unwrap();
+        }
+
+        // The real control loop, sleeping to its deadlines, for ~0.3 s (first, while its
+        // tick count is behind the clock as in a daemon that just started).
+        let mut counted = 0;
+        let done = AtomicBool::new(false);
+        let ticks_before = ctl.ticks();
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                std::thread::sleep(Duration::from_millis(300));
+                done.store(true, Ordering::Relaxed);
+            });
+            std::thread::sleep(Duration::from_millis(5));
+            let before = m2tok_tests::allocations();
+            ctl.run(&done);
+            counted += m2tok_tests::allocations() - before;
+        });
+        assert!(
+            ctl.ticks() - ticks_before >= 20,
+            "{} ticks",
+            ctl.ticks() - ticks_before
+        );
+        let mut took = 0;
+        for i in 0..60 {
+            let nan = i % 7 == 3;
+            let seq = send(&mut client, i, nan);
+            let before = m2tok_tests::allocations();
+            inf.wait_for_observation(Duration::from_millis(50));
+            let served = inf.cycle();
+            let idle = inf.cycle();
+            inf.wait_for_observation(Duration::from_micros(100));
+            for _ in 0..4 {
+                took += ctl.tick(monotonic_ns()).took_chunk as usize;
+            }
+            counted += m2tok_tests::allocations() - before;
+            let want = if nan { error_code::BAD_INPUT } else { 0 };
+            assert_eq!(
+                (served, idle),
+                (
+                    Cycle::Served {
+                        obs_seq: seq,
+                        error: want
+                    },
+                    Cycle::Idle
+                )
+            );
+            let c = client.wait_chunk(seq, Duration::from_secs(5)).unwrap();
+            assert_eq!((c.obs_seq, c.error), (seq, want));
+            assert!(c.actions.iter().flatten().all(|v| v.is_finite()));
+        }
+        assert_eq!(took, 60 - 9, "every good chunk reaches the control loop");
+
+        let h = client.health().unwrap().expect("health written");
+        assert_eq!(h.heartbeat, ctl.ticks());
+        assert_eq!((h.steps, h.bad_inputs), (2 + 60 - 9, 9));
+        assert_eq!(
+            counted, 0,
+            "{name}: allocations in the loops after start-up"
+        );
+    }
+}
