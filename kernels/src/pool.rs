@@ -129,8 +129,16 @@ impl ThreadPool {
             t.unpark();
         }
         let mine = catch_unwind(AssertUnwindSafe(|| f(0)));
+        let mut spins = 0;
         while self.shared.remaining.load(Ordering::Acquire) != 0 {
-            std::hint::spin_loop();
+            spins += 1;
+            if spins < SPIN {
+                std::hint::spin_loop();
+            } else {
+                // A worker descheduled by another process (both vCPUs busy) would
+                // otherwise cost this thread's whole time slice per job.
+                std::thread::yield_now();
+            }
         }
         // SAFETY: every worker is done with the job.
         unsafe { *self.shared.job.get() = None };

@@ -46,6 +46,10 @@ pub struct DaemonConfig {
     pub control_cpu: Option<usize>,
     /// Run the control loop's thread in `SCHED_FIFO` at this priority (1..=99).
     pub control_priority: Option<i32>,
+    /// Restrict the inference thread and the policy's pool threads to these CPUs.
+    pub compute_cpus: Option<Vec<usize>>,
+    /// Nice value (−20..=19) of the inference thread and the policy's pool threads.
+    pub compute_nice: Option<i32>,
     /// A refused real-time setting (pinning, priority, mlock) stops the daemon instead of
     /// being logged.
     pub rt_strict: bool,
@@ -178,6 +182,20 @@ impl DaemonConfig {
             mlock: j.get("mlock").and_then(|v| v.as_bool()).unwrap_or(false),
             control_cpu: opt_int("control_cpu", 0, 4095)?.map(|v| v as usize),
             control_priority: opt_int("control_priority", 1, 99)?.map(|v| v as i32),
+            compute_cpus: match j.get("compute_cpus") {
+                None | Some(Json::Null) => None,
+                Some(v) => Some(
+                    v.as_array()
+                        .filter(|a| !a.is_empty())
+                        .and_then(|a| {
+                            a.iter()
+                                .map(|c| c.as_u64().filter(|c| *c < 4096).map(|c| c as usize))
+                                .collect::<Option<Vec<_>>>()
+                        })
+                        .ok_or_else(|| bad("compute_cpus must list CPU numbers"))?,
+                ),
+            },
+            compute_nice: opt_int("compute_nice", -20, 19)?.map(|v| v as i32),
             rt_strict: j
                 .get("rt_strict")
                 .and_then(|v| v.as_bool())
@@ -234,6 +252,16 @@ mod tests {
             (None, None, false)
         );
         assert!(DaemonConfig::from_json(r#"{"model": "m", "control_priority": 0}"#).is_err());
+        let c = DaemonConfig::from_json(
+            r#"{"model": "m", "compute_cpus": [0, 1], "compute_nice": -5}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            (c.compute_cpus, c.compute_nice),
+            (Some(vec![0, 1]), Some(-5))
+        );
+        assert!(DaemonConfig::from_json(r#"{"model": "m", "compute_cpus": []}"#).is_err());
+        assert!(DaemonConfig::from_json(r#"{"model": "m", "compute_nice": 40}"#).is_err());
         assert!(DaemonConfig::from_json(r#"{"model": "m", "control_cpu": -1}"#).is_err());
     }
 }

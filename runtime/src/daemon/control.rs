@@ -12,7 +12,7 @@ use crate::robot::{PiperArm, TickOutcome};
 use iceoryx2::port::writer::{EntryHandleMut, Writer};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::blackboard;
-use m2tok_client::msg::{JOINTS, STAGES};
+use m2tok_client::msg::{CHUNK_STEPS, JOINTS, STAGES};
 use m2tok_client::{ENTRY_KEY, Header, HealthMsg, Kind};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -157,8 +157,17 @@ impl ControlLoop {
             stale = now_ns.saturating_sub(h.capture_ns) > self.stale_ns;
             self.last_stage = h.stage_us;
             self.last_chunk_ns = now_ns;
-            if let Offer::TooLate { .. } = self.player.offer(&h.actions, h.obs_seq, capture_tick) {
-                stats.deadline_misses.fetch_add(1, Ordering::Relaxed);
+            match self.player.offer(&h.actions, h.obs_seq, capture_tick) {
+                Offer::TooLate { .. } => {
+                    stats.deadline_misses.fetch_add(1, Ordering::Relaxed);
+                    stats.delays[CHUNK_STEPS].fetch_add(1, Ordering::Relaxed);
+                }
+                Offer::Taken { delay } => {
+                    if let Some(n) = stats.delays.get(delay as usize) {
+                        n.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                Offer::Older => {}
             }
         }
         let late =

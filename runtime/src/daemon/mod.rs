@@ -99,6 +99,9 @@ struct Stats {
     steps: AtomicU64,
     bad_inputs: AtomicU64,
     deadline_misses: AtomicU64,
+    /// Chunks taken by the control loop with `d` of their actions already in the past
+    /// (`d < 8`), at index `d`; index 8 counts the chunks that came too late to play.
+    delays: [AtomicU64; CHUNK_STEPS + 1],
 }
 
 /// What the two loops share: the newest chunk and the counters. Made once at start.
@@ -120,6 +123,12 @@ impl Shared {
             }),
             stats: Stats::default(),
         })
+    }
+
+    /// Chunks the control loop took per delay in consumed actions (index `d` for `d` of
+    /// their 8 actions in the past; index 8: too late to play at all).
+    pub fn delay_histogram(&self) -> [u64; CHUNK_STEPS + 1] {
+        std::array::from_fn(|i| self.stats.delays[i].load(Ordering::Relaxed))
     }
 
     /// Policy steps run, observations refused, chunks that came too late to play.
@@ -201,6 +210,13 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         map_ms: t0.elapsed().as_secs_f64() * 1e3,
         ..Startup::default()
     };
+    // Before the policy creates its pool threads, which inherit both settings.
+    if let Some(cpus) = &cfg.compute_cpus {
+        apply_rt(cfg, realtime::pin_current_thread_to(cpus))?;
+    }
+    if let Some(n) = cfg.compute_nice {
+        apply_rt(cfg, realtime::set_nice(n))?;
+    }
     let t1 = Instant::now();
     let (policy, tokenizer) = load_policy(cfg, &file)?;
     startup.policy_ms = t1.elapsed().as_secs_f64() * 1e3;
@@ -305,6 +321,21 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         let _ = housekeeping.join();
         let lateness = join_control(control)?;
         let (steps, bad, misses) = shared.counters();
+        let h = shared.delay_histogram();
+        let taken: u64 = h[..CHUNK_STEPS].iter().sum();
+        if taken + h[CHUNK_STEPS] > 0 {
+            let mean = h[..CHUNK_STEPS]
+                .iter()
+                .enumerate()
+                .map(|(d, &n)| d as f64 * n as f64)
+                .sum::<f64>()
+                / taken.max(1) as f64;
+            eprintln!(
+                "m2tokd: chunk delay in consumed actions: mean {mean:.2}; histogram 0..7 {:?}, too late {}",
+                &h[..CHUNK_STEPS],
+                h[CHUNK_STEPS]
+            );
+        }
         if let Some(l) = lateness {
             eprintln!(
                 "m2tokd: {} control ticks; lateness p50 {} µs, p99 {} µs, max {} µs; {steps} steps, {misses} deadline misses, {bad} bad inputs",

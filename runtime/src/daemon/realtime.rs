@@ -37,24 +37,49 @@ fn online_cpus() -> usize {
 
 /// Pins the calling thread to CPU `cpu`.
 pub fn pin_current_thread(cpu: usize) -> Result<(), RtError> {
+    pin_current_thread_to(&[cpu])
+}
+
+/// Restricts the calling thread (and the threads it creates afterwards, such as the
+/// policy's pool workers) to the CPUs in `cpus`.
+pub fn pin_current_thread_to(cpus: &[usize]) -> Result<(), RtError> {
     // SAFETY: cpu_set_t is plain data; CPU_SET only indexes inside it (checked below).
     unsafe {
         let mut set: libc::cpu_set_t = std::mem::zeroed();
-        if cpu >= 8 * std::mem::size_of::<libc::cpu_set_t>() {
-            return Err(RtError::BadCpu {
-                cpu,
-                available: online_cpus(),
-                source: std::io::Error::from_raw_os_error(libc::EINVAL),
-            });
+        for &cpu in cpus {
+            if cpu >= 8 * std::mem::size_of::<libc::cpu_set_t>() {
+                return Err(RtError::BadCpu {
+                    cpu,
+                    available: online_cpus(),
+                    source: std::io::Error::from_raw_os_error(libc::EINVAL),
+                });
+            }
+            libc::CPU_SET(cpu, &mut set);
         }
-        libc::CPU_SET(cpu, &mut set);
         if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
             return Err(RtError::BadCpu {
-                cpu,
+                cpu: cpus.first().copied().unwrap_or(0),
                 available: online_cpus(),
                 source: std::io::Error::last_os_error(),
             });
         }
+    }
+    Ok(())
+}
+
+/// Sets the calling thread's nice value (−20..=19; threads it creates afterwards inherit
+/// it). A negative value lets the policy's threads win the CPU from normal processes.
+pub fn set_nice(nice: i32) -> Result<(), RtError> {
+    // SAFETY: gettid has no arguments; setpriority takes plain integers.
+    let r = unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+    };
+    if r != 0 {
+        return Err(RtError::Refused {
+            what: "setpriority (nice)",
+            source: std::io::Error::last_os_error(),
+        });
     }
     Ok(())
 }
@@ -145,6 +170,16 @@ mod tests {
             match set_fifo_priority(10) {
                 Ok(()) => assert_eq!(current_policy(), libc::SCHED_FIFO),
                 Err(RtError::Refused { .. }) => assert_eq!(current_policy(), libc::SCHED_OTHER),
+                Err(e) => panic!("{e}"),
+            }
+            pin_current_thread_to(&[0]).unwrap();
+            match set_nice(-5) {
+                Ok(()) => {
+                    // SAFETY: reads the calling thread's nice value.
+                    let tid = unsafe { libc::syscall(libc::SYS_gettid) } as libc::id_t;
+                    assert_eq!(unsafe { libc::getpriority(libc::PRIO_PROCESS, tid) }, -5);
+                }
+                Err(RtError::Refused { .. }) => {}
                 Err(e) => panic!("{e}"),
             }
             tight_timer_slack().unwrap();
