@@ -289,7 +289,10 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
             cfg.control_cpu
                 .map_or(String::new(), |c| format!(" on CPU {c}")),
             cfg.control_priority
-                .map_or(String::new(), |p| format!(", SCHED_FIFO {p}")),
+                .map_or(String::new(), |p| format!(", SCHED_FIFO {p}"))
+                + &cfg
+                    .compute_nice
+                    .map_or(String::new(), |n| format!(", policy threads nice {n}")),
             if inference.uses_amx() { "on" } else { "off" }
         );
 
