@@ -51,22 +51,37 @@ fn every_weight_type_combination_runs() {
     ] {
         let path = tiny_vla(&d, name, &types);
         let file = ModelFile::open(&path).unwrap();
-        let mut p = Policy::load(&file, options(true)).unwrap();
-        let obs = observation(1, 7);
-        let chunk = run(&mut p, &obs);
-        assert_eq!(chunk.len(), 8 * 14);
-        assert!(
-            chunk.iter().all(|v| v.is_finite()),
-            "{name}: non-finite chunk"
-        );
-        let ids = p.stages().unwrap().action_ids.to_vec();
-        let codes = 16u32; // tiny M²Tok
-        for (slot, &id) in ids.iter().enumerate() {
-            let head = slot as u32 % 8;
-            assert!(
-                (head * codes..(head + 1) * codes).contains(&id),
-                "{name}: slot {slot} produced id {id} outside head {head}"
+        for int8 in [false, true] {
+            let opts = PolicyOptions {
+                int8_activations: int8,
+                ..options(true)
+            };
+            let mut p = Policy::load(&file, opts).unwrap();
+            assert_eq!(
+                p.uses_int8(),
+                int8 && m2tok_kernels::matmul::int8::vnni_available()
             );
+            let obs = observation(1, 7);
+            let chunk = run(&mut p, &obs);
+            assert_eq!(
+                chunk,
+                run(&mut p, &obs),
+                "{name} (int8 {int8}): deterministic"
+            );
+            assert_eq!(chunk.len(), 8 * 14);
+            assert!(
+                chunk.iter().all(|v| v.is_finite()),
+                "{name}: non-finite chunk"
+            );
+            let ids = p.stages().unwrap().action_ids.to_vec();
+            let codes = 16u32; // tiny M²Tok
+            for (slot, &id) in ids.iter().enumerate() {
+                let head = slot as u32 % 8;
+                assert!(
+                    (head * codes..(head + 1) * codes).contains(&id),
+                    "{name}: slot {slot} produced id {id} outside head {head}"
+                );
+            }
         }
     }
 }

@@ -19,12 +19,14 @@ fn policy_steps_do_not_allocate() {
     ] {
         let path = tiny_vla(&d, name, &types);
         let file = ModelFile::open(&path).unwrap();
-        for amx in [false, true] {
+        // int8 activations only matter for the quantized file (and need VNNI).
+        for (amx, int8) in [(false, false), (true, false), (false, true)] {
             let opts = PolicyOptions {
                 frame_width: FRAME.0,
                 frame_height: FRAME.1,
                 threads: 2,
                 amx,
+                int8_activations: int8,
                 ..PolicyOptions::default()
             };
             let mut p = Policy::load(&file, opts).unwrap();
@@ -66,7 +68,7 @@ fn policy_steps_do_not_allocate() {
             assert_eq!(
                 after - before,
                 0,
-                "{name} (AMX {amx}): allocations in 40 steps"
+                "{name} (AMX {amx}, int8 {int8}): allocations in 40 steps"
             );
         }
     }

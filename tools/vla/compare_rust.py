@@ -31,7 +31,12 @@ TYPES = {
     "bf16": ["all=bf16", "m2tok=f32"],
     "vision bf16, lm q8_0": ["all=f32", "vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"],
     "vision bf16, lm q4_0": ["all=f32", "vision=bf16", "projector=bf16", "lm=q4_0", "embed=q8_0"],
+    "lm q8_0, int8 activations": ["all=f32", "vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"],
+    "lm q4_0, int8 activations": ["all=f32", "vision=bf16", "projector=bf16", "lm=q4_0", "embed=q8_0"],
 }
+# Runtime options per row (the int8 rows quantize decode activations; without AVX-512
+# VNNI the runtime ignores the option and the row equals the one above it).
+FLAGS = {"lm q8_0, int8 activations": ["--int8"], "lm q4_0, int8 activations": ["--int8"]}
 STAGES = ["vision", "image_embeddings", "prefill_hidden", "step_logits", "deltas", "chunk"]
 REF_NAME = {"image_embeddings": "projector"}
 
@@ -51,15 +56,15 @@ def observation(rng, text_len):
     return frame, qpos, text
 
 
-def run_rust(bin_dir, gguf, obs, work):
+def run_rust(bin_dir, gguf, obs, work, flags=()):
     frame, qpos, text = obs
     inp, out = work / "in", work / "out"
     inp.mkdir(exist_ok=True)
     np.save(inp / "frame.npy", frame)
     np.save(inp / "qpos.npy", qpos)
     np.save(inp / "text.npy", text)
-    subprocess.run([str(bin_dir / "m2tok-policy"), "step", str(gguf), str(inp), str(out), "--threads", "1"],
-                   check=True, stderr=subprocess.DEVNULL)
+    subprocess.run([str(bin_dir / "m2tok-policy"), "step", str(gguf), str(inp), str(out), "--threads", "1",
+                    *flags], check=True, stderr=subprocess.DEVNULL)
     return {p.stem: np.load(p) for p in out.glob("*.npy")}
 
 
@@ -124,7 +129,7 @@ def main():
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         per = []
         for o, r in zip(observations, refs):
-            rust = run_rust(a.bin, gguf, o, work)
+            rust = run_rust(a.bin, gguf, o, work, FLAGS.get(name, ()))
             c = compare(r, rust)
             c["resized_exact"] = bool((rust["resized"] == r["resized"]).all())
             per.append(c)

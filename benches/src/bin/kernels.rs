@@ -155,6 +155,93 @@ fn row(
     ctx.table.row(cells);
 }
 
+/// Decode-sized products with int8-quantized activations (Q8_0/Q4_0 weights, AVX-512
+/// VNNI), cold as [`matvec_cold`]; verified against the int8 scalar twin, and the note
+/// gives the activation quantization's own time and its distance to f32 activations.
+fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str) {
+    use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs, acts_len};
+    let vals = values(n * k, 3);
+    let x = values(k, 4);
+    let one = Store::new(dtype, &vals, k);
+    let w = one.matrix(n, k);
+    let Some(layout) = ActLayout::for_weights(&w) else {
+        return;
+    };
+    let (nq, nl) = acts_len(1, k);
+    let (mut qs, mut corr, mut scale) = (vec![0i8; nq], vec![0i32; nl], vec![0f32; nl]);
+    let tq = ctx.t(|| {
+        let mut a = QuantizedActs {
+            qs: &mut qs,
+            corr: &mut corr,
+            scale: &mut scale,
+        };
+        int8::quantize(layout, black_box(&x), 1, k, &mut a).expect("shapes");
+    });
+    let acts = QuantizedActs {
+        qs: &mut qs,
+        corr: &mut corr,
+        scale: &mut scale,
+    };
+    let mut want = vec![0.0; n];
+    let scalar =
+        ctx.t_slow(|| int8::scalar::matmul(&w, &acts, 1, None, &mut want).expect("shapes"));
+    let mut f32_acts = vec![0.0; n];
+    matmul::matmul(Isa::best(), &w, &x, 1, None, &mut f32_acts).expect("shapes");
+    let vs_f32 = max_rel_err(&want, &f32_acts);
+    let pool_bytes: usize = if ctx.quick { 600 << 20 } else { 1200 << 20 };
+    let copies = (pool_bytes / w.bytes()).max(2);
+    let pool_w: Vec<Store> = (0..copies).map(|_| Store::new(dtype, &vals, k)).collect();
+    let mut y = vec![0.0; n];
+    let mut simd = Vec::new();
+    let mut note = format!(
+        "int8 activations: needs AVX-512 VNNI (absent: scalar only); vs f32 activations {vs_f32:.1e}"
+    );
+    let best = Isa::best();
+    if best.kind() == IsaKind::Avx512 && int8::vnni_available() {
+        int8::matmul(best, &w, &acts, 1, None, &mut y).expect("shapes");
+        let err = max_rel_err(&y, &want);
+        let mut i = 0;
+        let t = ctx.t(|| {
+            let m = pool_w[i % copies].matrix(n, k);
+            i += 1;
+            int8::matmul(best, &m, black_box(&acts), 1, None, &mut y).expect("shapes");
+            black_box(&y);
+        });
+        let th = ctx.t(|| {
+            int8::matmul(best, &w, black_box(&acts), 1, None, &mut y).expect("shapes");
+            black_box(&y);
+        });
+        let mut pool = ThreadPool::new(2).expect("spawn a worker thread");
+        let mut i = 0;
+        let t2 = ctx.t(|| {
+            let m = pool_w[i % copies].matrix(n, k);
+            i += 1;
+            int8::matmul_par(&mut pool, best, &m, black_box(&acts), 1, None, &mut y)
+                .expect("shapes");
+            black_box(&y);
+        });
+        let floor = w.bytes() as f64 / ctx.read_bw;
+        note = format!(
+            "int8 activations (VNNI), cold; quantize x {}; hot {}; 2 threads cold {} = {:.2}× floor; vs f32 activations {vs_f32:.1e}",
+            fmt_time(tq.median),
+            fmt_time(th.median),
+            fmt_time(t2.median),
+            t2.median / floor
+        );
+        simd.push((best, t, err));
+    }
+    row(
+        ctx,
+        &format!("matvec {} × int8", dtype.name()),
+        &format!("{label} 1×{k}→{n}"),
+        2.0 * (n * k) as f64,
+        w.bytes() as f64,
+        scalar,
+        &simd,
+        &note,
+    );
+}
+
 /// Decode-sized products: one token through a weight that is not in any cache (a pool of
 /// copies larger than the LLC is cycled), as in a real decode step.
 fn matvec_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str) {
@@ -809,6 +896,10 @@ fn main() {
         for dtype in [DType::F32, DType::BF16, DType::Q8_0, DType::Q4_0] {
             matvec_cold(&mut ctx, dtype, 4864, 896, "Qwen up");
             matvec_cold(&mut ctx, dtype, 896, 4864, "Qwen down");
+        }
+        for dtype in [DType::Q8_0, DType::Q4_0] {
+            matvec_int8_cold(&mut ctx, dtype, 4864, 896, "Qwen up");
+            matvec_int8_cold(&mut ctx, dtype, 896, 4864, "Qwen down");
         }
         matvec_cold(&mut ctx, DType::Q8_0, 256, 896, "one head's action logits");
         if !quick {

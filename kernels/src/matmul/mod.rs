@@ -7,6 +7,7 @@
 //! BF16 path for prefill-sized products.
 
 pub mod amx;
+pub mod int8;
 mod matrix;
 pub mod scalar;
 mod simd_impl;

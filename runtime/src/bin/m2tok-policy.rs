@@ -20,7 +20,7 @@ const USAGE: &str = "usage:
   m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
       random observation of the configured frame size, N steps (default 10), per-stage
       median and p99 in ms
-options: --threads N (2)  --amx  --no-prefix-cache  --repeat N (step: run N times, keep last)";
+options: --threads N (2)  --amx  --int8 (int8 activations for Q8_0/Q4_0 decode, VNNI)  --no-prefix-cache  --repeat N (step: run N times, keep last)";
 
 fn usage(msg: &str) -> RuntimeError {
     RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
@@ -54,6 +54,7 @@ fn parse(args: &[String]) -> Result<Args> {
             "--repeat" => a.repeat = num(it.next(), "--repeat")?.max(1),
             "--text-len" => a.text_len = num(it.next(), "--text-len")?,
             "--amx" => a.opts.amx = true,
+            "--int8" => a.opts.int8_activations = true,
             "--no-prefix-cache" => a.opts.reuse_text_prefix = false,
             _ => a.pos.push(s.clone()),
         }
@@ -130,11 +131,12 @@ fn step_cmd(model: &str, input: &Path, out: &Path, mut a: Args) -> Result<()> {
     let side = ((s.resized.len() / 3) as f64).sqrt() as usize;
     npy::write_u8(&out.join("resized.npy"), &[side, side, 3], s.resized)?;
     let json = format!(
-        "{{\"total_ms\": {:.3}, \"text_truncated\": {}, \"reused_text_prefix\": {}, \"amx\": {}}}\n",
+        "{{\"total_ms\": {:.3}, \"text_truncated\": {}, \"reused_text_prefix\": {}, \"amx\": {}, \"int8\": {}}}\n",
         rep.times.total_us / 1e3,
         rep.text_truncated,
         rep.reused_text_prefix,
-        policy.uses_amx()
+        policy.uses_amx(),
+        policy.uses_int8()
     );
     std::fs::write(out.join("times.json"), json)
         .map_err(|e| RuntimeError::Weights(m2tok_weights::WeightsError::io(out, e)))?;
@@ -194,9 +196,10 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
         }
     }
     println!(
-        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {}; {n} steps after one warm-up",
+        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {}; int8 activations {}; {n} steps after one warm-up",
         policy.threads(),
-        if policy.uses_amx() { "on" } else { "off" }
+        if policy.uses_amx() { "on" } else { "off" },
+        if policy.uses_int8() { "on" } else { "off" }
     );
     println!("| stage | median ms | p99 ms |\n|---|---|---|");
     let names = [

@@ -4,6 +4,7 @@
 use crate::error::Result;
 use m2tok_kernels::KernelError;
 use m2tok_kernels::attention::{self, AttnInputs, AttnShape};
+use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs};
 use m2tok_kernels::matmul::{self, amx};
 use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{Isa, Matrix};
@@ -18,6 +19,30 @@ pub struct Compute {
     /// AMX BF16 scratch when the AMX path is on (products of at least
     /// [`Compute::AMX_MIN_ROWS`] rows then round activations and weights to bfloat16).
     pub amx: Option<Vec<u16>>,
+    /// Activation buffers of the int8 path when it is on (products of at most 4 rows with
+    /// Q8_0/Q4_0 weights then quantize their inputs to int8 per 32-value block).
+    pub int8: Option<Int8Scratch>,
+}
+
+/// Buffers for up to [`int8::MAX_ROWS`] quantized activation rows, sized at load.
+pub struct Int8Scratch {
+    qs: Vec<i8>,
+    corr: Vec<i32>,
+    scale: Vec<f32>,
+    depth: usize,
+}
+
+impl Int8Scratch {
+    /// Room for rows of up to `depth` values.
+    pub fn new(depth: usize) -> Self {
+        let (nq, nl) = int8::acts_len(int8::MAX_ROWS, depth);
+        Int8Scratch {
+            qs: vec![0; nq],
+            corr: vec![0; nl],
+            scale: vec![0.0; nl],
+            depth,
+        }
+    }
 }
 
 impl Compute {
@@ -52,6 +77,20 @@ impl Compute {
             && scratch.len() >= amx::scratch_len_par(m, k, self.pool.threads())
         {
             return amx::matmul_bf16_par(&mut self.pool, self.isa, w, x, m, b, y, scratch);
+        }
+        if m <= int8::MAX_ROWS
+            && let Some(s) = self.int8.as_mut()
+            && k <= s.depth
+            && let Some(layout) = ActLayout::for_weights(w)
+        {
+            let (nq, nl) = int8::acts_len(m, k);
+            let mut acts = QuantizedActs {
+                qs: &mut s.qs[..nq],
+                corr: &mut s.corr[..nl],
+                scale: &mut s.scale[..nl],
+            };
+            int8::quantize(layout, x, m, k, &mut acts)?;
+            return int8::matmul_par(&mut self.pool, self.isa, w, &acts, m, b, y);
         }
         matmul::matmul_par(&mut self.pool, self.isa, w, x, m, b, y)
     }
@@ -309,6 +348,7 @@ mod tests {
                     isa,
                     pool: ThreadPool::new(2).unwrap(),
                     amx: amx_on.then(|| vec![0u16; 2 * Compute::attention_amx_len(&shape)]),
+                    int8: None,
                 };
                 let mut got = vec![f32::NAN; n_q * heads * d];
                 let mut s2 = vec![0.0; Compute::attention_scratch_len(&shape, 2)];

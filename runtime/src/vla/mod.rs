@@ -16,8 +16,8 @@ pub mod siglip;
 use crate::arena::{Arena, ArenaLayout, Buf};
 use crate::error::{Result, RuntimeError};
 use crate::m2tok::{ARMS, M2Tok, Workspace};
-pub use linear::Compute;
-use m2tok_kernels::matmul::amx;
+pub use linear::{Compute, Int8Scratch};
+use m2tok_kernels::matmul::{amx, int8};
 use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{Isa, rope};
 use m2tok_weights::{AnchorMode, ModelConfig, ModelFile, ModelKind, VlaConfig};
@@ -45,6 +45,11 @@ pub struct PolicyOptions {
     /// Faster, but rounds those products' inputs to bfloat16: results differ slightly
     /// from the F32 path.
     pub amx: bool,
+    /// Quantize the activations of decode-sized products (≤ 4 rows) with Q8_0/Q4_0 weights
+    /// to int8 per 32-value block and use AVX-512 VNNI integer dot products (ignored
+    /// without VNNI). Faster decode; results differ from the F32-activation path by the
+    /// activations' 8-bit rounding (token agreement is reported by `tools/vla`).
+    pub int8_activations: bool,
     /// Keep the keys/values of `<s> <sot> text <eot>` while the instruction is unchanged
     /// (exact: those positions see nothing that changes).
     pub reuse_text_prefix: bool,
@@ -64,6 +69,7 @@ impl Default for PolicyOptions {
             frame_height: 480,
             threads: 2,
             amx: false,
+            int8_activations: false,
             reuse_text_prefix: true,
             extra_positions: 0,
             joint_abs_max: 2.0 * std::f32::consts::PI,
@@ -337,10 +343,15 @@ impl<'a> Policy<'a> {
         };
         let pool = ThreadPool::new(opts.threads.max(1))
             .map_err(|e| wrong(format!("cannot start {} threads: {e}", opts.threads)))?;
+        let int8 = (opts.int8_activations && int8::vnni_available()).then(|| {
+            let depth = [per, hv, vi, h, qw, iw, pw].into_iter().max().unwrap_or(0);
+            Int8Scratch::new(depth)
+        });
         let mut compute = Compute {
             isa,
             pool,
             amx: amx_scratch,
+            int8,
         };
         // The conversion module's output for every (head, code) is a constant of the
         // weights: compute the table once instead of three products per action token.
@@ -401,6 +412,11 @@ impl<'a> Policy<'a> {
     /// Whether prefill-sized products go through AMX.
     pub fn uses_amx(&self) -> bool {
         self.compute.amx.is_some()
+    }
+
+    /// Whether decode-sized quantized products run on int8 activations (VNNI).
+    pub fn uses_int8(&self) -> bool {
+        self.compute.int8.is_some()
     }
 
     fn check(&self, obs: &Observation<'_>) -> Result<()> {

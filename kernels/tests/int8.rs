@@ -1,0 +1,241 @@
+//! The int8-activation products (Q8_0 / Q4_0 weights, AVX-512 VNNI) against their scalar
+//! twin on random shapes (odd and even block counts, ragged output counts, 1–4 rows, with
+//! and without bias, 1 and 2 threads), the activation quantizer's rounding and layout,
+//! the distance to the f32-activation product, and shape errors.
+
+mod common;
+
+use common::Rng;
+use m2tok_kernels::Isa;
+use m2tok_kernels::dtype::{BlockQ4_0, BlockQ8_0, QK, quantize_row_q4_0, quantize_row_q8_0};
+use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs, acts_len};
+use m2tok_kernels::matmul::{self, Matrix, WeightData};
+use m2tok_kernels::pool::ThreadPool;
+use proptest::prelude::*;
+
+enum Weights {
+    Q8(Vec<BlockQ8_0>),
+    Q4(Vec<BlockQ4_0>),
+}
+
+fn weights(q4: bool, vals: &[f32], n: usize, k: usize) -> Weights {
+    if q4 {
+        let mut b = vec![
+            BlockQ4_0 {
+                d: 0,
+                qs: [0; QK / 2]
+            };
+            n * k / QK
+        ];
+        for r in 0..n {
+            quantize_row_q4_0(
+                &vals[r * k..(r + 1) * k],
+                &mut b[r * k / QK..(r + 1) * k / QK],
+            );
+        }
+        Weights::Q4(b)
+    } else {
+        let mut b = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];
+        for r in 0..n {
+            quantize_row_q8_0(
+                &vals[r * k..(r + 1) * k],
+                &mut b[r * k / QK..(r + 1) * k / QK],
+            );
+        }
+        Weights::Q8(b)
+    }
+}
+
+fn view(w: &Weights, n: usize, k: usize) -> Matrix<'_> {
+    let data = match w {
+        Weights::Q8(b) => WeightData::Q8_0(b),
+        Weights::Q4(b) => WeightData::Q4_0(b),
+    };
+    Matrix::new(data, n, k).unwrap()
+}
+
+struct Acts {
+    qs: Vec<i8>,
+    corr: Vec<i32>,
+    scale: Vec<f32>,
+}
+
+impl Acts {
+    fn new(m: usize, k: usize) -> Acts {
+        let (nq, nl) = acts_len(m, k);
+        Acts {
+            qs: vec![0; nq],
+            corr: vec![0; nl],
+            scale: vec![0.0; nl],
+        }
+    }
+    fn view(&mut self) -> QuantizedActs<'_> {
+        QuantizedActs {
+            qs: &mut self.qs,
+            corr: &mut self.corr,
+            scale: &mut self.scale,
+        }
+    }
+}
+
+/// Σ_k |w_jk| |x_rk| per output: the scale rounding differences are measured against.
+fn bounds(w: &Matrix<'_>, x: &[f32], m: usize) -> Vec<f32> {
+    let (n, k) = (w.rows(), w.cols());
+    let mut out = vec![0.0; m * n];
+    for r in 0..m {
+        for j in 0..n {
+            out[r * n + j] = (0..k).map(|i| (w.get(j, i) * x[r * k + i]).abs()).sum();
+        }
+    }
+    out
+}
+
+fn run_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
+    let k = kb * QK;
+    let mut rng = Rng::new(seed);
+    let wv = rng.values(n * k);
+    let x = rng.values(m * k);
+    let b = bias.then(|| rng.values(n));
+    let ws = weights(q4, &wv, n, k);
+    let w = view(&ws, n, k);
+    let layout = ActLayout::for_weights(&w).unwrap();
+    let mut acts = Acts::new(m, k);
+    int8::quantize(layout, &x, m, k, &mut acts.view()).unwrap();
+    let mut twin = Acts::new(m, k);
+    int8::scalar::quantize(layout, &x, m, k, &mut twin.view()).unwrap();
+    assert_eq!(
+        (&acts.qs, &acts.corr, &acts.scale),
+        (&twin.qs, &twin.corr, &twin.scale),
+        "the quantizer equals its twin"
+    );
+    let a = acts.view();
+    let mut want = vec![0.0; m * n];
+    int8::scalar::matmul(&w, &a, m, b.as_deref(), &mut want).unwrap();
+    let bound = bounds(&w, &x, m);
+    let check = |what: &str, got: &[f32]| {
+        for i in 0..m * n {
+            let tol = 1e-5 * bound[i] + 1e-5;
+            assert!(
+                (got[i] - want[i]).abs() <= tol,
+                "{what} (q4 {q4}, m {m}, n {n}, k {k}): output {i}: {} vs {}",
+                got[i],
+                want[i]
+            );
+        }
+    };
+    for isa in Isa::all_supported() {
+        let mut got = vec![f32::NAN; m * n];
+        int8::matmul(isa, &w, &a, m, b.as_deref(), &mut got).unwrap();
+        check(isa.name(), &got);
+        let mut pool = ThreadPool::new(2).unwrap();
+        let mut got2 = vec![f32::NAN; m * n];
+        int8::matmul_par(&mut pool, isa, &w, &a, m, b.as_deref(), &mut got2).unwrap();
+        assert_eq!(got, got2, "two threads give the one-thread result");
+    }
+    // Against the f32-activation product: within the activations' rounding, which moves
+    // each value by at most half its block's step.
+    let mut f = vec![0.0; m * n];
+    matmul::matmul(Isa::SCALAR, &w, &x, m, b.as_deref(), &mut f).unwrap();
+    for i in 0..m * n {
+        let (r, j) = (i / n, i % n);
+        let worst: f32 = (0..k)
+            .map(|c| {
+                let blk = &x[r * k + c / QK * QK..r * k + (c / QK + 1) * QK];
+                let step = blk.iter().fold(0.0f32, |a, v| a.max(v.abs())) / 127.0;
+                w.get(j, c).abs() * step * 0.5
+            })
+            .sum();
+        assert!(
+            (f[i] - want[i]).abs() <= worst * 1.001 + 1e-5 * bound[i] + 1e-5,
+            "int8 vs f32 activations (q4 {q4}, m {m}, n {n}, k {k}): output {i}: {} vs {}, bound {}",
+            want[i],
+            f[i],
+            bound[i]
+        );
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+    #[test]
+    fn int8_products_match_the_scalar_twin(q4 in any::<bool>(), m in 1usize..=4, n in 1usize..40,
+                                          kb in 1usize..12, bias in any::<bool>(), seed in any::<u64>()) {
+        run_case(q4, m, n, kb, bias, seed);
+    }
+}
+
+#[test]
+fn decode_sized_products_match() {
+    for (q4, m, n, k) in [
+        (false, 1, 131, 896),
+        (true, 2, 67, 896),
+        (false, 1, 29, 4864),
+        (true, 1, 45, 4864),
+    ] {
+        run_case(q4, m, n, k / QK, true, 7);
+    }
+}
+
+#[test]
+fn quantizer_rounds_per_block_and_lays_out_pairs() {
+    let mut rng = Rng::new(3);
+    let k = 96; // three blocks: one pair and a padded one
+    let x = rng.values(k);
+    for layout in [ActLayout::Q8_0, ActLayout::Q4_0] {
+        let mut acts = Acts::new(1, k);
+        int8::quantize(layout, &x, 1, k, &mut acts.view()).unwrap();
+        // Every value is recoverable to half a step, from the position the layout names.
+        for (b, blk) in x.chunks_exact(QK).enumerate() {
+            let amax = blk.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+            let d = amax / 127.0;
+            for (v, &xv) in blk.iter().enumerate() {
+                let (p, half) = (b / 2, b % 2);
+                let i = half * QK + v;
+                let pos = p * 64
+                    + match layout {
+                        ActLayout::Q8_0 => i,
+                        ActLayout::Q4_0 => (v / 16) * QK + half * 16 + v % 16,
+                    };
+                let q = acts.qs[pos] as f32;
+                assert!(
+                    (xv - d * q).abs() <= d * 0.5 + 1e-6,
+                    "{layout:?} block {b} value {v}"
+                );
+                assert_eq!(acts.scale[pos / 4], d);
+            }
+        }
+        let off = if layout == ActLayout::Q8_0 { 128 } else { 8 };
+        for (l, c) in acts.corr.iter().enumerate() {
+            let s: i32 = acts.qs[4 * l..4 * l + 4].iter().map(|&q| q as i32).sum();
+            assert_eq!(*c, -off * s);
+        }
+        // The padding block (block 1 of pair 1) is zero.
+        for v in 0..QK {
+            let pos = 64
+                + match layout {
+                    ActLayout::Q8_0 => QK + v,
+                    ActLayout::Q4_0 => (v / 16) * QK + 16 + v % 16,
+                };
+            assert_eq!(acts.qs[pos], 0);
+        }
+    }
+    // A zero block quantizes to zeros with scale 0, not NaN.
+    let mut acts = Acts::new(1, 32);
+    int8::quantize(ActLayout::Q8_0, &[0.0; 32], 1, 32, &mut acts.view()).unwrap();
+    assert!(acts.qs.iter().all(|&q| q == 0) && acts.scale.iter().all(|&s| s == 0.0));
+}
+
+#[test]
+fn shape_errors_are_reported_not_panicked() {
+    let f = [0.0f32; 64];
+    let wf = Matrix::f32(&f, 1, 64).unwrap();
+    let mut acts = Acts::new(1, 64);
+    let mut y = [0.0; 1];
+    assert!(int8::matmul(Isa::SCALAR, &wf, &acts.view(), 1, None, &mut y).is_err());
+    let ws = weights(false, &f, 1, 64);
+    let w = view(&ws, 1, 64);
+    assert!(int8::matmul(Isa::SCALAR, &w, &acts.view(), 2, None, &mut y).is_err());
+    assert!(int8::matmul(Isa::SCALAR, &w, &acts.view(), 1, None, &mut [0.0; 2]).is_err());
+    assert!(int8::quantize(ActLayout::Q8_0, &f, 1, 48, &mut acts.view()).is_err());
+    assert!(int8::quantize(ActLayout::Q8_0, &f, 5, 64, &mut acts.view()).is_err());
+}
