@@ -29,6 +29,6 @@ done
 fast=$(.venv/bin/python -c "import json; r={x['name']: x for x in json.load(open('benches/results/recon.json'))['rows']}; print(r['fast']['tokens_per_chunk'])" 2>/dev/null || echo 69.2)
 target/release/vla_latency --steps "$steps" \
     --model f32="$dir/f32.gguf" --model bf16="$dir/bf16.gguf" --model q8_0="$dir/q8.gguf" --model q4_0="$dir/q4.gguf" \
-    --no-amx-row bf16 --baselines-on q4_0 --fast-len "$fast" \
+    --no-amx-row bf16 --int8-row q8_0 --int8-row q4_0 --baselines-on q4_0 --fast-len "$fast" \
     --torch f32="$dir/torch_f32.json" --torch bf16="$dir/torch_bf16.json" \
     --out benches/results/vla_latency.md

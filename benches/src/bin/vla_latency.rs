@@ -7,6 +7,7 @@
 //! usage: vla_latency --model NAME=FILE.gguf ... [--torch NAME=FILE.json ...]
 //!        [--steps 5] [--threads 2] [--fast-len 69.2] [--baselines-on NAME] [--out FILE.md]
 //!        [--no-amx-row NAME]   (that model also without AMX, and without text-prefix reuse)
+//!        [--int8-row NAME ...] (that model also with int8 decode activations, VNNI)
 
 use m2tok_benches::{peak_flops, read_bandwidth};
 use m2tok_kernels::Isa;
@@ -33,6 +34,7 @@ struct Args {
     fast_len: f64,
     baselines_on: Option<String>,
     no_amx_row: Option<String>,
+    int8_rows: Vec<String>,
     out: Option<PathBuf>,
 }
 
@@ -45,6 +47,7 @@ fn parse() -> Result<Args, String> {
         fast_len: 69.2,
         baselines_on: None,
         no_amx_row: None,
+        int8_rows: Vec::new(),
         out: None,
     };
     let mut it = std::env::args().skip(1);
@@ -74,6 +77,7 @@ fn parse() -> Result<Args, String> {
             }
             "--baselines-on" => a.baselines_on = it.next(),
             "--no-amx-row" => a.no_amx_row = it.next(),
+            "--int8-row" => a.int8_rows.extend(it.next()),
             "--out" => a.out = it.next().map(PathBuf::from),
             other => return Err(format!("unknown argument {other}")),
         }
@@ -253,19 +257,30 @@ fn main() {
     let mut columns: Vec<(String, Samples)> = Vec::new();
     let mut floors = String::new();
     let mut baselines = String::new();
-    // (label, file, AMX, text-prefix reuse)
-    let mut runs: Vec<(String, PathBuf, bool, bool)> = a
+    // (label, file, AMX, text-prefix reuse, int8 activations)
+    let mut runs: Vec<(String, PathBuf, bool, bool, bool)> = a
         .models
         .iter()
-        .map(|(n, p)| (n.clone(), p.clone(), true, true))
+        .map(|(n, p)| (n.clone(), p.clone(), true, true, false))
         .collect();
     if let Some(n) = &a.no_amx_row
         && let Some((_, p)) = a.models.iter().find(|(m, _)| m == n)
     {
-        runs.push((format!("{n}, AMX off"), p.clone(), false, true));
-        runs.push((format!("{n}, no prefix reuse"), p.clone(), true, false));
+        runs.push((format!("{n}, AMX off"), p.clone(), false, true, false));
+        runs.push((
+            format!("{n}, no prefix reuse"),
+            p.clone(),
+            true,
+            false,
+            false,
+        ));
     }
-    for (name, path, amx, reuse) in &runs {
+    for n in &a.int8_rows {
+        if let Some((_, p)) = a.models.iter().find(|(m, _)| m == n) {
+            runs.push((format!("{n} + int8 act."), p.clone(), true, true, true));
+        }
+    }
+    for (name, path, amx, reuse, int8) in &runs {
         let file = match ModelFile::open(path) {
             Ok(f) => f,
             Err(e) => {
@@ -284,6 +299,7 @@ fn main() {
             threads: a.threads,
             amx: *amx,
             reuse_text_prefix: *reuse,
+            int8_activations: *int8,
             extra_positions: 8 * 14 + 8,
             ..PolicyOptions::default()
         };

@@ -160,6 +160,11 @@ impl<'f> InferenceLoop<'f> {
         let _ = self.observation_ready.timed_wait(|_| {}, timeout);
     }
 
+    /// Whether decode products run on int8 activations (VNNI).
+    pub fn uses_int8(&self) -> bool {
+        self.policy.uses_int8()
+    }
+
     /// Serves the newest observation, if any (see the module doc).
     pub fn cycle(&mut self) -> Cycle {
         let mut newest = None;

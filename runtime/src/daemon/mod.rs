@@ -163,6 +163,7 @@ pub fn load_policy<'f>(
         frame_height: cfg.frame_height,
         threads: cfg.threads,
         amx: cfg.amx,
+        int8_activations: cfg.int8,
         ..PolicyOptions::default()
     };
     let policy = Policy::load(file, opts).map_err(|e| DaemonError::Model(e.to_string()))?;
@@ -277,7 +278,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
             apply_rt(cfg, realtime::lock_all_memory())?;
         }
         eprintln!(
-            "m2tokd: ready in {:.1} ms (map {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}",
+            "m2tokd: ready in {:.1} ms (map {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}, int8 activations {}",
             t0.elapsed().as_secs_f64() * 1e3,
             startup.map_ms,
             startup.policy_ms,
@@ -293,7 +294,8 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
                 + &cfg
                     .compute_nice
                     .map_or(String::new(), |n| format!(", policy threads nice {n}")),
-            if inference.uses_amx() { "on" } else { "off" }
+            if inference.uses_amx() { "on" } else { "off" },
+            if inference.uses_int8() { "on" } else { "off" }
         );
 
         let housekeeping = std::thread::Builder::new()
