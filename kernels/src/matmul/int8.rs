@@ -29,6 +29,9 @@ use crate::matmul::{Matrix, WeightData};
 const PAIR: usize = 2 * QK;
 /// Lanes (groups of 4 values) per block pair.
 const LANES: usize = PAIR / 4;
+/// How far ahead of the current block pair the weight stream is prefetched, bytes.
+#[cfg(target_arch = "x86_64")]
+const PREFETCH_BYTES: usize = 2048;
 
 /// The largest number of activation rows one call takes (decode: 1, or 2 with a forced
 /// special token run in the same pass).
@@ -537,6 +540,14 @@ mod avx512 {
         for j in js {
             let mut acc = [_mm512_setzero_ps(); M];
             for p in 0..np {
+                // The weights stream from DRAM once: ask for lines well ahead of use (the
+                // hardware prefetcher alone left this loop waiting on loads).
+                let ahead = match w.data() {
+                    WeightData::Q8_0(d) => d.as_ptr().wrapping_add(j * nb + 2 * p) as *const i8,
+                    WeightData::Q4_0(d) => d.as_ptr().wrapping_add(j * nb + 2 * p) as *const i8,
+                    _ => return,
+                };
+                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(PREFETCH_BYTES));
                 // SAFETY (both arms): row j has nb blocks (checked shapes), pairs stay inside it.
                 let (u, dw) = match w.data() {
                     WeightData::Q8_0(d) => unsafe { q8_pair(d.as_ptr().add(j * nb), p, nb) },
