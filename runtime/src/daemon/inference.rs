@@ -65,7 +65,7 @@ pub struct InferenceLoop<'f> {
     tokenizer: TextTokenizer,
     observations: Subscriber<ipc::Service, ObservationMsg, ()>,
     observation_ready: Listener<ipc::Service>,
-    chunk: Option<EntryHandleMut<ipc::Service, u64, ChunkMsg>>,
+    chunk: EntryHandleMut<ipc::Service, u64, ChunkMsg>,
     chunk_ready: Notifier<ipc::Service>,
     shared: Arc<Shared>,
     text_ids: Vec<u32>,
@@ -137,7 +137,7 @@ impl<'f> InferenceLoop<'f> {
             tokenizer,
             observations,
             observation_ready,
-            chunk: Some(chunk),
+            chunk,
             chunk_ready,
             shared,
             text_ids: Vec::with_capacity(1024),
@@ -197,9 +197,7 @@ impl<'f> InferenceLoop<'f> {
             h.stage_us = out.stage_us;
             h.fresh = true;
         }
-        if let Some(entry) = self.chunk.as_ref() {
-            entry.update_with_copy(out);
-        }
+        self.chunk.update_with_copy(out);
         // A client that went away is not the daemon's failure.
         let _ = self.chunk_ready.notify();
         Cycle::Served {
