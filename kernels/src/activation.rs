@@ -49,6 +49,12 @@ pub mod scalar {
             *v = 0.5 * *v * (1.0 + erf(*v * std::f32::consts::FRAC_1_SQRT_2));
         }
     }
+    /// `gate = silu(gate) · up`.
+    pub fn swiglu_inplace(gate: &mut [f32], up: &[f32]) {
+        for (g, &u) in gate.iter_mut().zip(up) {
+            *g = *g / (1.0 + (-*g).exp()) * u;
+        }
+    }
     /// `out = silu(gate) · up`.
     pub fn swiglu(gate: &[f32], up: &[f32], out: &mut [f32]) {
         for ((o, &g), &u) in out.iter_mut().zip(gate).zip(up) {
@@ -89,6 +95,26 @@ fn gelu_erf_simd<S: Simd>(s: S, x: &mut [f32]) {
 }
 
 #[inline(always)]
+fn swiglu_inplace_simd<S: Simd>(s: S, gate: &mut [f32], up: &[f32]) {
+    let n = gate.len();
+    let l = S::LANES;
+    let f = |g: S::V, u: S::V| s.mul(s.mul(g, simd::sigmoid(s, g)), u);
+    let mut i = 0;
+    while i + l <= n {
+        // SAFETY: [i, i + LANES) lies inside both slices (equal lengths checked).
+        unsafe {
+            let v = f(s.load(gate.as_ptr().add(i)), s.load(up.as_ptr().add(i)));
+            s.store(gate.as_mut_ptr().add(i), v);
+        }
+        i += l;
+    }
+    if i < n {
+        let v = f(s.load_partial(&gate[i..]), s.load_partial(&up[i..n]));
+        s.store_partial(&mut gate[i..], v);
+    }
+}
+
+#[inline(always)]
 fn swiglu_simd<S: Simd>(s: S, gate: &[f32], up: &[f32], out: &mut [f32]) {
     simd::zip_map!(s, gate, up, out, |g, u| {
         s.mul(s.mul(g, simd::sigmoid(s, g)), u)
@@ -113,6 +139,18 @@ simd_dispatch! {
 }
 simd_dispatch! {
     fn swiglu_d(gate: &[f32], up: &[f32], out: &mut [f32]) = swiglu_simd, scalar scalar::swiglu;
+}
+
+simd_dispatch! {
+    fn swiglu_inplace_d(gate: &mut [f32], up: &[f32]) = swiglu_inplace_simd, scalar scalar::swiglu_inplace;
+}
+
+/// SwiGLU gate in place: `gate[i] = silu(gate[i]) · up[i]` (one pass instead of SiLU then
+/// a product).
+pub fn swiglu_inplace(isa: Isa, gate: &mut [f32], up: &[f32]) -> Result<(), KernelError> {
+    check_len("swiglu_inplace", "up", up.len(), gate.len())?;
+    swiglu_inplace_d(isa, gate, up);
+    Ok(())
 }
 
 /// SwiGLU gate: `out[i] = silu(gate[i]) · up[i]`.

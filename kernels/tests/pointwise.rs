@@ -41,7 +41,13 @@ proptest! {
             let mut got = vec![0.0; n];
             activation::swiglu(isa, &x, &up, &mut got).unwrap();
             assert_close("swiglu", &got, &want, 4e-6, 4e-6);
+            let mut inplace = x.clone();
+            activation::swiglu_inplace(isa, &mut inplace, &up).unwrap();
+            assert_close("swiglu_inplace", &inplace, &want, 4e-6, 4e-6);
         }
+        let mut twin = x.clone();
+        activation::scalar::swiglu_inplace(&mut twin, &up);
+        assert_eq!(twin, want, "the in-place twin equals the out-of-place one");
     }
 
     #[test]

@@ -95,6 +95,68 @@ impl Compute {
         matmul::matmul_par(&mut self.pool, self.isa, w, x, m, b, y)
     }
 
+    /// Values from which a pointwise pass is split between the pool's threads (below, the
+    /// wake-up costs more than it saves).
+    pub const PAR_MIN_LEN: usize = 1 << 15;
+
+    /// `f(x[part], y[part])` on contiguous parts of `x` and `y` (equal lengths), one per
+    /// pool thread; parts start at multiples of 64 values.
+    pub fn par_zip(
+        &mut self,
+        x: &mut [f32],
+        y: &[f32],
+        f: fn(Isa, &mut [f32], &[f32]) -> std::result::Result<(), KernelError>,
+    ) -> Result<()> {
+        let t = self.pool.threads();
+        if t == 1 || x.len() < Self::PAR_MIN_LEN || y.len() != x.len() {
+            return Ok(f(self.isa, x, y)?);
+        }
+        let (isa, n, xp) = (self.isa, x.len(), SharedMut(x.as_mut_ptr()));
+        let failed = std::sync::atomic::AtomicBool::new(false);
+        let job = |i: usize| {
+            let r = m2tok_kernels::pool::split_range(n, t, 64, i);
+            if r.is_empty() {
+                return;
+            }
+            // SAFETY: the parts of different threads are disjoint and inside x.
+            let xs = unsafe { std::slice::from_raw_parts_mut(xp.get().add(r.start), r.len()) };
+            if f(isa, xs, &y[r]).is_err() {
+                failed.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        };
+        self.pool.run(&job).map_err(|_| KernelError::Shape {
+            kernel: "par_zip",
+            reason: "a pool thread panicked",
+        })?;
+        if failed.load(std::sync::atomic::Ordering::Relaxed) {
+            return Ok(f(self.isa, x, y)?); // reports the kernel's own error
+        }
+        Ok(())
+    }
+
+    /// `f(x[part])` in place on contiguous parts of `x`, one per pool thread.
+    pub fn par_map(&mut self, x: &mut [f32], f: fn(Isa, &mut [f32])) -> Result<()> {
+        let t = self.pool.threads();
+        if t == 1 || x.len() < Self::PAR_MIN_LEN {
+            f(self.isa, x);
+            return Ok(());
+        }
+        let (isa, n, xp) = (self.isa, x.len(), SharedMut(x.as_mut_ptr()));
+        let job = |i: usize| {
+            let r = m2tok_kernels::pool::split_range(n, t, 64, i);
+            if r.is_empty() {
+                return;
+            }
+            // SAFETY: the parts of different threads are disjoint and inside x.
+            let xs = unsafe { std::slice::from_raw_parts_mut(xp.get().add(r.start), r.len()) };
+            f(isa, xs);
+        };
+        Ok(self.pool.run(&job).map_err(|_| KernelError::Shape {
+            kernel: "par_map",
+            reason: "a pool thread panicked",
+        })?)
+    }
+
     /// Attention scratch (f32) that [`Compute::attention`] needs on `threads` threads: per
     /// thread, the per-head buffers and the output columns of its share of the KV heads.
     pub fn attention_scratch_len(shape: &AttnShape, threads: usize) -> usize {
@@ -302,6 +364,39 @@ mod tests {
 
     /// The threaded attention (KV heads split over the pool, outputs merged) against the
     /// one-thread kernel: bit-equal without AMX, close with it.
+    #[test]
+    fn pointwise_passes_on_the_pool_equal_one_thread() {
+        use m2tok_kernels::activation;
+        let isa = Isa::detect();
+        let mut c = Compute {
+            isa,
+            pool: ThreadPool::new(2).unwrap(),
+            amx: None,
+            int8: None,
+        };
+        // Above and below the split threshold, with a ragged tail.
+        for n in [Compute::PAR_MIN_LEN * 3 + 77, 1000] {
+            let (g, u) = (values(n, 4), values(n, 5));
+            let mut want = g.clone();
+            activation::swiglu_inplace(isa, &mut want, &u).unwrap();
+            let mut got = g.clone();
+            c.par_zip(&mut got, &u, activation::swiglu_inplace).unwrap();
+            assert_eq!(got, want);
+            let mut want = g.clone();
+            activation::gelu_tanh(isa, &mut want);
+            let mut got = g.clone();
+            c.par_map(&mut got, activation::gelu_tanh).unwrap();
+            assert_eq!(got, want);
+        }
+        // A length mismatch is the kernel's error, not a panic.
+        let mut short = vec![0.0; Compute::PAR_MIN_LEN * 2];
+        let long = vec![0.0; Compute::PAR_MIN_LEN * 2 + 1];
+        assert!(
+            c.par_zip(&mut short, &long, activation::swiglu_inplace)
+                .is_err()
+        );
+    }
+
     #[test]
     fn threaded_attention_matches_the_kernel() {
         let isa = Isa::detect();

@@ -235,8 +235,7 @@ impl<'a> Qwen2<'a> {
             let (g, u) = (&mut b.g[..n * iw], &mut b.u[..n * iw]);
             layer.gate.forward(c, xn, n, g)?;
             layer.up.forward(c, xn, n, u)?;
-            activation::silu(c.isa, g);
-            elementwise::mul_inplace(c.isa, g, u)?;
+            c.par_zip(g, u, activation::swiglu_inplace)?;
             layer.down.forward(c, g, n, xn)?;
             elementwise::add_inplace(c.isa, x, xn)?;
         }

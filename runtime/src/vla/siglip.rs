@@ -152,7 +152,7 @@ impl<'a> Siglip<'a> {
             norm::layernorm(c.isa, x, layer.ln2_w, layer.ln2_b, cfg.ln_eps, xn)?;
             let hb = &mut b.h[..t * i];
             layer.fc1.forward(c, xn, t, hb)?;
-            activation::gelu_tanh(c.isa, hb);
+            c.par_map(hb, activation::gelu_tanh)?;
             layer.fc2.forward(c, hb, t, xn)?;
             elementwise::add_inplace(c.isa, x, xn)?;
         }
