@@ -105,7 +105,7 @@ impl Compute {
         &mut self,
         x: &mut [f32],
         y: &[f32],
-        f: fn(Isa, &mut [f32], &[f32]) -> std::result::Result<(), KernelError>,
+        f: ZipKernel,
     ) -> Result<()> {
         let t = self.pool.threads();
         if t == 1 || x.len() < Self::PAR_MIN_LEN || y.len() != x.len() {
@@ -279,6 +279,9 @@ impl Compute {
         Ok(())
     }
 }
+
+/// A binary pointwise kernel in place (`x = f(x, y)`), as [`Compute::par_zip`] runs it.
+pub type ZipKernel = fn(Isa, &mut [f32], &[f32]) -> std::result::Result<(), KernelError>;
 
 /// A pointer handed to pool threads, each of which uses its own part of the buffer.
 struct SharedMut<T>(*mut T);
