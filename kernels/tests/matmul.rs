@@ -212,11 +212,19 @@ fn amx_bf16_matches_rounded_reference() {
         (40, 3, 96, DType::Q4_0),
         (97, 130, 1150, DType::BF16),
         (16, 64, 32, DType::F32),
+        (64, 96, 64, DType::BF16),
     ] {
         let mut rng = Rng::new((m * n * k) as u64);
         let wv = rng.values(n * k);
         let x = rng.values(m * k);
-        let bias = rng.values(n);
+        // Whole 32 × 32 blocks go straight to y, from the bias or from zero: one shape
+        // without a bias covers the second start.
+        let bias_values = rng.values(n);
+        let bias: Option<&[f32]> = if (m, n) == (64, 96) {
+            None
+        } else {
+            Some(&bias_values)
+        };
         let owned = make(dtype, &wv, n, k);
         let w = view(&owned, dtype, n, k);
         // The reference: f64 product of the bf16-rounded operands.
@@ -229,19 +237,10 @@ fn amx_bf16_matches_rounded_reference() {
             .collect();
         let wm = Matrix::f32(&wr, n, k).unwrap();
         let mut want = vec![0.0; m * n];
-        scalar::matmul(&wm, &xr, m, Some(&bias), &mut want);
+        scalar::matmul(&wm, &xr, m, bias, &mut want);
         let mut scratch = vec![0u16; amx::scratch_len(m, k)];
         let mut got = vec![f32::NAN; m * n];
-        amx::matmul_bf16(
-            Isa::detect(),
-            &w,
-            &x,
-            m,
-            Some(&bias),
-            &mut got,
-            &mut scratch,
-        )
-        .unwrap();
+        amx::matmul_bf16(Isa::detect(), &w, &x, m, bias, &mut got, &mut scratch).unwrap();
         check_against_reference(&wm, &xr, m, &got, &want, 1e-5);
         // Both threads: packing split by row blocks, panels split by columns; the
         // per-element sums are the same, so the result must be bit-equal.
@@ -254,7 +253,7 @@ fn amx_bf16_matches_rounded_reference() {
             &w,
             &x,
             m,
-            Some(&bias),
+            bias,
             &mut par,
             &mut scratch,
         )

@@ -423,9 +423,18 @@ mod imp {
         struct CBuf([f32; MB * NB]);
         let mut cbuf = CBuf([0.0; MB * NB]);
 
+        // 16 rows of the panel's bias, the starting value of a directly stored block.
+        let mut bbuf = CBuf([0.0; MB * NB]);
         for p in panels {
             let j0 = p * NB;
             let nv = (n - j0).min(NB);
+            if let Some(b) = bias
+                && nv == NB
+            {
+                for r in 0..16 {
+                    bbuf.0[r * NB..(r + 1) * NB].copy_from_slice(&b[j0..j0 + NB]);
+                }
+            }
             // Weight rows to bf16, then to the VNNI panel: for k-step t and column tile h,
             // tile row r holds the pairs (w[j, 32t+2r], w[j, 32t+2r+1]) for its 16 columns j.
             for jj in 0..NB {
@@ -451,14 +460,31 @@ mod imp {
                 let mv = (m - i0).min(MB);
                 // SAFETY: every tile read lies inside `a` (mp × kp) or `panel` (kp × NB), and
                 // every store inside `cbuf` (MB × NB f32, row stride NB * 4 bytes).
+                // A whole 32 × 32 block is stored straight into y; its accumulators start
+                // from the bias rows instead of zero, so no copy-out pass is needed.
+                let direct = mv == MB && nv == NB;
                 unsafe {
-                    asm!(
-                        "tilezero tmm0",
-                        "tilezero tmm1",
-                        "tilezero tmm2",
-                        "tilezero tmm3",
-                        options(nostack)
-                    );
+                    if direct && bias.is_some() {
+                        let bb = bbuf.0.as_ptr();
+                        asm!(
+                            "tileloadd tmm0, [{b0} + {s}*1]",
+                            "tileloadd tmm1, [{b1} + {s}*1]",
+                            "tileloadd tmm2, [{b0} + {s}*1]",
+                            "tileloadd tmm3, [{b1} + {s}*1]",
+                            b0 = in(reg) bb,
+                            b1 = in(reg) bb.add(16),
+                            s = in(reg) NB * 4,
+                            options(nostack),
+                        );
+                    } else {
+                        asm!(
+                            "tilezero tmm0",
+                            "tilezero tmm1",
+                            "tilezero tmm2",
+                            "tilezero tmm3",
+                            options(nostack)
+                        );
+                    }
                     let a0s = a.as_ptr().add((i0 / 16) * steps * 512);
                     let a1s = a0s.add(steps * 512);
                     for t in 0..steps {
@@ -483,7 +509,12 @@ mod imp {
                             options(nostack),
                         );
                     }
-                    let c = cbuf.0.as_mut_ptr();
+                    // Into y (rows i0.., columns j0.., row stride n) or the block buffer.
+                    let (c, stride) = if direct {
+                        (y.add(i0 * n + j0), n)
+                    } else {
+                        (cbuf.0.as_mut_ptr(), NB)
+                    };
                     asm!(
                         "tilestored [{c0} + {sc}*1], tmm0",
                         "tilestored [{c1} + {sc}*1], tmm1",
@@ -491,11 +522,15 @@ mod imp {
                         "tilestored [{c3} + {sc}*1], tmm3",
                         c0 = in(reg) c,
                         c1 = in(reg) c.add(16),
-                        c2 = in(reg) c.add(16 * NB),
-                        c3 = in(reg) c.add(16 * NB + 16),
-                        sc = in(reg) NB * 4,
+                        c2 = in(reg) c.add(16 * stride),
+                        c3 = in(reg) c.add(16 * stride + 16),
+                        sc = in(reg) stride * 4,
                         options(nostack),
                     );
+                }
+                if direct {
+                    i0 += mv;
+                    continue;
                 }
                 for i in 0..mv {
                     // SAFETY: row i0 + i < m, columns j0 .. j0 + nv < n: inside `y`, and

@@ -101,12 +101,7 @@ impl Compute {
 
     /// `f(x[part], y[part])` on contiguous parts of `x` and `y` (equal lengths), one per
     /// pool thread; parts start at multiples of 64 values.
-    pub fn par_zip(
-        &mut self,
-        x: &mut [f32],
-        y: &[f32],
-        f: ZipKernel,
-    ) -> Result<()> {
+    pub fn par_zip(&mut self, x: &mut [f32], y: &[f32], f: ZipKernel) -> Result<()> {
         let t = self.pool.threads();
         if t == 1 || x.len() < Self::PAR_MIN_LEN || y.len() != x.len() {
             return Ok(f(self.isa, x, y)?);
