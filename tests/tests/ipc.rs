@@ -28,16 +28,7 @@ fn observation_in_and_chunk_out_through_shared_memory() {
     let p = prefix("roundtrip");
     let names = service_names(&p);
     let name = |n: &str| -> ServiceName { n.try_into().unwrap() };
-    let chunk0 = ChunkMsg {
-        header: Header::new(Kind::Chunk, ChunkMsg::SIZE),
-        error: 0,
-        obs_seq: 0,
-        obs_capture_ns: 0,
-        received_ns: 0,
-        published_ns: 0,
-        stage_us: [0.0; 7],
-        actions: [[0.0; JOINTS]; CHUNK_STEPS],
-    };
+    let chunk0 = ChunkMsg::empty();
     // The daemon's side: the observation service, the chunk and health boards, the event.
     let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
     let obs = node

@@ -225,11 +225,40 @@ impl ObservationMsg {
 impl ChunkMsg {
     /// Size of the message, bytes.
     pub const SIZE: usize = core::mem::size_of::<ChunkMsg>();
+
+    /// Header set, every other field zero: the value of the chunk board before the first
+    /// chunk (`published_ns == 0`), and the start of each chunk the daemon fills.
+    pub fn empty() -> Self {
+        ChunkMsg {
+            header: Header::new(Kind::Chunk, Self::SIZE),
+            error: 0,
+            obs_seq: 0,
+            obs_capture_ns: 0,
+            received_ns: 0,
+            published_ns: 0,
+            stage_us: [0.0; STAGES],
+            actions: [[0.0; JOINTS]; CHUNK_STEPS],
+        }
+    }
 }
 
 impl HealthMsg {
     /// Size of the message, bytes.
     pub const SIZE: usize = core::mem::size_of::<HealthMsg>();
+
+    /// Header set, every other field zero (no tick yet).
+    pub fn empty() -> Self {
+        HealthMsg {
+            header: Header::new(Kind::Health, Self::SIZE),
+            state: 0,
+            heartbeat: 0,
+            now_ns: 0,
+            steps: 0,
+            deadline_misses: 0,
+            bad_inputs: 0,
+            last_stage_us: [0.0; STAGES],
+        }
+    }
 }
 
 /// `(field, offset, size)` of every field of each message, for the layout test against

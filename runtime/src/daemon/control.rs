@@ -13,7 +13,7 @@ use iceoryx2::port::writer::{EntryHandleMut, Writer};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::blackboard;
 use m2tok_client::msg::{CHUNK_STEPS, JOINTS, STAGES};
-use m2tok_client::{ENTRY_KEY, Header, HealthMsg, Kind};
+use m2tok_client::{ENTRY_KEY, HealthMsg};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -54,14 +54,8 @@ pub struct Lateness {
 
 fn health_msg() -> HealthMsg {
     HealthMsg {
-        header: Header::new(Kind::Health, HealthMsg::SIZE),
         state: state::HOLDING,
-        heartbeat: 0,
-        now_ns: 0,
-        steps: 0,
-        deadline_misses: 0,
-        bad_inputs: 0,
-        last_stage_us: [0.0; STAGES],
+        ..HealthMsg::empty()
     }
 }
 

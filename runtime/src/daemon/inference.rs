@@ -16,8 +16,8 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::writer::{EntryHandleMut, Writer};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{blackboard, event, publish_subscribe};
-use m2tok_client::msg::{CHUNK_STEPS, JOINTS, MAX_INSTRUCTION_BYTES, STAGES};
-use m2tok_client::{ChunkMsg, ENTRY_KEY, Header, Kind, ObservationMsg, monotonic_ns};
+use m2tok_client::msg::{CHUNK_STEPS, JOINTS, MAX_INSTRUCTION_BYTES};
+use m2tok_client::{ChunkMsg, ENTRY_KEY, ObservationMsg, monotonic_ns};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
@@ -34,20 +34,6 @@ pub enum Cycle {
         /// [`ChunkMsg::error`].
         error: u32,
     },
-}
-
-/// The chunk message before the policy has filled it: header set, no actions.
-fn empty_chunk() -> ChunkMsg {
-    ChunkMsg {
-        header: Header::new(Kind::Chunk, ChunkMsg::SIZE),
-        error: 0,
-        obs_seq: 0,
-        obs_capture_ns: 0,
-        received_ns: 0,
-        published_ns: 0,
-        stage_us: [0.0; STAGES],
-        actions: [[0.0; JOINTS]; CHUNK_STEPS],
-    }
 }
 
 /// The services the loop's ports belong to: observations, the chunk board, the
@@ -111,7 +97,7 @@ impl<'f> InferenceLoop<'f> {
             .service_builder(&name(&names.chunk)?)
             .blackboard_creator::<u64>()
             .max_readers(16)
-            .add::<ChunkMsg>(ENTRY_KEY, empty_chunk())
+            .add::<ChunkMsg>(ENTRY_KEY, ChunkMsg::empty())
             .create()
             .map_err(|e| DaemonError::PrefixTaken {
                 prefix: prefix.to_string(),
@@ -174,7 +160,7 @@ impl<'f> InferenceLoop<'f> {
         let Some(sample) = newest else {
             return Cycle::Idle;
         };
-        let mut out = empty_chunk();
+        let mut out = ChunkMsg::empty();
         out.received_ns = monotonic_ns();
         let msg: &ObservationMsg = sample.payload();
         out.obs_seq = msg.seq;
