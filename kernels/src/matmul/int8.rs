@@ -390,55 +390,68 @@ mod avx512 {
     use super::*;
     use std::arch::x86_64::*;
 
-    /// Weight bytes of pair `p` of a row as 64 unsigned values in the activation layout.
-    #[inline(always)]
-    unsafe fn q8_pair(row: *const BlockQ8_0, p: usize, nb: usize) -> (__m512i, __m512) {
-        unsafe {
-            let b0 = row.add(2 * p);
-            let lo = _mm256_loadu_si256((*b0).qs.as_ptr() as *const __m256i);
-            let d0 = _mm_set1_epi16((*b0).d as i16);
-            let (hi, d1) = if 2 * p + 1 < nb {
-                let b1 = row.add(2 * p + 1);
-                (
-                    _mm256_loadu_si256((*b1).qs.as_ptr() as *const __m256i),
-                    _mm_set1_epi16((*b1).d as i16),
-                )
-            } else {
-                (_mm256_setzero_si256(), _mm_setzero_si128())
-            };
-            let v = _mm512_inserti64x4(_mm512_castsi256_si512(lo), hi, 1);
-            let u = _mm512_xor_si512(v, _mm512_set1_epi8(-128));
-            let d = _mm512_cvtph_ps(_mm256_set_m128i(d1, d0));
-            (u, d)
+    /// A weight block type with an int8 path.
+    trait PairLoad: Sized {
+        /// Weight bytes of pair `p` of a row (`nb` blocks) as 64 unsigned values in the
+        /// activation layout, and the 16 lanes' weight scales.
+        ///
+        /// # Safety
+        /// `row` points to `nb` blocks and `2p < nb`.
+        unsafe fn pair(row: *const Self, p: usize, nb: usize) -> (__m512i, __m512);
+    }
+
+    impl PairLoad for BlockQ8_0 {
+        #[inline(always)]
+        unsafe fn pair(row: *const BlockQ8_0, p: usize, nb: usize) -> (__m512i, __m512) {
+            unsafe {
+                let b0 = row.add(2 * p);
+                let lo = _mm256_loadu_si256((*b0).qs.as_ptr() as *const __m256i);
+                let d0 = _mm_set1_epi16((*b0).d as i16);
+                let (hi, d1) = if 2 * p + 1 < nb {
+                    let b1 = row.add(2 * p + 1);
+                    (
+                        _mm256_loadu_si256((*b1).qs.as_ptr() as *const __m256i),
+                        _mm_set1_epi16((*b1).d as i16),
+                    )
+                } else {
+                    (_mm256_setzero_si256(), _mm_setzero_si128())
+                };
+                let v = _mm512_inserti64x4(_mm512_castsi256_si512(lo), hi, 1);
+                let u = _mm512_xor_si512(v, _mm512_set1_epi8(-128));
+                let d = _mm512_cvtph_ps(_mm256_set_m128i(d1, d0));
+                (u, d)
+            }
         }
     }
 
-    #[inline(always)]
-    unsafe fn q4_pair(row: *const BlockQ4_0, p: usize, nb: usize) -> (__m512i, __m512) {
-        unsafe {
-            let b0 = row.add(2 * p);
-            let lo = _mm_loadu_si128((*b0).qs.as_ptr() as *const __m128i);
-            let d0 = _mm_set1_epi16((*b0).d as i16);
-            let (hi, d1) = if 2 * p + 1 < nb {
-                let b1 = row.add(2 * p + 1);
-                (
-                    _mm_loadu_si128((*b1).qs.as_ptr() as *const __m128i),
-                    _mm_set1_epi16((*b1).d as i16),
-                )
-            } else {
-                (_mm_setzero_si128(), _mm_setzero_si128())
-            };
-            let v = _mm256_set_m128i(hi, lo);
-            let mask = _mm256_set1_epi8(15);
-            let low = _mm256_and_si256(v, mask);
-            let high = _mm256_and_si256(_mm256_srli_epi16(v, 4), mask);
-            let u = _mm512_inserti64x4(_mm512_castsi256_si512(low), high, 1);
-            // Lanes: 0..4 block 2p, 4..8 block 2p+1, 8..12 block 2p, 12..16 block 2p+1.
-            let d = _mm512_cvtph_ps(_mm256_set_m128i(
-                _mm_unpacklo_epi64(d0, d1),
-                _mm_unpacklo_epi64(d0, d1),
-            ));
-            (u, d)
+    impl PairLoad for BlockQ4_0 {
+        #[inline(always)]
+        unsafe fn pair(row: *const BlockQ4_0, p: usize, nb: usize) -> (__m512i, __m512) {
+            unsafe {
+                let b0 = row.add(2 * p);
+                let lo = _mm_loadu_si128((*b0).qs.as_ptr() as *const __m128i);
+                let d0 = _mm_set1_epi16((*b0).d as i16);
+                let (hi, d1) = if 2 * p + 1 < nb {
+                    let b1 = row.add(2 * p + 1);
+                    (
+                        _mm_loadu_si128((*b1).qs.as_ptr() as *const __m128i),
+                        _mm_set1_epi16((*b1).d as i16),
+                    )
+                } else {
+                    (_mm_setzero_si128(), _mm_setzero_si128())
+                };
+                let v = _mm256_set_m128i(hi, lo);
+                let mask = _mm256_set1_epi8(15);
+                let low = _mm256_and_si256(v, mask);
+                let high = _mm256_and_si256(_mm256_srli_epi16(v, 4), mask);
+                let u = _mm512_inserti64x4(_mm512_castsi256_si512(low), high, 1);
+                // Lanes: 0..4 block 2p, 4..8 block 2p+1, 8..12 block 2p, 12..16 block 2p+1.
+                let d = _mm512_cvtph_ps(_mm256_set_m128i(
+                    _mm_unpacklo_epi64(d0, d1),
+                    _mm_unpacklo_epi64(d0, d1),
+                ));
+                (u, d)
+            }
         }
     }
 
@@ -515,45 +528,59 @@ mod avx512 {
         y: *mut f32,
         n: usize,
     ) {
-        match m {
-            1 => unsafe { rows_m::<1>(w, js, acts, bias, y, n) },
-            2 => unsafe { rows_m::<2>(w, js, acts, bias, y, n) },
-            3 => unsafe { rows_m::<3>(w, js, acts, bias, y, n) },
-            _ => unsafe { rows_m::<4>(w, js, acts, bias, y, n) },
+        // One dispatch per call on the block type and the row count, none in the loops.
+        match w.data() {
+            WeightData::Q8_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n) },
+            WeightData::Q4_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n) },
+            _ => {}
         }
     }
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
-    unsafe fn rows_m<const M: usize>(
-        w: &Matrix<'_>,
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn rows_t<B: PairLoad>(
+        w: &[B],
+        k: usize,
+        js: std::ops::Range<usize>,
+        acts: &QuantizedActs<'_>,
+        m: usize,
+        bias: Option<&[f32]>,
+        y: *mut f32,
+        n: usize,
+    ) {
+        match m {
+            1 => unsafe { rows_m::<1, B>(w, k, js, acts, bias, y, n) },
+            2 => unsafe { rows_m::<2, B>(w, k, js, acts, bias, y, n) },
+            3 => unsafe { rows_m::<3, B>(w, k, js, acts, bias, y, n) },
+            _ => unsafe { rows_m::<4, B>(w, k, js, acts, bias, y, n) },
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn rows_m<const M: usize, B: PairLoad>(
+        w: &[B],
+        k: usize,
         js: std::ops::Range<usize>,
         acts: &QuantizedActs<'_>,
         bias: Option<&[f32]>,
         y: *mut f32,
         n: usize,
     ) {
-        let k = w.cols();
         let (nb, np) = (k / QK, pairs(k));
         let qs = acts.qs.as_ptr();
         let corr = acts.corr.as_ptr();
         let scale = acts.scale.as_ptr();
         for j in js {
+            let row = w.as_ptr().wrapping_add(j * nb);
             let mut acc = [_mm512_setzero_ps(); M];
             for p in 0..np {
                 // The weights stream from DRAM once: ask for lines well ahead of use (the
                 // hardware prefetcher alone left this loop waiting on loads).
-                let ahead = match w.data() {
-                    WeightData::Q8_0(d) => d.as_ptr().wrapping_add(j * nb + 2 * p) as *const i8,
-                    WeightData::Q4_0(d) => d.as_ptr().wrapping_add(j * nb + 2 * p) as *const i8,
-                    _ => return,
-                };
+                let ahead = row.wrapping_add(2 * p) as *const i8;
                 _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(PREFETCH_BYTES));
-                // SAFETY (both arms): row j has nb blocks (checked shapes), pairs stay inside it.
-                let (u, dw) = match w.data() {
-                    WeightData::Q8_0(d) => unsafe { q8_pair(d.as_ptr().add(j * nb), p, nb) },
-                    WeightData::Q4_0(d) => unsafe { q4_pair(d.as_ptr().add(j * nb), p, nb) },
-                    _ => return,
-                };
+                // SAFETY: row j has nb blocks (checked shapes) and 2p < nb.
+                let (u, dw) = unsafe { B::pair(row, p, nb) };
                 for (r, a) in acc.iter_mut().enumerate() {
                     let o = (r * np + p) * LANES;
                     // SAFETY: the activation buffers hold m rows of np pairs (checked).

@@ -277,15 +277,16 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         if cfg.mlock {
             apply_rt(cfg, realtime::lock_all_memory())?;
         }
+        let names = m2tok_client::service_names(&cfg.prefix);
         eprintln!(
             "m2tokd: ready in {:.1} ms (map {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}, int8 activations {}",
             t0.elapsed().as_secs_f64() * 1e3,
             startup.map_ms,
             startup.policy_ms,
             startup.ipc_ms,
-            m2tok_client::service_names(&cfg.prefix).observation,
-            m2tok_client::service_names(&cfg.prefix).chunk,
-            m2tok_client::service_names(&cfg.prefix).health,
+            names.observation,
+            names.chunk,
+            names.health,
             cfg.control_hz,
             cfg.control_cpu
                 .map_or(String::new(), |c| format!(" on CPU {c}")),
