@@ -267,5 +267,69 @@ fn amx_bf16_matches_rounded_reference() {
             differ, 0,
             "{m}×{k}→{n} on 2 threads: {differ} elements differ"
         );
+        // Weights packed once: the layout reads back every weight, and the products on
+        // one and two threads equal the per-call packing bit for bit.
+        let isa = Isa::detect();
+        let packed = amx::PackedWeights::pack(isa, &w).unwrap();
+        assert_eq!((packed.rows(), packed.cols()), (n, k));
+        let mut row = vec![0u16; k];
+        for j in 0..n {
+            matmul::row_to_bf16(isa, &w, j, &mut row).unwrap();
+            for (kk, &want) in row.iter().enumerate() {
+                assert_eq!(
+                    packed.get(j, kk),
+                    Some(want),
+                    "packed ({j}, {kk}) of {n}×{k}"
+                );
+            }
+        }
+        assert_eq!(packed.get(n, 0), None);
+        assert_eq!(packed.get(0, k), None);
+        let mut scratch = vec![0u16; amx::packed_scratch_len(m, k)];
+        for threads in [1, 2] {
+            let mut pool = m2tok_kernels::pool::ThreadPool::new(threads).unwrap();
+            let mut out = vec![f32::NAN; m * n];
+            amx::matmul_packed_par(&mut pool, isa, &packed, &x, m, bias, &mut out, &mut scratch)
+                .unwrap();
+            let differ = out
+                .iter()
+                .zip(&got)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(
+                differ, 0,
+                "{m}×{k}→{n} packed, {threads} threads: {differ} differ"
+            );
+        }
+        // Wrong shapes and short scratch are errors, not panics.
+        let mut out = vec![0.0; m * n];
+        assert!(
+            amx::matmul_packed(
+                isa,
+                &packed,
+                &x[..m * k - 1],
+                m,
+                bias,
+                &mut out,
+                &mut scratch
+            )
+            .is_err()
+        );
+        assert!(
+            amx::matmul_packed(
+                isa,
+                &packed,
+                &x,
+                m,
+                bias,
+                &mut out[..m * n - 1],
+                &mut scratch
+            )
+            .is_err()
+        );
+        assert!(
+            amx::matmul_packed(isa, &packed, &x, m, bias, &mut out, &mut scratch[..1]).is_err()
+        );
+        assert!(amx::matmul_packed(isa, &packed, &x, 0, bias, &mut out, &mut scratch).is_err());
     }
 }

@@ -131,6 +131,52 @@ fn steps_are_deterministic_and_the_prefix_cache_is_exact() {
     assert_eq!(chunk, run(&mut plain, &c));
 }
 
+/// Weights laid out as AMX tiles at load feed the same tiles as the per-product
+/// expansion, so every stage's output is bit-equal with and without the packing.
+#[test]
+fn amx_weights_packed_at_load_change_no_output() {
+    if !m2tok_kernels::matmul::amx::is_available() {
+        eprintln!("AMX-BF16 not usable here; packed weights not exercised");
+        return;
+    }
+    let d = temp_dir("policy-packed");
+    for (name, types) in [
+        ("bf16", vec!["all=bf16", "m2tok=f32"]),
+        (
+            "q4",
+            vec!["vision=bf16", "projector=bf16", "lm=q4_0", "embed=q4_0"],
+        ),
+    ] {
+        let path = tiny_vla(&d, name, &types);
+        let file = ModelFile::open(&path).unwrap();
+        let load = |pack: bool| {
+            let opts = PolicyOptions {
+                amx: true,
+                pack_amx_weights: pack,
+                ..options(true)
+            };
+            Policy::load(&file, opts).unwrap()
+        };
+        let (mut packed, mut plain) = (load(true), load(false));
+        assert!(packed.uses_amx() && plain.uses_amx());
+        assert!(packed.packed_weight_bytes() > 0, "{name}: nothing packed");
+        assert_eq!(plain.packed_weight_bytes(), 0);
+        for seed in [5, 6, 7] {
+            let obs = observation(seed, 4 + seed as usize);
+            let a = run(&mut packed, &obs);
+            let b = run(&mut plain, &obs);
+            let (sa, sb) = (packed.stages().unwrap(), plain.stages().unwrap());
+            assert_eq!(sa.vision, sb.vision, "{name}: vision features differ");
+            assert_eq!(
+                sa.prefill_hidden, sb.prefill_hidden,
+                "{name}: prefill differs"
+            );
+            assert_eq!(sa.action_ids, sb.action_ids, "{name}: tokens differ");
+            assert_eq!(a, b, "{name}: chunk differs");
+        }
+    }
+}
+
 #[test]
 fn long_instructions_are_truncated_to_the_text_slots() {
     let d = temp_dir("policy-truncate");

@@ -350,12 +350,38 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
             .expect("shapes");
             black_box(&y);
         });
+        // Weights packed once at load: the same tiles without the per-call expansion.
+        let packed = amx::PackedWeights::pack(isa, &w).expect("AMX available");
+        let mut scratch3 = vec![0u16; amx::packed_scratch_len(m, k)];
+        let mut yp = vec![0.0; m * n];
+        amx::matmul_packed_par(&mut pool, isa, &packed, &x, m, None, &mut yp, &mut scratch3)
+            .expect("shapes");
+        assert!(
+            yp.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "packed AMX product differs from the per-call one"
+        );
+        let tp = ctx.t(|| {
+            amx::matmul_packed_par(
+                &mut pool,
+                isa,
+                &packed,
+                black_box(&x),
+                m,
+                None,
+                &mut yp,
+                &mut scratch3,
+            )
+            .expect("shapes");
+            black_box(&yp);
+        });
         note = format!(
-            "AMX bf16: {} = {} GFLOP/s (2 threads {} = {}), err {err:.1e} (bf16 operands)",
+            "AMX bf16: {} = {} GFLOP/s (2 threads {} = {}; weights packed at load, 2 threads {} = {}), err {err:.1e} (bf16 operands)",
             fmt_time(t.median),
             gfs(flops, t.median),
             fmt_time(t2.median),
-            gfs(flops, t2.median)
+            gfs(flops, t2.median),
+            fmt_time(tp.median),
+            gfs(flops, tp.median)
         );
     }
     row(

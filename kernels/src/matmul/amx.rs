@@ -106,23 +106,7 @@ pub fn matmul_bf16_par(
         return matmul_bf16(isa, w, x, m, bias, y, scratch);
     }
     let (a, panels_scratch) = scratch.split_at_mut(packed_a_len(m, k));
-    let blocks = round_up(m, MB) / 16;
-    let per = 16 * round_up(k, KB);
-    let a_ptr = SendPtr(a.as_mut_ptr());
-    let pack = |i: usize| {
-        let r = crate::pool::split_range(blocks, t, 1, i);
-        if r.is_empty() {
-            return;
-        }
-        // SAFETY: each thread gets its own range of 16-row blocks inside `a`.
-        let part = unsafe {
-            std::slice::from_raw_parts_mut(a_ptr.get().add(r.start * per), r.len() * per)
-        };
-        let rows = m.saturating_sub(r.start * 16).min(r.len() * 16);
-        let xs = x.get(r.start * 16 * k..).unwrap_or(&[]);
-        imp::pack_a(isa, xs, rows, k, part, 0..r.len());
-    };
-    pool.run(&pack).map_err(|_| panicked(K))?;
+    pack_a_par(pool, isa, x, m, k, a).map_err(|_| panicked(K))?;
     let a: &[u16] = a;
     let n_panels = w.rows().div_ceil(NB);
     let pl = panel_len(k);
@@ -141,6 +125,201 @@ pub fn matmul_bf16_par(
         }
     };
     pool.run(&work).map_err(|_| panicked(K))
+}
+
+/// One cache line of packed tile data: keeps every tile 64-byte aligned.
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct TileLine([u16; 32]);
+
+/// A weight matrix (`n × k`, any stored type) expanded to bfloat16 and laid out once as
+/// the AMX tiles [`matmul_packed`] reads: panel after panel of 32 weight rows, each as
+/// `2 · ⌈k/32⌉` VNNI tiles of 1 KiB (rows past `n` and depth past `k` zero). About
+/// 2 bytes per weight; built at load so a product no longer expands and transposes its
+/// weights on every call.
+pub struct PackedWeights {
+    n: usize,
+    k: usize,
+    lines: Vec<TileLine>,
+}
+
+impl PackedWeights {
+    /// Packs `w`. Needs AMX ([`is_available`]), since nothing else reads this layout.
+    pub fn pack(isa: Isa, w: &Matrix<'_>) -> Result<Self, KernelError> {
+        const K: &str = "amx_pack_weights";
+        check_available(K)?;
+        let (n, k) = (w.rows(), w.cols());
+        let kp = round_up(k, KB);
+        let panels = n.div_ceil(NB);
+        let mut lines = vec![TileLine([0; 32]); panels * NB * kp / 32];
+        let mut rows = vec![0u16; NB * kp];
+        let mut packed = PackedWeights {
+            n,
+            k,
+            lines: Vec::new(),
+        };
+        for p in 0..panels {
+            let panel = &mut lines[p * NB * kp / 32..(p + 1) * NB * kp / 32];
+            // SAFETY: TileLine is 32 plain u16 without padding, so its slice is a u16 slice.
+            let panel =
+                unsafe { std::slice::from_raw_parts_mut(panel.as_mut_ptr() as *mut u16, NB * kp) };
+            imp::pack_panel(isa, w, p, &mut rows, panel);
+        }
+        packed.lines = lines;
+        Ok(packed)
+    }
+
+    /// Output width `n` (weight rows).
+    pub fn rows(&self) -> usize {
+        self.n
+    }
+
+    /// Depth `k` (weight columns).
+    pub fn cols(&self) -> usize {
+        self.k
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.lines.len() * std::mem::size_of::<TileLine>()
+    }
+
+    /// Packed panel `p` as bf16 bits (`32 · ⌈k/32⌉ · 32` values).
+    fn panel(&self, p: usize) -> &[u16] {
+        let len = NB * round_up(self.k, KB);
+        // SAFETY: as in `pack`; the lines are `panels · len / 32` long.
+        let all = unsafe {
+            std::slice::from_raw_parts(self.lines.as_ptr() as *const u16, self.lines.len() * 32)
+        };
+        &all[p * len..(p + 1) * len]
+    }
+
+    /// Weight `(j, kk)` as bf16 bits read back from the tiles: the plain-index twin of
+    /// the layout, for tests.
+    pub fn get(&self, j: usize, kk: usize) -> Option<u16> {
+        if j >= self.n || kk >= self.k {
+            return None;
+        }
+        let (jj, t) = (j % NB, kk / KB);
+        let (h, col) = (jj / 16, jj % 16);
+        let (r, pair) = ((kk % KB) / 2, kk % 2);
+        Some(self.panel(j / NB)[(t * 2 + h) * 512 + r * 32 + col * 2 + pair])
+    }
+}
+
+/// Scratch (`u16` elements) that [`matmul_packed`] and [`matmul_packed_par`] need for
+/// `m` rows of depth `k`: the packed activations.
+pub fn packed_scratch_len(m: usize, k: usize) -> usize {
+    packed_a_len(m, k)
+}
+
+/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles on weights packed once; the result is
+/// bit-equal to [`matmul_bf16`] on the matrix `w` was packed from. `scratch` must hold
+/// [`packed_scratch_len`]`(m, k)` elements.
+pub fn matmul_packed(
+    isa: Isa,
+    w: &PackedWeights,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    scratch: &mut [u16],
+) -> Result<(), KernelError> {
+    const K: &str = "matmul_amx_packed";
+    check_packed_shapes(K, w, x, m, bias, y)?;
+    let k = w.cols();
+    crate::error::check_scratch(K, scratch.len(), packed_scratch_len(m, k))?;
+    check_available(K)?;
+    let a = &mut scratch[..packed_a_len(m, k)];
+    imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
+    // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
+    unsafe { imp::packed_panels(w, a, m, bias, y.as_mut_ptr(), 0..w.rows().div_ceil(NB)) };
+    Ok(())
+}
+
+/// [`matmul_packed`] on every thread of `pool` (activations packed by row blocks, then
+/// disjoint ranges of weight panels per thread); bit-equal to the one-thread result.
+#[allow(clippy::too_many_arguments)] // matmul_packed plus the pool
+pub fn matmul_packed_par(
+    pool: &mut crate::pool::ThreadPool,
+    isa: Isa,
+    w: &PackedWeights,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    scratch: &mut [u16],
+) -> Result<(), KernelError> {
+    const K: &str = "matmul_amx_packed_par";
+    let t = pool.threads();
+    if t == 1 {
+        return matmul_packed(isa, w, x, m, bias, y, scratch);
+    }
+    check_packed_shapes(K, w, x, m, bias, y)?;
+    let k = w.cols();
+    crate::error::check_scratch(K, scratch.len(), packed_scratch_len(m, k))?;
+    check_available(K)?;
+    let a = &mut scratch[..packed_a_len(m, k)];
+    pack_a_par(pool, isa, x, m, k, a).map_err(|_| panicked(K))?;
+    let a: &[u16] = a;
+    let n_panels = w.rows().div_ceil(NB);
+    let out = SendPtr(y.as_mut_ptr());
+    let work = |i: usize| {
+        let r = crate::pool::split_range(n_panels, t, 1, i);
+        if r.is_empty() {
+            return;
+        }
+        // SAFETY: the panel ranges are disjoint, so the threads write disjoint columns.
+        unsafe { imp::packed_panels(w, a, m, bias, out.get(), r) };
+    };
+    pool.run(&work).map_err(|_| panicked(K))
+}
+
+/// Packs the activations on every pool thread, each a disjoint range of 16-row blocks.
+fn pack_a_par(
+    pool: &mut crate::pool::ThreadPool,
+    isa: Isa,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    a: &mut [u16],
+) -> Result<(), crate::pool::PoolPanicked> {
+    let t = pool.threads();
+    let blocks = round_up(m, MB) / 16;
+    let per = 16 * round_up(k, KB);
+    let a_ptr = SendPtr(a.as_mut_ptr());
+    let pack = |i: usize| {
+        let r = crate::pool::split_range(blocks, t, 1, i);
+        if r.is_empty() {
+            return;
+        }
+        // SAFETY: each thread gets its own range of 16-row blocks inside `a`.
+        let part = unsafe {
+            std::slice::from_raw_parts_mut(a_ptr.get().add(r.start * per), r.len() * per)
+        };
+        let rows = m.saturating_sub(r.start * 16).min(r.len() * 16);
+        let xs = x.get(r.start * 16 * k..).unwrap_or(&[]);
+        imp::pack_a(isa, xs, rows, k, part, 0..r.len());
+    };
+    pool.run(&pack)
+}
+
+fn check_packed_shapes(
+    kernel: &'static str,
+    w: &PackedWeights,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &[f32],
+) -> Result<(), KernelError> {
+    let (n, k) = (w.rows(), w.cols());
+    crate::error::check(kernel, m > 0, "m must be positive")?;
+    crate::error::check_len(kernel, "x", x.len(), m.saturating_mul(k))?;
+    crate::error::check_len(kernel, "y", y.len(), m.saturating_mul(n))?;
+    if let Some(b) = bias {
+        crate::error::check_len(kernel, "bias", b.len(), n)?;
+    }
+    Ok(())
 }
 
 fn panicked(kernel: &'static str) -> KernelError {
@@ -302,7 +481,6 @@ mod imp {
             && request_permission()
     }
 
-    #[cfg(test)]
     /// Scalar twin of [`vnni_tile_avx512`]: tile row `r` holds, for each of the 16 source
     /// rows `j`, the pair of values `(src[j][2r], src[j][2r + 1])` (bf16 bits).
     pub(super) fn vnni_tile_scalar(src: &[u16], stride: usize, tile: &mut [u16]) {
@@ -392,8 +570,48 @@ mod imp {
         }
     }
 
+    /// Packs weight panel `p` (rows `32p .. 32p + 32` of `w`) as `2 · steps` VNNI tiles
+    /// into `panel` (`NB · kp` values): for k-step t and column tile h, tile row r holds
+    /// the pairs `(w[j, 32t + 2r], w[j, 32t + 2r + 1])` of its 16 columns j; rows past
+    /// `w.rows()` and depth past `w.cols()` are zero. `rows` is `NB · kp` of workspace.
+    pub(super) fn pack_panel(
+        isa: Isa,
+        w: &Matrix<'_>,
+        p: usize,
+        rows: &mut [u16],
+        panel: &mut [u16],
+    ) {
+        let (n, k) = (w.rows(), w.cols());
+        let kp = round_up(k, KB);
+        let j0 = p * NB;
+        let nv = (n - j0).min(NB);
+        for jj in 0..NB {
+            let dst = &mut rows[jj * kp..(jj + 1) * kp];
+            if jj < nv {
+                rows_to_bf16(isa, w, j0 + jj, &mut dst[..k]);
+                dst[k..].fill(0);
+            } else {
+                dst.fill(0);
+            }
+        }
+        for t in 0..kp / KB {
+            for h in 0..2 {
+                let tile = &mut panel[(t * 2 + h) * 512..(t * 2 + h + 1) * 512];
+                let src = &rows[h * 16 * kp + t * KB..];
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: AVX-512F is present; `src` holds 16 rows of stride kp from
+                    // offset t·KB with 32 values each, `tile` holds 512 values.
+                    unsafe { vnni_tile_avx512(src.as_ptr(), kp, tile.as_mut_ptr()) };
+                } else {
+                    vnni_tile_scalar(src, kp, tile);
+                }
+            }
+        }
+    }
+
     /// Runs the weight panels `panels` (32 weight rows each) against the packed
-    /// activations `a` and writes their columns of `y` (`m × w.rows()`, plus bias).
+    /// activations `a` and writes their columns of `y` (`m × w.rows()`, plus bias),
+    /// packing each panel into `scratch` first.
     ///
     /// # Safety
     /// AMX must be available (checked by the caller); `y` must be valid for `m · w.rows()`
@@ -409,149 +627,196 @@ mod imp {
         panels: std::ops::Range<usize>,
         scratch: &mut [u16],
     ) {
-        let (n, k) = (w.rows(), w.cols());
-        let kp = round_up(k, KB);
-        let steps = kp / KB;
+        let kp = round_up(w.cols(), KB);
         let (rows, panel) = scratch.split_at_mut(NB * kp);
         let panel = &mut panel[..NB * kp];
+        let _tiles = Tiles::configure();
+        for p in panels {
+            pack_panel(isa, w, p, rows, panel);
+            // SAFETY: as this function's contract; `panel` holds the packed panel p.
+            unsafe { panel_product(a, m, w.rows(), w.cols(), bias, y, p, panel) };
+        }
+    }
 
-        let cfg = TileConfig::full();
-        // SAFETY: AMX availability was checked by the caller; the config is valid.
-        unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack)) };
+    /// [`panels`] on weights packed once ([`super::PackedWeights`]).
+    ///
+    /// # Safety
+    /// As [`panels`].
+    pub(super) unsafe fn packed_panels(
+        w: &super::PackedWeights,
+        a: &[u16],
+        m: usize,
+        bias: Option<&[f32]>,
+        y: *mut f32,
+        panels: std::ops::Range<usize>,
+    ) {
+        let _tiles = Tiles::configure();
+        for p in panels {
+            // SAFETY: as this function's contract; `w.panel(p)` is packed panel p.
+            unsafe { panel_product(a, m, w.rows(), w.cols(), bias, y, p, w.panel(p)) };
+        }
+    }
+
+    /// The tile configuration of this thread, released when dropped.
+    struct Tiles;
+
+    impl Tiles {
+        /// Loads the configuration of eight 16 × 64-byte tiles. Callers have checked that
+        /// AMX is available.
+        fn configure() -> Self {
+            let cfg = TileConfig::full();
+            // SAFETY: AMX availability was checked by the caller; the config is valid.
+            unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack)) };
+            Tiles
+        }
+    }
+
+    impl Drop for Tiles {
+        fn drop(&mut self) {
+            // SAFETY: releases the tile state configured in `configure`.
+            unsafe { asm!("tilerelease", options(nostack)) };
+        }
+    }
+
+    /// Activation tile rows fetched ahead of the one loaded: two k-steps (2 KiB per
+    /// stream), which keeps the A tiles, streamed from L2, in L1 when the tile loads come.
+    const PREFETCH_STEPS: usize = 2;
+
+    /// One packed weight panel `p` against every 32-row block of `a`: columns
+    /// `32p .. 32p + 32` (those below `n`) of `y` (`m × n`), plus bias.
+    ///
+    /// # Safety
+    /// Tiles configured on this thread; `panel` holds `2 · kp / 32` VNNI tiles for depth
+    /// `k`; `a` holds the packed activations of `m` rows; `y` is valid for `m · n` f32 and
+    /// these columns are this thread's.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panel_product(
+        a: &[u16],
+        m: usize,
+        n: usize,
+        k: usize,
+        bias: Option<&[f32]>,
+        y: *mut f32,
+        p: usize,
+        panel: &[u16],
+    ) {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        let steps = round_up(k, KB) / KB;
+        let j0 = p * NB;
+        let nv = (n - j0).min(NB);
 
         #[repr(C, align(64))]
         struct CBuf([f32; MB * NB]);
         let mut cbuf = CBuf([0.0; MB * NB]);
-
         // 16 rows of the panel's bias, the starting value of a directly stored block.
         let mut bbuf = CBuf([0.0; MB * NB]);
-        for p in panels {
-            let j0 = p * NB;
-            let nv = (n - j0).min(NB);
-            if let Some(b) = bias
-                && nv == NB
-            {
-                for r in 0..16 {
-                    bbuf.0[r * NB..(r + 1) * NB].copy_from_slice(&b[j0..j0 + NB]);
-                }
+        if let Some(b) = bias
+            && nv == NB
+        {
+            for r in 0..16 {
+                bbuf.0[r * NB..(r + 1) * NB].copy_from_slice(&b[j0..j0 + NB]);
             }
-            // Weight rows to bf16, then to the VNNI panel: for k-step t and column tile h,
-            // tile row r holds the pairs (w[j, 32t+2r], w[j, 32t+2r+1]) for its 16 columns j.
-            for jj in 0..NB {
-                let dst = &mut rows[jj * kp..(jj + 1) * kp];
-                if jj < nv {
-                    rows_to_bf16(isa, w, j0 + jj, &mut dst[..k]);
-                    dst[k..].fill(0);
-                } else {
-                    dst.fill(0);
-                }
-            }
-            for t in 0..steps {
-                for h in 0..2 {
-                    let tile = &mut panel[(t * 2 + h) * 512..(t * 2 + h + 1) * 512];
-                    let src = &rows[h * 16 * kp + t * KB..];
-                    // SAFETY: AMX CPUs have AVX-512F; `src` holds 16 rows of stride kp
-                    // from offset t·KB with 32 values each, `tile` holds 512 values.
-                    unsafe { vnni_tile_avx512(src.as_ptr(), kp, tile.as_mut_ptr()) };
-                }
-            }
-            let mut i0 = 0;
-            while i0 < m {
-                let mv = (m - i0).min(MB);
-                // SAFETY: every tile read lies inside `a` (mp × kp) or `panel` (kp × NB), and
-                // every store inside `cbuf` (MB × NB f32, row stride NB * 4 bytes).
-                // A whole 32 × 32 block is stored straight into y; its accumulators start
-                // from the bias rows instead of zero, so no copy-out pass is needed.
-                let direct = mv == MB && nv == NB;
-                unsafe {
-                    if direct && bias.is_some() {
-                        let bb = bbuf.0.as_ptr();
-                        asm!(
-                            "tileloadd tmm0, [{b0} + {s}*1]",
-                            "tileloadd tmm1, [{b1} + {s}*1]",
-                            "tileloadd tmm2, [{b0} + {s}*1]",
-                            "tileloadd tmm3, [{b1} + {s}*1]",
-                            b0 = in(reg) bb,
-                            b1 = in(reg) bb.add(16),
-                            s = in(reg) NB * 4,
-                            options(nostack),
-                        );
-                    } else {
-                        asm!(
-                            "tilezero tmm0",
-                            "tilezero tmm1",
-                            "tilezero tmm2",
-                            "tilezero tmm3",
-                            options(nostack)
-                        );
-                    }
-                    let a0s = a.as_ptr().add((i0 / 16) * steps * 512);
-                    let a1s = a0s.add(steps * 512);
-                    for t in 0..steps {
-                        let a0 = a0s.add(t * 512);
-                        let a1 = a1s.add(t * 512);
-                        let b0 = panel.as_ptr().add(t * 2 * 512);
-                        let b1 = b0.add(512);
-                        asm!(
-                            "tileloadd tmm4, [{a0} + {s}*1]",
-                            "tileloadd tmm6, [{b0} + {s}*1]",
-                            "tdpbf16ps tmm0, tmm4, tmm6",
-                            "tileloadd tmm7, [{b1} + {s}*1]",
-                            "tdpbf16ps tmm1, tmm4, tmm7",
-                            "tileloadd tmm5, [{a1} + {s}*1]",
-                            "tdpbf16ps tmm2, tmm5, tmm6",
-                            "tdpbf16ps tmm3, tmm5, tmm7",
-                            a0 = in(reg) a0,
-                            a1 = in(reg) a1,
-                            b0 = in(reg) b0,
-                            b1 = in(reg) b1,
-                            s = in(reg) 64usize,
-                            options(nostack),
-                        );
-                    }
-                    // Into y (rows i0.., columns j0.., row stride n) or the block buffer.
-                    let (c, stride) = if direct {
-                        (y.add(i0 * n + j0), n)
-                    } else {
-                        (cbuf.0.as_mut_ptr(), NB)
-                    };
+        }
+        let mut i0 = 0;
+        while i0 < m {
+            let mv = (m - i0).min(MB);
+            // SAFETY: every tile read lies inside `a` (mp × kp) or `panel` (kp × NB), and
+            // every store inside `cbuf` (MB × NB f32, row stride NB * 4 bytes) or inside
+            // this panel's columns of y. Prefetches may point past `a`: they never fault.
+            // A whole 32 × 32 block is stored straight into y; its accumulators start
+            // from the bias rows instead of zero, so no copy-out pass is needed.
+            let direct = mv == MB && nv == NB;
+            unsafe {
+                if direct && bias.is_some() {
+                    let bb = bbuf.0.as_ptr();
                     asm!(
-                        "tilestored [{c0} + {sc}*1], tmm0",
-                        "tilestored [{c1} + {sc}*1], tmm1",
-                        "tilestored [{c2} + {sc}*1], tmm2",
-                        "tilestored [{c3} + {sc}*1], tmm3",
-                        c0 = in(reg) c,
-                        c1 = in(reg) c.add(16),
-                        c2 = in(reg) c.add(16 * stride),
-                        c3 = in(reg) c.add(16 * stride + 16),
-                        sc = in(reg) stride * 4,
+                        "tileloadd tmm0, [{b0} + {s}*1]",
+                        "tileloadd tmm1, [{b1} + {s}*1]",
+                        "tileloadd tmm2, [{b0} + {s}*1]",
+                        "tileloadd tmm3, [{b1} + {s}*1]",
+                        b0 = in(reg) bb,
+                        b1 = in(reg) bb.add(16),
+                        s = in(reg) NB * 4,
+                        options(nostack),
+                    );
+                } else {
+                    asm!(
+                        "tilezero tmm0",
+                        "tilezero tmm1",
+                        "tilezero tmm2",
+                        "tilezero tmm3",
+                        options(nostack)
+                    );
+                }
+                let a0s = a.as_ptr().add((i0 / 16) * steps * 512);
+                let a1s = a0s.add(steps * 512);
+                for t in 0..steps {
+                    let a0 = a0s.add(t * 512);
+                    let a1 = a1s.add(t * 512);
+                    let ahead = PREFETCH_STEPS * 512;
+                    for line in 0..16 {
+                        let o = ahead + line * 32;
+                        _mm_prefetch::<_MM_HINT_T0>(a0.wrapping_add(o) as *const i8);
+                        _mm_prefetch::<_MM_HINT_T0>(a1.wrapping_add(o) as *const i8);
+                    }
+                    let b0 = panel.as_ptr().add(t * 2 * 512);
+                    let b1 = b0.add(512);
+                    asm!(
+                        "tileloadd tmm4, [{a0} + {s}*1]",
+                        "tileloadd tmm6, [{b0} + {s}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tileloadd tmm7, [{b1} + {s}*1]",
+                        "tdpbf16ps tmm1, tmm4, tmm7",
+                        "tileloadd tmm5, [{a1} + {s}*1]",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tdpbf16ps tmm3, tmm5, tmm7",
+                        a0 = in(reg) a0,
+                        a1 = in(reg) a1,
+                        b0 = in(reg) b0,
+                        b1 = in(reg) b1,
+                        s = in(reg) 64usize,
                         options(nostack),
                     );
                 }
-                if direct {
-                    i0 += mv;
-                    continue;
-                }
-                for i in 0..mv {
-                    // SAFETY: row i0 + i < m, columns j0 .. j0 + nv < n: inside `y`, and
-                    // these columns belong to this call's panels only.
-                    let out =
-                        unsafe { std::slice::from_raw_parts_mut(y.add((i0 + i) * n + j0), nv) };
-                    let c = &cbuf.0[i * NB..i * NB + nv];
-                    match bias {
-                        Some(b) => {
-                            for ((o, &cv), &bv) in out.iter_mut().zip(c).zip(&b[j0..j0 + nv]) {
-                                *o = cv + bv;
-                            }
-                        }
-                        None => out.copy_from_slice(c),
-                    }
-                }
-                i0 += mv;
+                // Into y (rows i0.., columns j0.., row stride n) or the block buffer.
+                let (c, stride) = if direct {
+                    (y.add(i0 * n + j0), n)
+                } else {
+                    (cbuf.0.as_mut_ptr(), NB)
+                };
+                asm!(
+                    "tilestored [{c0} + {sc}*1], tmm0",
+                    "tilestored [{c1} + {sc}*1], tmm1",
+                    "tilestored [{c2} + {sc}*1], tmm2",
+                    "tilestored [{c3} + {sc}*1], tmm3",
+                    c0 = in(reg) c,
+                    c1 = in(reg) c.add(16),
+                    c2 = in(reg) c.add(16 * stride),
+                    c3 = in(reg) c.add(16 * stride + 16),
+                    sc = in(reg) stride * 4,
+                    options(nostack),
+                );
             }
+            if direct {
+                i0 += mv;
+                continue;
+            }
+            for i in 0..mv {
+                // SAFETY: row i0 + i < m, columns j0 .. j0 + nv < n: inside `y`, and
+                // these columns belong to this call's panels only.
+                let out = unsafe { std::slice::from_raw_parts_mut(y.add((i0 + i) * n + j0), nv) };
+                let c = &cbuf.0[i * NB..i * NB + nv];
+                match bias {
+                    Some(b) => {
+                        for ((o, &cv), &bv) in out.iter_mut().zip(c).zip(&b[j0..j0 + nv]) {
+                            *o = cv + bv;
+                        }
+                    }
+                    None => out.copy_from_slice(c),
+                }
+            }
+            i0 += mv;
         }
-        // SAFETY: releases the tile state configured above.
-        unsafe { asm!("tilerelease", options(nostack)) };
     }
 }
 
@@ -562,6 +827,27 @@ mod imp {
 
     pub(super) fn detect() -> bool {
         false
+    }
+
+    pub(super) fn pack_panel(
+        _isa: Isa,
+        _w: &Matrix<'_>,
+        _p: usize,
+        _rows: &mut [u16],
+        _panel: &mut [u16],
+    ) {
+    }
+
+    /// # Safety
+    /// Never called: AMX is unavailable off x86-64.
+    pub(super) unsafe fn packed_panels(
+        _w: &super::PackedWeights,
+        _a: &[u16],
+        _m: usize,
+        _bias: Option<&[f32]>,
+        _y: *mut f32,
+        _panels: std::ops::Range<usize>,
+    ) {
     }
 
     pub(super) fn pack_a(

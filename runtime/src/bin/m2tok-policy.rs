@@ -20,7 +20,7 @@ const USAGE: &str = "usage:
   m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
       random observation of the configured frame size, N steps (default 10), per-stage
       median and p99 in ms
-options: --threads N (2)  --amx  --int8 (int8 activations for Q8_0/Q4_0 decode, VNNI)  --no-prefix-cache  --repeat N (step: run N times, keep last)";
+options: --threads N (2)  --amx  --int8 (int8 activations for Q8_0/Q4_0 decode, VNNI)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)";
 
 fn usage(msg: &str) -> RuntimeError {
     RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
@@ -56,6 +56,7 @@ fn parse(args: &[String]) -> Result<Args> {
             "--amx" => a.opts.amx = true,
             "--int8" => a.opts.int8_activations = true,
             "--no-prefix-cache" => a.opts.reuse_text_prefix = false,
+            "--no-pack" => a.opts.pack_amx_weights = false,
             _ => a.pos.push(s.clone()),
         }
     }
@@ -196,9 +197,10 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
         }
     }
     println!(
-        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {}; int8 activations {}; {n} steps after one warm-up",
+        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {} ({:.0} MB of weights packed as tiles); int8 activations {}; {n} steps after one warm-up",
         policy.threads(),
         if policy.uses_amx() { "on" } else { "off" },
+        policy.packed_weight_bytes() as f64 / 1e6,
         if policy.uses_int8() { "on" } else { "off" }
     );
     println!("| stage | median ms | p99 ms |\n|---|---|---|");

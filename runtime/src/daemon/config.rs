@@ -40,6 +40,9 @@ pub struct DaemonConfig {
     pub threads: usize,
     /// AMX BF16 for prefill-sized products.
     pub amx: bool,
+    /// With AMX, lay the product weights out as AMX tiles at load (~2 bytes per weight
+    /// more memory, faster vision and prefill; see `PolicyOptions::pack_amx_weights`).
+    pub amx_pack: bool,
     /// int8 activations for decode products with Q8_0/Q4_0 weights (AVX-512 VNNI; not
     /// exact, see `PolicyOptions::int8_activations`).
     pub int8: bool,
@@ -182,6 +185,7 @@ impl DaemonConfig {
             frame_height: num("frame_height", 480.0)? as usize,
             threads: num("threads", 2.0)? as usize,
             amx: j.get("amx").and_then(|v| v.as_bool()).unwrap_or(true),
+            amx_pack: j.get("amx_pack").and_then(|v| v.as_bool()).unwrap_or(true),
             int8: j.get("int8").and_then(|v| v.as_bool()).unwrap_or(false),
             mlock: j.get("mlock").and_then(|v| v.as_bool()).unwrap_or(false),
             control_cpu: opt_int("control_cpu", 0, 4095)?.map(|v| v as usize),

@@ -146,6 +146,11 @@ impl<'f> InferenceLoop<'f> {
         let _ = self.observation_ready.timed_wait(|_| {}, timeout);
     }
 
+    /// Bytes of weights the policy packed as AMX tiles at load.
+    pub fn packed_weight_bytes(&self) -> usize {
+        self.policy.packed_weight_bytes()
+    }
+
     /// Whether decode products run on int8 activations (VNNI).
     pub fn uses_int8(&self) -> bool {
         self.policy.uses_int8()

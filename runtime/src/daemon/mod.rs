@@ -163,6 +163,7 @@ pub fn load_policy<'f>(
         frame_height: cfg.frame_height,
         threads: cfg.threads,
         amx: cfg.amx,
+        pack_amx_weights: cfg.amx_pack,
         int8_activations: cfg.int8,
         ..PolicyOptions::default()
     };
@@ -279,7 +280,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         }
         let names = m2tok_client::service_names(&cfg.prefix);
         eprintln!(
-            "m2tokd: ready in {:.1} ms (map {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}, int8 activations {}",
+            "m2tokd: ready in {:.1} ms (map {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}{}, int8 activations {}",
             t0.elapsed().as_secs_f64() * 1e3,
             startup.map_ms,
             startup.policy_ms,
@@ -296,6 +297,10 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
                     .compute_nice
                     .map_or(String::new(), |n| format!(", policy threads nice {n}")),
             if inference.uses_amx() { "on" } else { "off" },
+            match inference.packed_weight_bytes() {
+                0 => String::new(),
+                b => format!(" ({:.0} MB of weights packed as tiles)", b as f64 / 1e6),
+            },
             if inference.uses_int8() { "on" } else { "off" }
         );
 

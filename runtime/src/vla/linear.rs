@@ -4,6 +4,7 @@
 use crate::error::Result;
 use m2tok_kernels::KernelError;
 use m2tok_kernels::attention::{self, AttnInputs, AttnShape};
+use m2tok_kernels::matmul::amx::PackedWeights;
 use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs};
 use m2tok_kernels::matmul::{self, amx};
 use m2tok_kernels::pool::ThreadPool;
@@ -58,13 +59,16 @@ impl Compute {
         b: Option<&[f32]>,
         y: &mut [f32],
     ) -> Result<()> {
-        Ok(self.product(w, x, m, b, y)?)
+        Ok(self.product(w, None, x, m, b, y)?)
     }
 
     /// [`Compute::matmul`] with the kernels' error type (what attention's hook needs).
+    /// `packed`, when given, is `w` laid out once as AMX tiles: prefill-sized products
+    /// then read it instead of expanding `w` (same result, bit for bit).
     fn product(
         &mut self,
         w: &Matrix<'_>,
+        packed: Option<&PackedWeights>,
         x: &[f32],
         m: usize,
         b: Option<&[f32]>,
@@ -72,6 +76,13 @@ impl Compute {
     ) -> std::result::Result<(), KernelError> {
         let (n, k) = (w.rows(), w.cols());
         let (x, y) = (&x[..m * k], &mut y[..m * n]);
+        if m >= Self::AMX_MIN_ROWS
+            && let Some(p) = packed
+            && let Some(scratch) = self.amx.as_mut()
+            && scratch.len() >= amx::packed_scratch_len(m, k)
+        {
+            return amx::matmul_packed_par(&mut self.pool, self.isa, p, x, m, b, y, scratch);
+        }
         if m >= Self::AMX_MIN_ROWS
             && let Some(scratch) = self.amx.as_mut()
             && scratch.len() >= amx::scratch_len_par(m, k, self.pool.threads())
@@ -302,6 +313,8 @@ pub struct Linear<'a> {
     pub w: Matrix<'a>,
     /// `[out]`, if the layer has a bias.
     pub b: Option<&'a [f32]>,
+    /// `w` as AMX BF16 tiles, once [`Linear::pack_for_amx`] has run (~2 bytes per weight).
+    pub packed: Option<PackedWeights>,
 }
 
 impl<'a> Linear<'a> {
@@ -320,7 +333,11 @@ impl<'a> Linear<'a> {
         } else {
             None
         };
-        Ok(Linear { w: t.matrix()?, b })
+        Ok(Linear {
+            w: t.matrix()?,
+            b,
+            packed: None,
+        })
     }
 
     /// Output width.
@@ -328,9 +345,19 @@ impl<'a> Linear<'a> {
         self.w.rows()
     }
 
+    /// Lays the weights out once as AMX tiles, so prefill-sized products (at least
+    /// [`Compute::AMX_MIN_ROWS`] rows) skip expanding them on every call. Returns the
+    /// bytes this adds. Needs AMX.
+    pub fn pack_for_amx(&mut self, isa: m2tok_kernels::Isa) -> Result<usize> {
+        let p = PackedWeights::pack(isa, &self.w)?;
+        let bytes = p.bytes();
+        self.packed = Some(p);
+        Ok(bytes)
+    }
+
     /// `y[..m · out] = x[..m · in] · Wᵀ + b`.
     pub fn forward(&self, c: &mut Compute, x: &[f32], m: usize, y: &mut [f32]) -> Result<()> {
-        c.matmul(&self.w, x, m, self.b, y)
+        Ok(c.product(&self.w, self.packed.as_ref(), x, m, self.b, y)?)
     }
 }
 

@@ -50,6 +50,11 @@ pub struct PolicyOptions {
     /// without VNNI). Faster decode; results differ from the F32-activation path by the
     /// activations' 8-bit rounding (token agreement is reported by `tools/vla`).
     pub int8_activations: bool,
+    /// With AMX on, lay the vision, image-projector and LM product weights out once at
+    /// load as AMX tiles (bfloat16, ~2 bytes per weight: ~1.5 GB at full size), so
+    /// prefill-sized products stop expanding them on every call. Same outputs bit for
+    /// bit; costs the memory and about a second of load time.
+    pub pack_amx_weights: bool,
     /// Keep the keys/values of `<s> <sot> text <eot>` while the instruction is unchanged
     /// (exact: those positions see nothing that changes).
     pub reuse_text_prefix: bool,
@@ -70,6 +75,7 @@ impl Default for PolicyOptions {
             threads: 2,
             amx: false,
             int8_activations: false,
+            pack_amx_weights: true,
             reuse_text_prefix: true,
             extra_positions: 0,
             joint_abs_max: 2.0 * std::f32::consts::PI,
@@ -199,6 +205,7 @@ pub struct Policy<'a> {
     codes: usize,
     groups: usize,
     text_len_cached: Option<usize>,
+    packed_bytes: usize,
     opts: PolicyOptions,
 }
 
@@ -241,10 +248,10 @@ impl<'a> Policy<'a> {
             )));
         }
         let isa = opts.isa;
-        let vision = Siglip::load(file, vis_cfg.clone())?;
-        let image_proj = Projector::load(file, "image_projector", &proj_cfg.image_dims)?;
+        let mut vision = Siglip::load(file, vis_cfg.clone())?;
+        let mut image_proj = Projector::load(file, "image_projector", &proj_cfg.image_dims)?;
         let action_proj = Projector::load(file, "action_projector", &proj_cfg.action_dims)?;
-        let lm = Qwen2::load(file, lm_cfg.clone())?;
+        let mut lm = Qwen2::load(file, lm_cfg.clone())?;
         let m2tok = M2Tok::load(file, isa)?;
         let m2ws = m2tok.workspace()?;
         let pre = Preprocess::new(
@@ -347,6 +354,11 @@ impl<'a> Policy<'a> {
             let depth = [per, hv, vi, h, qw, iw, pw].into_iter().max().unwrap_or(0);
             Int8Scratch::new(depth)
         });
+        let packed_bytes = if amx_scratch.is_some() && opts.pack_amx_weights {
+            vision.pack_for_amx(isa)? + image_proj.pack_for_amx(isa)? + lm.pack_for_amx(isa)?
+        } else {
+            0
+        };
         let mut compute = Compute {
             isa,
             pool,
@@ -379,6 +391,7 @@ impl<'a> Policy<'a> {
             codes,
             groups,
             text_len_cached: None,
+            packed_bytes,
             opts,
         })
     }
@@ -412,6 +425,11 @@ impl<'a> Policy<'a> {
     /// Whether prefill-sized products go through AMX.
     pub fn uses_amx(&self) -> bool {
         self.compute.amx.is_some()
+    }
+
+    /// Bytes of weights laid out as AMX tiles at load ([`PolicyOptions::pack_amx_weights`]).
+    pub fn packed_weight_bytes(&self) -> usize {
+        self.packed_bytes
     }
 
     /// Whether decode-sized quantized products run on int8 activations (VNNI).

@@ -24,6 +24,16 @@ impl<'a> Projector<'a> {
         Ok(Projector { layers })
     }
 
+    /// Lays the layers' weights out as AMX tiles ([`Linear::pack_for_amx`]); returns the
+    /// bytes added.
+    pub fn pack_for_amx(&mut self, isa: m2tok_kernels::Isa) -> Result<usize> {
+        let mut bytes = 0;
+        for l in &mut self.layers {
+            bytes += l.pack_for_amx(isa)?;
+        }
+        Ok(bytes)
+    }
+
     /// Widest activation, values per row.
     pub fn widest(&self) -> usize {
         self.layers.iter().map(|l| l.out()).max().unwrap_or(0)

@@ -118,6 +118,26 @@ impl<'a> Qwen2<'a> {
         })
     }
 
+    /// Lays every layer's product weights out as AMX tiles ([`Linear::pack_for_amx`]) for
+    /// prefill; decode keeps reading the file's weights. Returns the bytes added.
+    pub fn pack_for_amx(&mut self, isa: m2tok_kernels::Isa) -> Result<usize> {
+        let mut bytes = 0;
+        for l in &mut self.layers {
+            for lin in [
+                &mut l.q,
+                &mut l.k,
+                &mut l.v,
+                &mut l.o,
+                &mut l.gate,
+                &mut l.up,
+                &mut l.down,
+            ] {
+                bytes += lin.pack_for_amx(isa)?;
+            }
+        }
+        Ok(bytes)
+    }
+
     /// Attention scratch for `n` queries over up to `positions` keys on `threads` threads.
     pub fn attn_scratch_len(&self, n: usize, positions: usize, threads: usize) -> usize {
         Compute::attention_scratch_len(&self.attn_shape(n, positions), threads)

@@ -8,7 +8,7 @@
 use super::linear::{Compute, Linear, vector};
 use crate::error::Result;
 use m2tok_kernels::attention::{AttnInputs, AttnShape, KvLayout, Visibility};
-use m2tok_kernels::{Matrix, activation, elementwise, norm};
+use m2tok_kernels::{Isa, Matrix, activation, elementwise, norm};
 use m2tok_weights::{ModelFile, SiglipConfig};
 
 struct Layer<'a> {
@@ -65,6 +65,7 @@ impl<'a> Siglip<'a> {
         let patch = Linear {
             w: pt.matrix()?,
             b: Some(vector(f, &format!("{e}.patch_embedding.bias"), h)?),
+            packed: None,
         };
         let pos_t = f.tensor(&format!("{e}.position_embedding.weight"))?;
         pos_t.expect_shape(&[cfg.tokens(), h])?;
@@ -94,6 +95,20 @@ impl<'a> Siglip<'a> {
             pos,
             layers,
         })
+    }
+
+    /// Lays every product's weights out as AMX tiles ([`Linear::pack_for_amx`]); returns
+    /// the bytes added.
+    pub fn pack_for_amx(&mut self, isa: Isa) -> Result<usize> {
+        let mut bytes = self.patch.pack_for_amx(isa)?;
+        for l in &mut self.layers {
+            for lin in [
+                &mut l.q, &mut l.k, &mut l.v, &mut l.o, &mut l.fc1, &mut l.fc2,
+            ] {
+                bytes += lin.pack_for_amx(isa)?;
+            }
+        }
+        Ok(bytes)
     }
 
     fn attn_shape(&self) -> AttnShape {
