@@ -84,7 +84,22 @@ pub enum Visibility<'a> {
     },
 }
 
-impl Visibility<'_> {
+impl<'a> Visibility<'a> {
+    /// The visibility of query `i` alone (as query 0 of a one-query call).
+    fn of_query(&self, i: usize) -> Visibility<'a> {
+        match *self {
+            Visibility::All => Visibility::All,
+            Visibility::Causal { offset } => Visibility::Causal { offset: offset + i },
+            Visibility::Masked {
+                mask,
+                causal_offset,
+            } => Visibility::Masked {
+                mask,
+                causal_offset: causal_offset.map(|o| o + i),
+            },
+        }
+    }
+
     /// Exclusive end of the keys query `i` may see, and its key mask.
     fn keys(&self, i: usize, n_kv: usize) -> (usize, Option<&[bool]>) {
         match *self {
@@ -102,7 +117,7 @@ impl Visibility<'_> {
 }
 
 /// Keys scored per online-softmax step.
-const KEY_BLOCK: usize = 16;
+const KEY_BLOCK: usize = 32;
 
 /// Scalar twin: max-subtracted softmax in two passes, f64 scores.
 pub mod scalar {
@@ -158,6 +173,10 @@ pub mod scalar {
     }
 }
 
+/// Query heads of one KV group scored together: each key and value row is read once per
+/// chunk of this many heads instead of once per head.
+const HEAD_CHUNK: usize = 8;
+
 #[inline(always)]
 fn attention_simd<S: Simd>(s: S, shape: &AttnShape, inp: &AttnInputs<'_>, out: &mut [f32]) {
     let AttnInputs {
@@ -170,58 +189,136 @@ fn attention_simd<S: Simd>(s: S, shape: &AttnShape, inp: &AttnInputs<'_>, out: &
     } = *inp;
     let d = shape.head_dim;
     let group = shape.heads / shape.kv_heads;
-    let mut scores = [0.0f32; KEY_BLOCK];
+    let mut scores = [[0.0f32; KEY_BLOCK]; HEAD_CHUNK];
     let mut idx = [0usize; KEY_BLOCK];
+    let mut m = [f32::NEG_INFINITY; HEAD_CHUNK];
+    let mut denom = [0.0f32; HEAD_CHUNK];
     for i in 0..shape.n_q {
         let (end, mask) = vis.keys(i, shape.n_kv);
-        for h in 0..shape.heads {
-            let g = h / group;
-            let qh = &q[(i * shape.heads + h) * d..][..d];
-            let oh = &mut out[(i * shape.heads + h) * d..][..d];
-            oh.fill(0.0);
-            let mut m = f32::NEG_INFINITY;
-            let mut denom = 0.0f32;
-            let mut j = 0;
-            while j < end {
-                // Gather up to KEY_BLOCK visible keys and their scores.
-                let mut nb = 0;
-                let mut bmax = f32::NEG_INFINITY;
-                while j < end && nb < KEY_BLOCK {
-                    if mask.is_none_or(|mk| mk[j]) {
-                        let kh = &k[j * kv.pos_stride + g * kv.head_stride..][..d];
-                        let sc = simd::dot(s, qh, kh) * scale;
-                        scores[nb] = sc;
-                        idx[nb] = j;
-                        bmax = bmax.max(sc);
-                        nb += 1;
+        for g in 0..shape.kv_heads {
+            let kv_off = g * kv.head_stride;
+            let heads_end = (g + 1) * group;
+            let mut h0 = g * group;
+            while h0 < heads_end {
+                let hc = HEAD_CHUNK.min(heads_end - h0);
+                // Rows of this chunk's heads: query i, heads h0 .. h0 + hc, contiguous.
+                let rows = (i * shape.heads + h0) * d..(i * shape.heads + h0 + hc) * d;
+                let (qc, oc) = (&q[rows.clone()], &mut out[rows]);
+                oc.fill(0.0);
+                m[..hc].fill(f32::NEG_INFINITY);
+                denom[..hc].fill(0.0);
+                let mut j = 0;
+                while j < end {
+                    // Gather up to KEY_BLOCK visible keys.
+                    let mut nb = 0;
+                    while j < end && nb < KEY_BLOCK {
+                        if mask.is_none_or(|mk| mk[j]) {
+                            idx[nb] = j;
+                            nb += 1;
+                        }
+                        j += 1;
                     }
-                    j += 1;
+                    if nb == 0 {
+                        continue;
+                    }
+                    for (b, &jj) in idx[..nb].iter().enumerate() {
+                        let kh = &k[jj * kv.pos_stride + kv_off..][..d];
+                        for (hh, qh) in qc.chunks_exact(d).enumerate() {
+                            scores[hh][b] = simd::dot(s, qh, kh) * scale;
+                        }
+                    }
+                    for (hh, oh) in oc.chunks_exact_mut(d).enumerate() {
+                        let sb = &mut scores[hh][..nb];
+                        let bmax = block_max(s, sb);
+                        let m_new = m[hh].max(bmax);
+                        let corr = (m[hh] - m_new).exp();
+                        if corr != 1.0 {
+                            simd::map_inplace!(s, oh, |x| s.mul(x, s.splat(corr)));
+                        }
+                        denom[hh] *= corr;
+                        m[hh] = m_new;
+                        let mv = s.splat(m_new);
+                        simd::map_inplace!(s, sb, |x| simd::exp(s, s.sub(x, mv)));
+                        denom[hh] += simd::sum(s, sb);
+                        weighted_rows(s, sb, &idx[..nb], v, kv.pos_stride, kv_off, oh);
+                    }
                 }
-                if nb == 0 {
-                    continue;
+                for (hh, oh) in oc.chunks_exact_mut(d).enumerate() {
+                    if denom[hh] > 0.0 {
+                        let inv = s.splat(1.0 / denom[hh]);
+                        simd::map_inplace!(s, oh, |x| s.mul(x, inv));
+                    }
                 }
-                let m_new = m.max(bmax);
-                let corr = (m - m_new).exp();
-                if corr != 1.0 {
-                    simd::map_inplace!(s, oh, |x| s.mul(x, s.splat(corr)));
-                }
-                denom *= corr;
-                m = m_new;
-                // Exponentiate the block's scores in one vector pass where it fits.
-                let sb = &mut scores[..nb];
-                let mv = s.splat(m);
-                simd::map_inplace!(s, sb, |x| simd::exp(s, s.sub(x, mv)));
-                for (&p, &jj) in sb.iter().zip(&idx[..nb]) {
-                    denom += p;
-                    let vh = &v[jj * kv.pos_stride + g * kv.head_stride..][..d];
-                    let pv = s.splat(p);
-                    axpy(s, pv, vh, oh);
-                }
+                h0 += hc;
             }
-            if denom > 0.0 {
-                let inv = s.splat(1.0 / denom);
-                simd::map_inplace!(s, oh, |x| s.mul(x, inv));
+        }
+    }
+}
+
+/// Largest value of a score block (vector lanes, then the tail).
+#[inline(always)]
+fn block_max<S: Simd>(s: S, x: &[f32]) -> f32 {
+    let l = S::LANES;
+    let mut chunks = x.chunks_exact(l);
+    let mut acc = s.splat(f32::NEG_INFINITY);
+    for c in &mut chunks {
+        // SAFETY: c holds LANES values.
+        acc = s.max(acc, unsafe { s.load(c.as_ptr()) });
+    }
+    let mut m = s.reduce_max(acc);
+    for &v in chunks.remainder() {
+        m = m.max(v);
+    }
+    m
+}
+
+/// `out += Σ_b p[b] · v[idx[b] · stride + off ..][..out.len()]`, with four vectors of
+/// `out` held in registers across all the rows (not stored back after each row, whose
+/// store-to-load chain would bound the loop).
+#[inline(always)]
+fn weighted_rows<S: Simd>(
+    s: S,
+    p: &[f32],
+    idx: &[usize],
+    v: &[f32],
+    stride: usize,
+    off: usize,
+    out: &mut [f32],
+) {
+    let d = out.len();
+    let l = S::LANES;
+    let mut c = 0;
+    while c + 4 * l <= d {
+        let o = out.as_mut_ptr();
+        // SAFETY: [c, c + 4·LANES) lies inside `out`; each row `idx[b]·stride + off` has
+        // `d` values inside `v` (checked by the caller's `check_inputs`), so columns
+        // c .. c + 4·LANES of it are readable.
+        unsafe {
+            let (mut a0, mut a1, mut a2, mut a3) = (
+                s.load(o.add(c)),
+                s.load(o.add(c + l)),
+                s.load(o.add(c + 2 * l)),
+                s.load(o.add(c + 3 * l)),
+            );
+            for (&pb, &jj) in p.iter().zip(idx) {
+                let row = v[jj * stride + off..][..d].as_ptr().add(c);
+                let pv = s.splat(pb);
+                a0 = s.fma(pv, s.load(row), a0);
+                a1 = s.fma(pv, s.load(row.add(l)), a1);
+                a2 = s.fma(pv, s.load(row.add(2 * l)), a2);
+                a3 = s.fma(pv, s.load(row.add(3 * l)), a3);
             }
+            s.store(o.add(c), a0);
+            s.store(o.add(c + l), a1);
+            s.store(o.add(c + 2 * l), a2);
+            s.store(o.add(c + 3 * l), a3);
+        }
+        c += 4 * l;
+    }
+    if c < d {
+        for (&pb, &jj) in p.iter().zip(idx) {
+            let row = &v[jj * stride + off..][..d];
+            axpy(s, s.splat(pb), &row[c..], &mut out[c..]);
         }
     }
 }
@@ -340,6 +437,65 @@ pub fn attention(
     check_args("attention", shape, inp, out)?;
     attention_d(isa, shape, inp, out);
     Ok(())
+}
+
+/// [`attention`] on every thread of `pool`: the KV heads (with their query heads) are
+/// split between the threads, each running the one-thread kernel on its heads query by
+/// query, so the result equals [`attention`]'s bit for bit. For decode-sized calls, whose
+/// few queries make the matrix-product form a poor fit.
+pub fn attention_par(
+    pool: &mut crate::pool::ThreadPool,
+    isa: Isa,
+    shape: &AttnShape,
+    inp: &AttnInputs<'_>,
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    const K: &str = "attention_par";
+    check_args(K, shape, inp, out)?;
+    let t = pool.threads().min(shape.kv_heads);
+    if t <= 1 {
+        attention_d(isa, shape, inp, out);
+        return Ok(());
+    }
+    let group = shape.heads / shape.kv_heads;
+    let d = shape.head_dim;
+    let out_ptr = crate::pool::SendPtr(out.as_mut_ptr());
+    let job = |ti: usize| {
+        let gs = crate::pool::split_range(shape.kv_heads, t, 1, ti);
+        if gs.is_empty() {
+            return;
+        }
+        let sub = AttnShape {
+            n_q: 1,
+            n_kv: shape.n_kv,
+            heads: gs.len() * group,
+            kv_heads: gs.len(),
+            head_dim: d,
+        };
+        let off = gs.start * inp.kv.head_stride;
+        for i in 0..shape.n_q {
+            let q0 = (i * shape.heads + gs.start * group) * d;
+            let len = sub.heads * d;
+            let one = AttnInputs {
+                q: &inp.q[q0..q0 + len],
+                k: &inp.k[off..],
+                v: &inp.v[off..],
+                kv: inp.kv,
+                vis: inp.vis.of_query(i),
+                scale: inp.scale,
+            };
+            // SAFETY: rows q0 .. q0 + len of `out` (checked to be [n_q, heads, d]) hold
+            // query i's heads of KV heads `gs`, which only this thread writes.
+            let o = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(q0), len) };
+            // The sub-call's keys lie inside the checked ones: its last row ends at
+            // (n_kv - 1)·pos_stride + (gs.end - 1)·head_stride + d.
+            attention_d(isa, &sub, &one, o);
+        }
+    };
+    pool.run(&job).map_err(|_| KernelError::Shape {
+        kernel: K,
+        reason: "a pool thread panicked",
+    })
 }
 
 /// Scratch (f32 elements) that [`attention_gemm`] needs for `shape`.

@@ -169,3 +169,22 @@ pub fn split_range(n: usize, parts: usize, align: usize, i: usize) -> std::ops::
     let end = ((i + 1) * per * align).min(n);
     start..end
 }
+
+/// A pointer handed to pool threads, each of which uses a disjoint part.
+pub(crate) struct SendPtr<T>(pub(crate) *mut T);
+impl<T> Clone for SendPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SendPtr<T> {}
+// SAFETY: only used to hand disjoint ranges to pool threads.
+unsafe impl<T> Send for SendPtr<T> {}
+unsafe impl<T> Sync for SendPtr<T> {}
+
+impl<T> SendPtr<T> {
+    /// The pointer; a method so closures capture the whole (Sync) wrapper, not the field.
+    pub(crate) fn get(self) -> *mut T {
+        self.0
+    }
+}

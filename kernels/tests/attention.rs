@@ -49,7 +49,7 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
 
     #[test]
-    fn attention_matches(n_q in 1usize..6, extra in 0usize..40, kv_heads in 1usize..3, group in 1usize..4,
+    fn attention_matches(n_q in 1usize..6, extra in 0usize..40, kv_heads in 1usize..4, group in 1usize..11,
                          head_dim in 1usize..80, mode in 0u8..4, seed in any::<u64>(), head_major in any::<bool>()) {
         let n_kv = n_q + extra;
         let heads = kv_heads * group;
@@ -82,6 +82,11 @@ proptest! {
             let mut got = vec![f32::NAN; q.len()];
             attention::attention(isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut got).unwrap();
             assert_close("attention", &got, &want, 1e-4, atol);
+            // KV heads split over two threads, query by query: the same sums, bit-equal.
+            let mut par = vec![f32::NAN; q.len()];
+            let mut pool = m2tok_kernels::pool::ThreadPool::new(2).unwrap();
+            attention::attention_par(&mut pool, isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut par).unwrap();
+            prop_assert!(par.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "attention_par differs");
             let mut got = vec![f32::NAN; q.len()];
             attention::attention_gemm(isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut got, &mut scratch).unwrap();
             assert_close("attention_gemm", &got, &want, 1e-4, atol);

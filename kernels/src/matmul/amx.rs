@@ -11,6 +11,7 @@
 use super::Matrix;
 use crate::cpu::Isa;
 use crate::error::KernelError;
+use crate::pool::SendPtr;
 use std::sync::OnceLock;
 
 /// Rows of `x` per AMX block (two 16-row tiles).
@@ -337,25 +338,6 @@ fn check_available(kernel: &'static str) -> Result<(), KernelError> {
             kernel,
             reason: "no usable AMX-BF16",
         })
-    }
-}
-
-/// A pointer handed to pool threads, each of which uses a disjoint part.
-struct SendPtr<T>(*mut T);
-impl<T> Clone for SendPtr<T> {
-    fn clone(&self) -> Self {
-        *self
-    }
-}
-impl<T> Copy for SendPtr<T> {}
-// SAFETY: only used to hand disjoint ranges to pool threads.
-unsafe impl<T> Send for SendPtr<T> {}
-unsafe impl<T> Sync for SendPtr<T> {}
-
-impl<T> SendPtr<T> {
-    /// The pointer; a method so closures capture the whole (Sync) wrapper, not the field.
-    fn get(self) -> *mut T {
-        self.0
     }
 }
 

@@ -238,7 +238,7 @@ pub fn matmul_par(
         unsafe { rows(isa, w, 0..n, acts, m, bias, y.as_mut_ptr(), n) };
         return Ok(());
     }
-    let out = super::SendPtr(y.as_mut_ptr());
+    let out = crate::pool::SendPtr(y.as_mut_ptr());
     let job = |i: usize| {
         let r = crate::pool::split_range(n, t, 4, i);
         if r.is_empty() {

@@ -17,6 +17,7 @@ pub use matrix::{Matrix, WeightData};
 use crate::cpu::Isa;
 use crate::dispatch::simd_dispatch;
 use crate::error::{KernelError, check_len};
+use crate::pool::SendPtr;
 
 /// Rows of `x` at or below which the weight-streaming kernel is used.
 pub const STREAM_MAX_ROWS: usize = 4;
@@ -79,20 +80,6 @@ pub fn matvec(
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     matmul(isa, w, x, 1, bias, y)
-}
-
-/// A `*mut f32` that may cross threads: each thread writes a disjoint part.
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: only used to hand disjoint output ranges to pool threads.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    /// The pointer; a method so closures capture the whole (Sync) wrapper, not the field.
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// [`matmul`] spread over the threads of `pool`: one input row splits the output rows

@@ -247,7 +247,7 @@ impl<'a> Qwen2<'a> {
                 let need = Compute::attention_scratch_len(&shape, c.pool.threads());
                 c.attention(&shape, &inp, a, &mut b.attn[..need])?;
             } else {
-                attention::attention(c.isa, &shape, &inp, a)?;
+                attention::attention_par(&mut c.pool, c.isa, &shape, &inp, a)?;
             }
             layer.o.forward(c, a, n, xn)?;
             elementwise::add_inplace(c.isa, x, xn)?;
