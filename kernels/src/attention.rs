@@ -116,6 +116,9 @@ impl<'a> Visibility<'a> {
     }
 }
 
+/// Score rows (query position × head of a group) per block of [`attention_gemm_heads`].
+const SCORE_ROWS: usize = 256;
+
 /// Keys scored per online-softmax step.
 const KEY_BLOCK: usize = 32;
 
@@ -603,46 +606,58 @@ pub fn attention_gemm_heads(
         for j in 0..n_kv {
             let base = j * kv.pos_stride + g * kv.head_stride;
             kg[j * d..(j + 1) * d].copy_from_slice(&k[base..base + d]);
-            for (c, &x) in v[base..base + d].iter().enumerate() {
-                vt[c * n_kv + j] = x;
+        }
+        // Vᵀ in blocks of 16 keys: each output row segment is one cache line, and the
+        // 16 source rows stay in L1 (a key-at-a-time scatter touched d lines per key).
+        for j0 in (0..n_kv).step_by(16) {
+            let j1 = (j0 + 16).min(n_kv);
+            for c in 0..d {
+                let dst = &mut vt[c * n_kv + j0..c * n_kv + j1];
+                for (o, j) in dst.iter_mut().zip(j0..j1) {
+                    *o = v[j * kv.pos_stride + g * kv.head_stride + c];
+                }
             }
         }
         let km = crate::matmul::Matrix::f32(kg, n_kv, d)?;
-        product(&km, qg, rows, sc)?;
-        for r in 0..rows {
-            let (end, mask) = vis.keys(r / group, n_kv);
-            let row = &mut sc[r * n_kv..(r + 1) * n_kv];
-            row[end..].fill(0.0);
-            let live = &mut row[..end];
-            if let Some(mk) = mask {
-                for (s, &keep) in live.iter_mut().zip(mk) {
-                    if !keep {
-                        *s = f32::NEG_INFINITY;
-                    }
-                }
-            }
-            let max = live.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-            if max == f32::NEG_INFINITY {
-                live.fill(0.0);
-                continue;
-            }
-            crate::softmax::softmax(isa, live);
-            if let Some(mk) = mask {
-                for (s, &keep) in live.iter_mut().zip(mk) {
-                    if !keep {
-                        *s = 0.0;
-                    }
-                }
-                // Renormalise: the masked keys' tiny exp(-87) weights were removed.
-                let sum: f32 = live.iter().sum();
-                if sum > 0.0 {
-                    let inv = 1.0 / sum;
-                    live.iter_mut().for_each(|s| *s *= inv);
-                }
-            }
-        }
         let vm = crate::matmul::Matrix::f32(vt, d, n_kv)?;
-        product(&vm, sc, rows, og)?;
+        // Query positions in blocks whose scores stay in L2 through the product, the
+        // softmax's passes and P·V (all of a prefill's scores are ~3 MB per KV head).
+        let block = (SCORE_ROWS / group).max(1);
+        for i0 in (0..n_q).step_by(block) {
+            let (r0, r1) = (i0 * group, (i0 + block).min(n_q) * group);
+            let sb = &mut sc[..(r1 - r0) * n_kv];
+            product(&km, &qg[r0 * d..r1 * d], r1 - r0, sb)?;
+            for (r, row) in (r0..r1).zip(sb.chunks_exact_mut(n_kv)) {
+                let (end, mask) = vis.keys(r / group, n_kv);
+                row[end..].fill(0.0);
+                let live = &mut row[..end];
+                if let Some(mk) = mask {
+                    for (s, &keep) in live.iter_mut().zip(mk) {
+                        if !keep {
+                            *s = f32::NEG_INFINITY;
+                        }
+                    }
+                }
+                if live.is_empty() || mask.is_some_and(|mk| !mk[..end].contains(&true)) {
+                    live.fill(0.0);
+                    continue;
+                }
+                crate::softmax::softmax(isa, live);
+                if let Some(mk) = mask {
+                    for (s, &keep) in live.iter_mut().zip(mk) {
+                        if !keep {
+                            *s = 0.0;
+                        }
+                    }
+                    // Renormalise: the masked keys' tiny exp(-87) weights were removed.
+                    let sum = crate::elementwise::sum(isa, live);
+                    if sum > 0.0 {
+                        crate::elementwise::scale_inplace(isa, live, 1.0 / sum);
+                    }
+                }
+            }
+            product(&vm, sb, r1 - r0, &mut og[r0 * d..r1 * d])?;
+        }
         for i in 0..n_q {
             for hh in 0..group {
                 let h = (g - first) * group + hh;

@@ -16,6 +16,7 @@ mod dispatch;
 pub mod dtype;
 pub mod elementwise;
 pub mod error;
+pub mod fpenv;
 pub mod matmul;
 pub mod norm;
 pub mod pool;

@@ -4,10 +4,11 @@
 //! On this project's target machines the threads are often hyperthreads of one core:
 //! they add no arithmetic, but two streams of loads hide DRAM latency better than one.
 
+use crate::fpenv::FpEnv;
 use std::cell::UnsafeCell;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, AtomicUsize, Ordering};
 use std::thread::{JoinHandle, Thread};
 
 /// A job as workers see it: a closure called with the thread index.
@@ -19,6 +20,8 @@ struct Shared {
     remaining: AtomicUsize,
     panicked: AtomicBool,
     stop: AtomicBool,
+    /// The caller's floating-point environment ([`crate::fpenv::FpEnv`]) for this job.
+    fp_env: AtomicU32,
 }
 
 // SAFETY: `job` is written only by the thread inside `run` while no worker reads it (all
@@ -50,6 +53,7 @@ impl std::fmt::Debug for ThreadPool {
 
 fn worker(shared: Arc<Shared>, index: usize) {
     let mut seen = 0u64;
+    let mut env = FpEnv::current();
     loop {
         let mut spins = 0;
         let gen_now = loop {
@@ -68,6 +72,13 @@ fn worker(shared: Arc<Shared>, index: usize) {
             return;
         }
         seen = gen_now;
+        // Jobs run under the caller's environment (e.g. its denormal flush), so results
+        // do not depend on which thread computed them.
+        let want = FpEnv::from_bits(shared.fp_env.load(Ordering::Relaxed));
+        if want != env {
+            want.apply();
+            env = want;
+        }
         // SAFETY: the generation was bumped after the job was stored (Release/Acquire).
         if let Some(job) = unsafe { *shared.job.get() } {
             // SAFETY: `run` keeps the closure alive until `remaining` reaches zero.
@@ -89,6 +100,7 @@ impl ThreadPool {
             remaining: AtomicUsize::new(0),
             panicked: AtomicBool::new(false),
             stop: AtomicBool::new(false),
+            fp_env: AtomicU32::new(FpEnv::current().bits()),
         });
         let mut workers = Vec::new();
         for i in 1..threads.max(1) {
@@ -108,7 +120,8 @@ impl ThreadPool {
     }
 
     /// Runs `f(i)` for `i` in `0..threads()` (the caller runs `f(0)`) and returns when all
-    /// have finished. Allocates nothing.
+    /// have finished, every thread under the caller's floating-point environment.
+    /// Allocates nothing.
     pub fn run(&mut self, f: &(dyn Fn(usize) + Sync)) -> Result<(), PoolPanicked> {
         if self.workers.is_empty() {
             return catch_unwind(AssertUnwindSafe(|| f(0))).map_err(|_| PoolPanicked);
@@ -121,6 +134,9 @@ impl ThreadPool {
         // SAFETY: no worker reads `job` now: all finished the previous generation.
         unsafe { *self.shared.job.get() = Some(job) };
         self.shared.panicked.store(false, Ordering::Relaxed);
+        self.shared
+            .fp_env
+            .store(FpEnv::current().bits(), Ordering::Relaxed);
         self.shared
             .remaining
             .store(self.workers.len(), Ordering::Relaxed);

@@ -17,6 +17,7 @@ use crate::arena::{Arena, ArenaLayout, Buf};
 use crate::error::{Result, RuntimeError};
 use crate::m2tok::{ARMS, M2Tok, Workspace};
 pub use linear::{Compute, Int8Scratch};
+use m2tok_kernels::fpenv::FlushDenormals;
 use m2tok_kernels::matmul::{amx, int8};
 use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{Isa, rope};
@@ -55,6 +56,11 @@ pub struct PolicyOptions {
     /// prefill-sized products stop expanding them on every call. Same outputs bit for
     /// bit; costs the memory and about a second of load time.
     pub pack_amx_weights: bool,
+    /// Flush denormal floats to zero during a step (FTZ/DAZ, as inference runtimes do):
+    /// masked attention weights otherwise underflow into denormals, each a ~100-cycle
+    /// microcode assist (it doubled the prefill attention here). Changes only values
+    /// below 1.2e-38.
+    pub flush_denormals: bool,
     /// Keep the keys/values of `<s> <sot> text <eot>` while the instruction is unchanged
     /// (exact: those positions see nothing that changes).
     pub reuse_text_prefix: bool,
@@ -76,6 +82,7 @@ impl Default for PolicyOptions {
             amx: false,
             int8_activations: false,
             pack_amx_weights: true,
+            flush_denormals: true,
             reuse_text_prefix: true,
             extra_positions: 0,
             joint_abs_max: 2.0 * std::f32::consts::PI,
@@ -496,6 +503,7 @@ impl<'a> Policy<'a> {
                 expected: self.chunk_len(),
             });
         }
+        let _flush = self.opts.flush_denormals.then(FlushDenormals::enable);
         let mut rep = StepReport::default();
         self.front(obs, &mut rep)?;
         let b = self.b;
@@ -688,6 +696,7 @@ impl<'a> Policy<'a> {
     ) -> Result<StepReport> {
         let t_start = Instant::now();
         self.check(obs)?;
+        let _flush = self.opts.flush_denormals.then(FlushDenormals::enable);
         let n = self.layout.prefill_len();
         if n + tokens > self.positions {
             return Err(RuntimeError::WrongSize {
