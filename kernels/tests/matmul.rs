@@ -283,6 +283,18 @@ fn amx_bf16_matches_rounded_reference() {
                 );
             }
         }
+        // Packing on two threads lays out the same tiles.
+        let mut pool2 = m2tok_kernels::pool::ThreadPool::new(2).unwrap();
+        let packed2 = amx::PackedWeights::pack_par(&mut pool2, isa, &w).unwrap();
+        for j in 0..n {
+            for kk in 0..k {
+                assert_eq!(
+                    packed2.get(j, kk),
+                    packed.get(j, kk),
+                    "pack_par ({j}, {kk})"
+                );
+            }
+        }
         assert_eq!(packed.get(n, 0), None);
         assert_eq!(packed.get(0, k), None);
         let mut scratch = vec![0u16; amx::packed_scratch_len(m, k)];

@@ -128,11 +128,6 @@ pub fn matmul_bf16_par(
     pool.run(&work).map_err(|_| panicked(K))
 }
 
-/// One cache line of packed tile data: keeps every tile 64-byte aligned.
-#[repr(C, align(64))]
-#[derive(Clone, Copy)]
-struct TileLine([u16; 32]);
-
 /// A weight matrix (`n × k`, any stored type) expanded to bfloat16 and laid out once as
 /// the AMX tiles [`matmul_packed`] reads: panel after panel of 32 weight rows, each as
 /// `2 · ⌈k/32⌉` VNNI tiles of 1 KiB (rows past `n` and depth past `k` zero). About
@@ -141,33 +136,64 @@ struct TileLine([u16; 32]);
 pub struct PackedWeights {
     n: usize,
     k: usize,
-    lines: Vec<TileLine>,
+    tiles: super::huge_buffer::HugeBuffer,
 }
 
 impl PackedWeights {
     /// Packs `w`. Needs AMX ([`is_available`]), since nothing else reads this layout.
     pub fn pack(isa: Isa, w: &Matrix<'_>) -> Result<Self, KernelError> {
+        Self::pack_with(None, isa, w)
+    }
+
+    /// [`PackedWeights::pack`] with the panels shared between the threads of `pool`
+    /// (packing is bound by memory traffic and page faults, which two threads overlap).
+    pub fn pack_par(
+        pool: &mut crate::pool::ThreadPool,
+        isa: Isa,
+        w: &Matrix<'_>,
+    ) -> Result<Self, KernelError> {
+        Self::pack_with(Some(pool), isa, w)
+    }
+
+    fn pack_with(
+        pool: Option<&mut crate::pool::ThreadPool>,
+        isa: Isa,
+        w: &Matrix<'_>,
+    ) -> Result<Self, KernelError> {
         const K: &str = "amx_pack_weights";
         check_available(K)?;
         let (n, k) = (w.rows(), w.cols());
         let kp = round_up(k, KB);
         let panels = n.div_ceil(NB);
-        let mut lines = vec![TileLine([0; 32]); panels * NB * kp / 32];
-        let mut rows = vec![0u16; NB * kp];
-        let mut packed = PackedWeights {
-            n,
-            k,
-            lines: Vec::new(),
+        let panel_len = NB * kp;
+        let mut tiles = super::huge_buffer::HugeBuffer::zeroed(panels * panel_len).ok_or(
+            KernelError::Shape {
+                kernel: K,
+                reason: "cannot map memory for the packed weights",
+            },
+        )?;
+        let t = pool.as_ref().map_or(1, |p| p.threads());
+        let mut rows = vec![0u16; t * panel_len];
+        let all = SendPtr(tiles.as_mut_slice().as_mut_ptr());
+        let rows_ptr = SendPtr(rows.as_mut_ptr());
+        let job = |i: usize| {
+            // SAFETY: thread i owns rows buffer i and the panels of its range, disjoint
+            // parts of `rows` and `tiles`.
+            let mine = unsafe {
+                std::slice::from_raw_parts_mut(rows_ptr.get().add(i * panel_len), panel_len)
+            };
+            for p in crate::pool::split_range(panels, t, 1, i) {
+                let panel = unsafe {
+                    std::slice::from_raw_parts_mut(all.get().add(p * panel_len), panel_len)
+                };
+                imp::pack_panel(isa, w, p, mine, panel);
+            }
         };
-        for p in 0..panels {
-            let panel = &mut lines[p * NB * kp / 32..(p + 1) * NB * kp / 32];
-            // SAFETY: TileLine is 32 plain u16 without padding, so its slice is a u16 slice.
-            let panel =
-                unsafe { std::slice::from_raw_parts_mut(panel.as_mut_ptr() as *mut u16, NB * kp) };
-            imp::pack_panel(isa, w, p, &mut rows, panel);
+        match pool {
+            Some(pool) => pool.run(&job).map_err(|_| panicked(K))?,
+            None => job(0),
         }
-        packed.lines = lines;
-        Ok(packed)
+        Ok(PackedWeights { n, k, tiles })
     }
 
     /// Output width `n` (weight rows).
@@ -182,17 +208,13 @@ impl PackedWeights {
 
     /// Bytes held.
     pub fn bytes(&self) -> usize {
-        self.lines.len() * std::mem::size_of::<TileLine>()
+        self.tiles.bytes()
     }
 
     /// Packed panel `p` as bf16 bits (`32 · ⌈k/32⌉ · 32` values).
     fn panel(&self, p: usize) -> &[u16] {
         let len = NB * round_up(self.k, KB);
-        // SAFETY: as in `pack`; the lines are `panels · len / 32` long.
-        let all = unsafe {
-            std::slice::from_raw_parts(self.lines.as_ptr() as *const u16, self.lines.len() * 32)
-        };
-        &all[p * len..(p + 1) * len]
+        &self.tiles.as_slice()[p * len..(p + 1) * len]
     }
 
     /// Weight `(j, kk)` as bf16 bits read back from the tiles: the plain-index twin of

@@ -7,6 +7,7 @@
 //! BF16 path for prefill-sized products.
 
 pub mod amx;
+mod huge_buffer;
 pub mod int8;
 mod matrix;
 pub mod scalar;

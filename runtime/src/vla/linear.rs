@@ -348,8 +348,8 @@ impl<'a> Linear<'a> {
     /// Lays the weights out once as AMX tiles, so prefill-sized products (at least
     /// [`Compute::AMX_MIN_ROWS`] rows) skip expanding them on every call. Returns the
     /// bytes this adds. Needs AMX.
-    pub fn pack_for_amx(&mut self, isa: m2tok_kernels::Isa) -> Result<usize> {
-        let p = PackedWeights::pack(isa, &self.w)?;
+    pub fn pack_for_amx(&mut self, pool: &mut ThreadPool, isa: Isa) -> Result<usize> {
+        let p = PackedWeights::pack_par(pool, isa, &self.w)?;
         let bytes = p.bytes();
         self.packed = Some(p);
         Ok(bytes)

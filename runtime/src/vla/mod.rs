@@ -355,14 +355,17 @@ impl<'a> Policy<'a> {
         } else {
             None
         };
-        let pool = ThreadPool::new(opts.threads.max(1))
+        let mut pool = ThreadPool::new(opts.threads.max(1))
             .map_err(|e| wrong(format!("cannot start {} threads: {e}", opts.threads)))?;
         let int8 = (opts.int8_activations && int8::vnni_available()).then(|| {
             let depth = [per, hv, vi, h, qw, iw, pw].into_iter().max().unwrap_or(0);
             Int8Scratch::new(depth)
         });
         let packed_bytes = if amx_scratch.is_some() && opts.pack_amx_weights {
-            vision.pack_for_amx(isa)? + image_proj.pack_for_amx(isa)? + lm.pack_for_amx(isa)?
+            let p = &mut pool;
+            vision.pack_for_amx(p, isa)?
+                + image_proj.pack_for_amx(p, isa)?
+                + lm.pack_for_amx(p, isa)?
         } else {
             0
         };

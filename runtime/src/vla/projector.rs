@@ -26,10 +26,14 @@ impl<'a> Projector<'a> {
 
     /// Lays the layers' weights out as AMX tiles ([`Linear::pack_for_amx`]); returns the
     /// bytes added.
-    pub fn pack_for_amx(&mut self, isa: m2tok_kernels::Isa) -> Result<usize> {
+    pub fn pack_for_amx(
+        &mut self,
+        pool: &mut m2tok_kernels::pool::ThreadPool,
+        isa: m2tok_kernels::Isa,
+    ) -> Result<usize> {
         let mut bytes = 0;
         for l in &mut self.layers {
-            bytes += l.pack_for_amx(isa)?;
+            bytes += l.pack_for_amx(pool, isa)?;
         }
         Ok(bytes)
     }

@@ -120,7 +120,11 @@ impl<'a> Qwen2<'a> {
 
     /// Lays every layer's product weights out as AMX tiles ([`Linear::pack_for_amx`]) for
     /// prefill; decode keeps reading the file's weights. Returns the bytes added.
-    pub fn pack_for_amx(&mut self, isa: m2tok_kernels::Isa) -> Result<usize> {
+    pub fn pack_for_amx(
+        &mut self,
+        pool: &mut m2tok_kernels::pool::ThreadPool,
+        isa: m2tok_kernels::Isa,
+    ) -> Result<usize> {
         let mut bytes = 0;
         for l in &mut self.layers {
             for lin in [
@@ -132,7 +136,7 @@ impl<'a> Qwen2<'a> {
                 &mut l.up,
                 &mut l.down,
             ] {
-                bytes += lin.pack_for_amx(isa)?;
+                bytes += lin.pack_for_amx(pool, isa)?;
             }
         }
         Ok(bytes)

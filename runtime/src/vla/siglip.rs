@@ -8,6 +8,7 @@
 use super::linear::{Compute, Linear, vector};
 use crate::error::Result;
 use m2tok_kernels::attention::{AttnInputs, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{Isa, Matrix, activation, elementwise, norm};
 use m2tok_weights::{ModelFile, SiglipConfig};
 
@@ -99,13 +100,13 @@ impl<'a> Siglip<'a> {
 
     /// Lays every product's weights out as AMX tiles ([`Linear::pack_for_amx`]); returns
     /// the bytes added.
-    pub fn pack_for_amx(&mut self, isa: Isa) -> Result<usize> {
-        let mut bytes = self.patch.pack_for_amx(isa)?;
+    pub fn pack_for_amx(&mut self, pool: &mut ThreadPool, isa: Isa) -> Result<usize> {
+        let mut bytes = self.patch.pack_for_amx(pool, isa)?;
         for l in &mut self.layers {
             for lin in [
                 &mut l.q, &mut l.k, &mut l.v, &mut l.o, &mut l.fc1, &mut l.fc2,
             ] {
-                bytes += lin.pack_for_amx(isa)?;
+                bytes += lin.pack_for_amx(pool, isa)?;
             }
         }
         Ok(bytes)
