@@ -94,6 +94,43 @@ pub fn peak_flops(isa: m2tok_kernels::Isa) -> f64 {
     (iters * probe::FMA_CHAINS * probe::lanes(isa) * 2) as f64 / t.median
 }
 
+/// FLOP/s of the AMX BF16 product on weights packed at load, on `threads` threads, with
+/// operands in cache (a SigLIP-sized 256×1152→1152 product repeated): the rate the
+/// tile loads allow, a ceiling for prefill-sized products. `None` without AMX.
+pub fn amx_ceiling(threads: usize) -> Option<f64> {
+    use m2tok_kernels::matmul::{Matrix, amx};
+    if !amx::is_available() {
+        return None;
+    }
+    let (m, n, k) = (256, 1152, 1152);
+    let isa = m2tok_kernels::Isa::detect();
+    let w: Vec<f32> = (0..n * k)
+        .map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5)
+        .collect();
+    let x: Vec<f32> = (0..m * k)
+        .map(|i| ((i * 104_729) % 991) as f32 / 991.0 - 0.5)
+        .collect();
+    let mut pool = m2tok_kernels::pool::ThreadPool::new(threads).ok()?;
+    let packed = amx::PackedWeights::pack(isa, &Matrix::f32(&w, n, k).ok()?).ok()?;
+    let mut scratch = vec![0u16; amx::packed_scratch_len(m, k)];
+    let mut y = vec![0.0; m * n];
+    let t = time(9, Duration::from_millis(200), || {
+        amx::matmul_packed_par(
+            &mut pool,
+            isa,
+            &packed,
+            black_box(&x),
+            m,
+            None,
+            &mut y,
+            &mut scratch,
+        )
+        .expect("shapes");
+        black_box(&y);
+    });
+    Some(2.0 * (m * n * k) as f64 / t.median)
+}
+
 /// A text table printed in Markdown form.
 #[derive(Default)]
 pub struct Table {

@@ -9,7 +9,7 @@
 //!        [--no-amx-row NAME]   (that model also without AMX, and without text-prefix reuse)
 //!        [--int8-row NAME ...] (that model also with int8 decode activations, VNNI)
 
-use m2tok_benches::{peak_flops, read_bandwidth};
+use m2tok_benches::{amx_ceiling, peak_flops, read_bandwidth};
 use m2tok_kernels::Isa;
 use m2tok_runtime::vla::{Observation, Policy, PolicyOptions, StageTimes};
 use m2tok_weights::{ModelConfig, ModelFile};
@@ -229,12 +229,14 @@ fn main() {
     let bw = read_bandwidth(1 << 30, 2);
     let bw1 = read_bandwidth(1 << 30, 1);
     let peak = peak_flops(isa);
+    let amx_rate = amx_ceiling(a.threads);
     let mut out = String::new();
     let _ = writeln!(
         out,
         "# One VLA policy step, full-size shapes (Qwen2.5-0.5B + SigLIP so400m + released M²Tok, random weights)\n\n\
          Machine ceilings measured in this run: read bandwidth {:.1} GB/s (2 threads; {:.1} with 1), \
-         f32 FMA peak {:.0} GFLOP/s ({}). {} threads; AMX BF16 for products of ≥ 32 rows, and the \
+         f32 FMA peak {:.0} GFLOP/s ({}). {} threads; AMX BF16 for products of ≥ 32 rows (weights packed \
+         as AMX tiles at load), denormals flushed during a step, and the \
          instruction's keys/values kept between steps (the same instruction every step), unless marked. \
          Cells: median / p99 in ms over {} steps after one warm-up; frame 640×480, 12 text ids.\n",
         bw / 1e9,
@@ -334,12 +336,13 @@ fn main() {
         let (vf, pf) = front_flops(&cfg, p.layout().prefill_len());
         let _ = writeln!(
             floors,
-            "| {name} | {:.0} MB | {floor:.1} | {single:.1} | **{:.2}** | {:.0} + {:.0} GFLOP | {:.0} | {:.0} |",
+            "| {name} | {:.0} MB | {floor:.1} | {single:.1} | **{:.2}** | {:.0} + {:.0} GFLOP | {:.0} | {} | {:.0} |",
             bytes as f64 / 1e6,
             single / floor,
             vf / 1e9,
             pf / 1e9,
             (vf + pf) / peak * 1e3,
+            amx_rate.map_or("-".to_string(), |r| format!("{:.0}", (vf + pf) / r * 1e3)),
             stats(&s.vision).0 + stats(&s.prefill).0
         );
         if a.baselines_on.as_deref() == Some(name.as_str()) {
@@ -424,9 +427,15 @@ fn main() {
     let _ = writeln!(
         out,
         "\nFloors: a decode pass must read every LM weight once (bytes / measured 2-thread bandwidth); \
-         vision + prefill need their FLOPs at the f32 FMA peak (AMX BF16 can beat that floor).\n\n\
-         | weights | LM bytes per pass | floor ms | measured 1-token pass ms | × floor | vision + prefill FLOPs | FLOP floor ms (f32 peak) | measured vision + prefill ms |\n\
-         |---|---|---|---|---|---|---|---|\n{floors}"
+         vision + prefill need their FLOPs at the f32 FMA peak, or at the AMX product's in-cache \
+         rate ({}; tile loads bound it), every other operation left out.\n\n\
+         | weights | LM bytes per pass | floor ms | measured 1-token pass ms | × floor | vision + prefill FLOPs | FLOP floor ms (f32 peak) | FLOP floor ms (AMX rate) | measured vision + prefill ms |\n\
+         |---|---|---|---|---|---|---|---|---|\n{floors}",
+        amx_rate.map_or("no AMX here".to_string(), |r| format!(
+            "{:.0} GFLOP/s on {} threads, packed 256×1152→1152",
+            r / 1e9,
+            a.threads
+        ))
     );
     if !baselines.is_empty() {
         let _ = writeln!(
