@@ -186,21 +186,23 @@ pub fn split_range(n: usize, parts: usize, align: usize, i: usize) -> std::ops::
     start..end
 }
 
-/// A pointer handed to pool threads, each of which uses a disjoint part.
-pub(crate) struct SendPtr<T>(pub(crate) *mut T);
+/// A pointer handed to pool threads, each of which uses a disjoint part of what it points
+/// to (the user upholds that: dereferencing it is `unsafe` anyway).
+pub struct SendPtr<T>(pub *mut T);
 impl<T> Clone for SendPtr<T> {
     fn clone(&self) -> Self {
         *self
     }
 }
 impl<T> Copy for SendPtr<T> {}
-// SAFETY: only used to hand disjoint ranges to pool threads.
+// SAFETY: it only carries the address; every dereference is an `unsafe` block whose
+// author guarantees the threads touch disjoint parts.
 unsafe impl<T> Send for SendPtr<T> {}
 unsafe impl<T> Sync for SendPtr<T> {}
 
 impl<T> SendPtr<T> {
     /// The pointer; a method so closures capture the whole (Sync) wrapper, not the field.
-    pub(crate) fn get(self) -> *mut T {
+    pub fn get(self) -> *mut T {
         self.0
     }
 }

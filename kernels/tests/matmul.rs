@@ -199,6 +199,14 @@ fn row_range_selects_the_same_outputs() {
     assert_close("row_range", &part, &full[16..24], 0.0, 0.0);
 }
 
+/// Elements whose bits differ between `a` and `b`.
+fn bits_differ(a: &[f32], b: &[f32]) -> usize {
+    a.iter()
+        .zip(b)
+        .filter(|(x, y)| x.to_bits() != y.to_bits())
+        .count()
+}
+
 #[test]
 fn amx_bf16_matches_rounded_reference() {
     if !amx::is_available() {
@@ -258,11 +266,7 @@ fn amx_bf16_matches_rounded_reference() {
             &mut scratch,
         )
         .unwrap();
-        let differ = par
-            .iter()
-            .zip(&got)
-            .filter(|(a, b)| a.to_bits() != b.to_bits())
-            .count();
+        let differ = bits_differ(&par, &got);
         assert_eq!(
             differ, 0,
             "{m}×{k}→{n} on 2 threads: {differ} elements differ"
@@ -303,11 +307,7 @@ fn amx_bf16_matches_rounded_reference() {
             let mut out = vec![f32::NAN; m * n];
             amx::matmul_packed_par(&mut pool, isa, &packed, &x, m, bias, &mut out, &mut scratch)
                 .unwrap();
-            let differ = out
-                .iter()
-                .zip(&got)
-                .filter(|(a, b)| a.to_bits() != b.to_bits())
-                .count();
+            let differ = bits_differ(&out, &got);
             assert_eq!(
                 differ, 0,
                 "{m}×{k}→{n} packed, {threads} threads: {differ} differ"

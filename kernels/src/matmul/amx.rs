@@ -248,11 +248,7 @@ pub fn matmul_packed(
     y: &mut [f32],
     scratch: &mut [u16],
 ) -> Result<(), KernelError> {
-    const K: &str = "matmul_amx_packed";
-    check_packed_shapes(K, w, x, m, bias, y)?;
-    let k = w.cols();
-    crate::error::check_scratch(K, scratch.len(), packed_scratch_len(m, k))?;
-    check_available(K)?;
+    let k = check_packed("matmul_amx_packed", w, x, m, bias, y, scratch.len())?;
     let a = &mut scratch[..packed_a_len(m, k)];
     imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
     // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
@@ -278,10 +274,7 @@ pub fn matmul_packed_par(
     if t == 1 {
         return matmul_packed(isa, w, x, m, bias, y, scratch);
     }
-    check_packed_shapes(K, w, x, m, bias, y)?;
-    let k = w.cols();
-    crate::error::check_scratch(K, scratch.len(), packed_scratch_len(m, k))?;
-    check_available(K)?;
+    let k = check_packed(K, w, x, m, bias, y, scratch.len())?;
     let a = &mut scratch[..packed_a_len(m, k)];
     pack_a_par(pool, isa, x, m, k, a).map_err(|_| panicked(K))?;
     let a: &[u16] = a;
@@ -327,14 +320,16 @@ fn pack_a_par(
     pool.run(&pack)
 }
 
-fn check_packed_shapes(
+/// The checks of a packed product: shapes, scratch and AMX; returns the depth `k`.
+fn check_packed(
     kernel: &'static str,
     w: &PackedWeights,
     x: &[f32],
     m: usize,
     bias: Option<&[f32]>,
     y: &[f32],
-) -> Result<(), KernelError> {
+    scratch_len: usize,
+) -> Result<usize, KernelError> {
     let (n, k) = (w.rows(), w.cols());
     crate::error::check(kernel, m > 0, "m must be positive")?;
     crate::error::check_len(kernel, "x", x.len(), m.saturating_mul(k))?;
@@ -342,7 +337,9 @@ fn check_packed_shapes(
     if let Some(b) = bias {
         crate::error::check_len(kernel, "bias", b.len(), n)?;
     }
-    Ok(())
+    crate::error::check_scratch(kernel, scratch_len, packed_scratch_len(m, k))?;
+    check_available(kernel)?;
+    Ok(k)
 }
 
 fn panicked(kernel: &'static str) -> KernelError {

@@ -7,7 +7,7 @@ use m2tok_kernels::attention::{self, AttnInputs, AttnShape};
 use m2tok_kernels::matmul::amx::PackedWeights;
 use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs};
 use m2tok_kernels::matmul::{self, amx};
-use m2tok_kernels::pool::ThreadPool;
+use m2tok_kernels::pool::{SendPtr, ThreadPool};
 use m2tok_kernels::{Isa, Matrix};
 use m2tok_weights::ModelFile;
 
@@ -117,7 +117,7 @@ impl Compute {
         if t == 1 || x.len() < Self::PAR_MIN_LEN || y.len() != x.len() {
             return Ok(f(self.isa, x, y)?);
         }
-        let (isa, n, xp) = (self.isa, x.len(), SharedMut(x.as_mut_ptr()));
+        let (isa, n, xp) = (self.isa, x.len(), SendPtr(x.as_mut_ptr()));
         let failed = std::sync::atomic::AtomicBool::new(false);
         let job = |i: usize| {
             let r = m2tok_kernels::pool::split_range(n, t, 64, i);
@@ -147,7 +147,7 @@ impl Compute {
             f(self.isa, x);
             return Ok(());
         }
-        let (isa, n, xp) = (self.isa, x.len(), SharedMut(x.as_mut_ptr()));
+        let (isa, n, xp) = (self.isa, x.len(), SendPtr(x.as_mut_ptr()));
         let job = |i: usize| {
             let r = m2tok_kernels::pool::split_range(n, t, 64, i);
             if r.is_empty() {
@@ -208,10 +208,10 @@ impl Compute {
         }
         let amx_each = Self::attention_amx_len(shape);
         let amx = match self.amx.as_mut() {
-            Some(a) if a.len() >= t * amx_each => Some(SharedMut(a.as_mut_ptr())),
+            Some(a) if a.len() >= t * amx_each => Some(SendPtr(a.as_mut_ptr())),
             _ => None,
         };
-        let scr = SharedMut(scratch.as_mut_ptr());
+        let scr = SendPtr(scratch.as_mut_ptr());
         let failed = std::sync::atomic::AtomicBool::new(false);
         let job = |i: usize| {
             if i >= t {
@@ -288,24 +288,6 @@ impl Compute {
 
 /// A binary pointwise kernel in place (`x = f(x, y)`), as [`Compute::par_zip`] runs it.
 pub type ZipKernel = fn(Isa, &mut [f32], &[f32]) -> std::result::Result<(), KernelError>;
-
-/// A pointer handed to pool threads, each of which uses its own part of the buffer.
-struct SharedMut<T>(*mut T);
-impl<T> Clone for SharedMut<T> {
-    fn clone(&self) -> Self {
-        *self
-    }
-}
-impl<T> Copy for SharedMut<T> {}
-// SAFETY: the threads use disjoint parts (see `Compute::attention`).
-unsafe impl<T> Send for SharedMut<T> {}
-unsafe impl<T> Sync for SharedMut<T> {}
-impl<T> SharedMut<T> {
-    /// The pointer; a method so closures capture the whole (Sync) wrapper.
-    fn get(self) -> *mut T {
-        self.0
-    }
-}
 
 /// `y = x · Wᵀ + b`, weights borrowed from the model file (any stored type).
 pub struct Linear<'a> {
