@@ -34,9 +34,15 @@ TYPES = {
     "lm q8_0, int8 activations": ["all=f32", "vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"],
     "lm q4_0, int8 activations": ["all=f32", "vision=bf16", "projector=bf16", "lm=q4_0", "embed=q8_0"],
 }
-# Runtime options per row (the int8 rows quantize decode activations; without AVX-512
-# VNNI the runtime ignores the option and the row equals the one above it).
-FLAGS = {"lm q8_0, int8 activations": ["--int8"], "lm q4_0, int8 activations": ["--int8"]}
+# Runtime options per row: int8 decode activations are the runtime's default for Q8_0/Q4_0
+# weights, so the plain rows turn them off (without AVX-512 VNNI the runtime ignores the
+# option and each int8 row equals the one above it).
+FLAGS = {
+    "vision bf16, lm q8_0": ["--no-int8"],
+    "vision bf16, lm q4_0": ["--no-int8"],
+    "lm q8_0, int8 activations": ["--int8"],
+    "lm q4_0, int8 activations": ["--int8"],
+}
 STAGES = ["vision", "image_embeddings", "prefill_hidden", "step_logits", "deltas", "chunk"]
 REF_NAME = {"image_embeddings": "projector"}
 

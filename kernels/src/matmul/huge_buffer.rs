@@ -17,6 +17,12 @@ unsafe impl Sync for HugeBuffer {}
 
 const HUGE_PAGE: usize = 2 << 20;
 
+/// Whether to ask for huge pages: yes unless `M2TOK_THP=0` (when the kernel's direct
+/// compaction makes filling them slow at load, and a faster start matters more).
+fn huge_pages_wanted() -> bool {
+    !std::env::var("M2TOK_THP").is_ok_and(|v| v == "0")
+}
+
 impl HugeBuffer {
     /// `len` zeroed values, or `None` when the mapping cannot be made.
     pub fn zeroed(len: usize) -> Option<HugeBuffer> {
@@ -40,10 +46,12 @@ impl HugeBuffer {
         }
         let start = (base as usize).next_multiple_of(HUGE_PAGE);
         #[cfg(target_os = "linux")]
-        // SAFETY: advice on a range inside the mapping just made; failure only means
-        // ordinary pages.
-        unsafe {
-            libc::madvise(start as *mut libc::c_void, bytes, libc::MADV_HUGEPAGE);
+        if huge_pages_wanted() {
+            // SAFETY: advice on a range inside the mapping just made; failure only means
+            // ordinary pages.
+            unsafe {
+                libc::madvise(start as *mut libc::c_void, bytes, libc::MADV_HUGEPAGE);
+            }
         }
         Some(HugeBuffer {
             ptr: std::ptr::NonNull::new(start as *mut u16)?,

@@ -20,7 +20,7 @@ const USAGE: &str = "usage:
   m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
       random observation of the configured frame size, N steps (default 10), per-stage
       median and p99 in ms
-options: --threads N (2)  --amx  --int8 (int8 activations for Q8_0/Q4_0 decode, VNNI)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)";
+options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 with VNNI is the default)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)";
 
 fn usage(msg: &str) -> RuntimeError {
     RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
@@ -55,6 +55,7 @@ fn parse(args: &[String]) -> Result<Args> {
             "--text-len" => a.text_len = num(it.next(), "--text-len")?,
             "--amx" => a.opts.amx = true,
             "--int8" => a.opts.int8_activations = true,
+            "--no-int8" => a.opts.int8_activations = false,
             "--no-prefix-cache" => a.opts.reuse_text_prefix = false,
             "--no-pack" => a.opts.pack_amx_weights = false,
             _ => a.pos.push(s.clone()),

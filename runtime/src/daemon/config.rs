@@ -43,8 +43,8 @@ pub struct DaemonConfig {
     /// With AMX, lay the product weights out as AMX tiles at load (~2 bytes per weight
     /// more memory, faster vision and prefill; see `PolicyOptions::pack_amx_weights`).
     pub amx_pack: bool,
-    /// int8 activations for decode products with Q8_0/Q4_0 weights (AVX-512 VNNI; not
-    /// exact, see `PolicyOptions::int8_activations`).
+    /// int8 activations for decode products with Q8_0/Q4_0 weights (AVX-512 VNNI; on by
+    /// default, not exact, see `PolicyOptions::int8_activations`).
     pub int8: bool,
     /// Lock the weights, then every mapped page (`mlockall`), in memory.
     pub mlock: bool,
@@ -186,7 +186,7 @@ impl DaemonConfig {
             threads: num("threads", 2.0)? as usize,
             amx: j.get("amx").and_then(|v| v.as_bool()).unwrap_or(true),
             amx_pack: j.get("amx_pack").and_then(|v| v.as_bool()).unwrap_or(true),
-            int8: j.get("int8").and_then(|v| v.as_bool()).unwrap_or(false),
+            int8: j.get("int8").and_then(|v| v.as_bool()).unwrap_or(true),
             mlock: j.get("mlock").and_then(|v| v.as_bool()).unwrap_or(false),
             control_cpu: opt_int("control_cpu", 0, 4095)?.map(|v| v as usize),
             control_priority: opt_int("control_priority", 1, 99)?.map(|v| v as i32),

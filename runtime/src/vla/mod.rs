@@ -48,8 +48,10 @@ pub struct PolicyOptions {
     pub amx: bool,
     /// Quantize the activations of decode-sized products (≤ 4 rows) with Q8_0/Q4_0 weights
     /// to int8 per 32-value block and use AVX-512 VNNI integer dot products (ignored
-    /// without VNNI). Faster decode; results differ from the F32-activation path by the
-    /// activations' 8-bit rounding (token agreement is reported by `tools/vla`).
+    /// without VNNI; no effect on F32/F16/BF16 weights). On by default, as in llama.cpp's
+    /// quantized products: 1.5–2× faster decode; results differ from the F32-activation
+    /// path by the activations' 8-bit rounding, at the same token agreement with the
+    /// reference (reported by `tools/vla/compare_rust.py`).
     pub int8_activations: bool,
     /// With AMX on, lay the vision, image-projector and LM product weights out once at
     /// load as AMX tiles (bfloat16, ~2 bytes per weight: ~1.5 GB at full size), so
@@ -80,7 +82,7 @@ impl Default for PolicyOptions {
             frame_height: 480,
             threads: 2,
             amx: false,
-            int8_activations: false,
+            int8_activations: true,
             pack_amx_weights: true,
             flush_denormals: true,
             reuse_text_prefix: true,
