@@ -198,7 +198,7 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
         }
     }
     println!(
-        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {} ({:.0} MB of weights packed as tiles); int8 activations {}; {n} steps after one warm-up",
+        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {} ({:.1} MB of weights packed as tiles); int8 activations {}; {n} steps after one warm-up",
         policy.threads(),
         if policy.uses_amx() { "on" } else { "off" },
         policy.packed_weight_bytes() as f64 / 1e6,

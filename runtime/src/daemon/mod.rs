@@ -299,7 +299,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
             if inference.uses_amx() { "on" } else { "off" },
             match inference.packed_weight_bytes() {
                 0 => String::new(),
-                b => format!(" ({:.0} MB of weights packed as tiles)", b as f64 / 1e6),
+                b => format!(" ({:.1} MB of weights packed as tiles)", b as f64 / 1e6),
             },
             if inference.uses_int8() { "on" } else { "off" }
         );
