@@ -24,6 +24,14 @@ pub enum KernelError {
         /// What is wrong.
         reason: &'static str,
     },
+    /// Memory for a kernel's own storage (weights packed at load) could not be had.
+    #[error("{kernel}: cannot get {bytes} bytes of memory")]
+    Memory {
+        /// The kernel that asked.
+        kernel: &'static str,
+        /// How many bytes.
+        bytes: usize,
+    },
     /// The requested code path does not exist on this CPU.
     #[error("{kernel}: not available on this CPU: {reason}")]
     Unsupported {

@@ -167,9 +167,9 @@ impl PackedWeights {
         let panels = n.div_ceil(NB);
         let panel_len = NB * kp;
         let mut tiles = super::huge_buffer::HugeBuffer::zeroed(panels * panel_len).ok_or(
-            KernelError::Shape {
+            KernelError::Memory {
                 kernel: K,
-                reason: "cannot map memory for the packed weights",
+                bytes: panels.saturating_mul(panel_len).saturating_mul(2),
             },
         )?;
         let t = pool.as_ref().map_or(1, |p| p.threads());
