@@ -5,53 +5,17 @@
 
 mod common;
 
-use common::Rng;
-use m2tok_kernels::Isa;
-use m2tok_kernels::dtype::{BlockQ4_0, BlockQ8_0, QK, quantize_row_q4_0, quantize_row_q8_0};
+use common::{Rng, make, view};
+use m2tok_kernels::dtype::QK;
 use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs, acts_len};
-use m2tok_kernels::matmul::{self, Matrix, WeightData};
+use m2tok_kernels::matmul::{self, Matrix};
 use m2tok_kernels::pool::ThreadPool;
+use m2tok_kernels::{DType, Isa};
 use proptest::prelude::*;
 
-enum Weights {
-    Q8(Vec<BlockQ8_0>),
-    Q4(Vec<BlockQ4_0>),
-}
-
-fn weights(q4: bool, vals: &[f32], n: usize, k: usize) -> Weights {
-    if q4 {
-        let mut b = vec![
-            BlockQ4_0 {
-                d: 0,
-                qs: [0; QK / 2]
-            };
-            n * k / QK
-        ];
-        for r in 0..n {
-            quantize_row_q4_0(
-                &vals[r * k..(r + 1) * k],
-                &mut b[r * k / QK..(r + 1) * k / QK],
-            );
-        }
-        Weights::Q4(b)
-    } else {
-        let mut b = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];
-        for r in 0..n {
-            quantize_row_q8_0(
-                &vals[r * k..(r + 1) * k],
-                &mut b[r * k / QK..(r + 1) * k / QK],
-            );
-        }
-        Weights::Q8(b)
-    }
-}
-
-fn view(w: &Weights, n: usize, k: usize) -> Matrix<'_> {
-    let data = match w {
-        Weights::Q8(b) => WeightData::Q8_0(b),
-        Weights::Q4(b) => WeightData::Q4_0(b),
-    };
-    Matrix::new(data, n, k).unwrap()
+/// The weight type of a case: Q4_0 (`q4`) or Q8_0.
+fn dtype(q4: bool) -> DType {
+    if q4 { DType::Q4_0 } else { DType::Q8_0 }
 }
 
 struct Acts {
@@ -96,8 +60,8 @@ fn run_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
     let wv = rng.values(n * k);
     let x = rng.values(m * k);
     let b = bias.then(|| rng.values(n));
-    let ws = weights(q4, &wv, n, k);
-    let w = view(&ws, n, k);
+    let ws = make(dtype(q4), &wv, n, k);
+    let w = view(&ws, dtype(q4), n, k);
     let layout = ActLayout::for_weights(&w).unwrap();
     let mut acts = Acts::new(m, k);
     int8::quantize(layout, &x, m, k, &mut acts.view()).unwrap();
@@ -232,8 +196,8 @@ fn shape_errors_are_reported_not_panicked() {
     let mut acts = Acts::new(1, 64);
     let mut y = [0.0; 1];
     assert!(int8::matmul(Isa::SCALAR, &wf, &acts.view(), 1, None, &mut y).is_err());
-    let ws = weights(false, &f, 1, 64);
-    let w = view(&ws, 1, 64);
+    let ws = make(DType::Q8_0, &f, 1, 64);
+    let w = view(&ws, DType::Q8_0, 1, 64);
     assert!(int8::matmul(Isa::SCALAR, &w, &acts.view(), 2, None, &mut y).is_err());
     assert!(int8::matmul(Isa::SCALAR, &w, &acts.view(), 1, None, &mut [0.0; 2]).is_err());
     assert!(int8::quantize(ActLayout::Q8_0, &f, 1, 48, &mut acts.view()).is_err());

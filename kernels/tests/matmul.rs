@@ -5,70 +5,11 @@
 
 mod common;
 
-use common::{Rng, assert_close, simd_isas};
-use m2tok_kernels::dtype::{
-    BlockQ4_0, BlockQ8_0, QK, f32_to_bf16, f32_to_f16, quantize_row_q4_0, quantize_row_q8_0,
-};
+use common::{Rng, assert_close, make, simd_isas, view};
+use m2tok_kernels::dtype::{QK, f32_to_bf16};
 use m2tok_kernels::matmul::{self, Matrix, WeightData, amx, scalar};
 use m2tok_kernels::{DType, Isa};
 use proptest::prelude::*;
-
-struct Owned {
-    f32s: Vec<f32>,
-    u16s: Vec<u16>,
-    q8: Vec<BlockQ8_0>,
-    q4: Vec<BlockQ4_0>,
-}
-
-fn make(dtype: DType, vals: &[f32], rows: usize, cols: usize) -> Owned {
-    let mut o = Owned {
-        f32s: vec![],
-        u16s: vec![],
-        q8: vec![],
-        q4: vec![],
-    };
-    match dtype {
-        DType::F32 => o.f32s = vals.to_vec(),
-        DType::BF16 => o.u16s = vals.iter().map(|&v| f32_to_bf16(v)).collect(),
-        DType::F16 => o.u16s = vals.iter().map(|&v| f32_to_f16(v)).collect(),
-        DType::Q8_0 => {
-            o.q8 = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; rows * cols / QK];
-            for r in 0..rows {
-                quantize_row_q8_0(
-                    &vals[r * cols..(r + 1) * cols],
-                    &mut o.q8[r * cols / QK..(r + 1) * cols / QK],
-                );
-            }
-        }
-        DType::Q4_0 => {
-            o.q4 = vec![
-                BlockQ4_0 {
-                    d: 0,
-                    qs: [0; QK / 2]
-                };
-                rows * cols / QK
-            ];
-            for r in 0..rows {
-                quantize_row_q4_0(
-                    &vals[r * cols..(r + 1) * cols],
-                    &mut o.q4[r * cols / QK..(r + 1) * cols / QK],
-                );
-            }
-        }
-    }
-    o
-}
-
-fn view(o: &Owned, dtype: DType, rows: usize, cols: usize) -> Matrix<'_> {
-    let data = match dtype {
-        DType::F32 => WeightData::F32(&o.f32s),
-        DType::BF16 => WeightData::Bf16(&o.u16s),
-        DType::F16 => WeightData::F16(&o.u16s),
-        DType::Q8_0 => WeightData::Q8_0(&o.q8),
-        DType::Q4_0 => WeightData::Q4_0(&o.q4),
-    };
-    Matrix::new(data, rows, cols).expect("valid test matrix")
-}
 
 /// Per-output tolerance: relative to Σ|w||x| of that output, which bounds rounding error.
 fn check_against_reference(

@@ -188,9 +188,8 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
     let mut f32_acts = vec![0.0; n];
     matmul::matmul(Isa::best(), &w, &x, 1, None, &mut f32_acts).expect("shapes");
     let vs_f32 = max_rel_err(&want, &f32_acts);
-    let pool_bytes: usize = if ctx.quick { 600 << 20 } else { 1200 << 20 };
-    let copies = (pool_bytes / w.bytes()).max(2);
-    let pool_w: Vec<Store> = (0..copies).map(|_| Store::new(dtype, &vals, k)).collect();
+    let pool_w = cold_copies(ctx, dtype, &vals, k, w.bytes());
+    let copies = pool_w.len();
     let mut y = vec![0.0; n];
     let mut simd = Vec::new();
     let mut note = format!(
@@ -242,6 +241,14 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
     );
 }
 
+/// Copies of one weight whose total is larger than the LLC, cycled by the cold timings
+/// so every timed call reads its weight from DRAM.
+fn cold_copies(ctx: &Ctx, dtype: DType, vals: &[f32], k: usize, bytes: usize) -> Vec<Store> {
+    let pool_bytes: usize = if ctx.quick { 600 << 20 } else { 1200 << 20 };
+    let copies = (pool_bytes / bytes.max(1)).max(2);
+    (0..copies).map(|_| Store::new(dtype, vals, k)).collect()
+}
+
 /// Decode-sized products: one token through a weight that is not in any cache (a pool of
 /// copies larger than the LLC is cycled), as in a real decode step.
 fn matvec_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str) {
@@ -251,9 +258,8 @@ fn matvec_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str) {
     let w = one.matrix(n, k);
     let mut want = vec![0.0; n];
     let scalar = ctx.t_slow(|| matmul::scalar::matmul(&w, &x, 1, None, &mut want));
-    let pool_bytes: usize = if ctx.quick { 600 << 20 } else { 1200 << 20 };
-    let copies = (pool_bytes / w.bytes()).max(2);
-    let pool_w: Vec<Store> = (0..copies).map(|_| Store::new(dtype, &vals, k)).collect();
+    let pool_w = cold_copies(ctx, dtype, &vals, k, w.bytes());
+    let copies = pool_w.len();
     let mut y = vec![0.0; n];
     let mut simd = Vec::new();
     let mut hot = Vec::new();
