@@ -8,6 +8,7 @@ pub fn temp_dir(name: &str) -> std::path::PathBuf {
     d
 }
 
+pub mod can;
 pub mod vla;
 
 use std::alloc::{GlobalAlloc, Layout, System};

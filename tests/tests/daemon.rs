@@ -1,7 +1,8 @@
 //! The daemon end to end, in-process, over real iceoryx2 shared memory with the tiny
 //! model: observations in, chunks out equal to the policy's own output for the same
-//! observation, bad input answered with an error flag while serving goes on, a message of
-//! another layout refused, health published, clean stop.
+//! observation, bad input answered with an error flag while serving goes on, a frame of
+//! the wrong shape and a message of another layout refused, one owner per robot, a
+//! restarted client served from seq 1, health published, clean stop.
 
 use iceoryx2::prelude::*;
 use m2tok_client::msg::JOINTS;
@@ -115,7 +116,34 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
         assert_eq!(c.error, error_code::BAD_MESSAGE);
 
-        // A publisher with another layout version: its message is refused too.
+        // A frame of the right byte count but the wrong shape (transposed, re-cut) is
+        // refused, not served as a scrambled image.
+        for (w, h) in [(FRAME.1, FRAME.0), (FRAME.0 * 2, FRAME.1 / 2)] {
+            let seq = client
+                .send_observation(|m| {
+                    fill(m, &qpos);
+                    m.frame_width = w as u32;
+                    m.frame_height = h as u32;
+                })
+                .unwrap();
+            let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
+            assert_eq!(c.error, error_code::WRONG_FRAME_SIZE, "{w}×{h}");
+        }
+
+        // One robot, one owner: a second client is refused with a clear error; a reader
+        // (a monitor, an e-stop button) is not.
+        match Client::connect(&prefix) {
+            Err(ClientError::OwnerTaken(p)) => assert_eq!(p, prefix),
+            Err(e) => panic!("expected OwnerTaken, got {e}"),
+            Ok(_) => panic!("a second owner was let in"),
+        }
+        let mut reader = Client::connect_reader(&prefix).unwrap();
+        assert!(reader.send_observation(|_| {}).is_err());
+
+        // The owner goes away; a publisher with another layout version takes the free
+        // slot: its message is refused too.
+        let old_session = client.session();
+        drop(client);
         let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
         let names = service_names(&prefix);
         let svc = node
@@ -136,8 +164,31 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         m.header = Header::new(Kind::Observation, ObservationMsg::SIZE);
         m.header.version += 1;
         smp.send().unwrap();
-        let c = client.wait_chunk(1000, Duration::from_secs(20)).unwrap();
+        let c = reader.wait_chunk(1000, Duration::from_secs(20)).unwrap();
         assert_eq!(c.error, error_code::BAD_MESSAGE);
+        drop(raw);
+
+        // A restarted client counts from seq 1 again in a new session, and is served
+        // (its chunks are not taken for older ones than the last client's seq 7).
+        let mut client = connect(&prefix);
+        assert_ne!(client.session(), old_session);
+        let seq = client.send_observation(|m| fill(m, &qpos)).unwrap();
+        assert_eq!(seq, 1);
+        let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
+        assert_eq!((c.error, c.session, c.obs_seq), (0, client.session(), 1));
+        assert_eq!(c.actions[0][0], want[0]);
+        let t = Instant::now();
+        loop {
+            let h = client.health().unwrap().unwrap();
+            if h.session == client.session() {
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(5),
+                "the new session never plays: {h:?}"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
 
         // Health: heartbeats advance, steps and refusals are counted.
         let t = Instant::now();
@@ -152,7 +203,7 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         }
         assert!(beats.len() >= 2 && beats[1].heartbeat > beats[0].heartbeat);
         let last = beats.last().unwrap();
-        assert!(last.steps >= 2 && last.bad_inputs >= 3, "{last:?}");
+        assert!(last.steps >= 3 && last.bad_inputs >= 5, "{last:?}");
 
         // A second daemon on the same prefix is refused with a clear error.
         match daemon::run(&cfg, &AtomicBool::new(true)) {

@@ -29,8 +29,8 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
         let model = tiny_vla(&d, name, &types);
         let prefix = format!("m2tok-noalloc-{}-{name}", std::process::id());
         let cfg = DaemonConfig::from_json(&format!(
-            r#"{{"model": "{}", "prefix": "{prefix}", "control_hz": 200, "frame_width": {}, "frame_height": {},
-                "threads": 2, "amx": {amx}, "deadline_ms": 5000, "stale_ms": 5000}}"#,
+            r#"{{"model": "{}", "prefix": "{prefix}", "control_hz": 50, "frame_width": {}, "frame_height": {},
+                "threads": 2, "amx": {amx}, "deadline_ms": 5000, "stale_ms": 5000, "stall_ms": 10000}}"#,
             model.display(),
             FRAME.0,
             FRAME.1
@@ -40,7 +40,7 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
         let shared = Shared::new();
         let mut ctl = ControlLoop::open(&cfg, shared.clone(), monotonic_ns()).unwrap();
         let (policy, tokenizer) = load_policy(&cfg, &file).unwrap();
-        let mut inf = InferenceLoop::open(&cfg.prefix, policy, tokenizer, shared.clone()).unwrap();
+        let mut inf = InferenceLoop::open(&cfg, policy, tokenizer, shared.clone()).unwrap();
         let mut client = Client::connect(&prefix).unwrap();
 
         let text = "fold the towel";
@@ -76,14 +76,14 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
             client.wait_chunk(seq, Duration::from_secs(5)).unwrap();
         }
 
-        // The real control loop, sleeping to its deadlines, for ~0.3 s (first, while its
+        // The real control loop, sleeping to its deadlines, for ~0.6 s (first, while its
         // tick count is behind the clock as in a daemon that just started).
         let mut counted = 0;
         let done = AtomicBool::new(false);
         let ticks_before = ctl.ticks();
         std::thread::scope(|s| {
             s.spawn(|| {
-                std::thread::sleep(Duration::from_millis(300));
+                std::thread::sleep(Duration::from_millis(600));
                 done.store(true, Ordering::Relaxed);
             });
             std::thread::sleep(Duration::from_millis(5));
@@ -97,6 +97,7 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
             ctl.ticks() - ticks_before
         );
         let mut took = 0;
+        let too_late_before = shared.delay_histogram()[8];
         for i in 0..60 {
             let nan = i % 7 == 3;
             let seq = send(&mut client, i, nan);
@@ -124,7 +125,29 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
             assert_eq!((c.obs_seq, c.error), (seq, want));
             assert!(c.actions.iter().flatten().all(|v| v.is_finite()));
         }
-        assert_eq!(took, 60 - 9, "every good chunk reaches the control loop");
+        // Every good chunk reaches the control loop: played, or counted as too late to
+        // play when this shared machine delayed a cycle past the chunk's 8 actions.
+        let too_late = shared.delay_histogram()[8] - too_late_before;
+        assert_eq!(
+            took as u64 + too_late,
+            60 - 9,
+            "{name}: health {:?}",
+            client.health()
+        );
+
+        // An e-stop request and its reset, taken by counted ticks.
+        client.estop().unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+        let before = m2tok_tests::allocations();
+        let stopped = ctl.tick(monotonic_ns());
+        counted += m2tok_tests::allocations() - before;
+        assert_eq!(stopped.state, m2tok_client::msg::state::ESTOPPED);
+        client.reset_estop().unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+        let before = m2tok_tests::allocations();
+        let resumed = ctl.tick(monotonic_ns());
+        counted += m2tok_tests::allocations() - before;
+        assert_ne!(resumed.state, m2tok_client::msg::state::ESTOPPED);
 
         let h = client.health().unwrap().expect("health written");
         assert_eq!(h.heartbeat, ctl.ticks());

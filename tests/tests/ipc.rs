@@ -67,6 +67,11 @@ fn observation_in_and_chunk_out_through_shared_memory() {
         .listener_builder()
         .create()
         .unwrap();
+    let _command = node
+        .service_builder(&name(&names.command))
+        .event()
+        .open_or_create()
+        .unwrap();
     let writer = chunk_board.writer_builder().create().unwrap();
     let entry = writer.entry::<ChunkMsg>(&ENTRY_KEY).unwrap();
 
@@ -105,6 +110,7 @@ fn observation_in_and_chunk_out_through_shared_memory() {
     );
     assert!(frame.iter().enumerate().all(|(i, &b)| b == (i % 251) as u8));
     assert!(got.capture_ns > 0);
+    assert_eq!(got.session, client.session());
 
     assert_eq!(client.latest_chunk().unwrap().map(|c| c.obs_seq), None);
     assert!(client.health().unwrap().is_none());
@@ -112,6 +118,7 @@ fn observation_in_and_chunk_out_through_shared_memory() {
     // A chunk with another layout version is refused by the client.
     let mut c = ChunkMsg {
         obs_seq: 1,
+        session: got.session,
         obs_capture_ns: got.capture_ns,
         published_ns: 1,
         actions: [[0.5; JOINTS]; CHUNK_STEPS],
@@ -126,13 +133,23 @@ fn observation_in_and_chunk_out_through_shared_memory() {
     let mut cell = entry.loan_uninit();
     cell.value_mut().write(c);
     // SAFETY: the value was written just above.
-    let _entry = unsafe { cell.assume_init_and_update() };
+    let entry = unsafe { cell.assume_init_and_update() };
     ready.notify().unwrap();
     let back = client.wait_chunk(seq, Duration::from_secs(2)).unwrap();
-    assert_eq!(back.obs_seq, 1);
+    assert_eq!((back.obs_seq, back.session), (1, client.session()));
     assert_eq!(back.actions[7][13], 0.5);
     assert!(matches!(
         client.wait_chunk(seq + 1, Duration::from_millis(20)),
+        Err(ClientError::Timeout { .. })
+    ));
+    // Another session's chunk (a previous client's) is not this client's answer.
+    entry.update_with_copy(ChunkMsg {
+        obs_seq: 99,
+        session: got.session ^ 1,
+        ..back
+    });
+    assert!(matches!(
+        client.wait_chunk(2, Duration::from_millis(20)),
         Err(ClientError::Timeout { .. })
     ));
 }

@@ -4,19 +4,12 @@
 
 use m2tok_runtime::robot::piper::{id, mdeg_to_rad, rad_to_mdeg};
 use m2tok_runtime::robot::{ArmLimits, HoldReason, PiperArm, RobotError, TickOutcome};
+use m2tok_tests::can::{send_feedback, socket_pair};
 use socketcan::{CanFrame, CanSocket, EmbeddedFrame, Frame, Socket, StandardId};
-use std::os::fd::{FromRawFd, OwnedFd};
 use std::time::Duration;
 
-fn socket_pair() -> (CanSocket, CanSocket) {
-    let mut fds = [0; 2];
-    // SAFETY: socketpair writes two new descriptors into `fds`.
-    let r = unsafe { libc::socketpair(libc::AF_UNIX, libc::SOCK_SEQPACKET, 0, fds.as_mut_ptr()) };
-    assert_eq!(r, 0, "socketpair");
-    // SAFETY: both descriptors are fresh and owned from here on.
-    let (a, b) = unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) };
-    (CanSocket::from(a), CanSocket::from(b))
-}
+/// 50 Hz, ns.
+const P: u64 = 20_000_000;
 
 /// The fake arm's side: reads the next frame, with a timeout.
 fn next(fake: &CanSocket) -> CanFrame {
@@ -40,7 +33,7 @@ fn send(fake: &CanSocket, id: u16, data: [u8; 8]) {
 #[test]
 fn enable_mode_targets_and_gripper_frames_are_exact() {
     let (sock, fake) = socket_pair();
-    let mut arm = PiperArm::on_socket(sock, "pair0", ArmLimits::piper()).unwrap();
+    let mut arm = PiperArm::on_socket(sock, "pair0", ArmLimits::piper(), P).unwrap();
     arm.enable(40).unwrap();
     let f = next(&fake);
     assert_eq!(
@@ -52,7 +45,12 @@ fn enable_mode_targets_and_gripper_frames_are_exact() {
     assert_eq!(&f.data()[..4], &[0x01, 0x01, 40, 0x00]);
 
     let target = [0.5f32, 1.2, -0.7, 0.3, -0.2, 1.0, 0.25];
-    let out = arm.tick(&target, false, false).unwrap();
+    // The arm reports that it is at the target; one period later it is commanded there.
+    assert!(send_feedback(&fake, &target));
+    std::thread::sleep(Duration::from_millis(10));
+    let t0 = 1_000_000_000;
+    assert_eq!(arm.poll_feedback(t0).unwrap(), 4);
+    let out = arm.tick(&target, None, t0 + P).unwrap();
     assert_eq!(
         out,
         TickOutcome::Stream {
@@ -84,7 +82,7 @@ fn enable_mode_targets_and_gripper_frames_are_exact() {
 #[test]
 fn limits_steps_nan_and_estop_reach_the_wire_correctly() {
     let (sock, fake) = socket_pair();
-    let mut arm = PiperArm::on_socket(sock, "pair1", ArmLimits::piper()).unwrap();
+    let mut arm = PiperArm::on_socket(sock, "pair1", ArmLimits::piper(), P).unwrap();
     // The arm reports where it is; the first command's step is limited from there.
     send(&fake, id::FB_12, {
         let mut d = [0u8; 8];
@@ -97,13 +95,15 @@ fn limits_steps_nan_and_estop_reach_the_wire_correctly() {
     send(&fake, id::FB_GRIPPER, [0; 8]);
     send(&fake, 0x123, [0; 8]); // not Piper feedback: ignored
     std::thread::sleep(Duration::from_millis(20));
-    assert_eq!(arm.poll_feedback().unwrap(), 4);
+    let t0 = 1_000_000_000;
+    assert_eq!(arm.poll_feedback(t0).unwrap(), 4);
     assert!((arm.feedback().joints[1] - 1.0).abs() < 1e-4);
-    assert!(arm.seed_from_feedback());
+    assert!(arm.seed_from_feedback(t0));
 
-    // J1 far beyond its limit and a big jump: clamped, then limited to one step.
+    // J1 far beyond its limit and a big jump: clamped, then limited to one period's
+    // travel at 2.5 rad/s.
     let out = arm
-        .tick(&[9.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0], false, false)
+        .tick(&[9.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0], None, t0 + P)
         .unwrap();
     let TickOutcome::Stream { target, clamped } = out else {
         panic!("expected a stream, got {out:?}")
@@ -117,30 +117,26 @@ fn limits_steps_nan_and_estop_reach_the_wire_correctly() {
     let before = arm.frames_sent();
     let mut nan = target;
     nan[4] = f32::NAN;
+    let t = t0 + 2 * P;
     assert_eq!(
-        arm.tick(&nan, false, false).unwrap(),
+        arm.tick(&nan, None, t).unwrap(),
         TickOutcome::Hold(HoldReason::NonFinite)
     );
-    assert_eq!(
-        arm.tick(&target, true, false).unwrap(),
-        TickOutcome::Hold(HoldReason::Late)
-    );
-    assert_eq!(
-        arm.tick(&target, false, true).unwrap(),
-        TickOutcome::Hold(HoldReason::Stale)
-    );
+    for r in [HoldReason::Late, HoldReason::Stale, HoldReason::Stall] {
+        assert_eq!(arm.tick(&target, Some(r), t).unwrap(), TickOutcome::Hold(r));
+    }
     assert_eq!(arm.frames_sent(), before, "a held tick streams nothing");
     arm.estop().unwrap();
     let f = next(&fake);
     assert_eq!((f.raw_id() as u16, f.data()[0]), (id::ESTOP, 0x01));
     assert_eq!(
-        arm.tick(&target, false, false).unwrap(),
+        arm.tick(&target, None, t).unwrap(),
         TickOutcome::Hold(HoldReason::EStop)
     );
     arm.reset_estop().unwrap();
     assert_eq!(next(&fake).data()[0], 0x02);
     assert!(matches!(
-        arm.tick(&target, false, false).unwrap(),
+        arm.tick(&target, None, t + P).unwrap(),
         TickOutcome::Stream { .. }
     ));
     // Nothing else was sent: the next frame is the resumed stream's first.
@@ -150,16 +146,20 @@ fn limits_steps_nan_and_estop_reach_the_wire_correctly() {
 #[test]
 fn a_bus_that_goes_away_is_an_error_not_a_panic() {
     let (sock, fake) = socket_pair();
-    let mut arm = PiperArm::on_socket(sock, "pair2", ArmLimits::piper()).unwrap();
+    let mut arm = PiperArm::on_socket(sock, "pair2", ArmLimits::piper(), P).unwrap();
+    let q = [0.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.5];
+    assert!(send_feedback(&fake, &q));
+    std::thread::sleep(Duration::from_millis(10));
+    arm.poll_feedback(1).unwrap();
     drop(fake);
-    let r = arm.tick(&[0.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.5], false, false);
+    let r = arm.tick(&q, None, 1 + P);
     assert!(matches!(r, Err(RobotError::Bus { .. })), "{r:?}");
     assert!(matches!(
-        arm.poll_feedback(),
+        arm.poll_feedback(2),
         Ok(0) | Err(RobotError::Bus { .. })
     ));
     // A missing interface is an error too.
-    assert!(PiperArm::open("m2tok-no-such-can", ArmLimits::piper()).is_err());
+    assert!(PiperArm::open("m2tok-no-such-can", ArmLimits::piper(), P).is_err());
 }
 
 #[test]
@@ -168,7 +168,70 @@ fn bad_limits_are_refused() {
     let mut l = ArmLimits::piper();
     l.min[2] = 5.0;
     assert!(matches!(
-        PiperArm::on_socket(sock, "pair3", l),
+        PiperArm::on_socket(sock, "pair3", l, P),
         Err(RobotError::Config(_))
     ));
+}
+
+#[test]
+fn an_arm_is_never_commanded_before_or_without_its_feedback() {
+    let (sock, fake) = socket_pair();
+    let mut arm = PiperArm::on_socket(sock, "pair4", ArmLimits::piper(), P).unwrap();
+    // No feedback yet: however reasonable the target, nothing is sent.
+    let far = [2.0f32, 2.0, -2.0, 1.5, 1.0, 3.0, 1.0];
+    let mut t = 1_000_000_000;
+    for _ in 0..5 {
+        assert_eq!(
+            arm.tick(&far, None, t).unwrap(),
+            TickOutcome::Hold(HoldReason::NoFeedback)
+        );
+        t += P;
+    }
+    assert_eq!(arm.frames_sent(), 0);
+    assert_eq!(arm.idle_reason(), Some(HoldReason::NoFeedback));
+    // Part of the feedback is not enough.
+    send(&fake, id::FB_12, [0; 8]);
+    std::thread::sleep(Duration::from_millis(10));
+    arm.poll_feedback(t).unwrap();
+    assert_eq!(
+        arm.tick(&far, None, t).unwrap(),
+        TickOutcome::Hold(HoldReason::NoFeedback)
+    );
+    // The whole position arrives: the first command moves from there, one period's
+    // travel at the speed limit, not to the far target.
+    let home = [0.1f32, 0.5, -0.5, 0.0, 0.0, 0.0, 0.2];
+    assert!(send_feedback(&fake, &home));
+    std::thread::sleep(Duration::from_millis(10));
+    arm.poll_feedback(t).unwrap();
+    t += P;
+    let TickOutcome::Stream { target, clamped } = arm.tick(&far, None, t).unwrap() else {
+        panic!("fresh feedback: the arm streams")
+    };
+    assert!(clamped);
+    for j in 0..6 {
+        assert!(
+            (target[j] - home[j]).abs() <= 2.5 * 0.02 + 1e-4,
+            "joint {j}: {} from {}",
+            target[j],
+            home[j]
+        );
+    }
+    // Feedback goes silent past the timeout: the arm holds and is re-seeded when its
+    // feedback returns (it may have been moved meanwhile).
+    t += 600_000_000;
+    assert_eq!(
+        arm.tick(&far, None, t).unwrap(),
+        TickOutcome::Hold(HoldReason::NoFeedback)
+    );
+    let moved = [-0.3f32, 0.8, -0.2, 0.0, 0.0, 0.0, 0.0];
+    assert!(send_feedback(&fake, &moved));
+    std::thread::sleep(Duration::from_millis(10));
+    arm.poll_feedback(t).unwrap();
+    let TickOutcome::Stream { target, .. } = arm.tick(&moved, None, t + P).unwrap() else {
+        panic!("feedback is back: the arm streams")
+    };
+    assert!(
+        (target[0] - moved[0]).abs() < 1e-4,
+        "re-seeded at {target:?}"
+    );
 }

@@ -74,25 +74,22 @@ fn policy_steps_do_not_allocate() {
     }
 
     // The Piper output: safety filter + four frames per tick, feedback polling.
-    let mut fds = [0; 2];
-    // SAFETY: socketpair writes two new descriptors into `fds`.
-    let r = unsafe { libc::socketpair(libc::AF_UNIX, libc::SOCK_SEQPACKET, 0, fds.as_mut_ptr()) };
-    assert_eq!(r, 0, "socketpair");
-    use std::os::fd::FromRawFd;
-    // SAFETY: fresh descriptors, owned from here on.
-    let (a, b) = unsafe {
-        (
-            std::os::fd::OwnedFd::from_raw_fd(fds[0]),
-            std::os::fd::OwnedFd::from_raw_fd(fds[1]),
-        )
-    };
+    let (sock, fake) = m2tok_tests::can::socket_pair();
     let mut arm = m2tok_runtime::robot::PiperArm::on_socket(
-        socketcan::CanSocket::from(a),
+        sock,
         "pair",
         m2tok_runtime::robot::ArmLimits::piper(),
+        20_000_000,
     )
     .unwrap();
-    let fake = socketcan::CanSocket::from(b);
+    // The arm's position is reported once; it stays fresh for the whole test.
+    arm.set_feedback_timeout_ns(600_000_000_000);
+    assert!(m2tok_tests::can::send_feedback(
+        &fake,
+        &[0.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.5]
+    ));
+    std::thread::sleep(std::time::Duration::from_millis(10));
+    arm.poll_feedback(m2tok_client::monotonic_ns()).unwrap();
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let stop2 = stop.clone();
     let drain = std::thread::spawn(move || {
@@ -108,20 +105,21 @@ fn policy_steps_do_not_allocate() {
         }
     });
     let mut target = [0.0f32, 1.0, -1.0, 0.0, 0.0, 0.0, 0.5];
-    arm.tick(&target, false, false).unwrap();
+    arm.tick(&target, None, m2tok_client::monotonic_ns())
+        .unwrap();
     let before = m2tok_tests::allocations();
     for i in 0..2000 {
         target[0] = (i as f32 * 0.01).sin();
         // A full queue (the fake falling behind on a loaded machine) is a transient,
         // reported error: wait and send the tick again.
-        while let Err(e) = arm.tick(&target, false, false) {
+        while let Err(e) = arm.tick(&target, None, m2tok_client::monotonic_ns()) {
             assert!(
                 matches!(e, m2tok_runtime::robot::RobotError::TxFull { .. }),
                 "{e}"
             );
             std::thread::sleep(std::time::Duration::from_millis(1));
         }
-        arm.poll_feedback().unwrap();
+        arm.poll_feedback(m2tok_client::monotonic_ns()).unwrap();
         if i % 10 == 0 {
             std::thread::sleep(std::time::Duration::from_millis(1));
         }

@@ -26,9 +26,10 @@ impl Backing {
 
 /// An opened, validated GGUF model file.
 ///
-/// The mapping is read-only and private; if another process truncates the file while it
-/// is mapped, reads fault (SIGBUS), so model files are replaced by rename, never rewritten
-/// in place (the writer does so).
+/// [`ModelFile::open`] maps the file itself, read-only: if another process truncates the
+/// file while it is mapped, reads fault (SIGBUS), and a rewrite in place changes the
+/// weights under a running model. [`ModelFile::open_sealed_copy`] is immune to both: it
+/// copies the file once into a sealed anonymous memory file and maps that.
 pub struct ModelFile {
     backing: Backing,
     header: Gguf,
@@ -166,6 +167,74 @@ impl ModelFile {
         let file = File::open(path).map_err(|e| WeightsError::io(path, e))?;
         // SAFETY: the mapping is read-only; see the type's note on concurrent truncation.
         let map = unsafe { Mmap::map(&file) }.map_err(|e| WeightsError::io(path, e))?;
+        let header = Gguf::parse(&map)?;
+        Ok(ModelFile {
+            backing: Backing::Map(map),
+            header,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Copies the file at `path` into a sealed anonymous memory file (`memfd_create`,
+    /// then `F_SEAL_SHRINK | F_SEAL_GROW | F_SEAL_WRITE | F_SEAL_SEAL`), maps that
+    /// read-only and validates it. What is served is the bytes that were validated,
+    /// whatever later happens to the file on disk: a truncation cannot fault a reader and
+    /// a rewrite cannot change the weights. The copy is read with `read(2)`, so a file
+    /// shrinking during the copy yields a short image that fails validation, not a fault.
+    /// Costs one sequential read of the file and its size in shared memory (the file's
+    /// page-cache pages are given back).
+    #[cfg(target_os = "linux")]
+    pub fn open_sealed_copy(path: impl AsRef<Path>) -> Result<ModelFile> {
+        use std::io::{Read, Write};
+        use std::os::fd::FromRawFd;
+        let path = path.as_ref();
+        let io = |e: std::io::Error| WeightsError::io(path, e);
+        let mut src = File::open(path).map_err(io)?;
+        // SAFETY: the name is a NUL-terminated literal; the flags are valid.
+        let fd = unsafe {
+            libc::memfd_create(
+                c"m2tok-model".as_ptr(),
+                libc::MFD_CLOEXEC | libc::MFD_ALLOW_SEALING,
+            )
+        };
+        if fd < 0 {
+            return Err(io(std::io::Error::last_os_error()));
+        }
+        // SAFETY: fd is a fresh descriptor owned from here on.
+        let mut dst = unsafe { File::from_raw_fd(fd) };
+        let len = src.metadata().map_err(io)?.len();
+        dst.set_len(len).map_err(io)?;
+        let mut buf = vec![0u8; 1 << 20];
+        let mut copied = 0u64;
+        loop {
+            let n = src.read(&mut buf).map_err(io)?;
+            // A file that grew while being copied is cut at its size at open.
+            let n = n.min((len - copied) as usize);
+            if n == 0 {
+                break;
+            }
+            dst.write_all(&buf[..n]).map_err(io)?;
+            copied += n as u64;
+        }
+        // A file that shrank while being copied leaves zeros past `copied`: cut them off,
+        // so the image fails validation rather than reading as zeros.
+        dst.set_len(copied).map_err(io)?;
+        let seals =
+            libc::F_SEAL_SHRINK | libc::F_SEAL_GROW | libc::F_SEAL_WRITE | libc::F_SEAL_SEAL;
+        // SAFETY: fcntl on a descriptor we own, with a valid command and argument.
+        if unsafe { libc::fcntl(fd, libc::F_ADD_SEALS, seals) } != 0 {
+            return Err(io(std::io::Error::last_os_error()));
+        }
+        {
+            use std::os::fd::AsRawFd;
+            // The copy is what is served: the file's cached pages are not needed. Advice
+            // only; failure changes nothing.
+            // SAFETY: fadvise on a descriptor we own.
+            unsafe { libc::posix_fadvise(src.as_raw_fd(), 0, 0, libc::POSIX_FADV_DONTNEED) };
+        }
+        // SAFETY: the memory file is sealed against writes and size changes, so the
+        // read-only mapping can neither fault nor change under the reader.
+        let map = unsafe { Mmap::map(&dst) }.map_err(io)?;
         let header = Gguf::parse(&map)?;
         Ok(ModelFile {
             backing: Backing::Map(map),

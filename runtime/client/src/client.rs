@@ -8,8 +8,14 @@
 //! nothing per message (a publisher's `loan` allocates its sample's shared state on the
 //! heap). An event (`PREFIX/chunk_ready`) fires after each chunk, so waiting is blocking,
 //! not polling.
+//!
+//! One client owns the robot at a time (the observation service has one publisher slot);
+//! see [`crate::msg`] for the whole contract: service and type names, `seq` and
+//! `session`, the frame-size rule, error codes and how a dead daemon is seen.
 
-use crate::msg::{ChunkMsg, Header, HealthMsg, Kind, LayoutError, ObservationMsg};
+use crate::msg::{
+    ChunkMsg, Header, HealthMsg, Kind, LayoutError, ObservationMsg, command, daemon_timeout_ns,
+};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -33,6 +39,8 @@ pub struct ServiceNames {
     pub chunk_ready: String,
     /// Blackboard with the newest [`HealthMsg`] at [`ENTRY_KEY`].
     pub health: String,
+    /// Event service of commands ([`command`] ids: e-stop, reset).
+    pub command: String,
 }
 
 /// The service names under `prefix`.
@@ -43,6 +51,7 @@ pub fn service_names(prefix: &str) -> ServiceNames {
         chunk: format!("{prefix}/chunk"),
         chunk_ready: format!("{prefix}/chunk_ready"),
         health: format!("{prefix}/health"),
+        command: format!("{prefix}/command"),
     }
 }
 
@@ -56,6 +65,21 @@ pub enum ClientError {
     /// The shared-memory transport failed.
     #[error("iceoryx2: {0}")]
     Ipc(String),
+    /// Another client owns the robot (one observation source per robot).
+    #[error(
+        "another client already sends observations to {0:?}: one robot has one owner (stop it, or wait until it disconnects)"
+    )]
+    OwnerTaken(String),
+    /// The daemon stopped writing health: it died or stalled.
+    #[error(
+        "the daemon's last heartbeat is {age_ms:.0} ms old (bound {bound_ms:.0} ms): it is gone or stalled"
+    )]
+    DaemonGone {
+        /// Age of the last health record, ms.
+        age_ms: f64,
+        /// The bound it exceeded, ms.
+        bound_ms: f64,
+    },
     /// A received message has another layout.
     #[error(transparent)]
     Layout(#[from] LayoutError),
@@ -73,10 +97,12 @@ fn ipc(e: impl std::fmt::Debug) -> ClientError {
     ClientError::Ipc(format!("{e:?}"))
 }
 
-/// A connection to the daemon.
+/// A connection to the daemon: the robot's owner, or a reader only
+/// ([`Client::connect_reader`]).
 pub struct Client {
-    observations: Publisher<ipc::Service, ObservationMsg, ()>,
+    observations: Option<Publisher<ipc::Service, ObservationMsg, ()>>,
     observation_ready: Notifier<ipc::Service>,
+    command: Notifier<ipc::Service>,
     chunk: EntryHandle<ipc::Service, u64, ChunkMsg>,
     chunk_ready: Listener<ipc::Service>,
     health: EntryHandle<ipc::Service, u64, HealthMsg>,
@@ -86,6 +112,26 @@ pub struct Client {
     _node: Node<ipc::Service>,
     latest: Option<ChunkMsg>,
     seq: u64,
+    session: u64,
+}
+
+/// A non-zero id unique to this connection (process id and clock mixed by splitmix64).
+fn new_session() -> u64 {
+    let mut z = (std::process::id() as u64) << 32 ^ monotonic_ns();
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+    (z ^ (z >> 31)).max(1)
+}
+
+/// Removes the shared-memory resources of nodes whose process died (a killed client's
+/// publisher slot, a crashed daemon's ports), so the services keep working.
+pub fn clean_dead_nodes() {
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            let _ = view.try_remove_stale_resources();
+        }
+        CallbackProgression::Continue
+    });
 }
 
 /// `CLOCK_MONOTONIC` now, ns (the clock every timestamp in the messages uses).
@@ -109,9 +155,20 @@ unsafe extern "C" {
 }
 
 impl Client {
-    /// Connects to the daemon serving `prefix` (e.g. `"m2tok"`); fails with
-    /// [`ClientError::DaemonAbsent`] when no daemon has created the services.
+    /// Connects to the daemon serving `prefix` (e.g. `"m2tok"`) as the robot's owner;
+    /// fails with [`ClientError::DaemonAbsent`] when no daemon has created the services
+    /// and with [`ClientError::OwnerTaken`] when another live client owns the robot.
     pub fn connect(prefix: &str) -> Result<Self, ClientError> {
+        Self::open(prefix, true)
+    }
+
+    /// Connects to read chunks and health, and to send commands (an e-stop button, a
+    /// monitor), without owning the robot: [`Client::send_observation`] is refused.
+    pub fn connect_reader(prefix: &str) -> Result<Self, ClientError> {
+        Self::open(prefix, false)
+    }
+
+    fn open(prefix: &str, owner: bool) -> Result<Self, ClientError> {
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
         let names = service_names(prefix);
         let name = |n: &str| -> Result<ServiceName, ClientError> {
@@ -155,9 +212,27 @@ impl Client {
             .notifier_builder()
             .create()
             .map_err(ipc)?;
+        let command = event(&names.command)?
+            .notifier_builder()
+            .create()
+            .map_err(ipc)?;
+        let observations = if owner {
+            let publisher = || obs.publisher_builder().create();
+            Some(match publisher() {
+                Ok(p) => p,
+                Err(_) => {
+                    // The slot may be a dead client's: reclaim it once, then decide.
+                    clean_dead_nodes();
+                    publisher().map_err(|_| ClientError::OwnerTaken(prefix.to_string()))?
+                }
+            })
+        } else {
+            None
+        };
         Ok(Client {
-            observations: obs.publisher_builder().create().map_err(ipc)?,
+            observations,
             observation_ready,
+            command,
             chunk,
             chunk_ready,
             health,
@@ -165,7 +240,29 @@ impl Client {
             _node: node,
             latest: None,
             seq: 0,
+            session: new_session(),
         })
+    }
+
+    /// This connection's session id (chunks carry it back).
+    pub fn session(&self) -> u64 {
+        self.session
+    }
+
+    /// Asks the daemon to latch its e-stop (every arm gets its e-stop frame and holds).
+    pub fn estop(&self) -> Result<(), ClientError> {
+        self.command
+            .notify_with_custom_event_id(EventId::new(command::ESTOP))
+            .map(|_| ())
+            .map_err(ipc)
+    }
+
+    /// Asks the daemon to clear its e-stop (an operator's decision).
+    pub fn reset_estop(&self) -> Result<(), ClientError> {
+        self.command
+            .notify_with_custom_event_id(EventId::new(command::RESET_ESTOP))
+            .map(|_| ())
+            .map_err(ipc)
     }
 
     /// Loans a sample, lets `fill` write the observation in place (the header, sequence
@@ -175,7 +272,10 @@ impl Client {
         &mut self,
         fill: impl FnOnce(&mut ObservationMsg),
     ) -> Result<u64, ClientError> {
-        let mut sample = self.observations.loan_uninit().map_err(ipc)?;
+        let publisher = self.observations.as_ref().ok_or_else(|| {
+            ClientError::Ipc("a reader connection cannot send observations".into())
+        })?;
+        let mut sample = publisher.loan_uninit().map_err(ipc)?;
         // SAFETY: every field is plain data for which all-zero bytes are valid, so the
         // zeroed sample is initialised.
         let mut sample = unsafe {
@@ -186,30 +286,40 @@ impl Client {
         let msg = sample.payload_mut();
         msg.header = Header::new(Kind::Observation, ObservationMsg::SIZE);
         msg.seq = self.seq;
+        msg.session = self.session;
         msg.capture_ns = monotonic_ns();
         fill(msg);
         msg.header = Header::new(Kind::Observation, ObservationMsg::SIZE);
         msg.seq = self.seq;
+        msg.session = self.session;
         sample.send().map_err(ipc)?;
         // The sample is delivered; the event only wakes the daemon sooner than its poll.
         let _ = self.observation_ready.notify();
         Ok(self.seq)
     }
 
-    /// The newest chunk the daemon has written, or `None` before its first one.
+    /// The newest chunk the daemon has written for this session (an owner's) or for any
+    /// session (a reader's), or `None` before the first one.
     pub fn latest_chunk(&mut self) -> Result<Option<ChunkMsg>, ClientError> {
         let c = *self.chunk.get();
         if c.published_ns == 0 {
             return Ok(self.latest);
         }
         c.header.check(Kind::Chunk, ChunkMsg::SIZE)?;
-        if self.latest.is_none_or(|l| c.obs_seq >= l.obs_seq) {
+        if self.observations.is_some() && c.session != self.session {
+            return Ok(self.latest);
+        }
+        if self
+            .latest
+            .is_none_or(|l| c.session != l.session || c.obs_seq >= l.obs_seq)
+        {
             self.latest = Some(c);
         }
         Ok(self.latest)
     }
 
-    /// Waits until a chunk answering observation `seq` (or a later one) is written.
+    /// Waits until a chunk answering observation `seq` (or a later one) is written;
+    /// fails early with [`ClientError::DaemonGone`] when the daemon's heartbeat stops.
     pub fn wait_chunk(&mut self, seq: u64, timeout: Duration) -> Result<ChunkMsg, ClientError> {
         let t = Instant::now();
         loop {
@@ -222,6 +332,7 @@ impl Client {
             if left.is_zero() {
                 return Err(ClientError::Timeout { seq, timeout });
             }
+            self.check_alive()?;
             // The cap bounds the wait should a notification be lost with a dying daemon.
             self.chunk_ready
                 .timed_wait(|_| {}, left.min(Duration::from_millis(10)))
@@ -229,8 +340,26 @@ impl Client {
         }
     }
 
-    /// The daemon's newest health record (heartbeat, counters, last stage times), or
-    /// `None` before its control loop's first tick.
+    /// Fails with [`ClientError::DaemonGone`] when the newest health record is older than
+    /// [`daemon_timeout_ns`] of its control period (10 periods, at least 200 ms): the
+    /// daemon died or stalled. Before the first record it succeeds.
+    pub fn check_alive(&self) -> Result<(), ClientError> {
+        let Some(h) = self.health()? else {
+            return Ok(());
+        };
+        let age = monotonic_ns().saturating_sub(h.now_ns);
+        let bound = daemon_timeout_ns(h.period_ns);
+        if age > bound {
+            return Err(ClientError::DaemonGone {
+                age_ms: age as f64 / 1e6,
+                bound_ms: bound as f64 / 1e6,
+            });
+        }
+        Ok(())
+    }
+
+    /// The daemon's newest health record (state, heartbeat, counters, last stage times),
+    /// or `None` before its control loop's first tick.
     pub fn health(&self) -> Result<Option<HealthMsg>, ClientError> {
         let h = *self.health.get();
         if h.heartbeat == 0 && h.now_ns == 0 {

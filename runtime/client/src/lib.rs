@@ -11,5 +11,7 @@
 pub mod client;
 pub mod msg;
 
-pub use client::{Client, ClientError, ENTRY_KEY, ServiceNames, monotonic_ns, service_names};
+pub use client::{
+    Client, ClientError, ENTRY_KEY, ServiceNames, clean_dead_nodes, monotonic_ns, service_names,
+};
 pub use msg::{ChunkMsg, Header, HealthMsg, Kind, LayoutError, ObservationMsg};

@@ -1,8 +1,12 @@
 //! The daemon's configuration file (JSON): model, service prefix, control rate, frame
 //! size, timing limits, chunk overlap policy and the arms.
+//!
+//! Strict: an unknown key, a value of the wrong type or outside its range is an error
+//! naming the key (`arms[0].cann: unknown field ...`), never a silent default. Every key
+//! but `model` has a default; [`KEYS`] lists them all (the README documents each).
 
-use crate::robot::ArmLimits;
-use serde_json::Value as Json;
+use crate::robot::{ARM_DOF, ArmLimits};
+use serde::Deserialize;
 use std::path::PathBuf;
 
 /// How the next chunk takes over from the one playing.
@@ -14,12 +18,34 @@ pub enum Overlap {
     Blend(Vec<f32>),
 }
 
+/// Where one arm's commands go.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ArmOutput {
+    /// A SocketCAN interface (`can0`).
+    Can(String),
+    /// An already open SocketCAN-compatible socket inherited as this file descriptor (a
+    /// supervisor that opens the bus for the daemon, and the fault-injection tests).
+    CanFd(i32),
+    /// No hardware: a simulated robot applies the chunks itself.
+    Simulated,
+}
+
+impl std::fmt::Display for ArmOutput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ArmOutput::Can(i) => write!(f, "CAN {i}"),
+            ArmOutput::CanFd(fd) => write!(f, "CAN socket fd {fd}"),
+            ArmOutput::Simulated => write!(f, "simulated (no CAN output)"),
+        }
+    }
+}
+
 /// One arm's output.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ArmConfig {
-    /// SocketCAN interface (`can0`), or `None` for no hardware output (simulated robot).
-    pub iface: Option<String>,
-    /// Joint limits and per-tick step limits.
+    /// Where its commands go.
+    pub output: ArmOutput,
+    /// Joint limits and speed limits.
     pub limits: ArmLimits,
 }
 
@@ -28,15 +54,18 @@ pub struct ArmConfig {
 pub struct DaemonConfig {
     /// Model file.
     pub model: PathBuf,
+    /// Serve a sealed in-memory copy of the model file instead of mapping the file itself,
+    /// so truncating or rewriting the file cannot fault the daemon (default on).
+    pub model_copy: bool,
     /// Service-name prefix (`m2tok` → `m2tok/observation`, `m2tok/chunk`, `m2tok/health`).
     pub prefix: String,
-    /// Control ticks per second.
+    /// Control ticks per second (1..=1000).
     pub control_hz: f64,
-    /// Camera frame size, pixels.
+    /// Camera frame size, pixels; observations of another size are refused.
     pub frame_width: usize,
     /// See `frame_width`.
     pub frame_height: usize,
-    /// Compute threads of the policy.
+    /// Compute threads of the policy (1..=64).
     pub threads: usize,
     /// AMX BF16 for prefill-sized products.
     pub amx: bool,
@@ -59,166 +88,285 @@ pub struct DaemonConfig {
     /// A refused real-time setting (pinning, priority, mlock) stops the daemon instead of
     /// being logged.
     pub rt_strict: bool,
-    /// A chunk older than this (since its observation's capture) is late: hold.
+    /// A chunk whose observation was captured longer ago than this is late: hold, ms.
     pub deadline_ms: f64,
-    /// An observation older than this when it arrives is stale: hold.
+    /// A chunk whose observation was already this old when the chunk arrived is stale:
+    /// dropped, hold, ms.
     pub stale_ms: f64,
+    /// A gap between control ticks longer than this is a stall: fault, hold until a chunk
+    /// observed after it, ms (at least 2 control periods).
+    pub stall_ms: f64,
+    /// An arm whose feedback is older than this is not commanded, ms.
+    pub feedback_timeout_ms: f64,
     /// Chunk overlap policy.
     pub overlap: Overlap,
     /// Arms, left first.
     pub arms: Vec<ArmConfig>,
 }
 
-fn bad(msg: impl Into<String>) -> String {
-    format!("config: {}", msg.into())
+/// Every top-level key of the config file.
+pub const KEYS: &[&str] = &[
+    "model",
+    "model_copy",
+    "prefix",
+    "control_hz",
+    "frame_width",
+    "frame_height",
+    "threads",
+    "amx",
+    "amx_pack",
+    "int8",
+    "mlock",
+    "control_cpu",
+    "control_priority",
+    "compute_cpus",
+    "compute_nice",
+    "rt_strict",
+    "deadline_ms",
+    "stale_ms",
+    "stall_ms",
+    "feedback_timeout_ms",
+    "overlap",
+    "blend_weights",
+    "arms",
+];
+
+/// Every key of an entry of `arms`.
+pub const ARM_KEYS: &[&str] = &["can", "can_fd", "simulated", "min", "max", "max_speed"];
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawArm {
+    can: Option<String>,
+    can_fd: Option<i32>,
+    simulated: Option<bool>,
+    min: Option<[f32; ARM_DOF]>,
+    max: Option<[f32; ARM_DOF]>,
+    max_speed: Option<[f32; ARM_DOF]>,
 }
 
-fn limits_from(j: &Json) -> Result<ArmLimits, String> {
-    let mut l = ArmLimits::piper();
-    let arr = |k: &str, dst: &mut [f32; 7]| -> Result<(), String> {
-        if let Some(v) = j.get(k) {
-            let a = v
-                .as_array()
-                .filter(|a| a.len() == 7)
-                .ok_or_else(|| bad(format!("{k} must list 7 numbers")))?;
-            for (d, x) in dst.iter_mut().zip(a) {
-                *d = x
-                    .as_f64()
-                    .ok_or_else(|| bad(format!("{k}: not a number")))? as f32;
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Raw {
+    model: PathBuf,
+    model_copy: Option<bool>,
+    prefix: Option<String>,
+    control_hz: Option<f64>,
+    frame_width: Option<usize>,
+    frame_height: Option<usize>,
+    threads: Option<usize>,
+    amx: Option<bool>,
+    amx_pack: Option<bool>,
+    int8: Option<bool>,
+    mlock: Option<bool>,
+    control_cpu: Option<usize>,
+    control_priority: Option<i32>,
+    compute_cpus: Option<Vec<usize>>,
+    compute_nice: Option<i32>,
+    rt_strict: Option<bool>,
+    deadline_ms: Option<f64>,
+    stale_ms: Option<f64>,
+    stall_ms: Option<f64>,
+    feedback_timeout_ms: Option<f64>,
+    overlap: Option<String>,
+    blend_weights: Option<Vec<f32>>,
+    arms: Option<Vec<RawArm>>,
+}
+
+fn bad(key: &str, msg: impl std::fmt::Display) -> String {
+    format!("config: {key}: {msg}")
+}
+
+/// `v` (default `d`) checked to lie in `lo..=hi`.
+fn ranged<T: PartialOrd + Copy + std::fmt::Display>(
+    key: &str,
+    v: Option<T>,
+    d: T,
+    lo: T,
+    hi: T,
+) -> Result<T, String> {
+    let v = v.unwrap_or(d);
+    // Written so that NaN fails too.
+    if v >= lo && v <= hi {
+        Ok(v)
+    } else {
+        Err(bad(key, format!("{v} is outside {lo}..={hi}")))
+    }
+}
+
+fn arm_from(i: usize, a: RawArm) -> Result<ArmConfig, String> {
+    let key = |k: &str| format!("arms[{i}].{k}");
+    let output = match (a.can, a.can_fd, a.simulated) {
+        (Some(c), None, None | Some(false)) => {
+            if c.is_empty() || c.len() > 15 || c.contains('/') {
+                return Err(bad(&key("can"), format!("{c:?} is not an interface name")));
             }
+            ArmOutput::Can(c)
         }
-        Ok(())
+        (None, Some(fd), None | Some(false)) => {
+            if fd < 3 {
+                return Err(bad(
+                    &key("can_fd"),
+                    format!("{fd} is not an inherited socket"),
+                ));
+            }
+            ArmOutput::CanFd(fd)
+        }
+        (None, None, Some(true)) => ArmOutput::Simulated,
+        _ => {
+            return Err(bad(
+                &format!("arms[{i}]"),
+                "name exactly one output: \"can\": \"can0\", \"can_fd\": N or \"simulated\": true",
+            ));
+        }
     };
-    arr("min", &mut l.min)?;
-    arr("max", &mut l.max)?;
-    arr("max_step", &mut l.max_step)?;
-    l.validate().map_err(bad)?;
-    Ok(l)
+    let mut l = ArmLimits::piper();
+    l.min = a.min.unwrap_or(l.min);
+    l.max = a.max.unwrap_or(l.max);
+    l.max_speed = a.max_speed.unwrap_or(l.max_speed);
+    l.validate().map_err(|e| bad(&format!("arms[{i}]"), e))?;
+    Ok(ArmConfig { output, limits: l })
 }
 
 impl DaemonConfig {
     /// Parses the JSON text of a config file; every field but `model` has a default.
     pub fn from_json(text: &str) -> Result<Self, String> {
-        let j: Json = serde_json::from_str(text).map_err(|e| bad(format!("not JSON: {e}")))?;
-        let num = |k: &str, d: f64| -> Result<f64, String> {
-            match j.get(k) {
-                None => Ok(d),
-                Some(v) => v
-                    .as_f64()
-                    .filter(|x| x.is_finite() && *x > 0.0)
-                    .ok_or_else(|| bad(format!("{k} must be a positive number"))),
+        let de = &mut serde_json::Deserializer::from_str(text);
+        let r: Raw = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            if path == "." {
+                format!("config: {inner}")
+            } else {
+                bad(&path, inner)
             }
-        };
-        let opt_int = |k: &str, lo: i64, hi: i64| -> Result<Option<i64>, String> {
-            match j.get(k) {
-                None | Some(Json::Null) => Ok(None),
-                Some(v) => v
-                    .as_i64()
-                    .filter(|x| (lo..=hi).contains(x))
-                    .map(Some)
-                    .ok_or_else(|| bad(format!("{k} must be an integer in {lo}..={hi}"))),
+        })?;
+        let overlap = match (r.overlap.as_deref().unwrap_or("switch"), r.blend_weights) {
+            ("switch", None) => Overlap::Switch,
+            ("switch", Some(_)) => {
+                return Err(bad(
+                    "blend_weights",
+                    "only used with \"overlap\": \"blend\"",
+                ));
             }
-        };
-        let model = j["model"]
-            .as_str()
-            .ok_or_else(|| bad("model (path) is required"))?;
-        let overlap = match j
-            .get("overlap")
-            .and_then(|v| v.as_str())
-            .unwrap_or("switch")
-        {
-            "switch" => Overlap::Switch,
-            "blend" => {
-                let w: Vec<f32> = j["blend_weights"]
-                    .as_array()
-                    .ok_or_else(|| bad("overlap \"blend\" needs blend_weights"))?
-                    .iter()
-                    .map(|x| {
-                        x.as_f64()
-                            .map(|v| v as f32)
-                            .filter(|v| (0.0..=1.0).contains(v))
-                    })
-                    .collect::<Option<_>>()
-                    .ok_or_else(|| bad("blend_weights must be numbers in [0, 1]"))?;
-                if w.is_empty() || w.len() > 8 {
-                    return Err(bad("blend_weights needs 1..=8 weights"));
+            ("blend", Some(w)) => {
+                if w.is_empty() || w.len() > 8 || !w.iter().all(|v| (0.0..=1.0).contains(v)) {
+                    return Err(bad("blend_weights", "needs 1..=8 weights in [0, 1]"));
                 }
                 Overlap::Blend(w)
             }
-            o => return Err(bad(format!("overlap {o:?} is not switch or blend"))),
+            ("blend", None) => return Err(bad("overlap", "\"blend\" needs blend_weights")),
+            (o, _) => return Err(bad("overlap", format!("{o:?} is not switch or blend"))),
         };
-        let arms = match j.get("arms") {
-            None => vec![
-                ArmConfig {
-                    iface: None,
+        let arms: Vec<ArmConfig> = match r.arms {
+            None => (0..2)
+                .map(|_| ArmConfig {
+                    output: ArmOutput::Simulated,
                     limits: ArmLimits::piper(),
-                },
-                ArmConfig {
-                    iface: None,
-                    limits: ArmLimits::piper(),
-                },
-            ],
+                })
+                .collect(),
+            Some(a) if a.len() == 2 => a
+                .into_iter()
+                .enumerate()
+                .map(|(i, a)| arm_from(i, a))
+                .collect::<Result<_, _>>()?,
             Some(a) => {
-                let a = a
-                    .as_array()
-                    .filter(|a| a.len() == 2)
-                    .ok_or_else(|| bad("arms must list 2 arms (left, right)"))?;
-                a.iter()
-                    .map(|x| {
-                        Ok(ArmConfig {
-                            iface: x.get("can").and_then(|v| v.as_str()).map(str::to_string),
-                            limits: limits_from(x)?,
-                        })
-                    })
-                    .collect::<Result<_, String>>()?
+                return Err(bad(
+                    "arms",
+                    format!("lists {} arms, needs 2 (left, right)", a.len()),
+                ));
             }
         };
-        let c = DaemonConfig {
-            model: PathBuf::from(model),
-            prefix: j
-                .get("prefix")
-                .and_then(|v| v.as_str())
-                .unwrap_or("m2tok")
-                .to_string(),
-            control_hz: num("control_hz", 50.0)?,
-            frame_width: num("frame_width", 640.0)? as usize,
-            frame_height: num("frame_height", 480.0)? as usize,
-            threads: num("threads", 2.0)? as usize,
-            amx: j.get("amx").and_then(|v| v.as_bool()).unwrap_or(true),
-            amx_pack: j.get("amx_pack").and_then(|v| v.as_bool()).unwrap_or(true),
-            int8: j.get("int8").and_then(|v| v.as_bool()).unwrap_or(true),
-            mlock: j.get("mlock").and_then(|v| v.as_bool()).unwrap_or(false),
-            control_cpu: opt_int("control_cpu", 0, 4095)?.map(|v| v as usize),
-            control_priority: opt_int("control_priority", 1, 99)?.map(|v| v as i32),
-            compute_cpus: match j.get("compute_cpus") {
-                None | Some(Json::Null) => None,
-                Some(v) => Some(
-                    v.as_array()
-                        .filter(|a| !a.is_empty())
-                        .and_then(|a| {
-                            a.iter()
-                                .map(|c| c.as_u64().filter(|c| *c < 4096).map(|c| c as usize))
-                                .collect::<Option<Vec<_>>>()
-                        })
-                        .ok_or_else(|| bad("compute_cpus must list CPU numbers"))?,
-                ),
-            },
-            compute_nice: opt_int("compute_nice", -20, 19)?.map(|v| v as i32),
-            rt_strict: j
-                .get("rt_strict")
-                .and_then(|v| v.as_bool())
-                .unwrap_or(false),
-            deadline_ms: num("deadline_ms", 1000.0)?,
-            stale_ms: num("stale_ms", 500.0)?,
+        if let (ArmOutput::CanFd(a), ArmOutput::CanFd(b)) = (&arms[0].output, &arms[1].output)
+            && a == b
+        {
+            return Err(bad("arms[1].can_fd", "both arms on one socket"));
+        }
+        let prefix = r.prefix.unwrap_or_else(|| "m2tok".into());
+        if prefix.is_empty()
+            || prefix.len() > 64
+            || prefix.starts_with('/')
+            || !prefix
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_/.".contains(c))
+        {
+            return Err(bad(
+                "prefix",
+                format!("{prefix:?}: 1..=64 of A-Z a-z 0-9 - _ . /, not starting with /"),
+            ));
+        }
+        let control_hz = ranged("control_hz", r.control_hz, 50.0, 1.0, 1000.0)?;
+        let period_ms = 1e3 / control_hz;
+        let stall_ms = ranged(
+            "stall_ms",
+            r.stall_ms,
+            (5.0 * period_ms).max(100.0),
+            2.0 * period_ms,
+            10_000.0,
+        )?;
+        let compute_cpus = match r.compute_cpus {
+            None => None,
+            Some(c) if c.is_empty() || c.len() > 1024 || c.iter().any(|&c| c >= 4096) => {
+                return Err(bad(
+                    "compute_cpus",
+                    "must list 1..=1024 CPU numbers below 4096",
+                ));
+            }
+            Some(c) => Some(c),
+        };
+        let opt = |key: &str, v: Option<i64>, lo: i64, hi: i64| -> Result<Option<i64>, String> {
+            v.map(|v| ranged(key, Some(v), v, lo, hi)).transpose()
+        };
+        Ok(DaemonConfig {
+            model: r.model,
+            model_copy: r.model_copy.unwrap_or(true),
+            prefix,
+            control_hz,
+            frame_width: ranged(
+                "frame_width",
+                r.frame_width,
+                640,
+                1,
+                m2tok_client::msg::MAX_FRAME_WIDTH,
+            )?,
+            frame_height: ranged(
+                "frame_height",
+                r.frame_height,
+                480,
+                1,
+                m2tok_client::msg::MAX_FRAME_HEIGHT,
+            )?,
+            threads: ranged("threads", r.threads, 2, 1, 64)?,
+            amx: r.amx.unwrap_or(true),
+            amx_pack: r.amx_pack.unwrap_or(true),
+            int8: r.int8.unwrap_or(true),
+            mlock: r.mlock.unwrap_or(false),
+            control_cpu: opt("control_cpu", r.control_cpu.map(|v| v as i64), 0, 4095)?
+                .map(|v| v as usize),
+            control_priority: opt("control_priority", r.control_priority.map(i64::from), 1, 99)?
+                .map(|v| v as i32),
+            compute_cpus,
+            compute_nice: opt("compute_nice", r.compute_nice.map(i64::from), -20, 19)?
+                .map(|v| v as i32),
+            rt_strict: r.rt_strict.unwrap_or(false),
+            deadline_ms: ranged("deadline_ms", r.deadline_ms, 1000.0, 1.0, 60_000.0)?,
+            stale_ms: ranged("stale_ms", r.stale_ms, 500.0, 1.0, 60_000.0)?,
+            stall_ms,
+            feedback_timeout_ms: ranged(
+                "feedback_timeout_ms",
+                r.feedback_timeout_ms,
+                500.0,
+                10.0,
+                10_000.0,
+            )?,
             overlap,
             arms,
-        };
-        if c.frame_width > m2tok_client::msg::MAX_FRAME_WIDTH
-            || c.frame_height > m2tok_client::msg::MAX_FRAME_HEIGHT
-        {
-            return Err(bad("frame size exceeds the message's maximum (640 × 480)"));
-        }
-        Ok(c)
+        })
+    }
+
+    /// The control period, ns.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.control_hz) as u64
     }
 }
 
@@ -226,50 +374,130 @@ impl DaemonConfig {
 mod tests {
     use super::*;
 
+    fn err(json: &str) -> String {
+        DaemonConfig::from_json(json).expect_err(json)
+    }
+
     #[test]
-    fn defaults_and_errors() {
+    fn defaults_and_good_configs() {
         let c = DaemonConfig::from_json(r#"{"model": "m.gguf"}"#).unwrap();
         assert_eq!(
-            (c.control_hz, c.prefix.as_str(), c.overlap.clone()),
-            (50.0, "m2tok", Overlap::Switch)
+            (
+                c.control_hz,
+                c.prefix.as_str(),
+                c.overlap.clone(),
+                c.model_copy
+            ),
+            (50.0, "m2tok", Overlap::Switch, true)
         );
         assert_eq!(c.arms.len(), 2);
-        assert!(DaemonConfig::from_json("{}").is_err());
-        assert!(DaemonConfig::from_json(r#"{"model": "m", "control_hz": -1}"#).is_err());
-        assert!(DaemonConfig::from_json(r#"{"model": "m", "overlap": "blend"}"#).is_err());
+        assert!(c.arms.iter().all(|a| a.output == ArmOutput::Simulated));
+        assert_eq!((c.stall_ms, c.period_ns()), (100.0, 20_000_000));
         let b = DaemonConfig::from_json(
             r#"{"model": "m", "overlap": "blend", "blend_weights": [0.25, 0.5, 0.75]}"#,
         )
         .unwrap();
         assert_eq!(b.overlap, Overlap::Blend(vec![0.25, 0.5, 0.75]));
-        assert!(DaemonConfig::from_json(r#"{"model": "m", "frame_width": 1920}"#).is_err());
-        let arms = r#"{"model": "m", "arms": [{"can": "can0", "min": [0,0,0,0,0,0,0], "max": [1,1,1,1,1,1,1]}, {}]}"#;
+        let arms = r#"{"model": "m", "arms": [{"can": "can0", "min": [0,0,0,0,0,0,0], "max": [1,1,1,1,1,1,1]}, {"simulated": true}]}"#;
         let a = DaemonConfig::from_json(arms).unwrap();
-        assert_eq!(a.arms[0].iface.as_deref(), Some("can0"));
+        assert_eq!(a.arms[0].output, ArmOutput::Can("can0".into()));
         assert_eq!(a.arms[0].limits.max[3], 1.0);
+        assert_eq!(a.arms[1].output, ArmOutput::Simulated);
         let rt = DaemonConfig::from_json(
-            r#"{"model": "m", "control_cpu": 1, "control_priority": 80, "rt_strict": true}"#,
+            r#"{"model": "m", "control_cpu": 1, "control_priority": 80, "rt_strict": true,
+                "compute_cpus": [0, 1], "compute_nice": -5}"#,
         )
         .unwrap();
         assert_eq!(
-            (rt.control_cpu, rt.control_priority, rt.rt_strict),
-            (Some(1), Some(80), true)
+            (
+                rt.control_cpu,
+                rt.control_priority,
+                rt.rt_strict,
+                rt.compute_nice
+            ),
+            (Some(1), Some(80), true, Some(-5))
         );
-        assert_eq!(
-            (c.control_cpu, c.control_priority, c.rt_strict),
-            (None, None, false)
-        );
-        assert!(DaemonConfig::from_json(r#"{"model": "m", "control_priority": 0}"#).is_err());
-        let c = DaemonConfig::from_json(
-            r#"{"model": "m", "compute_cpus": [0, 1], "compute_nice": -5}"#,
-        )
-        .unwrap();
-        assert_eq!(
-            (c.compute_cpus, c.compute_nice),
-            (Some(vec![0, 1]), Some(-5))
-        );
-        assert!(DaemonConfig::from_json(r#"{"model": "m", "compute_cpus": []}"#).is_err());
-        assert!(DaemonConfig::from_json(r#"{"model": "m", "compute_nice": 40}"#).is_err());
-        assert!(DaemonConfig::from_json(r#"{"model": "m", "control_cpu": -1}"#).is_err());
+        assert_eq!(rt.compute_cpus, Some(vec![0, 1]));
+    }
+
+    #[test]
+    fn every_mistake_is_an_error_naming_its_key() {
+        for (json, key) in [
+            (r#"{}"#, "model"),
+            (r#"{"model": "m", "contrl_hz": 50}"#, "contrl_hz"),
+            (r#"{"model": "m", "rt_strict": 1}"#, "rt_strict"),
+            (r#"{"model": "m", "mlock": "true"}"#, "mlock"),
+            (r#"{"model": "m", "amx": "yes"}"#, "amx"),
+            (r#"{"model": "m", "prefix": 5}"#, "prefix"),
+            (r#"{"model": "m", "prefix": ""}"#, "prefix"),
+            (r#"{"model": "m", "control_hz": -1}"#, "control_hz"),
+            (r#"{"model": "m", "control_hz": 2e9}"#, "control_hz"),
+            (r#"{"model": "m", "control_hz": 1e-9}"#, "control_hz"),
+            (r#"{"model": "m", "threads": 100000}"#, "threads"),
+            (r#"{"model": "m", "threads": 0}"#, "threads"),
+            (r#"{"model": "m", "frame_width": 1920}"#, "frame_width"),
+            (r#"{"model": "m", "frame_height": 0}"#, "frame_height"),
+            (r#"{"model": "m", "deadline_ms": 0}"#, "deadline_ms"),
+            (r#"{"model": "m", "stall_ms": 1}"#, "stall_ms"),
+            (r#"{"model": "m", "overlap": "blend"}"#, "overlap"),
+            (r#"{"model": "m", "overlap": "mix"}"#, "overlap"),
+            (r#"{"model": "m", "blend_weights": [0.5]}"#, "blend_weights"),
+            (
+                r#"{"model": "m", "control_priority": 0}"#,
+                "control_priority",
+            ),
+            (r#"{"model": "m", "compute_cpus": []}"#, "compute_cpus"),
+            (r#"{"model": "m", "compute_nice": 40}"#, "compute_nice"),
+            (r#"{"model": "m", "control_cpu": -1}"#, "control_cpu"),
+            (r#"{"model": "m", "arms": [{"simulated": true}]}"#, "arms"),
+            (
+                r#"{"model": "m", "arms": [{"cann": "can0"}, {"simulated": true}]}"#,
+                "arms[0]",
+            ),
+            (
+                r#"{"model": "m", "arms": [{}, {"simulated": true}]}"#,
+                "arms[0]",
+            ),
+            (
+                r#"{"model": "m", "arms": [{"can": "can0", "simulated": true}, {"simulated": true}]}"#,
+                "arms[0]",
+            ),
+            (
+                r#"{"model": "m", "arms": [{"can": "can0", "max_step": [1,1,1,1,1,1,1]}, {"simulated": true}]}"#,
+                "arms[0]",
+            ),
+            (
+                r#"{"model": "m", "arms": [{"can": "can0", "min": [5,0,0,0,0,0,0]}, {"simulated": true}]}"#,
+                "arms[0]",
+            ),
+            (
+                r#"{"model": "m", "arms": [{"can": "can0", "min": [0,0]}, {"simulated": true}]}"#,
+                "arms[0].min",
+            ),
+            (
+                r#"{"model": "m", "arms": [{"can_fd": 7}, {"can_fd": 7}]}"#,
+                "arms[1].can_fd",
+            ),
+        ] {
+            let e = err(json);
+            assert!(e.contains(key), "{json}: {e:?} does not name {key}");
+        }
+    }
+
+    #[test]
+    fn keys_list_matches_the_parser() {
+        // Each listed key is accepted, and an unlisted one is refused.
+        for k in KEYS.iter().filter(|k| **k != "model") {
+            let e =
+                DaemonConfig::from_json(&format!(r#"{{"model": "m", "{k}": {{}}}}"#)).expect_err(k);
+            assert!(!e.contains("unknown field"), "{k}: {e}");
+        }
+        for k in ARM_KEYS {
+            let e = DaemonConfig::from_json(&format!(
+                r#"{{"model": "m", "arms": [{{"{k}": {{}}}}, {{"simulated": true}}]}}"#
+            ))
+            .expect_err(k);
+            assert!(!e.contains("unknown field"), "{k}: {e}");
+        }
     }
 }

@@ -1,23 +1,27 @@
 //! The inference loop: the newest observation in, the policy on it, the chunk out.
 //!
 //! One [`InferenceLoop::cycle`] takes the newest observation (older ones are dropped
-//! unprocessed), checks its layout and fields, re-tokenizes the instruction only when its
-//! text changed, runs [`Policy::step`] straight into the chunk message's action array,
-//! hands the chunk to the control loop and writes it to the chunk blackboard, then
-//! notifies `chunk_ready`. After the first cycle with a given instruction a cycle
-//! allocates nothing (`tests/tests/daemon_no_alloc.rs` counts).
+//! unprocessed and counted), checks its layout, fields and frame size, re-tokenizes the
+//! instruction only when its text changed, checks its values, runs [`Policy::step`]
+//! straight into the chunk message's action array, hands the chunk to the control loop
+//! and writes it to the chunk blackboard, then notifies `chunk_ready`. An observation the
+//! policy refuses is the client's bad input; a failure of the model on a valid
+//! observation is a model fault (its own error code and health bit). After the first
+//! cycle with a given instruction a cycle allocates nothing
+//! (`tests/tests/daemon_no_alloc.rs` counts).
 
+use super::config::DaemonConfig;
+use super::services::{self, BoardWriter, daemon_node};
 use super::{DaemonError, Shared, error_code, ipc};
 use crate::text::TextTokenizer;
 use crate::vla::{Observation, Policy};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::port::writer::{EntryHandleMut, Writer};
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::{blackboard, event, publish_subscribe};
+use iceoryx2::service::port_factory::{event, publish_subscribe};
 use m2tok_client::msg::{CHUNK_STEPS, JOINTS, MAX_INSTRUCTION_BYTES};
-use m2tok_client::{ChunkMsg, ENTRY_KEY, ObservationMsg, monotonic_ns};
+use m2tok_client::{ChunkMsg, ObservationMsg, monotonic_ns};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
@@ -36,11 +40,10 @@ pub enum Cycle {
     },
 }
 
-/// The services the loop's ports belong to: observations, the chunk board, the
-/// chunk-ready and observation-ready events.
+/// The services the loop's ports belong to: observations, the chunk-ready and
+/// observation-ready events.
 type Services = (
     publish_subscribe::PortFactory<ipc::Service, ObservationMsg, ()>,
-    blackboard::PortFactory<ipc::Service, u64>,
     event::PortFactory<ipc::Service>,
     event::PortFactory<ipc::Service>,
 );
@@ -51,24 +54,25 @@ pub struct InferenceLoop<'f> {
     tokenizer: TextTokenizer,
     observations: Subscriber<ipc::Service, ObservationMsg, ()>,
     observation_ready: Listener<ipc::Service>,
-    chunk: EntryHandleMut<ipc::Service, u64, ChunkMsg>,
+    chunk: BoardWriter<ChunkMsg>,
     chunk_ready: Notifier<ipc::Service>,
     shared: Arc<Shared>,
+    frame: (usize, usize),
     text_ids: Vec<u32>,
     last_text: [u8; MAX_INSTRUCTION_BYTES],
     last_len: usize,
     // Kept so the services live as long as the loop; declared last, dropped last.
-    _writer: Writer<ipc::Service, u64>,
     _services: Services,
     _node: Node<ipc::Service>,
 }
 
 impl<'f> InferenceLoop<'f> {
-    /// Creates the observation, chunk and chunk-ready services under `prefix` around a
-    /// loaded policy. Fails if another daemon already serves the prefix, or if the
-    /// policy's chunk is not the message's 8 × 14.
+    /// Creates (or, after a crashed daemon, reopens) the observation, chunk and event
+    /// services under the config's prefix around a loaded policy. The observation service
+    /// takes one publisher: one robot, one owner. Fails if another daemon serves the
+    /// prefix, or if the policy's chunk is not the message's 8 × 14.
     pub fn open(
-        prefix: &str,
+        cfg: &DaemonConfig,
         policy: Policy<'f>,
         tokenizer: TextTokenizer,
         shared: Arc<Shared>,
@@ -79,44 +83,22 @@ impl<'f> InferenceLoop<'f> {
                 want: CHUNK_STEPS * JOINTS,
             });
         }
-        // Termination is the caller's flag: iceoryx2's own signal check (`Node::wait`)
-        // allocates on every call.
-        let node = NodeBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(ipc)?;
+        let prefix = &cfg.prefix;
+        let node = daemon_node(prefix)?;
         let names = m2tok_client::service_names(prefix);
-        let name = |n: &str| -> Result<ServiceName, DaemonError> { n.try_into().map_err(ipc) };
+        let obs_name: ServiceName = names.observation.as_str().try_into().map_err(ipc)?;
         let obs_svc = node
-            .service_builder(&name(&names.observation)?)
+            .service_builder(&obs_name)
             .publish_subscribe::<ObservationMsg>()
+            .max_publishers(1)
             .subscriber_max_buffer_size(2)
             .open_or_create()
             .map_err(ipc)?;
-        let board = node
-            .service_builder(&name(&names.chunk)?)
-            .blackboard_creator::<u64>()
-            .max_readers(16)
-            .add::<ChunkMsg>(ENTRY_KEY, ChunkMsg::empty())
-            .create()
-            .map_err(|e| DaemonError::PrefixTaken {
-                prefix: prefix.to_string(),
-                detail: format!("{e:?}"),
-            })?;
-        let event = |n: &str| {
-            node.service_builder(&name(n)?)
-                .event()
-                .max_notifiers(32)
-                .max_listeners(32)
-                .open_or_create()
-                .map_err(ipc)
-        };
-        let ready_svc = event(&names.chunk_ready)?;
-        let obs_ready_svc = event(&names.observation_ready)?;
+        let chunk = services::board(&node, prefix, &names.chunk, ChunkMsg::empty())?;
+        let ready_svc = services::event(&node, &names.chunk_ready)?;
+        let obs_ready_svc = services::event(&node, &names.observation_ready)?;
         let observation_ready = obs_ready_svc.listener_builder().create().map_err(ipc)?;
         let observations = obs_svc.subscriber_builder().create().map_err(ipc)?;
-        let writer = board.writer_builder().create().map_err(ipc)?;
-        let chunk = writer.entry::<ChunkMsg>(&ENTRY_KEY).map_err(ipc)?;
         let chunk_ready = ready_svc.notifier_builder().create().map_err(ipc)?;
         Ok(InferenceLoop {
             policy,
@@ -126,11 +108,11 @@ impl<'f> InferenceLoop<'f> {
             chunk,
             chunk_ready,
             shared,
+            frame: (cfg.frame_width, cfg.frame_height),
             text_ids: Vec::with_capacity(1024),
             last_text: [0; MAX_INSTRUCTION_BYTES],
             last_len: usize::MAX,
-            _writer: writer,
-            _services: (obs_svc, board, ready_svc, obs_ready_svc),
+            _services: (obs_svc, ready_svc, obs_ready_svc),
             _node: node,
         })
     }
@@ -158,9 +140,13 @@ impl<'f> InferenceLoop<'f> {
 
     /// Serves the newest observation, if any (see the module doc).
     pub fn cycle(&mut self) -> Cycle {
+        let shared = self.shared.clone();
+        let stats = &shared.stats;
         let mut newest = None;
         while let Ok(Some(sample)) = self.observations.receive() {
-            newest = Some(sample);
+            if newest.replace(sample).is_some() {
+                stats.dropped_observations.fetch_add(1, Ordering::Relaxed);
+            }
         }
         let Some(sample) = newest else {
             return Cycle::Idle;
@@ -169,13 +155,23 @@ impl<'f> InferenceLoop<'f> {
         out.received_ns = monotonic_ns();
         let msg: &ObservationMsg = sample.payload();
         out.obs_seq = msg.seq;
+        out.session = msg.session;
         out.obs_capture_ns = msg.capture_ns;
-        out.error = self.run_policy(msg, &mut out);
-        let stats = &self.shared.stats;
-        if out.error != 0 {
-            stats.bad_inputs.fetch_add(1, Ordering::Relaxed);
+        out.error = if self.shared.estop.load(Ordering::Relaxed) {
+            error_code::ESTOPPED
         } else {
-            stats.steps.fetch_add(1, Ordering::Relaxed);
+            self.run_policy(msg, &mut out)
+        };
+        match out.error {
+            error_code::NONE => {
+                stats.steps.fetch_add(1, Ordering::Relaxed);
+                self.shared.model_fault.store(false, Ordering::Relaxed);
+            }
+            error_code::ESTOPPED => {}
+            error_code::MODEL_FAULT => self.shared.model_fault.store(true, Ordering::Relaxed),
+            _ => {
+                stats.bad_inputs.fetch_add(1, Ordering::Relaxed);
+            }
         }
         drop(sample);
         out.published_ns = monotonic_ns();
@@ -184,11 +180,12 @@ impl<'f> InferenceLoop<'f> {
         {
             h.actions = out.actions;
             h.obs_seq = out.obs_seq;
+            h.session = out.session;
             h.capture_ns = out.obs_capture_ns;
             h.stage_us = out.stage_us;
             h.fresh = true;
         }
-        self.chunk.update_with_copy(out);
+        self.chunk.write(out);
         // A client that went away is not the daemon's failure.
         let _ = self.chunk_ready.notify();
         Cycle::Served {
@@ -203,6 +200,10 @@ impl<'f> InferenceLoop<'f> {
         let Ok((frame, text)) = msg.validate() else {
             return error_code::BAD_MESSAGE;
         };
+        // The byte count alone would take a transposed or re-cut frame for a good one.
+        if (msg.frame_width as usize, msg.frame_height as usize) != self.frame {
+            return error_code::WRONG_FRAME_SIZE;
+        }
         let tb = text.as_bytes();
         if tb.len() != self.last_len || tb != &self.last_text[..tb.len()] {
             // A new instruction: tokenized once, here, before any policy step uses it.
@@ -221,6 +222,9 @@ impl<'f> InferenceLoop<'f> {
             qpos: &msg.qpos,
             text: &self.text_ids,
         };
+        if self.policy.check(&obs).is_err() {
+            return error_code::BAD_INPUT;
+        }
         match self.policy.step(&obs, out.actions.as_flattened_mut()) {
             Ok(rep) => {
                 let t = &rep.times;
@@ -237,7 +241,7 @@ impl<'f> InferenceLoop<'f> {
             }
             Err(_) => {
                 out.actions = [[0.0; JOINTS]; CHUNK_STEPS];
-                error_code::BAD_INPUT
+                error_code::MODEL_FAULT
             }
         }
     }

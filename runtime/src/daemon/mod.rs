@@ -7,13 +7,16 @@
 //! `SCHED_FIFO` ([`realtime`]). Neither allocates after start-up (re-tokenizing a new
 //! instruction aside); dead clients' resources are cleaned by a housekeeping thread, off
 //! both loops. A refused observation gets a chunk with its error flag set, and the daemon
-//! goes on serving.
+//! goes on serving. Each loop watches the other: if the control thread ends or panics the
+//! daemon stops with an error, and if the inference loop panics the control loop is
+//! stopped too, so no half of the daemon runs on alone.
 
 pub mod config;
 pub mod control;
 pub mod inference;
 pub mod realtime;
 pub mod schedule;
+pub mod services;
 
 use crate::robot::RobotError;
 use crate::text::TextTokenizer;
@@ -67,27 +70,24 @@ pub enum DaemonError {
     /// A loop's thread panicked.
     #[error("the {0} thread panicked")]
     Panicked(&'static str),
+    /// The control thread ended while the daemon was serving.
+    #[error("the control thread stopped while serving: {0}")]
+    ControlStopped(String),
 }
 
 fn ipc(e: impl std::fmt::Debug) -> DaemonError {
     DaemonError::Ipc(format!("{e:?}"))
 }
 
-/// Error codes in [`m2tok_client::ChunkMsg::error`].
-pub mod error_code {
-    /// The observation's layout or fields were invalid.
-    pub const BAD_MESSAGE: u32 = 1;
-    /// The policy refused the observation (NaN, out of range, wrong frame size, …).
-    pub const BAD_INPUT: u32 = 2;
-    /// The instruction could not be tokenized.
-    pub const BAD_TEXT: u32 = 3;
-}
+/// Error codes in [`m2tok_client::ChunkMsg::error`] (defined beside the messages).
+pub use m2tok_client::msg::error as error_code;
 
 /// The newest chunk, handed from the inference loop to the control loop.
 #[derive(Clone, Copy)]
 struct Handoff {
     actions: [[f32; JOINTS]; CHUNK_STEPS],
     obs_seq: u64,
+    session: u64,
     capture_ns: u64,
     stage_us: [f32; STAGES],
     fresh: bool,
@@ -99,15 +99,24 @@ struct Stats {
     steps: AtomicU64,
     bad_inputs: AtomicU64,
     deadline_misses: AtomicU64,
+    /// Observations superseded before they were served.
+    dropped_observations: AtomicU64,
     /// Chunks taken by the control loop with `d` of their actions already in the past
     /// (`d < 8`), at index `d`; index 8 counts the chunks that came too late to play.
     delays: [AtomicU64; CHUNK_STEPS + 1],
 }
 
-/// What the two loops share: the newest chunk and the counters. Made once at start.
+/// What the two loops share: the newest chunk, the counters and two flags. Made once at
+/// start.
 pub struct Shared {
     handoff: Mutex<Handoff>,
     stats: Stats,
+    /// The e-stop is latched (set by the control loop; the inference loop answers
+    /// `ESTOPPED`).
+    estop: AtomicBool,
+    /// The model failed on a valid observation (set by the inference loop, shown in
+    /// health).
+    model_fault: AtomicBool,
 }
 
 impl Shared {
@@ -117,11 +126,14 @@ impl Shared {
             handoff: Mutex::new(Handoff {
                 actions: [[0.0; JOINTS]; CHUNK_STEPS],
                 obs_seq: 0,
+                session: 0,
                 capture_ns: 0,
                 stage_us: [0.0; STAGES],
                 fresh: false,
             }),
             stats: Stats::default(),
+            estop: AtomicBool::new(false),
+            model_fault: AtomicBool::new(false),
         })
     }
 
@@ -199,8 +211,14 @@ fn control_thread_rt(cfg: &DaemonConfig) -> Result<(), DaemonError> {
 /// Runs the daemon until `stop` is set (m2tokd sets it on SIGINT/SIGTERM).
 pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
     let t0 = Instant::now();
-    let file = m2tok_weights::ModelFile::open(&cfg.model)
-        .map_err(|e| DaemonError::Model(e.to_string()))?;
+    // Refuse a live daemon's prefix before the seconds a model load takes.
+    services::claim_prefix(&cfg.prefix)?;
+    let file = if cfg.model_copy {
+        m2tok_weights::ModelFile::open_sealed_copy(&cfg.model)
+    } else {
+        m2tok_weights::ModelFile::open(&cfg.model)
+    }
+    .map_err(|e| DaemonError::Model(e.to_string()))?;
     if cfg.mlock {
         let r = file.lock_in_memory().map_err(|e| RtError::Refused {
             what: "mlock of the weights",
@@ -225,7 +243,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
 
     let t2 = Instant::now();
     // Services of a daemon that died under this prefix would block ours.
-    clean_dead_nodes();
+    services::claim_prefix(&cfg.prefix)?;
     let shared = Shared::new();
     let start_ns = monotonic_ns();
     let done = AtomicBool::new(false);
@@ -265,23 +283,37 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         if opened_rx.recv() != Ok(true) {
             return join_control(control).map(|_| ());
         }
-        let mut inference =
-            match InferenceLoop::open(&cfg.prefix, policy, tokenizer, shared.clone()) {
-                Ok(l) => l,
-                Err(e) => {
-                    done.store(true, Ordering::Relaxed);
-                    let _ = join_control(control);
-                    return Err(e);
-                }
-            };
+        // Whatever ends this scope (an error or a panic of the inference loop), the
+        // control and housekeeping threads are told to stop, or the scope would wait for
+        // them for ever.
+        struct DoneOnDrop<'a>(&'a AtomicBool);
+        impl Drop for DoneOnDrop<'_> {
+            fn drop(&mut self) {
+                self.0.store(true, Ordering::Relaxed);
+            }
+        }
+        let _done_guard = DoneOnDrop(done);
+        let mut inference = match InferenceLoop::open(cfg, policy, tokenizer, shared.clone()) {
+            Ok(l) => l,
+            Err(e) => {
+                done.store(true, Ordering::Relaxed);
+                let _ = join_control(control);
+                return Err(e);
+            }
+        };
         startup.ipc_ms = t2.elapsed().as_secs_f64() * 1e3;
         if cfg.mlock {
             apply_rt(cfg, realtime::lock_all_memory())?;
         }
         let names = m2tok_client::service_names(&cfg.prefix);
         eprintln!(
-            "m2tokd: ready in {:.1} ms (map {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}{}, int8 activations {}",
+            "m2tokd: ready in {:.1} ms ({} {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}{}, int8 activations {}",
             t0.elapsed().as_secs_f64() * 1e3,
+            if cfg.model_copy {
+                "sealed model copy"
+            } else {
+                "map"
+            },
             startup.map_ms,
             startup.policy_ms,
             startup.ipc_ms,
@@ -321,7 +353,13 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
             })
             .map_err(|e| DaemonError::Ipc(format!("spawning housekeeping: {e}")))?;
 
+        let mut control_died = false;
         while !stop.load(Ordering::Relaxed) {
+            if control.is_finished() {
+                // Nothing commands or watches the arms any more: stop serving.
+                control_died = true;
+                break;
+            }
             if inference.cycle() == inference::Cycle::Idle {
                 // Woken by a client's event; the timeout keeps `stop` checked and serves
                 // a client that publishes without notifying.
@@ -330,6 +368,13 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         }
         done.store(true, Ordering::Relaxed);
         let _ = housekeeping.join();
+        if control_died {
+            let why = match join_control(control) {
+                Ok(_) => "it returned".to_string(),
+                Err(e) => e.to_string(),
+            };
+            return Err(DaemonError::ControlStopped(why));
+        }
         let lateness = join_control(control)?;
         let (steps, bad, misses) = shared.counters();
         let h = shared.delay_histogram();
@@ -357,13 +402,27 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
     })
 }
 
-/// Removes the shared-memory resources of nodes whose process died (a client killed
-/// mid-sample), so the services keep working for the others.
-pub fn clean_dead_nodes() {
-    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
-        if let NodeState::Dead(view) = state {
-            let _ = view.try_remove_stale_resources();
+pub use m2tok_client::clean_dead_nodes;
+
+/// Installs handlers that turn a fatal memory fault (SIGBUS: a mapped file shrank under
+/// the daemon; SIGSEGV) into one log line and exit code 70 instead of a silent death.
+/// The arms then receive no further frames and hold their last target. Call once, from
+/// `main`.
+pub fn install_fatal_signal_handlers() {
+    extern "C" fn on_fatal(sig: libc::c_int) {
+        let msg: &[u8] = if sig == libc::SIGBUS {
+            b"m2tokd: fatal: SIGBUS: a mapped file shrank under the daemon (was the model file truncated? the default model_copy prevents this); the arms get no further commands and hold\n"
+        } else {
+            b"m2tokd: fatal: SIGSEGV; the arms get no further commands and hold\n"
+        };
+        // SAFETY: write and _exit are async-signal-safe.
+        unsafe {
+            libc::write(2, msg.as_ptr().cast(), msg.len());
+            libc::_exit(70);
         }
-        CallbackProgression::Continue
-    });
+    }
+    for sig in [libc::SIGBUS, libc::SIGSEGV] {
+        // SAFETY: the handler only calls async-signal-safe functions.
+        unsafe { libc::signal(sig, on_fatal as *const () as libc::sighandler_t) };
+    }
 }

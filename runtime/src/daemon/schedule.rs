@@ -76,6 +76,21 @@ impl ChunkPlayer {
         self.current.map(|c| c.obs_seq)
     }
 
+    /// Moves the next tick to `tick` if that lies ahead (time passed without ticks: their
+    /// targets are skipped, never replayed); returns how many ticks were skipped.
+    pub fn seek(&mut self, tick: u64) -> u64 {
+        let skipped = tick.saturating_sub(self.tick);
+        self.tick = self.tick.max(tick);
+        skipped
+    }
+
+    /// Forgets the playing chunks (a stall voided their timing, or a new session began);
+    /// the tick count is kept.
+    pub fn clear(&mut self) {
+        self.current = None;
+        self.previous = None;
+    }
+
     /// Offers a new chunk whose observation was captured at `capture_tick`.
     pub fn offer(
         &mut self,
@@ -103,12 +118,17 @@ impl ChunkPlayer {
     /// The target of this tick, then advances one tick; `None` once the playing chunk has
     /// run out (the caller holds).
     pub fn advance(&mut self) -> Option<Target> {
-        let t = self.tick;
-        self.tick += 1;
+        self.play_at(self.tick)
+    }
+
+    /// The target of tick `t` (a control loop that ran twice in one period plays the same
+    /// target twice); the next tick is then at least `t + 1`.
+    pub fn play_at(&mut self, t: u64) -> Option<Target> {
+        self.tick = self.tick.max(t + 1);
         let cur = self.current?;
         let new = *cur.at(t)?;
         if let (Overlap::Blend(w), Some(prev)) = (&self.overlap, &self.previous) {
-            let i = (t - self.switched_at) as usize;
+            let i = t.saturating_sub(self.switched_at) as usize;
             if let (Some(&wi), Some(old)) = (w.get(i), prev.at(t)) {
                 let mut out = [0.0; JOINTS];
                 for j in 0..JOINTS {
@@ -149,6 +169,25 @@ mod tests {
         }
         assert_eq!(p.advance(), None);
         assert_eq!(p.offer(&chunk(300.0), 3, 1), Offer::TooLate { delay: 13 });
+    }
+
+    #[test]
+    fn seek_skips_missed_ticks_and_clear_forgets() {
+        let mut p = ChunkPlayer::new(Overlap::Switch);
+        p.offer(&chunk(0.0), 1, 0);
+        assert_eq!(p.advance().unwrap()[0], 0.0);
+        // Five ticks' time passed: their targets are skipped, not played back to back.
+        assert_eq!(p.seek(6), 5);
+        assert_eq!(p.advance().unwrap()[0], 6.0);
+        assert_eq!(p.seek(3), 0, "seeking back does nothing");
+        assert_eq!(p.tick(), 7);
+        // Twice in one period: the same target, and time does not run ahead.
+        assert_eq!(p.play_at(7).unwrap()[0], 7.0);
+        assert_eq!(p.play_at(7).unwrap()[0], 7.0);
+        assert_eq!(p.tick(), 8);
+        p.clear();
+        assert_eq!((p.advance(), p.playing_seq()), (None, None));
+        assert_eq!(p.offer(&chunk(0.0), 1, 9), Offer::Taken { delay: 0 });
     }
 
     #[test]

@@ -14,15 +14,17 @@
 //! error code), `0x2A5`–`0x2A7` measured joints (same encoding as the targets), `0x2A8`
 //! measured gripper (opening, effort, status).
 //!
-//! Commands go out only after the [`SafetyFilter`]; a bus that fails (interface down, the
-//! peer gone) makes every call return [`RobotError::Bus`] and the arm holds what it last
-//! received. Sending allocates nothing.
+//! Commands go out only after the [`SafetyFilter`], which is seeded from the measured
+//! joints: an arm is never commanded before its feedback (all of `0x2A5`–`0x2A8`) has
+//! arrived, nor after it has been silent for the feedback timeout (it is re-seeded when
+//! feedback returns, since the arm may have been moved). A bus that fails (interface
+//! down, the peer gone) makes every call return [`RobotError::Bus`] and the arm holds what
+//! it last received. Sending allocates nothing.
 
 use super::ARM_DOF;
 use super::safety::{ArmLimits, HoldReason, SafetyFilter, TickOutcome};
 use socketcan::{CanFrame, CanSocket, EmbeddedFrame, Frame, Socket, StandardId};
 use std::sync::Arc;
-use std::time::Instant;
 
 /// Frame ids.
 pub mod id {
@@ -130,37 +132,56 @@ pub struct PiperFeedback {
     pub error_code: u16,
     /// Feedback frames decoded so far.
     pub frames: u64,
-    /// When the last feedback frame arrived.
-    pub last: Option<Instant>,
+    /// When the last position frame arrived, ns `CLOCK_MONOTONIC` (0: none yet).
+    pub last_ns: u64,
+    /// Which of the four position frames (J1+J2, J3+J4, J5+J6, gripper) have arrived, one
+    /// bit each.
+    pub seen: u8,
 }
 
 impl PiperFeedback {
-    /// Folds one received frame in; returns whether it was a Piper feedback frame.
-    pub fn apply(&mut self, f: &CanFrame) -> bool {
+    /// Whether every joint and the gripper have been reported at least once.
+    pub fn complete(&self) -> bool {
+        self.seen == 0b1111
+    }
+
+    /// Folds one frame received at `now_ns` in; returns whether it was Piper feedback.
+    pub fn apply(&mut self, f: &CanFrame, now_ns: u64) -> bool {
         let d = f.data();
         if d.len() < 8 {
             return false;
         }
         let i32_at = |o: usize| i32::from_be_bytes([d[o], d[o + 1], d[o + 2], d[o + 3]]);
-        match f.raw_id() as u16 {
+        let bit = match f.raw_id() as u16 {
             id::FB_12 => {
-                self.joints[..2].copy_from_slice(&[mdeg_to_rad(i32_at(0)), mdeg_to_rad(i32_at(4))])
+                self.joints[..2].copy_from_slice(&[mdeg_to_rad(i32_at(0)), mdeg_to_rad(i32_at(4))]);
+                1
             }
             id::FB_34 => {
-                self.joints[2..4].copy_from_slice(&[mdeg_to_rad(i32_at(0)), mdeg_to_rad(i32_at(4))])
+                self.joints[2..4]
+                    .copy_from_slice(&[mdeg_to_rad(i32_at(0)), mdeg_to_rad(i32_at(4))]);
+                2
             }
             id::FB_56 => {
-                self.joints[4..].copy_from_slice(&[mdeg_to_rad(i32_at(0)), mdeg_to_rad(i32_at(4))])
+                self.joints[4..].copy_from_slice(&[mdeg_to_rad(i32_at(0)), mdeg_to_rad(i32_at(4))]);
+                4
             }
-            id::FB_GRIPPER => self.gripper_mm = i32_at(0) as f32 / 1000.0,
+            id::FB_GRIPPER => {
+                self.gripper_mm = i32_at(0) as f32 / 1000.0;
+                8
+            }
             id::STATUS => {
                 self.arm_status = d[1];
                 self.error_code = u16::from_be_bytes([d[6], d[7]]);
+                0
             }
             _ => return false,
-        }
+        };
         self.frames += 1;
-        self.last = Some(Instant::now());
+        if bit != 0 {
+            self.seen |= bit;
+            self.last_ns = now_ns;
+        }
         true
     }
 }
@@ -173,22 +194,33 @@ pub struct PiperArm {
     gripper_max_mm: f32,
     effort_mnm: u16,
     feedback: PiperFeedback,
+    feedback_timeout_ns: u64,
     sent: u64,
 }
 
+/// Feedback older than this is taken for lost unless [`PiperArm::set_feedback_timeout_ns`]
+/// says otherwise, ns (the Piper reports at ~200 Hz).
+pub const FEEDBACK_TIMEOUT_NS: u64 = 500_000_000;
+
 impl PiperArm {
-    /// Opens the arm on interface `iface` (e.g. `can0`).
-    pub fn open(iface: &str, limits: ArmLimits) -> Result<Self, RobotError> {
+    /// Opens the arm on interface `iface` (e.g. `can0`) for a control loop of `period_ns`.
+    pub fn open(iface: &str, limits: ArmLimits, period_ns: u64) -> Result<Self, RobotError> {
         let sock = CanSocket::open(iface).map_err(|e| RobotError::Bus {
             iface: iface.into(),
             source: e,
         })?;
-        Self::on_socket(sock, iface, limits)
+        Self::on_socket(sock, iface, limits, period_ns)
     }
 
     /// Drives the arm through an already open socket (any `CanSocket`, including one made
-    /// from a Unix `SOCK_SEQPACKET` socketpair for tests); `name` labels errors.
-    pub fn on_socket(sock: CanSocket, name: &str, limits: ArmLimits) -> Result<Self, RobotError> {
+    /// from a Unix `SOCK_SEQPACKET` socketpair for tests) for a control loop of
+    /// `period_ns`; `name` labels errors.
+    pub fn on_socket(
+        sock: CanSocket,
+        name: &str,
+        limits: ArmLimits,
+        period_ns: u64,
+    ) -> Result<Self, RobotError> {
         limits.validate().map_err(RobotError::Config)?;
         sock.set_nonblocking(true).map_err(|e| RobotError::Bus {
             iface: name.into(),
@@ -197,12 +229,23 @@ impl PiperArm {
         Ok(PiperArm {
             sock,
             iface: name.into(),
-            filter: SafetyFilter::new(limits),
+            filter: SafetyFilter::new(limits, period_ns),
             gripper_max_mm: 70.0,
             effort_mnm: 1000,
             feedback: PiperFeedback::default(),
+            feedback_timeout_ns: FEEDBACK_TIMEOUT_NS,
             sent: 0,
         })
+    }
+
+    /// Sets how old feedback may be before the arm is no longer commanded, ns.
+    pub fn set_feedback_timeout_ns(&mut self, ns: u64) {
+        self.feedback_timeout_ns = ns;
+    }
+
+    /// The interface name (or the label given to [`PiperArm::on_socket`]).
+    pub fn name(&self) -> &str {
+        &self.iface
     }
 
     fn send(&mut self, f: &CanFrame) -> Result<(), RobotError> {
@@ -249,16 +292,24 @@ impl PiperArm {
         self.send(&frame(id::ESTOP, &[0x02, 0, 0, 0, 0, 0, 0, 0]))
     }
 
-    /// One control tick: the target passes the safety filter, and the safe target is
-    /// streamed (four frames) unless the filter holds. `late`/`stale` come from the
-    /// scheduler's deadline and observation-age checks.
+    /// One control tick at `now_ns`: seeds the filter from fresh feedback (or unseeds it
+    /// when feedback went silent), passes the target through the filter, and streams the
+    /// safe target (four frames) unless it holds. `hold` is the control loop's own reason
+    /// to hold (late, stale, stall, no chunk), if any.
     pub fn tick(
         &mut self,
         target: &[f32; ARM_DOF],
-        late: bool,
-        stale: bool,
+        hold: Option<HoldReason>,
+        now_ns: u64,
     ) -> Result<TickOutcome, RobotError> {
-        let out = self.filter.tick(target, late, stale);
+        if self.feedback_fresh(now_ns) {
+            if !self.filter.is_seeded() {
+                self.seed_from_feedback(now_ns);
+            }
+        } else {
+            self.filter.unseed();
+        }
+        let out = self.filter.tick(target, hold, now_ns);
         if let TickOutcome::Stream { target, .. } = out {
             for f in target_frames(&target, self.gripper_max_mm, self.effort_mnm) {
                 self.send(&f)?;
@@ -267,13 +318,20 @@ impl PiperArm {
         Ok(out)
     }
 
-    /// Reads every feedback frame waiting on the socket (non-blocking); returns how many
-    /// were Piper feedback.
-    pub fn poll_feedback(&mut self) -> Result<usize, RobotError> {
+    /// Whether every position has been reported and the newest report is within the
+    /// feedback timeout at `now_ns`.
+    pub fn feedback_fresh(&self, now_ns: u64) -> bool {
+        self.feedback.complete()
+            && now_ns.saturating_sub(self.feedback.last_ns) <= self.feedback_timeout_ns
+    }
+
+    /// Reads every feedback frame waiting on the socket (non-blocking), stamping them
+    /// `now_ns`; returns how many were Piper feedback.
+    pub fn poll_feedback(&mut self, now_ns: u64) -> Result<usize, RobotError> {
         let mut n = 0;
         loop {
             match self.sock.read_frame() {
-                Ok(f) => n += self.feedback.apply(&f) as usize,
+                Ok(f) => n += self.feedback.apply(&f, now_ns) as usize,
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return Ok(n),
                 Err(e) => {
                     return Err(RobotError::Bus {
@@ -285,17 +343,28 @@ impl PiperArm {
         }
     }
 
-    /// Seeds the filter from the measured joints, so the first command's step is limited.
-    pub fn seed_from_feedback(&mut self) -> bool {
-        if self.feedback.last.is_none() {
+    /// Seeds the filter from the measured joints at `now_ns`, so the first command's step
+    /// is speed-limited from where the arm is; false if feedback is incomplete.
+    /// [`PiperArm::tick`] does this by itself when fresh feedback arrives.
+    pub fn seed_from_feedback(&mut self, now_ns: u64) -> bool {
+        if !self.feedback.complete() {
             return false;
         }
         let f = &self.feedback;
         let mut m = [0.0f32; ARM_DOF];
         m[..6].copy_from_slice(&f.joints);
         m[6] = f.gripper_mm / self.gripper_max_mm;
-        self.filter.seed(&m);
-        true
+        self.filter.seed(&m, now_ns)
+    }
+
+    /// Whether the filter knows where the arm is (seeded from feedback).
+    pub fn is_seeded(&self) -> bool {
+        self.filter.is_seeded()
+    }
+
+    /// Whether the e-stop is latched.
+    pub fn is_estopped(&self) -> bool {
+        self.filter.is_estopped()
     }
 
     /// The last decoded feedback.
@@ -308,12 +377,12 @@ impl PiperArm {
         self.sent
     }
 
-    /// Why the filter would hold now with no new target (none accepted yet, or e-stop).
+    /// Why the filter would hold now with no new target (position unknown, or e-stop).
     pub fn idle_reason(&self) -> Option<HoldReason> {
         if self.filter.is_estopped() {
             Some(HoldReason::EStop)
-        } else if self.filter.last().is_none() {
-            Some(HoldReason::NoTarget)
+        } else if !self.filter.is_seeded() {
+            Some(HoldReason::NoFeedback)
         } else {
             None
         }

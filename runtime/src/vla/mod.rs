@@ -449,7 +449,10 @@ impl<'a> Policy<'a> {
         self.compute.int8.is_some()
     }
 
-    fn check(&self, obs: &Observation<'_>) -> Result<()> {
+    /// Checks an observation without running the model: joint count, finite joints within
+    /// `joint_abs_max`, frame and instruction sizes. [`Policy::step`] runs it first; a daemon
+    /// runs it alone to tell the client's bad input from a fault of the model.
+    pub fn check(&self, obs: &Observation<'_>) -> Result<()> {
         let want = ARMS * self.m2tok.config().action_dim;
         if obs.qpos.len() != want {
             return Err(RuntimeError::WrongSize {
