@@ -97,9 +97,9 @@ fn ipc(e: impl std::fmt::Debug) -> ClientError {
     ClientError::Ipc(format!("{e:?}"))
 }
 
-/// A connection to the daemon: the robot's owner, or a reader only
-/// ([`Client::connect_reader`]).
-pub struct Client {
+/// The iceoryx2 ports of one connection; dropped as a whole when the daemon is gone, so
+/// that a restarted daemon can make its services anew.
+struct Ports {
     observations: Option<Publisher<ipc::Service, ObservationMsg, ()>>,
     observation_ready: Notifier<ipc::Service>,
     command: Notifier<ipc::Service>,
@@ -110,9 +110,24 @@ pub struct Client {
     // readers themselves registered.
     _readers: (Reader<ipc::Service, u64>, Reader<ipc::Service, u64>),
     _node: Node<ipc::Service>,
+}
+
+/// A connection to the daemon: the robot's owner, or a reader only
+/// ([`Client::connect_reader`]).
+///
+/// When the daemon's heartbeat stops (it died or stalled past [`daemon_timeout_ns`]),
+/// calls fail with [`ClientError::DaemonGone`] and the connection lets go of the dead
+/// daemon's services; later calls reconnect by themselves once a daemon serves the
+/// prefix again (the same session goes on), so a restarted daemon serves clients that
+/// stayed up.
+pub struct Client {
+    ports: Option<Ports>,
+    prefix: String,
+    owner: bool,
     latest: Option<ChunkMsg>,
     seq: u64,
     session: u64,
+    last_attempt_ns: u64,
 }
 
 /// A non-zero id unique to this connection (process id and clock mixed by splitmix64).
@@ -159,15 +174,29 @@ impl Client {
     /// fails with [`ClientError::DaemonAbsent`] when no daemon has created the services
     /// and with [`ClientError::OwnerTaken`] when another live client owns the robot.
     pub fn connect(prefix: &str) -> Result<Self, ClientError> {
-        Self::open(prefix, true)
+        Self::new(prefix, true)
     }
 
     /// Connects to read chunks and health, and to send commands (an e-stop button, a
     /// monitor), without owning the robot: [`Client::send_observation`] is refused.
     pub fn connect_reader(prefix: &str) -> Result<Self, ClientError> {
-        Self::open(prefix, false)
+        Self::new(prefix, false)
     }
 
+    fn new(prefix: &str, owner: bool) -> Result<Self, ClientError> {
+        Ok(Client {
+            ports: Some(Ports::open(prefix, owner)?),
+            prefix: prefix.to_string(),
+            owner,
+            latest: None,
+            seq: 0,
+            session: new_session(),
+            last_attempt_ns: 0,
+        })
+    }
+}
+
+impl Ports {
     fn open(prefix: &str, owner: bool) -> Result<Self, ClientError> {
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
         let names = service_names(prefix);
@@ -229,7 +258,7 @@ impl Client {
         } else {
             None
         };
-        Ok(Client {
+        Ok(Ports {
             observations,
             observation_ready,
             command,
@@ -238,41 +267,74 @@ impl Client {
             health,
             _readers: (chunk_reader, health_reader),
             _node: node,
-            latest: None,
-            seq: 0,
-            session: new_session(),
         })
     }
+}
 
+impl Ports {
+    /// The newest health record, or `None` before the daemon's first tick.
+    fn health(&self) -> Result<Option<HealthMsg>, ClientError> {
+        let h = *self.health.get();
+        if h.heartbeat == 0 && h.now_ns == 0 {
+            return Ok(None);
+        }
+        h.header.check(Kind::Health, HealthMsg::SIZE)?;
+        Ok(Some(h))
+    }
+
+    /// `Err(DaemonGone)` if the newest health record is older than its bound.
+    fn check_alive(&self) -> Result<Option<HealthMsg>, ClientError> {
+        let Some(h) = self.health()? else {
+            return Ok(None);
+        };
+        let age = monotonic_ns().saturating_sub(h.now_ns);
+        let bound = daemon_timeout_ns(h.period_ns);
+        if age > bound {
+            return Err(ClientError::DaemonGone {
+                age_ms: age as f64 / 1e6,
+                bound_ms: bound as f64 / 1e6,
+            });
+        }
+        Ok(Some(h))
+    }
+
+    fn command(&self, id: usize) -> Result<(), ClientError> {
+        self.command
+            .notify_with_custom_event_id(EventId::new(id))
+            .map(|_| ())
+            .map_err(ipc)
+    }
+}
+
+/// The shortest time between two reconnection attempts, ns.
+const RECONNECT_EVERY_NS: u64 = 50_000_000;
+
+impl Client {
     /// This connection's session id (chunks carry it back).
     pub fn session(&self) -> u64 {
         self.session
     }
 
     /// Asks the daemon to latch its e-stop (every arm gets its e-stop frame and holds).
-    pub fn estop(&self) -> Result<(), ClientError> {
-        self.command
-            .notify_with_custom_event_id(EventId::new(command::ESTOP))
-            .map(|_| ())
-            .map_err(ipc)
+    pub fn estop(&mut self) -> Result<(), ClientError> {
+        self.ports()?.command(command::ESTOP)
     }
 
     /// Asks the daemon to clear its e-stop (an operator's decision).
-    pub fn reset_estop(&self) -> Result<(), ClientError> {
-        self.command
-            .notify_with_custom_event_id(EventId::new(command::RESET_ESTOP))
-            .map(|_| ())
-            .map_err(ipc)
+    pub fn reset_estop(&mut self) -> Result<(), ClientError> {
+        self.ports()?.command(command::RESET_ESTOP)
     }
 
     /// Loans a sample, lets `fill` write the observation in place (the header, sequence
-    /// number and capture time are set here; `fill` sets frame size, joints, instruction
-    /// and frame bytes), and publishes it. Returns its sequence number.
+    /// number, session and capture time are set here; `fill` sets frame size, joints,
+    /// instruction and frame bytes), and publishes it. Returns its sequence number.
     pub fn send_observation(
         &mut self,
         fill: impl FnOnce(&mut ObservationMsg),
     ) -> Result<u64, ClientError> {
-        let publisher = self.observations.as_ref().ok_or_else(|| {
+        let (seq, session) = (self.seq + 1, self.session);
+        let ports = self.ports()?;
+        let publisher = ports.observations.as_ref().ok_or_else(|| {
             ClientError::Ipc("a reader connection cannot send observations".into())
         })?;
         let mut sample = publisher.loan_uninit().map_err(ipc)?;
@@ -282,31 +344,32 @@ impl Client {
             std::ptr::write_bytes(sample.payload_mut().as_mut_ptr(), 0, 1);
             sample.assume_init()
         };
-        self.seq += 1;
         let msg = sample.payload_mut();
         msg.header = Header::new(Kind::Observation, ObservationMsg::SIZE);
-        msg.seq = self.seq;
-        msg.session = self.session;
+        msg.seq = seq;
+        msg.session = session;
         msg.capture_ns = monotonic_ns();
         fill(msg);
         msg.header = Header::new(Kind::Observation, ObservationMsg::SIZE);
-        msg.seq = self.seq;
-        msg.session = self.session;
+        msg.seq = seq;
+        msg.session = session;
         sample.send().map_err(ipc)?;
         // The sample is delivered; the event only wakes the daemon sooner than its poll.
-        let _ = self.observation_ready.notify();
-        Ok(self.seq)
+        let _ = ports.observation_ready.notify();
+        self.seq = seq;
+        Ok(seq)
     }
 
     /// The newest chunk the daemon has written for this session (an owner's) or for any
     /// session (a reader's), or `None` before the first one.
     pub fn latest_chunk(&mut self) -> Result<Option<ChunkMsg>, ClientError> {
-        let c = *self.chunk.get();
+        let (owner, session) = (self.owner, self.session);
+        let c = *self.ports()?.chunk.get();
         if c.published_ns == 0 {
             return Ok(self.latest);
         }
         c.header.check(Kind::Chunk, ChunkMsg::SIZE)?;
-        if self.observations.is_some() && c.session != self.session {
+        if owner && c.session != session {
             return Ok(self.latest);
         }
         if self
@@ -334,7 +397,8 @@ impl Client {
             }
             self.check_alive()?;
             // The cap bounds the wait should a notification be lost with a dying daemon.
-            self.chunk_ready
+            self.ports()?
+                .chunk_ready
                 .timed_wait(|_| {}, left.min(Duration::from_millis(10)))
                 .map_err(ipc)?;
         }
@@ -342,30 +406,40 @@ impl Client {
 
     /// Fails with [`ClientError::DaemonGone`] when the newest health record is older than
     /// [`daemon_timeout_ns`] of its control period (10 periods, at least 200 ms): the
-    /// daemon died or stalled. Before the first record it succeeds.
-    pub fn check_alive(&self) -> Result<(), ClientError> {
-        let Some(h) = self.health()? else {
-            return Ok(());
-        };
-        let age = monotonic_ns().saturating_sub(h.now_ns);
-        let bound = daemon_timeout_ns(h.period_ns);
-        if age > bound {
-            return Err(ClientError::DaemonGone {
-                age_ms: age as f64 / 1e6,
-                bound_ms: bound as f64 / 1e6,
-            });
-        }
-        Ok(())
+    /// daemon died or stalled. The connection then lets go of the daemon's services and
+    /// the next call tries to reconnect. Before the first record it succeeds.
+    pub fn check_alive(&mut self) -> Result<(), ClientError> {
+        self.health().map(|_| ())
     }
 
     /// The daemon's newest health record (state, heartbeat, counters, last stage times),
-    /// or `None` before its control loop's first tick.
-    pub fn health(&self) -> Result<Option<HealthMsg>, ClientError> {
-        let h = *self.health.get();
-        if h.heartbeat == 0 && h.now_ns == 0 {
-            return Ok(None);
+    /// or `None` before its control loop's first tick; [`ClientError::DaemonGone`] when it
+    /// is too old (see [`Client::check_alive`]).
+    pub fn health(&mut self) -> Result<Option<HealthMsg>, ClientError> {
+        let r = self.ports()?.check_alive();
+        if let Err(ClientError::DaemonGone { .. }) = r {
+            // Holding a dead daemon's boards would keep a restarted one from making them.
+            self.ports = None;
         }
-        h.header.check(Kind::Health, HealthMsg::SIZE)?;
-        Ok(Some(h))
+        r
+    }
+
+    /// The ports, reconnecting first (at most every 50 ms) if the daemon was gone. A
+    /// reconnection is kept only if a live daemon writes health there: a dead daemon's
+    /// services linger while any client holds them.
+    fn ports(&mut self) -> Result<&Ports, ClientError> {
+        if self.ports.is_none() {
+            let now = monotonic_ns();
+            if now.saturating_sub(self.last_attempt_ns) < RECONNECT_EVERY_NS {
+                return Err(ClientError::DaemonAbsent(self.prefix.clone()));
+            }
+            self.last_attempt_ns = now;
+            let p = Ports::open(&self.prefix, self.owner)?;
+            p.check_alive()?;
+            self.ports = Some(p);
+        }
+        self.ports
+            .as_ref()
+            .ok_or_else(|| ClientError::DaemonAbsent(self.prefix.clone()))
     }
 }

@@ -87,6 +87,9 @@ pub struct ControlLoop {
     playing_capture_ns: u64,
     playing_session: u64,
     estop: bool,
+    /// An arm's bus failed on the last tick: every arm holds (one arm of a bimanual task
+    /// must not go on alone).
+    bus_fault: bool,
     counters: Counters,
     last_stage: [f32; STAGES],
     hold_target: [f32; JOINTS],
@@ -205,6 +208,7 @@ impl ControlLoop {
             playing_capture_ns: 0,
             playing_session: 0,
             estop: false,
+            bus_fault: false,
             counters: Counters::default(),
             last_stage: [0.0; STAGES],
             hold_target: [0.0; JOINTS],
@@ -310,6 +314,8 @@ impl ControlLoop {
         let late = now_ns.saturating_sub(self.playing_capture_ns) > self.deadline_ns;
         let reason = if self.stalled {
             Some(HoldReason::Stall)
+        } else if self.bus_fault {
+            Some(HoldReason::Bus)
         } else if self.stale {
             Some(HoldReason::Stale)
         } else if played.is_none() {
@@ -343,6 +349,7 @@ impl ControlLoop {
         if bus_fault {
             holds |= hold::BUS;
         }
+        self.bus_fault = bus_fault;
         let stats = &self.shared.stats;
         let faults = if self.stalled { fault::STALL } else { 0 }
             | if self.shared.model_fault.load(Ordering::Relaxed) {

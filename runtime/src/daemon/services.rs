@@ -9,12 +9,14 @@
 
 use super::{DaemonError, ipc};
 use iceoryx2::node::NodeView;
+use iceoryx2::port::writer::EntryHandleMutError;
 use iceoryx2::port::writer::{EntryHandleMut, Writer};
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::blackboard::BlackboardCreateError;
 use iceoryx2::service::port_factory::{blackboard, event};
 use m2tok_client::ENTRY_KEY;
 use std::fmt::Debug;
+use std::time::{Duration, Instant};
 
 /// The node name every daemon node for `prefix` carries.
 pub fn node_name(prefix: &str) -> String {
@@ -72,9 +74,16 @@ impl<T: Copy + ZeroCopySend + Debug + 'static> BoardWriter<T> {
     }
 }
 
-/// Creates the blackboard `name` with one entry of `initial`, or opens it where a dead
-/// daemon left it to attached clients; a live writer on it means another daemon
-/// ([`DaemonError::PrefixTaken`]).
+/// How long a restarted daemon waits for a dead daemon's clients to let go of its
+/// boards.
+pub const BOARD_RELEASE_WAIT: Duration = Duration::from_secs(10);
+
+/// Creates the blackboard `name` with one entry of `initial`. Where a dead daemon's
+/// board lingers because clients still hold it, its entry cannot get a new writer
+/// (iceoryx2 0.10 does not release a dead writer's entry): the daemon lets go of it and
+/// retries until those clients, which see the daemon gone within their heartbeat bound,
+/// have let go too ([`BOARD_RELEASE_WAIT`] at most). A live writer on it means another
+/// daemon ([`DaemonError::PrefixTaken`]).
 pub fn board<T: Copy + ZeroCopySend + Debug + 'static>(
     node: &Node<ipc::Service>,
     prefix: &str,
@@ -82,37 +91,78 @@ pub fn board<T: Copy + ZeroCopySend + Debug + 'static>(
     initial: T,
 ) -> Result<BoardWriter<T>, DaemonError> {
     let sname: ServiceName = name.try_into().map_err(ipc)?;
-    let created = node
-        .service_builder(&sname)
-        .blackboard_creator::<u64>()
-        .max_readers(16)
-        .add::<T>(ENTRY_KEY, initial)
-        .create();
-    let board = match created {
-        Ok(b) => b,
-        Err(BlackboardCreateError::AlreadyExists) => node
+    let t0 = Instant::now();
+    let mut said = false;
+    loop {
+        let created = node
             .service_builder(&sname)
-            .blackboard_opener::<u64>()
-            .open()
-            .map_err(|e| DaemonError::Ipc(format!("reopening {name}: {e:?}")))?,
-        Err(e) => return Err(DaemonError::Ipc(format!("creating {name}: {e:?}"))),
-    };
-    let writer = board
-        .writer_builder()
-        .create()
-        .map_err(|e| DaemonError::PrefixTaken {
-            prefix: prefix.to_string(),
-            detail: format!("{name} has a live writer ({e:?})"),
-        })?;
-    let entry = writer
-        .entry::<T>(&ENTRY_KEY)
-        .map_err(|e| DaemonError::Ipc(format!("{name}: entry of another type? ({e:?})")))?;
-    entry.update_with_copy(initial);
-    Ok(BoardWriter {
-        entry,
-        _writer: writer,
-        _board: board,
-    })
+            .blackboard_creator::<u64>()
+            .max_readers(16)
+            .add::<T>(ENTRY_KEY, initial)
+            .create();
+        let board = match created {
+            Ok(b) => b,
+            Err(BlackboardCreateError::AlreadyExists) => {
+                match node
+                    .service_builder(&sname)
+                    .blackboard_opener::<u64>()
+                    .open()
+                {
+                    Ok(b) => b,
+                    // Gone between the two calls: create it on the next round.
+                    Err(_) => {
+                        std::thread::sleep(Duration::from_millis(5));
+                        continue;
+                    }
+                }
+            }
+            Err(e) => return Err(DaemonError::Ipc(format!("creating {name}: {e:?}"))),
+        };
+        let writer = board
+            .writer_builder()
+            .create()
+            .map_err(|e| DaemonError::PrefixTaken {
+                prefix: prefix.to_string(),
+                detail: format!("{name} has a live writer ({e:?})"),
+            })?;
+        match writer.entry::<T>(&ENTRY_KEY) {
+            Ok(entry) => {
+                entry.update_with_copy(initial);
+                if said {
+                    eprintln!(
+                        "m2tokd: {name}: released after {:.1} s",
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
+                return Ok(BoardWriter {
+                    entry,
+                    _writer: writer,
+                    _board: board,
+                });
+            }
+            Err(EntryHandleMutError::HandleAlreadyExists) => {
+                drop((writer, board));
+                if t0.elapsed() > BOARD_RELEASE_WAIT {
+                    return Err(DaemonError::Ipc(format!(
+                        "{name}: a dead daemon's board is still held by clients after {BOARD_RELEASE_WAIT:?}"
+                    )));
+                }
+                if !said {
+                    eprintln!(
+                        "m2tokd: {name}: a dead daemon's board is held by its clients; waiting for them to let go"
+                    );
+                    said = true;
+                }
+                m2tok_client::clean_dead_nodes();
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(e) => {
+                return Err(DaemonError::Ipc(format!(
+                    "{name}: entry of another type? ({e:?})"
+                )));
+            }
+        }
+    }
 }
 
 /// Opens or creates the event service `name`.
