@@ -23,17 +23,27 @@ from pathlib import Path
 
 import numpy as np
 
-from client.m2tok_client import ChunkMsg, Client, DaemonAbsent, Header, HealthMsg, ObservationMsg, connect
+import client.m2tok_client as mc
+from client.m2tok_client import (ChunkMsg, Client, DaemonAbsent, Header, HealthMsg, ObservationMsg, OwnerTaken,
+                                 connect)
 
 
 def check_layout(bin_dir):
-    rows = [json.loads(x) for x in subprocess.run([str(bin_dir / "m2tok-layout")], capture_output=True, text=True,
-                                                   check=True).stdout.splitlines()]
+    lines = [json.loads(x) for x in subprocess.run([str(bin_dir / "m2tok-layout")], capture_output=True, text=True,
+                                                    check=True).stdout.splitlines()]
+    rows = [r for r in lines if "field" in r]
+    consts = [r for r in lines if "const" in r]
     types = {"ObservationMsg": ObservationMsg, "ChunkMsg": ChunkMsg, "HealthMsg": HealthMsg, "Header": Header}
+    # Every field on both sides: none missing from the Rust list, none extra in the mirror.
+    rust_fields = {r["field"] for r in rows if "." in r["field"]}
+    py_fields = {f"{t}.{f[0]}" for t, c in types.items() if t != "Header" for f in c._fields_}
+    assert rust_fields == py_fields, f"fields differ: Rust only {rust_fields - py_fields}, Python only {py_fields - rust_fields}"
+    assert len(rust_fields) >= 30, f"only {len(rust_fields)} fields listed"
     n = 0
     for r in rows:
         name = r["field"]
         if name == "version":
+            assert r["offset"] == mc.LAYOUT_VERSION, f"layout version {r['offset']} vs {mc.LAYOUT_VERSION}"
             continue
         if "." not in name:
             assert ctypes.sizeof(types[name]) == r["size"], f"{name}: size {ctypes.sizeof(types[name])} vs {r['size']}"
@@ -42,16 +52,22 @@ def check_layout(bin_dir):
             field = getattr(types[t], f)
             assert (field.offset, field.size) == (r["offset"], r["size"]), f"{name}: {field.offset}/{field.size} vs {r}"
         n += 1
-    print(f"layout: {n} fields and sizes equal to the Rust messages")
+    for c in consts:
+        group, key = c["const"].split(".")
+        got = mc.daemon_timeout_ns(int(key)) if group == "DAEMON_TIMEOUT_NS" else getattr(mc, group)[key]
+        assert got == c["value"], f"{c['const']}: Python {got} vs Rust {c['value']}"
+    assert len(consts) >= 24, f"only {len(consts)} constants"
+    print(f"layout: {n} fields and sizes and {len(consts)} protocol constants equal to the Rust side")
 
 
 DEAD_CLIENT = """
 import os, sys
 sys.path.insert(0, {tools!r})
 from client.m2tok_client import Client
-c = Client({prefix!r})
+from client.m2tok_client import connect
+c = connect({prefix!r}, timeout=10)
 s = c.obs_pub.loan_uninit()   # holds a sample, never sends it
-os._exit(1)
+os._exit(7)                   # a distinct code: not any Python exception's 1
 """
 
 
@@ -111,16 +127,31 @@ def main():
         assert client.wait_chunk(seq, timeout=30).error == 0
         print("python client: NaN joints answered with an error chunk; serving goes on")
 
+        # One robot, one owner: a second client is refused; a reader is not.
+        try:
+            Client(prefix)
+            raise AssertionError("a second owner was let in")
+        except OwnerTaken:
+            pass
+        reader = Client(prefix, owner=False)
+        print("python client: a second owner refused with OwnerTaken; a reader connects")
+
+        # The owner hands over to a client that dies holding a loaned sample; its slot and
+        # shared memory are reclaimed, and the next owner is served.
+        client = None
         tools = str(Path(__file__).resolve().parent.parent)
         dead = subprocess.run([sys.executable, "-c", DEAD_CLIENT.format(tools=tools, prefix=prefix)])
-        assert dead.returncode == 1
+        assert dead.returncode == 7, f"the dying client exited {dead.returncode}"
+        client = connect(prefix, timeout=10)
         seq = client.send_observation(frame, qpos, text)
-        assert client.wait_chunk(seq, timeout=30).error == 0
-        print("python client: a client that died holding a sample did not stop the daemon")
+        c = client.wait_chunk(seq, timeout=30)
+        assert c.error == 0 and c.session == client.session and seq == 1, (c.error, c.session, seq)
+        print("python client: a client that died holding a sample did not stop the daemon; its slot was reclaimed")
         time.sleep(0.1)  # health is written every control tick (20 ms)
-        h = client.health()
+        h = reader.health()
         assert h is not None and h.heartbeat > 0 and h.steps >= 3 and h.bad_inputs >= 1, \
             (h.heartbeat, h.steps, h.bad_inputs)
+        assert h.state == mc.STATE["RUNNING"] or h.hold_reasons & mc.HOLD["NO_CHUNK"], (h.state, h.hold_reasons)
         print(f"python client: health read (heartbeat {h.heartbeat}, {h.steps} steps, {h.bad_inputs} refused)")
 
         # IPC overhead: observation publish → daemon receive, and chunk publish → our receive.

@@ -354,7 +354,8 @@ impl PiperArm {
         let mut m = [0.0f32; ARM_DOF];
         m[..6].copy_from_slice(&f.joints);
         m[6] = f.gripper_mm / self.gripper_max_mm;
-        self.filter.seed(&m, now_ns)
+        // The arm was there when it said so: travel is allowed from that moment.
+        self.filter.seed(&m, f.last_ns.min(now_ns))
     }
 
     /// Whether the filter knows where the arm is (seeded from feedback).
