@@ -87,9 +87,11 @@ fn child_client() {
         }
     };
     println!("session {}", c.session());
-    let obs = observation(7, 0);
+    let obs = [observation(7, 0), observation(8, 0)];
+    let t0 = Instant::now();
     loop {
-        if let Ok(seq) = c.send_observation(|m| fill(m, &obs.0, &obs.1)) {
+        let o = &obs[which(t0)];
+        if let Ok(seq) = c.send_observation(|m| fill(m, &o.0, &o.1)) {
             let _ = c.wait_chunk(seq, Duration::from_secs(2));
         } else {
             std::thread::sleep(Duration::from_millis(10));
@@ -97,14 +99,17 @@ fn child_client() {
     }
 }
 
+/// Which of two observations to send: they alternate every 0.4 s, so the policy's targets
+/// keep the arms moving (at the speed limit) instead of settling.
+fn which(t0: Instant) -> usize {
+    (t0.elapsed().as_millis() / 400 % 2) as usize
+}
+
 fn fill(m: &mut ObservationMsg, frame: &[u8], qpos: &[f32]) {
     let text = "transfer the cube";
     m.frame_width = FRAME.0 as u32;
     m.frame_height = FRAME.1 as u32;
-    // Joints near home, so observations stay in range whatever the tiny model does.
-    for (d, s) in m.qpos.iter_mut().zip(qpos) {
-        *d = s * 0.1;
-    }
+    m.qpos.copy_from_slice(qpos);
     m.instruction[..text.len()].copy_from_slice(text.as_bytes());
     m.instruction_len = text.len() as u32;
     m.frame[..frame.len()].copy_from_slice(frame);
@@ -370,10 +375,12 @@ impl Driver {
         let (stop2, errors2, prefix) = (stop.clone(), errors.clone(), prefix.to_string());
         let thread = std::thread::spawn(move || {
             let mut c = Client::connect(&prefix).expect("the driver owns the robot");
-            let obs = observation(3, 0);
+            let obs = [observation(3, 0), observation(4, 0)];
+            let t0 = Instant::now();
             while !stop2.load(Ordering::Relaxed) {
+                let o = &obs[which(t0)];
                 let r = c
-                    .send_observation(|m| fill(m, &obs.0, &obs.1))
+                    .send_observation(|m| fill(m, &o.0, &o.1))
                     .and_then(|seq| c.wait_chunk(seq, Duration::from_secs(2)));
                 match r {
                     Ok(ch) if ch.error == error::NONE => {}
