@@ -842,6 +842,100 @@ fn fault_injection_suite() {
         assert!(no_panic(&text), "{text}");
     }
 
+    // 4b. Without the sealed copy: weights overwritten in place are a model fault (not the
+    // client's bad input), and a truncation is one log line and exit code 70, not a
+    // silent SIGBUS.
+    {
+        let ((l, r), (left, right)) = arms();
+        let mapped = dir.join("model-mapped.gguf");
+        std::fs::copy(&model, &mapped).unwrap();
+        let cfg = config(r#", "model_copy": false"#);
+        let text = std::fs::read_to_string(&cfg)
+            .unwrap()
+            .replace(model.to_str().unwrap(), mapped.to_str().unwrap());
+        std::fs::write(&cfg, text).unwrap();
+        let d = Daemon::start(&cfg, &[&l, &r], log("mapped"));
+        drop((l, r));
+        let mut reader = wait_ready(&prefix);
+        let driver = Driver::start(&prefix);
+        until(&mut reader, "running", limit, running);
+        std::thread::sleep(Duration::from_millis(300));
+        // NaN over the second half of the file: the tensor data, not the parsed header.
+        let len = std::fs::metadata(&mapped).unwrap().len();
+        {
+            use std::io::{Seek, SeekFrom, Write};
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .open(&mapped)
+                .unwrap();
+            f.seek(SeekFrom::Start(len / 2)).unwrap();
+            f.write_all(&vec![0xFF; (len - len / 2) as usize]).unwrap();
+        }
+        let t_bad = monotonic_ns();
+        until(&mut reader, "model fault", limit, |h| {
+            h.faults & fault::MODEL != 0
+        });
+        let to_fault = since_ms(t_bad);
+        until(&mut reader, "hold", limit, |h| h.state != state::RUNNING);
+        let to_hold = since_ms(t_bad);
+        let errs = driver.errors();
+        assert!(
+            errs.iter()
+                .any(|e| e == &format!("chunk error {}", error::MODEL_FAULT)),
+            "{errs:?}"
+        );
+        assert!(
+            !errs
+                .iter()
+                .any(|e| e == &format!("chunk error {}", error::BAD_INPUT))
+        );
+        let (speed, targets) = measure(&[&left, &right], t_bad - 500_000_000);
+        rows.push(Row {
+            scenario: "weights overwritten in place (model_copy off)",
+            speed,
+            targets,
+            hold: format!(
+                "FAULTED (MODEL) {to_fault:.0} ms after; arms hold {to_hold:.0} ms after"
+            ),
+            outcome: "chunks carry MODEL_FAULT, not BAD_INPUT".into(),
+            panics: false,
+        });
+        // Now truncate it under the running daemon.
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&mapped)
+            .unwrap()
+            .set_len(4096)
+            .unwrap();
+        let mut d = d;
+        let t = Instant::now();
+        let code = loop {
+            if let Some(st) = d.child.try_wait().unwrap() {
+                break st.code();
+            }
+            if t.elapsed() > Duration::from_secs(5) {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        drop(driver);
+        let text = if code.is_none() {
+            d.stop().1
+        } else {
+            std::fs::read_to_string(&d.log).unwrap_or_default()
+        };
+        assert_eq!(code, Some(70), "{text}");
+        assert!(text.contains("SIGBUS") && no_panic(&text), "{text}");
+        rows.push(Row {
+            scenario: "model truncated (model_copy off)",
+            speed: 0.0,
+            targets: 0,
+            hold: "no frame after the fault (the arms hold their last target)".into(),
+            outcome: "one log line naming SIGBUS and the model file, exit code 70".into(),
+            panics: false,
+        });
+    }
+
     // 5. The left arm's CAN bus goes away.
     {
         let ((l, r), (left, right)) = arms();
