@@ -320,6 +320,16 @@ impl Daemon {
     }
 }
 
+impl Drop for Daemon {
+    /// A failed assertion must not leave a daemon running after the test.
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 /// Waits until the daemon serving `prefix` writes health; returns a reader connection.
 fn wait_ready(prefix: &str) -> Client {
     let t = Instant::now();
