@@ -313,6 +313,13 @@ impl Daemon {
         (code, std::fs::read_to_string(&self.log).unwrap_or_default())
     }
 
+    /// [`Daemon::stop`], asserting exit code 0 and no panic in its log.
+    fn stop_clean(self) {
+        let (code, text) = self.stop();
+        assert_eq!(code, Some(0), "daemon exit: {text}");
+        assert!(no_panic(&text), "{text}");
+    }
+
     fn kill(mut self) -> String {
         let _ = self.child.kill();
         let _ = self.child.wait();
@@ -513,7 +520,7 @@ fn fault_injection_suite() {
     let dir = temp_dir("faults");
     let model = tiny_vla(&dir, "f32", &[]);
     let prefix = format!("m2tok-faults-{}", std::process::id());
-    let config = |extra: &str| -> PathBuf {
+    let config = |model: &Path, extra: &str| -> PathBuf {
         let p = dir.join(format!("cfg-{}.json", monotonic_ns()));
         std::fs::write(
             &p,
@@ -544,7 +551,7 @@ fn fault_injection_suite() {
     // 1. Baseline and stalls of the whole process (SIGSTOP 1 s, then 0.3 s).
     {
         let ((l, r), (left, right)) = arms();
-        let cfg = config("");
+        let cfg = config(&model, "");
         let d = Daemon::start(&cfg, &[&l, &r], log("stall"));
         drop((l, r));
         let mut reader = wait_ready(&prefix);
@@ -665,9 +672,7 @@ fn fault_injection_suite() {
             panics: false,
         });
         drop(driver);
-        let (code, text) = d.stop();
-        assert_eq!(code, Some(0), "daemon exit: {text}");
-        assert!(no_panic(&text), "{text}");
+        d.stop_clean();
         let all = left.targets_since(0);
         assert!(
             max_speed(&all) <= MAX_SPEED * 1.05,
@@ -680,7 +685,7 @@ fn fault_injection_suite() {
     // 2. Clients: one killed and restarted, two at once.
     {
         let ((l, r), (left, right)) = arms();
-        let d = Daemon::start(&config(""), &[&l, &r], log("clients"));
+        let d = Daemon::start(&config(&model, ""), &[&l, &r], log("clients"));
         drop((l, r));
         let mut reader = wait_ready(&prefix);
         let mut c1 = spawn_child(
@@ -747,16 +752,14 @@ fn fault_injection_suite() {
         });
         let _ = c3.kill();
         let _ = c3.wait();
-        let (code, text) = d.stop();
-        assert_eq!(code, Some(0), "{text}");
-        assert!(no_panic(&text), "{text}");
+        d.stop_clean();
         drop((left, right));
     }
 
     // 3. The daemon killed with a client attached, then restarted.
     {
         let ((l, r), (left, right)) = arms();
-        let cfg = config("");
+        let cfg = config(&model, "");
         let d = Daemon::start(&cfg, &[&l, &r], log("kill1"));
         let mut reader = wait_ready(&prefix);
         let driver = Driver::start(&prefix);
@@ -800,9 +803,7 @@ fn fault_injection_suite() {
             panics: false,
         });
         drop(driver);
-        let (code, text) = d.stop();
-        assert_eq!(code, Some(0), "{text}");
-        assert!(no_panic(&text), "{text}");
+        d.stop_clean();
     }
 
     // 4. The model file truncated, then overwritten, under a running daemon.
@@ -810,12 +811,7 @@ fn fault_injection_suite() {
         let ((l, r), (left, _right)) = arms();
         let copy = dir.join("model-live.gguf");
         std::fs::copy(&model, &copy).unwrap();
-        let cfg = config("").to_str().unwrap().to_string();
-        let cfg_text = std::fs::read_to_string(&cfg)
-            .unwrap()
-            .replace(model.to_str().unwrap(), copy.to_str().unwrap());
-        std::fs::write(&cfg, cfg_text).unwrap();
-        let d = Daemon::start(Path::new(&cfg), &[&l, &r], log("truncate"));
+        let d = Daemon::start(&config(&copy, ""), &[&l, &r], log("truncate"));
         drop((l, r));
         let mut reader = wait_ready(&prefix);
         let driver = Driver::start(&prefix);
@@ -847,9 +843,7 @@ fn fault_injection_suite() {
             panics: false,
         });
         drop(driver);
-        let (code, text) = d.stop();
-        assert_eq!(code, Some(0), "{text}");
-        assert!(no_panic(&text), "{text}");
+        d.stop_clean();
     }
 
     // 4b. Without the sealed copy: weights overwritten in place are a model fault (not the
@@ -859,12 +853,11 @@ fn fault_injection_suite() {
         let ((l, r), (left, right)) = arms();
         let mapped = dir.join("model-mapped.gguf");
         std::fs::copy(&model, &mapped).unwrap();
-        let cfg = config(r#", "model_copy": false"#);
-        let text = std::fs::read_to_string(&cfg)
-            .unwrap()
-            .replace(model.to_str().unwrap(), mapped.to_str().unwrap());
-        std::fs::write(&cfg, text).unwrap();
-        let d = Daemon::start(&cfg, &[&l, &r], log("mapped"));
+        let d = Daemon::start(
+            &config(&mapped, r#", "model_copy": false"#),
+            &[&l, &r],
+            log("mapped"),
+        );
         drop((l, r));
         let mut reader = wait_ready(&prefix);
         let driver = Driver::start(&prefix);
@@ -949,7 +942,7 @@ fn fault_injection_suite() {
     // 5. The left arm's CAN bus goes away.
     {
         let ((l, r), (left, right)) = arms();
-        let d = Daemon::start(&config(""), &[&l, &r], log("bus"));
+        let d = Daemon::start(&config(&model, ""), &[&l, &r], log("bus"));
         drop((l, r));
         let mut reader = wait_ready(&prefix);
         let driver = Driver::start(&prefix);
@@ -977,9 +970,7 @@ fn fault_injection_suite() {
             panics: false,
         });
         drop(driver);
-        let (code, text) = d.stop();
-        assert_eq!(code, Some(0), "{text}");
-        assert!(no_panic(&text), "{text}");
+        d.stop_clean();
     }
 
     // 6. Bad configurations: each refused at start with its key named, nothing started.
@@ -993,7 +984,7 @@ fn fault_injection_suite() {
         ];
         let mut named = 0;
         for (extra, key) in bad {
-            let p = config(&format!(", {extra}"));
+            let p = config(&model, &format!(", {extra}"));
             let lg = log("badcfg");
             let mut c = spawn_child(
                 "child_daemon",
