@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# The project's test command (README, .ci/run): formatting, lints, the kernel tests on
+# The project's test command (README, .ci/run). Set M2TOK_EXPECT (e.g. avx2,avx512,vnni,amx)
+# to make every fast path that is not usable a failure instead of a skip; .ci/run sets it
+# from the CPU's own flags. Formatting, lints, the kernel tests on
 # AArch64 under qemu (NEON path), every Rust test, GGUF conformance against gguf-py, and a quick run of
 # the kernel bench (it verifies each kernel against its scalar twin before timing), and
 # the Rust M²Tok and the Rust VLA policy against their PyTorch references.
@@ -9,8 +11,9 @@ tools/setup.sh --no-build
 
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets -- -D warnings
-# The kernels' property tests again on AArch64 (NEON path) under qemu.
-CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc \
+# The kernels' property tests again on AArch64 (NEON path) under qemu, which has NEON
+# whatever this machine's M2TOK_EXPECT says.
+M2TOK_EXPECT=neon CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc \
 CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu" \
     cargo test -p m2tok-kernels --target aarch64-unknown-linux-gnu 2>&1 | tee target/test-aarch64.log
 cargo test --workspace 2>&1 | tee target/test-rust.log
@@ -32,8 +35,9 @@ cargo build -q --release -p m2tok-weights -p m2tok-runtime -p m2tok-client
 # The Rust policy against transformers' Qwen2 + SigLIP (tiny random weights), stage by stage.
 (cd tools && ../.venv/bin/python -m vla.compare_rust --bin ../target/release --obs 8 \
     --out ../target/vla_compare.md) 2>/dev/null | tee -a target/test-python.log
-cargo run -q --release -p m2tok-benches --bin kernels -- --quick --only pointwise > target/bench-smoke.md
-echo "bench smoke run: $(grep -c '^| ' target/bench-smoke.md) table lines"
+# Every kernel row against its scalar twin once (fails on an error over its bound).
+cargo run -q --release -p m2tok-benches --bin kernels -- --verify > target/bench-verify.md
+echo "bench verification: $(grep -c '^| ' target/bench-verify.md) table lines, every row within its bound"
 
 # One closing line for everything that ran (each step above stops the script on failure).
 sum_passed() { grep -hoE '(ok\. )?[0-9]+ passed' "$@" | grep -oE '[0-9]+' | awk '{s += $1} END {print s + 0}'; }

@@ -126,6 +126,43 @@ impl Isa {
     }
 }
 
+/// Capabilities a run can require with `M2TOK_EXPECT` (comma-separated): the machine
+/// kind CI runs on has them, so a detection or permission regression fails the tests
+/// instead of skipping the fast path quietly.
+pub const CAPABILITIES: &[&str] = &["avx2", "avx512", "vnni", "amx", "neon"];
+
+/// Whether `M2TOK_EXPECT` names capability `cap` (one of [`CAPABILITIES`]). Panics on a
+/// name it does not know, so a typo cannot turn a gate off.
+pub fn expected(cap: &str) -> bool {
+    let Ok(list) = std::env::var("M2TOK_EXPECT") else {
+        return false;
+    };
+    let mut found = false;
+    for c in list.split(',').map(str::trim).filter(|c| !c.is_empty()) {
+        assert!(
+            CAPABILITIES.contains(&c),
+            "M2TOK_EXPECT names {c:?}; known: {CAPABILITIES:?}"
+        );
+        found |= c == cap;
+    }
+    found
+}
+
+/// For tests of a fast path: `true` if capability `cap` is usable (`available`). When it
+/// is not, panics if `M2TOK_EXPECT` names it, and otherwise says on stderr that the path
+/// is not exercised and returns `false`.
+pub fn require(cap: &str, available: bool) -> bool {
+    if available {
+        return true;
+    }
+    assert!(
+        !expected(cap),
+        "{cap} is expected (M2TOK_EXPECT) but not usable in this run: detection, an override (M2TOK_ISA, M2TOK_AMX) or a permission turned it off"
+    );
+    eprintln!("{cap} not usable here; its path is not exercised");
+    false
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -141,6 +178,30 @@ mod tests {
             assert_ne!(best.kind(), IsaKind::Scalar);
         }
         assert!(Isa::all_supported().any(|i| i == best));
+        // Under M2TOK_EXPECT the widest expected path must be the one detected for use.
+        let det = Isa::detect().kind();
+        for (cap, kind) in [
+            ("avx2", IsaKind::Avx2),
+            ("avx512", IsaKind::Avx512),
+            ("neon", IsaKind::Neon),
+        ] {
+            if expected(cap) {
+                assert!(
+                    require(cap, Isa::new(kind).is_some()),
+                    "{cap} expected but not supported"
+                );
+            }
+        }
+        if expected("avx512") {
+            assert_eq!(det, IsaKind::Avx512, "AVX-512 expected, {det:?} in use");
+        } else if expected("avx2") {
+            assert!(
+                matches!(det, IsaKind::Avx2 | IsaKind::Avx512),
+                "{det:?} in use"
+            );
+        } else if expected("neon") {
+            assert_eq!(det, IsaKind::Neon);
+        }
         assert_eq!(Isa::all_supported().next(), Some(Isa::SCALAR));
         assert_eq!(IsaKind::from_name("AVX-512"), Some(IsaKind::Avx512));
         assert_eq!(IsaKind::from_name("sse"), None);

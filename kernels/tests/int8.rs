@@ -88,6 +88,12 @@ fn run_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
         }
     };
     for isa in Isa::all_supported() {
+        if isa.kind() == m2tok_kernels::IsaKind::Avx512 {
+            // The AVX-512 row is the VNNI kernel only where VNNI is usable: under
+            // M2TOK_EXPECT=vnni it must be, or this would compare the scalar path with
+            // itself.
+            m2tok_kernels::cpu::require("vnni", int8::vnni_available());
+        }
         let mut got = vec![f32::NAN; m * n];
         int8::matmul(isa, &w, &a, m, b.as_deref(), &mut got).unwrap();
         check(isa.name(), &got);

@@ -150,8 +150,7 @@ fn bits_differ(a: &[f32], b: &[f32]) -> usize {
 
 #[test]
 fn amx_bf16_matches_rounded_reference() {
-    if !amx::is_available() {
-        eprintln!("AMX-BF16 not usable here; AMX path not exercised");
+    if !m2tok_kernels::cpu::require("amx", amx::is_available()) {
         return;
     }
     for (m, n, k, dtype) in [

@@ -40,3 +40,16 @@ unsafe impl GlobalAlloc for Counting {
 pub fn allocations() -> usize {
     ALLOCS.load(Ordering::SeqCst)
 }
+
+/// Proves the counter counts: one deliberate allocation must be seen. A counting test
+/// calls this first, so it cannot pass vacuously when its `#[global_allocator]` line is
+/// missing.
+pub fn assert_counting() {
+    let before = allocations();
+    let b = std::hint::black_box(Box::new([0u8; 64]));
+    drop(b);
+    assert!(
+        allocations() > before,
+        "the allocation counter does not count: is `#[global_allocator] static A: m2tok_tests::Counting` installed?"
+    );
+}

@@ -21,6 +21,7 @@ static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
 
 #[test]
 fn daemon_cycles_and_ticks_do_not_allocate() {
+    m2tok_tests::assert_counting();
     let d = temp_dir("daemon-no-alloc");
     for (name, types, amx) in [
         ("f32", vec![], false),
@@ -41,11 +42,17 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
         let mut ctl = ControlLoop::open(&cfg, shared.clone(), monotonic_ns()).unwrap();
         let (policy, tokenizer) = load_policy(&cfg, &file).unwrap();
         let mut inf = InferenceLoop::open(&cfg, policy, tokenizer, shared.clone()).unwrap();
+        if amx {
+            assert_eq!(
+                inf.uses_amx(),
+                m2tok_kernels::cpu::require("amx", m2tok_kernels::matmul::amx::is_available()),
+                "the AMX case runs AMX"
+            );
+        }
         let mut client = Client::connect(&prefix).unwrap();
 
-        let text = "fold the towel";
         let obs: Vec<_> = (0..3).map(|i| observation(40 + i, 0)).collect();
-        let send = |client: &mut Client, i: usize, nan: bool| {
+        let send_text = |client: &mut Client, i: usize, nan: bool, text: &str| {
             let (frame, qpos, _) = &obs[i % obs.len()];
             client
                 .send_observation(|m: &mut ObservationMsg| {
@@ -61,6 +68,8 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
                 })
                 .unwrap()
         };
+        let send =
+            |client: &mut Client, i: usize, nan: bool| send_text(client, i, nan, "fold the towel");
         // Warm-up: the first instruction is tokenized, the first notify connects the
         // event's listeners, the first ticks take a chunk.
         for i in 0..2 {
@@ -135,6 +144,36 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
             client.health()
         );
 
+        // A new instruction: the one cycle that tokenizes it allocates (the tokenizer's
+        // pre-split and merges, documented in the README); the cycles after it with the
+        // same text allocate nothing again.
+        let mut changed = 0;
+        for (i, text) in ["put the cube in the bowl"; 4].iter().enumerate() {
+            let seq = send_text(&mut client, i, false, text);
+            inf.wait_for_observation(Duration::from_millis(50));
+            let before = m2tok_tests::allocations();
+            let served = inf.cycle();
+            let n = m2tok_tests::allocations() - before;
+            assert_eq!(
+                served,
+                Cycle::Served {
+                    obs_seq: seq,
+                    error: 0
+                }
+            );
+            client.wait_chunk(seq, Duration::from_secs(5)).unwrap();
+            if i == 0 {
+                changed = n;
+            } else {
+                counted += n;
+            }
+        }
+        assert!(
+            changed > 0,
+            "re-tokenizing allocates: this count must see it"
+        );
+        eprintln!("{name}: {changed} allocations in the cycle whose instruction changed");
+
         // An e-stop request and its reset, taken by counted ticks.
         client.estop().unwrap();
         std::thread::sleep(Duration::from_millis(5));
@@ -151,7 +190,7 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
 
         let h = client.health().unwrap().expect("health written");
         assert_eq!(h.heartbeat, ctl.ticks());
-        assert_eq!((h.steps, h.bad_inputs), (2 + 60 - 9, 9));
+        assert_eq!((h.steps, h.bad_inputs), (2 + 60 - 9 + 4, 9));
         assert_eq!(
             counted, 0,
             "{name}: allocations in the loops after start-up"

@@ -16,9 +16,10 @@ static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
 
 #[test]
 fn kernels_pool_and_arena_do_not_allocate_per_call() {
+    m2tok_tests::assert_counting();
     // Set-up: may allocate.
     let isa = Isa::detect();
-    let amx_ok = amx::is_available();
+    let amx_ok = m2tok_kernels::cpu::require("amx", amx::is_available());
     let (n, k) = (64, 96);
     let wv: Vec<f32> = (0..n * k).map(|i| ((i % 17) as f32 - 8.0) * 0.01).collect();
     let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];

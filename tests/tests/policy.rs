@@ -33,9 +33,30 @@ fn run(policy: &mut Policy<'_>, obs: &(Vec<u8>, Vec<f32>, Vec<u32>)) -> Vec<f32>
     chunk
 }
 
+/// Action ids of the first stages' decode for observations `0..n` (seeds 100..).
+fn action_ids(p: &mut Policy<'_>, n: u64) -> Vec<u32> {
+    (0..n)
+        .flat_map(|i| {
+            let obs = observation(100 + i, 7);
+            run(p, &obs);
+            p.stages().unwrap().action_ids.to_vec()
+        })
+        .collect()
+}
+
 #[test]
 fn every_weight_type_combination_runs() {
+    use m2tok_kernels::cpu::require;
     let d = temp_dir("policy-types");
+    let mut reference: Vec<u32> = Vec::new();
+    // Token agreement with the F32 path over 16 observations × 32 tokens (free-running
+    // decode: one differing token changes the rest of its answer). Measured on this tiny
+    // random model with AVX-512 and no AMX: bf16/f16 100 %, q8 99.6 %, q4 90.8 % (f32
+    // and int8 activations alike); the reference comparison against PyTorch on an AMX
+    // host gave q8 98 %, q4 65 % on other observations. Floors below those with room
+    // for AMX's bf16 rounding of the reference itself; a wiring bug (a wrong scale,
+    // swapped tensors) falls towards chance, 1/16 for 16 codes per head.
+    let floors = [("bf16", 0.95), ("f16", 0.95), ("q8", 0.90), ("q4", 0.55)];
     for (name, types) in [
         ("f32", vec![]),
         ("bf16", vec!["all=bf16", "m2tok=f32"]),
@@ -59,8 +80,32 @@ fn every_weight_type_combination_runs() {
             let mut p = Policy::load(&file, opts).unwrap();
             assert_eq!(
                 p.uses_int8(),
-                int8 && m2tok_kernels::matmul::int8::vnni_available()
+                int8 && require("vnni", m2tok_kernels::matmul::int8::vnni_available()),
+                "{name}: int8 activations in use"
             );
+            assert_eq!(
+                p.uses_amx(),
+                require("amx", m2tok_kernels::matmul::amx::is_available()),
+                "{name}: AMX in use"
+            );
+            let ids = action_ids(&mut p, 16);
+            if name == "f32" {
+                reference = ids;
+            } else {
+                let same = ids.iter().zip(&reference).filter(|(a, b)| a == b).count();
+                let agree = same as f64 / ids.len() as f64;
+                let floor = floors.iter().find(|f| f.0 == name).unwrap().1;
+                eprintln!(
+                    "{name} (int8 {int8}): token agreement with F32 {:.1} %",
+                    agree * 100.0
+                );
+                assert!(
+                    agree >= floor,
+                    "{name} (int8 {int8}): token agreement with the F32 path {:.1} % < {:.0} %",
+                    agree * 100.0,
+                    floor * 100.0
+                );
+            }
             let obs = observation(1, 7);
             let chunk = run(&mut p, &obs);
             assert_eq!(
@@ -135,8 +180,7 @@ fn steps_are_deterministic_and_the_prefix_cache_is_exact() {
 /// expansion, so every stage's output is bit-equal with and without the packing.
 #[test]
 fn amx_weights_packed_at_load_change_no_output() {
-    if !m2tok_kernels::matmul::amx::is_available() {
-        eprintln!("AMX-BF16 not usable here; packed weights not exercised");
+    if !m2tok_kernels::cpu::require("amx", m2tok_kernels::matmul::amx::is_available()) {
         return;
     }
     let d = temp_dir("policy-packed");

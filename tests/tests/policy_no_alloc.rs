@@ -12,6 +12,7 @@ static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
 
 #[test]
 fn policy_steps_do_not_allocate() {
+    m2tok_tests::assert_counting();
     let d = temp_dir("policy-no-alloc");
     for (name, types) in [
         ("f32", vec![]),
@@ -30,6 +31,22 @@ fn policy_steps_do_not_allocate() {
                 ..PolicyOptions::default()
             };
             let mut p = Policy::load(&file, opts).unwrap();
+            // The counted steps run the paths they are named for.
+            if amx {
+                assert_eq!(
+                    p.uses_amx(),
+                    m2tok_kernels::cpu::require("amx", m2tok_kernels::matmul::amx::is_available())
+                );
+            }
+            if int8 {
+                assert_eq!(
+                    p.uses_int8(),
+                    m2tok_kernels::cpu::require(
+                        "vnni",
+                        m2tok_kernels::matmul::int8::vnni_available()
+                    )
+                );
+            }
             let obs: Vec<_> = (0..4)
                 .map(|i| observation(10 + i, 3 + 5 * i as usize))
                 .collect();

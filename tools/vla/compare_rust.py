@@ -5,10 +5,12 @@ weights and the same observations, stage by stage.
 For each weight-type combination: convert the checkpoints with `m2tok-model convert`,
 run `m2tok-policy step` on N random observations, run `vla.reference` on the same ones,
 and report per stage the max relative error (max |rust − ref| / max |ref| over the
-stage's tensor), the resized frame's exact agreement, and greedy token agreement. The
-F32 row must reach ≤ 1e-4 at every stage and 100 % token agreement; quantized rows are
-reported (they are compared with the F32 reference, so their errors are the
-quantization's).
+stage's tensor), the resized frame's exact agreement, and greedy token agreement. Every
+row has a pass condition (BOUNDS below): the F32 row ≤ 1e-4 at every stage and 100 %
+token agreement; the other rows are compared with the F32 reference, so their errors are
+the quantization's, bounded per stage and with a token-agreement floor (how each bound
+was set is written beside it). Rows that name a fast path (AMX, int8 activations) also
+require that it ran when M2TOK_EXPECT names it (amx, vnni).
 
 usage: python -m vla.compare_rust [--bin target/release] [--obs 8] [--types all]
        [--out FILE.md] [--keep DIR]
@@ -33,6 +35,8 @@ TYPES = {
     "vision bf16, lm q4_0": ["all=f32", "vision=bf16", "projector=bf16", "lm=q4_0", "embed=q8_0"],
     "lm q8_0, int8 activations": ["all=f32", "vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"],
     "lm q4_0, int8 activations": ["all=f32", "vision=bf16", "projector=bf16", "lm=q4_0", "embed=q8_0"],
+    "f32, AMX": ["all=f32"],
+    "lm q8_0, int8 activations, AMX": ["all=f32", "vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"],
 }
 # Runtime options per row: int8 decode activations are the runtime's default for Q8_0/Q4_0
 # weights, so the plain rows turn them off (without AVX-512 VNNI the runtime ignores the
@@ -42,6 +46,37 @@ FLAGS = {
     "vision bf16, lm q4_0": ["--no-int8"],
     "lm q8_0, int8 activations": ["--int8"],
     "lm q4_0, int8 activations": ["--int8"],
+    "f32, AMX": ["--amx"],
+    "lm q8_0, int8 activations, AMX": ["--int8", "--amx"],
+}
+# Pass conditions: max relative error per stage and the token-agreement floor.
+# - f32: the same arithmetic as the reference up to summation order: 1e-4, 100 %.
+# - bf16 weights (and AMX, which rounds the activations of prefill-sized products to
+#   bf16): one bf16 rounding is ≤ 2^-9 ≈ 2e-3 relative per value; measured 5e-3–9e-3 after
+#   the layers on these models, bounded at 3e-2 (≈ 4× the measurement, ≈ 15 roundings).
+# - q8_0 LM (32-value blocks, 8-bit codes, ≤ 1/254 of the block max per weight): measured
+#   1.3e-2 at prefill and logits, bounded at 5e-2.
+# - q4_0 LM (4-bit codes, ≤ 1/30 of the block max per weight): measured 0.19–0.28,
+#   bounded at 0.6.
+# - deltas and the chunk follow from tokens: one flipped token moves a delta by a code's
+#   width, so they are bounded loosely (deltas 2.0, chunk 0.2) and the tokens by the floor:
+#   measured agreement minus a margin: bf16 98.8 % → 95 %, q8_0 98.1–98.9 % → 93 %,
+#   q4_0 64.8–66.9 % → 55 % (over 8–64 observations). A wrong scale or a swapped tensor
+#   falls towards chance (1/16 per head).
+LOOSE = {"deltas": 2.0, "chunk": 0.2}
+BF16 = {"vision": 3e-2, "image_embeddings": 3e-2, "prefill_hidden": 3e-2, "step_logits": 3e-2, **LOOSE}
+Q8 = {**BF16, "prefill_hidden": 5e-2, "step_logits": 5e-2}
+Q4 = {**BF16, "prefill_hidden": 0.6, "step_logits": 0.6}
+BOUNDS = {
+    "f32": ({s: 1e-4 for s in ["vision", "image_embeddings", "prefill_hidden", "step_logits", "deltas", "chunk"]},
+            1.0),
+    "bf16": (BF16, 0.95),
+    "vision bf16, lm q8_0": (Q8, 0.93),
+    "vision bf16, lm q4_0": (Q4, 0.55),
+    "lm q8_0, int8 activations": (Q8, 0.93),
+    "lm q4_0, int8 activations": (Q4, 0.55),
+    "f32, AMX": (BF16, 0.95),
+    "lm q8_0, int8 activations, AMX": (Q8, 0.93),
 }
 STAGES = ["vision", "image_embeddings", "prefill_hidden", "step_logits", "deltas", "chunk"]
 REF_NAME = {"image_embeddings": "projector"}
@@ -71,7 +106,16 @@ def run_rust(bin_dir, gguf, obs, work, flags=()):
     np.save(inp / "text.npy", text)
     subprocess.run([str(bin_dir / "m2tok-policy"), "step", str(gguf), str(inp), str(out), "--threads", "1",
                     *flags], check=True, stderr=subprocess.DEVNULL)
-    return {p.stem: np.load(p) for p in out.glob("*.npy")}
+    res = {p.stem: np.load(p) for p in out.glob("*.npy")}
+    # Which paths the step used (m2tok-policy writes them beside the tensors).
+    res["_report"] = json.loads((out / "times.json").read_text())
+    return res
+
+
+def expected(cap):
+    """Whether M2TOK_EXPECT names capability `cap` (as kernels::cpu::expected)."""
+    import os
+    return cap in [c.strip() for c in os.environ.get("M2TOK_EXPECT", "").split(",")]
 
 
 def compare(ref, rust):
@@ -134,8 +178,11 @@ def main():
             cmd += ["--type", t]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         per = []
+        ran = {"amx": True, "int8": True}
         for o, r in zip(observations, refs):
             rust = run_rust(a.bin, gguf, o, work, FLAGS.get(name, ()))
+            for k in ran:
+                ran[k] &= bool(rust["_report"].get(k, False))
             c = compare(r, rust)
             c["resized_exact"] = bool((rust["resized"] == r["resized"]).all())
             per.append(c)
@@ -146,20 +193,28 @@ def main():
         agg["resized_exact"] = all(p["resized_exact"] for p in per)
         agg["prompt_ids_equal"] = all(p["prompt_ids_equal"] for p in per)
         rows.append(agg)
-        if name == "f32":
-            bad = [s for s in STAGES if agg[s] > 1e-4]
-            if bad or agg["agree"] < 1.0 or not agg["resized_exact"] or not agg["prompt_ids_equal"]:
-                failures.append(f"f32: stages over 1e-4: {bad}; agreement {agg['agree']:.4f}; "
-                                f"resize exact {agg['resized_exact']}; prompt ids equal {agg['prompt_ids_equal']}")
+        bounds, floor = BOUNDS[name]
+        # `not (x <= b)` so that NaN fails too.
+        bad = [f"{s} {agg[s]:.2e} > {bounds[s]:.0e}" for s in STAGES if not agg[s] <= bounds[s]]
+        if bad or not agg["agree"] >= floor or not agg["resized_exact"] or not agg["prompt_ids_equal"]:
+            failures.append(f"{name}: {bad}; agreement {100 * agg['agree']:.2f} % (floor {100 * floor:.0f} %); "
+                            f"resize exact {agg['resized_exact']}; prompt ids equal {agg['prompt_ids_equal']}")
+        flags = FLAGS.get(name, ())
+        if "--amx" in flags and expected("amx") and not ran["amx"]:
+            failures.append(f"{name}: AMX expected (M2TOK_EXPECT) but the policy did not use it")
+        if "--int8" in flags and expected("vnni") and not ran["int8"]:
+            failures.append(f"{name}: int8 activations expected (M2TOK_EXPECT=vnni) but not used")
     lines = [f"Rust policy vs PyTorch/transformers reference, tiny random VLA, {a.obs} observations "
              "(max relative error per stage = max|rust − ref| / max|ref|; token agreement over all "
              "action tokens):", "",
              "| weights | file bytes | resize exact | prompt ids | vision | projector | prefill hidden "
-             "| step logits | deltas | chunk | token agreement |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| step logits | deltas | chunk | token agreement | floor |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['types']} | {r['bytes']} | {'yes' if r['resized_exact'] else 'NO'} "
                      f"| {'equal' if r['prompt_ids_equal'] else 'DIFFER'} | "
-                     + " | ".join(f"{r[s]:.2e}" for s in STAGES) + f" | {100 * r['agree']:.2f} % |")
+                     + " | ".join(f"{r[s]:.2e}" for s in STAGES)
+                     + f" | {100 * r['agree']:.2f} % | {100 * BOUNDS[r['types']][1]:.0f} % |")
     text = "\n".join(lines)
     print(text)
     if a.out:

@@ -3,7 +3,11 @@
 //! ceilings (read and copy bandwidth, register-only FMA peak, a large F32 product)
 //! measured in the same run.
 //!
-//! `cargo run --release -p m2tok-benches --bin kernels [-- --quick] [--out FILE]`
+//! `cargo run --release -p m2tok-benches --bin kernels [-- --quick | --verify] [--out FILE]`
+//!
+//! A row whose SIMD error against its twin exceeds its bound fails the run (exit code 1)
+//! after the table is printed. `--verify` checks every row once with meaningless timings
+//! (CI runs it).
 
 use m2tok_benches::{Table, Timing, fmt_time, time, values};
 use m2tok_kernels::attention::{self, AttnInputs, AttnShape, KvLayout, Visibility};
@@ -20,20 +24,56 @@ use m2tok_kernels::{
 use std::hint::black_box;
 use std::time::Duration;
 
+/// The largest relative error a SIMD kernel may show against its scalar twin: both
+/// accumulate in f32 and differ only in summation order, which over these shapes (≤ 152k
+/// terms) measured ≤ 2e-6; 1e-5 leaves a 5× margin, and a real fault (a wrong scale, a
+/// dropped tail, a swapped lane) is ≥ 1e-3. Exact kernels (codebook search, conversions,
+/// residual add) measured 0 and stay far below it.
+const TWIN_BOUND: f64 = 1e-5;
+/// AMX multiplies bf16-rounded operands (≤ 2^-9 relative each) against the f32 product:
+/// measured ~4e-3, bounded at 3e-2.
+const AMX_BOUND: f64 = 3e-2;
+
 struct Ctx {
     quick: bool,
+    /// `--verify`: every row checked once against its twin, timings meaningless (CI).
+    verify: bool,
     read_bw: f64,
     peak: f64,
     isas: Vec<Isa>,
     table: Table,
+    /// Rows whose verification failed: the run exits non-zero after printing the table.
+    failures: Vec<String>,
+}
+
+impl Ctx {
+    /// Records a failure unless `err ≤ bound` (NaN fails).
+    fn verify(&mut self, what: &str, err: f64, bound: f64) {
+        if !(err <= bound) {
+            self.failures
+                .push(format!("{what}: max rel err {err:.2e} exceeds {bound:.0e}"));
+        }
+    }
 }
 
 impl Ctx {
     fn samples(&self) -> usize {
-        if self.quick { 3 } else { 11 }
+        if self.verify {
+            1
+        } else if self.quick {
+            3
+        } else {
+            11
+        }
     }
     fn sample_time(&self) -> Duration {
-        Duration::from_millis(if self.quick { 20 } else { 60 })
+        Duration::from_millis(if self.verify {
+            0
+        } else if self.quick {
+            20
+        } else {
+            60
+        })
     }
     fn t(&self, f: impl FnMut()) -> Timing {
         time(self.samples(), self.sample_time(), f)
@@ -134,8 +174,17 @@ fn row(
     for k in [IsaKind::Avx2, IsaKind::Avx512] {
         cells.push(get(k).map_or("-".into(), |(_, t, _)| fmt_time(t.median)));
     }
+    for (isa, _, e) in simd {
+        ctx.verify(
+            &format!("{kernel} {shape} ({})", isa.name()),
+            *e,
+            TWIN_BOUND,
+        );
+    }
     let best = simd.iter().min_by(|a, b| a.1.median.total_cmp(&b.1.median));
-    let (bt, err) = best.map_or((scalar.median, 0.0), |(_, t, e)| (t.median, *e));
+    // The row shows the worst ISA's error: every one was verified above.
+    let err = simd.iter().map(|s| s.2).fold(0.0, f64::max);
+    let bt = best.map_or(scalar.median, |(_, t, _)| t.median);
     cells.push(format!("{:.1}×", scalar.median / bt));
     cells.push(if flops > 0.0 {
         gfs(flops, bt)
@@ -244,7 +293,13 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
 /// Copies of one weight whose total is larger than the LLC, cycled by the cold timings
 /// so every timed call reads its weight from DRAM.
 fn cold_copies(ctx: &Ctx, dtype: DType, vals: &[f32], k: usize, bytes: usize) -> Vec<Store> {
-    let pool_bytes: usize = if ctx.quick { 600 << 20 } else { 1200 << 20 };
+    let pool_bytes: usize = if ctx.verify {
+        0
+    } else if ctx.quick {
+        600 << 20
+    } else {
+        1200 << 20
+    };
     let copies = (pool_bytes / bytes.max(1)).max(2);
     (0..copies).map(|_| Store::new(dtype, vals, k)).collect()
 }
@@ -380,6 +435,11 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
             .expect("shapes");
             black_box(&yp);
         });
+        ctx.verify(
+            &format!("{label} {m}×{k}→{n} {dtype:?} (AMX)"),
+            err,
+            AMX_BOUND,
+        );
         note = format!(
             "AMX bf16: {} = {} GFLOP/s (2 threads {} = {}; weights packed at load, 2 threads {} = {}), err {err:.1e} (bf16 operands)",
             fmt_time(t.median),
@@ -872,7 +932,8 @@ fn pointwise_rows(ctx: &mut Ctx) {
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let quick = args.iter().any(|a| a == "--quick");
+    let verify = args.iter().any(|a| a == "--verify");
+    let quick = verify || args.iter().any(|a| a == "--quick");
     let out = args
         .iter()
         .position(|a| a == "--out")
@@ -887,7 +948,13 @@ fn main() {
     let best = Isa::best();
 
     eprintln!("measuring ceilings ...");
-    let bw_bytes = if quick { 512 << 20 } else { 2 << 30 };
+    let bw_bytes = if verify {
+        64 << 20
+    } else if quick {
+        512 << 20
+    } else {
+        2 << 30
+    };
     let read_bw1 = m2tok_benches::read_bandwidth(bw_bytes, 1);
     let read_bw2 = m2tok_benches::read_bandwidth(bw_bytes, 2);
     // The floor is the machine's: the better of one and two threads.
@@ -896,9 +963,11 @@ fn main() {
     let peak = m2tok_benches::peak_flops(best);
     let mut ctx = Ctx {
         quick,
+        verify,
         read_bw,
         peak,
         isas,
+        failures: Vec::new(),
         table: Table::new(&[
             "kernel",
             "shape",
@@ -983,4 +1052,11 @@ fn main() {
         eprintln!("kernels: cannot write {path}: {e}");
         std::process::exit(1);
     }
+    if !ctx.failures.is_empty() {
+        for f in &ctx.failures {
+            eprintln!("kernels: FAILED: {f}");
+        }
+        std::process::exit(1);
+    }
+    eprintln!("kernels: every row verified against its scalar twin");
 }

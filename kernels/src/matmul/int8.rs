@@ -84,11 +84,14 @@ pub struct QuantizedActs<'a> {
     pub scale: &'a mut [f32],
 }
 
-/// Whether this CPU has the instructions the fast path needs (AVX-512 F/BW/VL + VNNI).
+/// Whether the fast path runs: this CPU has the instructions it needs (AVX-512 F/BW/VL +
+/// VNNI) and the instruction set in use ([`crate::Isa::detect`], which honours
+/// `M2TOK_ISA`) is AVX-512.
 pub fn vnni_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f")
+        crate::cpu::Isa::detect().kind() == crate::cpu::IsaKind::Avx512
+            && std::arch::is_x86_feature_detected!("avx512f")
             && std::arch::is_x86_feature_detected!("avx512bw")
             && std::arch::is_x86_feature_detected!("avx512vl")
             && std::arch::is_x86_feature_detected!("avx512vnni")
