@@ -49,7 +49,7 @@ struct Ctx {
 impl Ctx {
     /// Records a failure unless `err ≤ bound` (NaN fails).
     fn verify(&mut self, what: &str, err: f64, bound: f64) {
-        if !(err <= bound) {
+        if err.is_nan() || err > bound {
             self.failures
                 .push(format!("{what}: max rel err {err:.2e} exceeds {bound:.0e}"));
         }
