@@ -20,12 +20,7 @@ fn source_f32(path: &std::path::Path, name: &str) -> Vec<f32> {
 fn converted_weights_are_views_that_kernels_consume() {
     let d = m2tok_tests::temp_dir("views");
     let p = fixtures::write_tiny_vla(&d, 21).unwrap();
-    for (dtype, tol) in [
-        (DType::F32, 1e-5),
-        (DType::BF16, 1e-2),
-        (DType::Q8_0, 1e-2),
-        (DType::Q4_0, 0.15),
-    ] {
+    for dtype in [DType::F32, DType::BF16, DType::Q8_0, DType::Q4_0] {
         let mut o = ConvertOptions::new(p.m2tok.clone(), d.join(format!("{}.gguf", dtype.name())));
         o.lm = Some(p.lm.clone());
         o.vision = Some(p.vision.clone());
@@ -54,22 +49,41 @@ fn converted_weights_are_views_that_kernels_consume() {
                 );
             }
         }
-        // Against the checkpoint's own f32 values: the storage type's rounding only.
+        // Against the checkpoint's own f32 values: the storage type's rounding only, each
+        // output within Σ_j (largest rounding of w_j) · |x_j|: bf16 rounds each weight by
+        // ≤ 2^-9 of itself; Q8_0 by ≤ half a step, block max / 254, and Q4_0 by ≤ block
+        // max / 16, each plus the f16 scale's own rounding (≤ 2^-11 of the value).
         let src = source_f32(&p.lm.join("model.safetensors"), name);
         let wf = m2tok_kernels::Matrix::f32(&src, 96, 64).unwrap();
         let mut exact = vec![0.0; 96];
         matmul::scalar::matmul(&wf, &x, 1, None, &mut exact);
-        let scale = exact.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        let worst = want
-            .iter()
-            .zip(&exact)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f32::max)
-            / scale;
-        assert!(
-            worst <= tol,
-            "{dtype:?}: relative error {worst} against the source"
-        );
+        for (i, (a, b)) in want.iter().zip(&exact).enumerate() {
+            let row = &src[i * 64..(i + 1) * 64];
+            let bound: f32 = row
+                .iter()
+                .enumerate()
+                .map(|(j, w)| {
+                    let block_max = row[j / 32 * 32..(j / 32 + 1) * 32]
+                        .iter()
+                        .fold(0.0f32, |m, v| m.max(v.abs()));
+                    let e = match dtype {
+                        DType::F32 => 0.0,
+                        DType::BF16 => w.abs() * 2f32.powi(-9),
+                        DType::Q8_0 => block_max / 254.0 + w.abs() * 2f32.powi(-11),
+                        DType::Q4_0 => block_max / 16.0 + w.abs() * 2f32.powi(-11),
+                        _ => unreachable!(),
+                    };
+                    e * x[j].abs()
+                })
+                .sum();
+            // The f32 summation itself: 64 terms, a few ulps of the result.
+            let bound = bound + 1e-6 * (1.0 + b.abs());
+            assert!(
+                (a - b).abs() <= bound,
+                "{dtype:?}: output {i} off the source's by {} > derived bound {bound}",
+                (a - b).abs()
+            );
+        }
         // A conv weight [out, in, k] is a matrix [out, in·k].
         let conv = f
             .tensor("encoder.model.1.0.weight")
