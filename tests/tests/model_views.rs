@@ -51,8 +51,9 @@ fn converted_weights_are_views_that_kernels_consume() {
         }
         // Against the checkpoint's own f32 values: the storage type's rounding only, each
         // output within Σ_j (largest rounding of w_j) · |x_j|: bf16 rounds each weight by
-        // ≤ 2^-9 of itself; Q8_0 by ≤ half a step, block max / 254, and Q4_0 by ≤ block
-        // max / 16, each plus the f16 scale's own rounding (≤ 2^-11 of the value).
+        // ≤ 2^-8 of itself; Q8_0 by ≤ half a step, block max / 254, and Q4_0 by ≤ one
+        // step, block max / 8 (the top code is clamped), each plus the f16 scale's own
+        // rounding (≤ 2^-11 of the value).
         let src = source_f32(&p.lm.join("model.safetensors"), name);
         let wf = m2tok_kernels::Matrix::f32(&src, 96, 64).unwrap();
         let mut exact = vec![0.0; 96];
@@ -68,9 +69,9 @@ fn converted_weights_are_views_that_kernels_consume() {
                         .fold(0.0f32, |m, v| m.max(v.abs()));
                     let e = match dtype {
                         DType::F32 => 0.0,
-                        DType::BF16 => w.abs() * 2f32.powi(-9),
+                        DType::BF16 => w.abs() * 2f32.powi(-8),
                         DType::Q8_0 => block_max / 254.0 + w.abs() * 2f32.powi(-11),
-                        DType::Q4_0 => block_max / 16.0 + w.abs() * 2f32.powi(-11),
+                        DType::Q4_0 => block_max / 8.0 + w.abs() * 2f32.powi(-11),
                         _ => unreachable!(),
                     };
                     e * x[j].abs()

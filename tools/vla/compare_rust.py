@@ -52,8 +52,8 @@ FLAGS = {
 # Pass conditions: max relative error per stage and the token-agreement floor.
 # - f32: the same arithmetic as the reference up to summation order: 1e-4, 100 %.
 # - bf16 weights (and AMX, which rounds the activations of prefill-sized products to
-#   bf16): one bf16 rounding is ≤ 2^-9 ≈ 2e-3 relative per value; measured 5e-3–9e-3 after
-#   the layers on these models, bounded at 3e-2 (≈ 4× the measurement, ≈ 15 roundings).
+#   bf16): one bf16 rounding is ≤ 2^-8 ≈ 4e-3 relative per value; measured 5e-3–9e-3 after
+#   the layers on these models, bounded at 3e-2 (≈ 4× the measurement, ≈ 8 roundings).
 # - q8_0 LM (32-value blocks, 8-bit codes, ≤ 1/254 of the block max per weight): measured
 #   1.3e-2 at prefill and logits, bounded at 5e-2.
 # - q4_0 LM (4-bit codes, ≤ 1/30 of the block max per weight): measured 0.19–0.28,

@@ -123,12 +123,7 @@ fn vla_file_carries_every_config_and_the_tokenizer() {
 #[test]
 fn quantized_types_stay_close_to_the_source() {
     let d = dir("quant");
-    for (dtype, tol) in [
-        (DType::Q8_0, 0.004),
-        (DType::Q4_0, 0.08),
-        (DType::BF16, 0.004),
-        (DType::F16, 1e-4),
-    ] {
+    for dtype in [DType::Q8_0, DType::Q4_0, DType::BF16, DType::F16] {
         let (mut o, p) = vla_opts(&d, &format!("{}.gguf", dtype.name()));
         o.types = TypeChoice::all(dtype);
         convert::convert(&o).unwrap();
@@ -146,12 +141,26 @@ fn quantized_types_stay_close_to_the_source() {
         let t = f.tensor(name).unwrap();
         assert_eq!(t.dtype(), dtype);
         let got = t.to_f32_vec().unwrap();
-        let worst = got
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst <= tol, "{dtype:?}: max error {worst}");
+        // Each value within its type's rounding: bf16 2^-8 and f16 2^-11 of itself (f16
+        // subnormals: 2^-25 absolute); Q8_0 half a step, block max / 254; Q4_0 one step,
+        // block max / 8 (half a step, but code 16 is clamped to 15 on the side opposite the
+        // block's extreme); each plus the f16 block scale's rounding (2^-11 of the value).
+        for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+            let block_max = want[i / 32 * 32..(i / 32 + 1) * 32]
+                .iter()
+                .fold(0.0f32, |m, v| m.max(v.abs()));
+            let bound = match dtype {
+                DType::BF16 => b.abs() * 2f32.powi(-8),
+                DType::F16 => b.abs() * 2f32.powi(-11) + 2f32.powi(-25),
+                DType::Q8_0 => block_max / 254.0 + b.abs() * 2f32.powi(-11),
+                DType::Q4_0 => block_max / 8.0 + b.abs() * 2f32.powi(-11),
+                _ => unreachable!(),
+            } * (1.0 + 1e-6);
+            assert!(
+                (a - b).abs() <= bound,
+                "{dtype:?}: value {i}: {a} vs {b}, off by more than its rounding {bound}"
+            );
+        }
     }
 }
 

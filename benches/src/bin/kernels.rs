@@ -30,7 +30,7 @@ use std::time::Duration;
 /// dropped tail, a swapped lane) is ≥ 1e-3. Exact kernels (codebook search, conversions,
 /// residual add) measured 0 and stay far below it.
 const TWIN_BOUND: f64 = 1e-5;
-/// AMX multiplies bf16-rounded operands (≤ 2^-9 relative each) against the f32 product:
+/// AMX multiplies bf16-rounded operands (≤ 2^-8 relative each) against the f32 product:
 /// measured ~4e-3, bounded at 3e-2.
 const AMX_BOUND: f64 = 3e-2;
 
