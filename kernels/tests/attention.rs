@@ -75,9 +75,17 @@ proptest! {
         let mut want = vec![0.0; q.len()];
         attention::scalar::attention(&shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut want);
         let mut scratch = vec![0.0; attention::gemm_scratch_len(&shape)];
-        // Outputs are averages of values: their rounding scales with the values' size.
+        // Outputs are averages of values: their rounding scales with the values' size. The
+        // weights also inherit the scores' rounding: a score s = scale·q·k summed in another
+        // order moves by ~2^-24·√d·scale·|q|max·|k|max (a random walk over d terms), which
+        // scales its softmax weight by that relative amount, and the output by twice that
+        // times |v|max. With these generators scores reach the thousands, so this term
+        // dominates (a seed found an error of 1.1e-4 where the values-only bound was 4.5e-5).
         let vmax = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
-        let atol = 1e-5 + 2e-6 * vmax;
+        let qmax = q.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        let kmax = k.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        let score_err = 2f32.powi(-24) * (head_dim as f32).sqrt() * scale * qmax * kmax;
+        let atol = 1e-5 + 2e-6 * vmax + 2.0 * vmax * score_err;
         for isa in simd_isas() {
             let mut got = vec![f32::NAN; q.len()];
             attention::attention(isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut got).unwrap();
