@@ -436,9 +436,9 @@ impl Drop for Driver {
 /// One row of the report.
 struct Row {
     scenario: &'static str,
-    speed: f32,
-    /// Targets received in the window the speed is measured over.
-    targets: usize,
+    /// The largest joint speed (rad/s) and the targets received in the window it is
+    /// measured over ([`measure`]).
+    measured: (f32, usize),
     hold: String,
     outcome: String,
     panics: bool,
@@ -559,12 +559,10 @@ fn fault_injection_suite() {
         until(&mut reader, "running", limit, running);
         std::thread::sleep(Duration::from_millis(800));
         let t_base = monotonic_ns();
-        let base = max_speed(&left.targets_since(0));
         let h0 = health(&mut reader);
         rows.push(Row {
             scenario: "baseline: 0.8 s of driving",
-            speed: base.max(max_speed(&right.targets_since(0))),
-            targets: left.targets_since(0).len() + right.targets_since(0).len(),
+            measured: measure(&[&left, &right], 0),
             hold: "—".into(),
             outcome: format!("state RUNNING, {} steps", h0.steps),
             panics: false,
@@ -601,8 +599,7 @@ fn fault_injection_suite() {
                 } else {
                     "daemon SIGSTOP 0.3 s"
                 },
-                speed: measure(&[&left, &right], t_stop - 500_000_000).0,
-                targets: measure(&[&left, &right], t_stop - 500_000_000).1,
+                measured: measure(&[&left, &right], t_stop - 500_000_000),
                 hold: format!(
                     "immediate ({sent_while_stopped} frames while stopped); FAULTED (STALL) {to_fault:.0} ms after SIGCONT"
                 ),
@@ -629,8 +626,7 @@ fn fault_injection_suite() {
             std::thread::sleep(Duration::from_millis(300));
             rows.push(Row {
                 scenario: "control thread starved 0.5 s",
-                speed: measure(&[&left, &right], t_starve - 500_000_000).0,
-                targets: measure(&[&left, &right], t_starve - 500_000_000).1,
+                measured: measure(&[&left, &right], t_starve - 500_000_000),
                 hold: format!("held while starved; FAULTED (STALL) {to_fault:.0} ms after"),
                 outcome: format!(
                     "stalls {} → {}, RUNNING {resumed:.0} ms after the CPU was given back",
@@ -641,8 +637,7 @@ fn fault_injection_suite() {
         } else {
             rows.push(Row {
                 scenario: "control thread starved 0.5 s",
-                speed: 0.0,
-                targets: 0,
+                measured: (0.0, 0),
                 hold: "—".into(),
                 outcome: "not run: SCHED_FIFO refused here".into(),
                 panics: false,
@@ -665,8 +660,7 @@ fn fault_injection_suite() {
         let resumed = until(&mut reader, "running after reset", limit, running);
         rows.push(Row {
             scenario: "client e-stop, then reset",
-            speed: measure(&[&left, &right], t_e - 500_000_000).0,
-            targets: measure(&[&left, &right], t_e - 500_000_000).1,
+            measured: measure(&[&left, &right], t_e - 500_000_000),
             hold: format!("{to_hold:.0} ms to ESTOPPED"),
             outcome: format!("e-stop frame 0x150 on both arms, 0 targets while stopped, running {resumed:.0} ms after reset"),
             panics: false,
@@ -713,8 +707,7 @@ fn fault_injection_suite() {
         );
         rows.push(Row {
             scenario: "second client while one owns the robot",
-            speed: measure(&[&left, &right], 0).0,
-            targets: measure(&[&left, &right], 0).1,
+            measured: measure(&[&left, &right], 0),
             hold: "—".into(),
             outcome: "refused with OwnerTaken (exit 3); only the owner's session plays".into(),
             panics: false,
@@ -741,8 +734,7 @@ fn fault_injection_suite() {
         std::thread::sleep(Duration::from_millis(300));
         rows.push(Row {
             scenario: "owner killed (SIGKILL), then restarted",
-            speed: measure(&[&left, &right], t_kill - 500_000_000).0,
-            targets: measure(&[&left, &right], t_kill - 500_000_000).1,
+            measured: measure(&[&left, &right], t_kill - 500_000_000),
             hold: format!(
                 "{to_hold:.0} ms to HOLDING; last target {:.0} ms after the kill",
                 last.saturating_sub(t_kill) as f64 / 1e6
@@ -793,8 +785,7 @@ fn fault_injection_suite() {
         std::thread::sleep(Duration::from_millis(300));
         rows.push(Row {
             scenario: "daemon SIGKILL with clients attached, restarted",
-            speed: measure(&[&left, &right], t_kill - 500_000_000).0,
-            targets: measure(&[&left, &right], t_kill - 500_000_000).1,
+            measured: measure(&[&left, &right], t_kill - 500_000_000),
             hold: format!(
                 "no frame after the kill (last {:.0} ms before); client sees DaemonGone in {gone:.0} ms",
                 t_kill.saturating_sub(last) as f64 / 1e6
@@ -833,8 +824,7 @@ fn fault_injection_suite() {
         assert!(errs.is_empty(), "{errs:?}");
         rows.push(Row {
             scenario: "model file truncated, then overwritten",
-            speed: measure(&[&left], t_cut - 500_000_000).0,
-            targets: measure(&[&left], t_cut - 500_000_000).1,
+            measured: measure(&[&left], t_cut - 500_000_000),
             hold: "no hold needed".into(),
             outcome: format!(
                 "serves on from its sealed copy: {} more steps, no error chunk",
@@ -895,8 +885,7 @@ fn fault_injection_suite() {
         let (speed, targets) = measure(&[&left, &right], t_bad - 500_000_000);
         rows.push(Row {
             scenario: "weights overwritten in place (model_copy off)",
-            speed,
-            targets,
+            measured: (speed, targets),
             hold: format!(
                 "FAULTED (MODEL) {to_fault:.0} ms after; arms hold {to_hold:.0} ms after"
             ),
@@ -931,8 +920,7 @@ fn fault_injection_suite() {
         assert!(text.contains("SIGBUS") && no_panic(&text), "{text}");
         rows.push(Row {
             scenario: "model truncated (model_copy off)",
-            speed: 0.0,
-            targets: 0,
+            measured: (0.0, 0),
             hold: "no frame after the fault (the arms hold their last target)".into(),
             outcome: "one log line naming SIGBUS and the model file, exit code 70".into(),
             panics: false,
@@ -963,8 +951,7 @@ fn fault_injection_suite() {
         assert_eq!(right_after, 0, "the other arm went on alone");
         rows.push(Row {
             scenario: "left arm's CAN bus vanishes",
-            speed: measure(&[&left, &right], t_gone - 500_000_000).0,
-            targets: measure(&[&left, &right], t_gone - 500_000_000).1,
+            measured: measure(&[&left, &right], t_gone - 500_000_000),
             hold: format!("{to_fault:.0} ms to FAULTED (BUS); both arms hold"),
             outcome: "daemon keeps running and serving chunks; health names the bus".into(),
             panics: false,
@@ -1018,8 +1005,7 @@ fn fault_injection_suite() {
         assert!(std::fs::read_to_string(&lg).unwrap().contains("cann"));
         rows.push(Row {
             scenario: "bad configurations (typo, wrong types, 2e9 / 1e-9 Hz, 100 000 threads, arm key typo)",
-            speed: 0.0,
-            targets: 0,
+            measured: (0.0, 0),
             hold: "never started".into(),
             outcome: format!("{} refused with exit 2, each naming its key", named + 1),
             panics: false,
@@ -1033,8 +1019,8 @@ fn fault_injection_suite() {
         table += &format!(
             "| {} | {} | {} | {} | {} |\n",
             r.scenario,
-            if r.targets > 0 {
-                format!("{:.2} rad/s over {} targets", r.speed, r.targets)
+            if r.measured.1 > 0 {
+                format!("{:.2} rad/s over {} targets", r.measured.0, r.measured.1)
             } else {
                 "— (no targets)".into()
             },
@@ -1048,10 +1034,10 @@ fn fault_injection_suite() {
     std::fs::write(&out, &table).unwrap();
     for r in &rows {
         assert!(
-            r.speed <= MAX_SPEED * 1.05,
+            r.measured.0 <= MAX_SPEED * 1.05,
             "{}: {:.2} rad/s reached an arm (limit {MAX_SPEED})",
             r.scenario,
-            r.speed
+            r.measured.0
         );
     }
 }
