@@ -174,18 +174,19 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
         );
         eprintln!("{name}: {changed} allocations in the cycle whose instruction changed");
 
-        // An e-stop request and its reset, taken by counted ticks.
+        // An e-stop request and its reset, each taken by a counted tick.
+        let mut counted_tick = |ctl: &mut ControlLoop| {
+            std::thread::sleep(Duration::from_millis(5));
+            let before = m2tok_tests::allocations();
+            let r = ctl.tick(monotonic_ns());
+            counted += m2tok_tests::allocations() - before;
+            r
+        };
         client.estop().unwrap();
-        std::thread::sleep(Duration::from_millis(5));
-        let before = m2tok_tests::allocations();
-        let stopped = ctl.tick(monotonic_ns());
-        counted += m2tok_tests::allocations() - before;
+        let stopped = counted_tick(&mut ctl);
         assert_eq!(stopped.state, m2tok_client::msg::state::ESTOPPED);
         client.reset_estop().unwrap();
-        std::thread::sleep(Duration::from_millis(5));
-        let before = m2tok_tests::allocations();
-        let resumed = ctl.tick(monotonic_ns());
-        counted += m2tok_tests::allocations() - before;
+        let resumed = counted_tick(&mut ctl);
         assert_ne!(resumed.state, m2tok_client::msg::state::ESTOPPED);
 
         let h = client.health().unwrap().expect("health written");

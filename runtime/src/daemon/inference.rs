@@ -140,12 +140,11 @@ impl<'f> InferenceLoop<'f> {
 
     /// Serves the newest observation, if any (see the module doc).
     pub fn cycle(&mut self) -> Cycle {
-        let shared = self.shared.clone();
-        let stats = &shared.stats;
         let mut newest = None;
         while let Ok(Some(sample)) = self.observations.receive() {
             if newest.replace(sample).is_some() {
-                stats.dropped_observations.fetch_add(1, Ordering::Relaxed);
+                let dropped = &self.shared.stats.dropped_observations;
+                dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
         let Some(sample) = newest else {
@@ -162,6 +161,7 @@ impl<'f> InferenceLoop<'f> {
         } else {
             self.run_policy(msg, &mut out)
         };
+        let stats = &self.shared.stats;
         match out.error {
             error_code::NONE => {
                 stats.steps.fetch_add(1, Ordering::Relaxed);
