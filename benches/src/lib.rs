@@ -111,12 +111,14 @@ pub fn amx_ceiling(threads: usize) -> Option<f64> {
         .map(|i| ((i * 104_729) % 991) as f32 / 991.0 - 0.5)
         .collect();
     let mut pool = m2tok_kernels::pool::ThreadPool::new(threads).ok()?;
-    let packed = amx::PackedWeights::pack(isa, &Matrix::f32(&w, n, k).ok()?).ok()?;
+    let packed =
+        amx::PackedWeights::pack(m2tok_kernels::Par::Seq, isa, &Matrix::f32(&w, n, k).ok()?)
+            .ok()?;
     let mut scratch = vec![0u16; amx::packed_scratch_len(m, k)];
     let mut y = vec![0.0; m * n];
     let t = time(9, Duration::from_millis(200), || {
-        amx::matmul_packed_par(
-            &mut pool,
+        amx::matmul_packed(
+            m2tok_kernels::Par::Pool(&mut pool),
             isa,
             &packed,
             black_box(&x),

@@ -8,6 +8,7 @@
 use crate::cpu::Isa;
 use crate::dispatch::simd_dispatch;
 use crate::error::{KernelError, check, check_len};
+use crate::par::Par;
 use crate::simd::{self, Simd};
 
 /// Sizes of one attention call.
@@ -429,33 +430,22 @@ simd_dispatch! {
 }
 
 /// Attention of `n_q` queries (`q`, `out`: `[n_q, heads, head_dim]`) over `n_kv` keys and
-/// values laid out as `kv` says, scores scaled by `scale` (usually `1/√head_dim`).
-/// A query with no visible key gets a zero output row.
+/// values laid out as `kv` says, scores scaled by `scale` (usually `1/√head_dim`), query by
+/// query. A query with no visible key gets a zero output row. On several threads the KV
+/// heads (with their query heads) are split between them, each running the same per-query
+/// code on its heads, so the result equals the one-thread result bit for bit. Best for
+/// decode-sized calls, whose few queries make the matrix-product form
+/// ([`attention_gemm`]) a poor fit.
 pub fn attention(
+    mut par: Par<'_>,
     isa: Isa,
     shape: &AttnShape,
     inp: &AttnInputs<'_>,
     out: &mut [f32],
 ) -> Result<(), KernelError> {
-    check_args("attention", shape, inp, out)?;
-    attention_d(isa, shape, inp, out);
-    Ok(())
-}
-
-/// [`attention`] on every thread of `pool`: the KV heads (with their query heads) are
-/// split between the threads, each running the one-thread kernel on its heads query by
-/// query, so the result equals [`attention`]'s bit for bit. For decode-sized calls, whose
-/// few queries make the matrix-product form a poor fit.
-pub fn attention_par(
-    pool: &mut crate::pool::ThreadPool,
-    isa: Isa,
-    shape: &AttnShape,
-    inp: &AttnInputs<'_>,
-    out: &mut [f32],
-) -> Result<(), KernelError> {
-    const K: &str = "attention_par";
+    const K: &str = "attention";
     check_args(K, shape, inp, out)?;
-    let t = pool.threads().min(shape.kv_heads);
+    let t = par.threads().min(shape.kv_heads);
     if t <= 1 {
         attention_d(isa, shape, inp, out);
         return Ok(());
@@ -495,10 +485,7 @@ pub fn attention_par(
             attention_d(isa, &sub, &one, o);
         }
     };
-    pool.run(&job).map_err(|_| KernelError::Shape {
-        kernel: K,
-        reason: "a pool thread panicked",
-    })
+    par.run(K, &job)
 }
 
 /// Scratch (f32 elements) that [`attention_gemm`] needs for `shape`.
@@ -522,7 +509,7 @@ pub fn attention_gemm(
     scratch: &mut [f32],
 ) -> Result<(), KernelError> {
     let mut product = |w: &crate::matmul::Matrix<'_>, x: &[f32], m: usize, y: &mut [f32]| {
-        crate::matmul::matmul(isa, w, x, m, None, y)
+        crate::matmul::matmul(Par::Seq, isa, w, x, m, None, y)
     };
     attention_gemm_with(isa, shape, inp, out, scratch, &mut product)
 }

@@ -218,7 +218,7 @@ pub fn nearest_codes_gemm(
             codes,
             dim,
         )?;
-        crate::matmul::matmul(isa, &book, units, batch, None, sims)?;
+        crate::matmul::matmul(crate::par::Par::Seq, isa, &book, units, batch, None, sims)?;
         for b in 0..batch {
             let row = &sims[b * codes..(b + 1) * codes];
             let mut best = (f32::NEG_INFINITY, 0u32);

@@ -184,7 +184,7 @@ pub fn conv1d_batch(
             }
         }
     }
-    matmul::matmul(isa, w, cols, items * t_out, bias, y)
+    matmul::matmul(crate::par::Par::Seq, isa, w, cols, items * t_out, bias, y)
 }
 
 /// Nearest-neighbour upsampling along time by `factor`: `y[t] = x[t / factor]` for rows

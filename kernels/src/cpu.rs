@@ -65,17 +65,116 @@ impl IsaKind {
     }
 }
 
-/// Proof that the CPU supports an instruction set; kernels take it to choose a code path.
+/// An extension beyond the vector width that some kernels use. An [`Isa`] carries the
+/// ones usable under it: each needs its family (AVX-512 for `Vnni512`, `Bf16` and `Amx`;
+/// AVX2 or AVX-512 for `AvxVnni`; NEON for `DotProd`), so capping the family with
+/// `M2TOK_ISA` also turns off what lies beyond it, as on a machine that lacks them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct Isa(IsaKind);
+pub enum Cap {
+    /// AVX-512 VNNI (`vpdpbusd` on 512-bit vectors): int8 dot products.
+    Vnni512,
+    /// AVX-VNNI (the VEX-encoded `vpdpbusd` on 256-bit vectors, on AVX2 machines).
+    AvxVnni,
+    /// AVX-512 BF16 (`vdpbf16ps`).
+    Bf16,
+    /// AMX-TILE + AMX-BF16, with the kernel's permission and a passing probe; off when
+    /// `M2TOK_AMX=0`.
+    Amx,
+    /// The AArch64 dot-product extension (`sdot`/`udot`).
+    DotProd,
+}
+
+impl Cap {
+    /// Every capability, in bit order.
+    pub const ALL: [Cap; 5] = [
+        Cap::Vnni512,
+        Cap::AvxVnni,
+        Cap::Bf16,
+        Cap::Amx,
+        Cap::DotProd,
+    ];
+
+    /// Lower-case name, as benches print it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Cap::Vnni512 => "vnni",
+            Cap::AvxVnni => "avxvnni",
+            Cap::Bf16 => "bf16",
+            Cap::Amx => "amx",
+            Cap::DotProd => "dotprod",
+        }
+    }
+
+    fn bit(self) -> u8 {
+        1 << self as u8
+    }
+
+    /// Whether this CPU (and, for AMX, this process) can use it under family `kind`.
+    fn usable_under(self, kind: IsaKind) -> bool {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Cap::Vnni512 => {
+                kind == IsaKind::Avx512 && std::arch::is_x86_feature_detected!("avx512vnni")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Cap::AvxVnni => {
+                matches!(kind, IsaKind::Avx2 | IsaKind::Avx512)
+                    && std::arch::is_x86_feature_detected!("avxvnni")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Cap::Bf16 => {
+                kind == IsaKind::Avx512 && std::arch::is_x86_feature_detected!("avx512bf16")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Cap::Amx => kind == IsaKind::Avx512 && amx_usable(),
+            #[cfg(target_arch = "aarch64")]
+            Cap::DotProd => {
+                kind == IsaKind::Neon && std::arch::is_aarch64_feature_detected!("dotprod")
+            }
+            #[allow(unreachable_patterns)]
+            _ => {
+                let _ = kind;
+                false
+            }
+        }
+    }
+}
+
+/// AMX in this process: not refused by `M2TOK_AMX=0`, and the probe passed. Once per process.
+#[cfg(target_arch = "x86_64")]
+fn amx_usable() -> bool {
+    static USABLE: OnceLock<bool> = OnceLock::new();
+    *USABLE.get_or_init(|| {
+        !std::env::var("M2TOK_AMX").is_ok_and(|v| v == "0") && crate::matmul::amx::probe()
+    })
+}
+
+/// Proof that the CPU supports an instruction set, with the capabilities usable under it;
+/// kernels take it to choose a code path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Isa {
+    kind: IsaKind,
+    caps: u8,
+}
 
 impl Isa {
-    /// The scalar reference path, available everywhere.
-    pub const SCALAR: Isa = Isa(IsaKind::Scalar);
+    /// The scalar reference path, available everywhere, with no capabilities.
+    pub const SCALAR: Isa = Isa {
+        kind: IsaKind::Scalar,
+        caps: 0,
+    };
 
-    /// The instruction set named, if this CPU supports it.
+    /// The instruction set named, with every capability usable under it, if this CPU
+    /// supports it.
     pub fn new(kind: IsaKind) -> Option<Isa> {
-        kind.supported().then_some(Isa(kind))
+        if !kind.supported() {
+            return None;
+        }
+        let caps = Cap::ALL
+            .into_iter()
+            .filter(|c| c.usable_under(kind))
+            .fold(0, |acc, c| acc | c.bit());
+        Some(Isa { kind, caps })
     }
 
     /// The best supported instruction set, or the one named by the environment variable
@@ -117,12 +216,30 @@ impl Isa {
 
     /// Which family this is.
     pub fn kind(self) -> IsaKind {
-        self.0
+        self.kind
     }
 
     /// Lower-case name of the family.
     pub fn name(self) -> &'static str {
-        self.0.name()
+        self.kind.name()
+    }
+
+    /// Whether capability `cap` may be used under this token.
+    pub fn has(self, cap: Cap) -> bool {
+        self.caps & cap.bit() != 0
+    }
+
+    /// The same family without `cap` (a token may always claim less than the CPU has).
+    pub fn without(self, cap: Cap) -> Isa {
+        Isa {
+            kind: self.kind,
+            caps: self.caps & !cap.bit(),
+        }
+    }
+
+    /// The capabilities this token carries, for logs and bench headers.
+    pub fn caps(self) -> impl Iterator<Item = Cap> {
+        Cap::ALL.into_iter().filter(move |&c| self.has(c))
     }
 }
 
@@ -205,5 +322,19 @@ mod tests {
         assert_eq!(Isa::all_supported().next(), Some(Isa::SCALAR));
         assert_eq!(IsaKind::from_name("AVX-512"), Some(IsaKind::Avx512));
         assert_eq!(IsaKind::from_name("sse"), None);
+        // Capabilities follow their family: none on the scalar token, and a token
+        // may drop one but never gain one.
+        assert_eq!(Isa::SCALAR.caps().count(), 0);
+        for isa in Isa::all_supported() {
+            for cap in isa.caps() {
+                assert!(!isa.without(cap).has(cap));
+                assert_ne!(isa.kind(), IsaKind::Scalar, "{cap:?} on the scalar path");
+            }
+        }
+        if let Some(avx2) = Isa::new(IsaKind::Avx2) {
+            for cap in [Cap::Vnni512, Cap::Bf16, Cap::Amx] {
+                assert!(!avx2.has(cap), "{cap:?} under AVX2");
+            }
+        }
     }
 }

@@ -32,6 +32,13 @@ pub enum KernelError {
         /// How many bytes.
         bytes: usize,
     },
+    /// A thread running part of the kernel panicked (a bug, never bad input); the output
+    /// is incomplete.
+    #[error("{kernel}: a thread panicked while running it")]
+    ThreadPanicked {
+        /// The kernel whose job panicked.
+        kernel: &'static str,
+    },
     /// The requested code path does not exist on this CPU.
     #[error("{kernel}: not available on this CPU: {reason}")]
     Unsupported {

@@ -19,13 +19,15 @@ pub mod error;
 pub mod fpenv;
 pub mod matmul;
 pub mod norm;
+pub mod par;
 pub mod pool;
 pub mod probe;
 pub mod rope;
 pub mod simd;
 pub mod softmax;
 
-pub use cpu::{Isa, IsaKind};
+pub use cpu::{Cap, Isa, IsaKind};
 pub use dtype::DType;
 pub use error::KernelError;
 pub use matmul::{Matrix, WeightData};
+pub use par::Par;

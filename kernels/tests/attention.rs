@@ -88,12 +88,12 @@ proptest! {
         let atol = 1e-5 + 2e-6 * vmax + 2.0 * vmax * score_err;
         for isa in simd_isas() {
             let mut got = vec![f32::NAN; q.len()];
-            attention::attention(isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut got).unwrap();
+            attention::attention(m2tok_kernels::Par::Seq, isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut got).unwrap();
             assert_close("attention", &got, &want, 1e-4, atol);
             // KV heads split over two threads, query by query: the same sums, bit-equal.
             let mut par = vec![f32::NAN; q.len()];
             let mut pool = m2tok_kernels::pool::ThreadPool::new(2).unwrap();
-            attention::attention_par(&mut pool, isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut par).unwrap();
+            attention::attention(m2tok_kernels::Par::Pool(&mut pool), isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut par).unwrap();
             prop_assert!(par.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "attention_par differs");
             let mut got = vec![f32::NAN; q.len()];
             attention::attention_gemm(isa, &shape, &AttnInputs { q: &q, k: &k, v: &v, kv: layout, vis, scale }, &mut got, &mut scratch).unwrap();
@@ -264,6 +264,7 @@ fn attention_edge_cases() {
         causal_offset: None,
     };
     attention::attention(
+        m2tok_kernels::Par::Seq,
         Isa::detect(),
         &shape,
         &AttnInputs {
@@ -280,6 +281,7 @@ fn attention_edge_cases() {
     assert_eq!(out, [0.0; 8]);
     // Equal scores: the mean of the values.
     attention::attention(
+        m2tok_kernels::Par::Seq,
         Isa::detect(),
         &shape,
         &AttnInputs {
@@ -301,6 +303,7 @@ fn attention_edge_cases() {
     };
     assert!(
         attention::attention(
+            m2tok_kernels::Par::Seq,
             Isa::detect(),
             &bad,
             &AttnInputs {
@@ -317,6 +320,7 @@ fn attention_edge_cases() {
     );
     assert!(
         attention::attention(
+            m2tok_kernels::Par::Seq,
             Isa::detect(),
             &shape,
             &AttnInputs {

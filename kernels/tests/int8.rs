@@ -64,7 +64,7 @@ fn run_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
     let w = view(&ws, dtype(q4), n, k);
     let layout = ActLayout::for_weights(&w).unwrap();
     let mut acts = Acts::new(m, k);
-    int8::quantize(layout, &x, m, k, &mut acts.view()).unwrap();
+    int8::quantize(Isa::detect(), layout, &x, m, k, &mut acts.view()).unwrap();
     let mut twin = Acts::new(m, k);
     int8::scalar::quantize(layout, &x, m, k, &mut twin.view()).unwrap();
     assert_eq!(
@@ -92,20 +92,50 @@ fn run_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
             // The AVX-512 row is the VNNI kernel only where VNNI is usable: under
             // M2TOK_EXPECT=vnni it must be, or this would compare the scalar path with
             // itself.
-            m2tok_kernels::cpu::require("vnni", int8::vnni_available());
+            m2tok_kernels::cpu::require(
+                "vnni",
+                m2tok_kernels::Isa::detect().has(m2tok_kernels::Cap::Vnni512),
+            );
         }
         let mut got = vec![f32::NAN; m * n];
-        int8::matmul(isa, &w, &a, m, b.as_deref(), &mut got).unwrap();
+        int8::matmul(
+            m2tok_kernels::Par::Seq,
+            isa,
+            &w,
+            &a,
+            m,
+            b.as_deref(),
+            &mut got,
+        )
+        .unwrap();
         check(isa.name(), &got);
         let mut pool = ThreadPool::new(2).unwrap();
         let mut got2 = vec![f32::NAN; m * n];
-        int8::matmul_par(&mut pool, isa, &w, &a, m, b.as_deref(), &mut got2).unwrap();
+        int8::matmul(
+            m2tok_kernels::Par::Pool(&mut pool),
+            isa,
+            &w,
+            &a,
+            m,
+            b.as_deref(),
+            &mut got2,
+        )
+        .unwrap();
         assert_eq!(got, got2, "two threads give the one-thread result");
     }
     // Against the f32-activation product: within the activations' rounding, which moves
     // each value by at most half its block's step.
     let mut f = vec![0.0; m * n];
-    matmul::matmul(Isa::SCALAR, &w, &x, m, b.as_deref(), &mut f).unwrap();
+    matmul::matmul(
+        m2tok_kernels::Par::Seq,
+        Isa::SCALAR,
+        &w,
+        &x,
+        m,
+        b.as_deref(),
+        &mut f,
+    )
+    .unwrap();
     for i in 0..m * n {
         let (r, j) = (i / n, i % n);
         let worst: f32 = (0..k)
@@ -153,7 +183,7 @@ fn quantizer_rounds_per_block_and_lays_out_pairs() {
     let x = rng.values(k);
     for layout in [ActLayout::Q8_0, ActLayout::Q4_0] {
         let mut acts = Acts::new(1, k);
-        int8::quantize(layout, &x, 1, k, &mut acts.view()).unwrap();
+        int8::quantize(Isa::detect(), layout, &x, 1, k, &mut acts.view()).unwrap();
         // Every value is recoverable to half a step, from the position the layout names.
         for (b, blk) in x.chunks_exact(QK).enumerate() {
             let amax = blk.iter().fold(0.0f32, |a, v| a.max(v.abs()));
@@ -191,7 +221,15 @@ fn quantizer_rounds_per_block_and_lays_out_pairs() {
     }
     // A zero block quantizes to zeros with scale 0, not NaN.
     let mut acts = Acts::new(1, 32);
-    int8::quantize(ActLayout::Q8_0, &[0.0; 32], 1, 32, &mut acts.view()).unwrap();
+    int8::quantize(
+        Isa::detect(),
+        ActLayout::Q8_0,
+        &[0.0; 32],
+        1,
+        32,
+        &mut acts.view(),
+    )
+    .unwrap();
     assert!(acts.qs.iter().all(|&q| q == 0) && acts.scale.iter().all(|&s| s == 0.0));
 }
 
@@ -201,11 +239,44 @@ fn shape_errors_are_reported_not_panicked() {
     let wf = Matrix::f32(&f, 1, 64).unwrap();
     let mut acts = Acts::new(1, 64);
     let mut y = [0.0; 1];
-    assert!(int8::matmul(Isa::SCALAR, &wf, &acts.view(), 1, None, &mut y).is_err());
+    assert!(
+        int8::matmul(
+            m2tok_kernels::Par::Seq,
+            Isa::SCALAR,
+            &wf,
+            &acts.view(),
+            1,
+            None,
+            &mut y
+        )
+        .is_err()
+    );
     let ws = make(DType::Q8_0, &f, 1, 64);
     let w = view(&ws, DType::Q8_0, 1, 64);
-    assert!(int8::matmul(Isa::SCALAR, &w, &acts.view(), 2, None, &mut y).is_err());
-    assert!(int8::matmul(Isa::SCALAR, &w, &acts.view(), 1, None, &mut [0.0; 2]).is_err());
-    assert!(int8::quantize(ActLayout::Q8_0, &f, 1, 48, &mut acts.view()).is_err());
-    assert!(int8::quantize(ActLayout::Q8_0, &f, 5, 64, &mut acts.view()).is_err());
+    assert!(
+        int8::matmul(
+            m2tok_kernels::Par::Seq,
+            Isa::SCALAR,
+            &w,
+            &acts.view(),
+            2,
+            None,
+            &mut y
+        )
+        .is_err()
+    );
+    assert!(
+        int8::matmul(
+            m2tok_kernels::Par::Seq,
+            Isa::SCALAR,
+            &w,
+            &acts.view(),
+            1,
+            None,
+            &mut [0.0; 2]
+        )
+        .is_err()
+    );
+    assert!(int8::quantize(Isa::detect(), ActLayout::Q8_0, &f, 1, 48, &mut acts.view()).is_err());
+    assert!(int8::quantize(Isa::detect(), ActLayout::Q8_0, &f, 5, 64, &mut acts.view()).is_err());
 }

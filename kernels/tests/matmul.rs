@@ -46,7 +46,8 @@ fn run_case(dtype: DType, m: usize, n: usize, k: usize, seed: u64, with_bias: bo
     scalar::matmul(&w, &x, m, b, &mut want);
     for isa in simd_isas() {
         let mut got = vec![f32::NAN; m * n];
-        matmul::matmul(isa, &w, &x, m, b, &mut got).expect("shapes are valid");
+        matmul::matmul(m2tok_kernels::Par::Seq, isa, &w, &x, m, b, &mut got)
+            .expect("shapes are valid");
         check_against_reference(&w, &x, m, &got, &want, 2e-6 * (k as f32).sqrt().max(1.0));
     }
 }
@@ -115,9 +116,40 @@ fn shape_errors_are_reported_not_panicked() {
     let w = vec![0.5f32; 12];
     let m = Matrix::f32(&w, 3, 4).unwrap();
     let mut y = vec![0.0; 3];
-    assert!(matmul::matvec(Isa::detect(), &m, &[1.0; 3], None, &mut y).is_err());
-    assert!(matmul::matvec(Isa::detect(), &m, &[1.0; 4], Some(&[0.0; 2]), &mut y).is_err());
-    assert!(matmul::matmul(Isa::detect(), &m, &[1.0; 8], 2, None, &mut y).is_err());
+    assert!(
+        matmul::matvec(
+            m2tok_kernels::Par::Seq,
+            Isa::detect(),
+            &m,
+            &[1.0; 3],
+            None,
+            &mut y
+        )
+        .is_err()
+    );
+    assert!(
+        matmul::matvec(
+            m2tok_kernels::Par::Seq,
+            Isa::detect(),
+            &m,
+            &[1.0; 4],
+            Some(&[0.0; 2]),
+            &mut y
+        )
+        .is_err()
+    );
+    assert!(
+        matmul::matmul(
+            m2tok_kernels::Par::Seq,
+            Isa::detect(),
+            &m,
+            &[1.0; 8],
+            2,
+            None,
+            &mut y
+        )
+        .is_err()
+    );
     assert!(Matrix::f32(&w, 4, 4).is_err());
     assert!(Matrix::new(WeightData::Q8_0(&[]), 1, 33).is_err());
     assert!(m.row_range(2, 2).is_err());
@@ -135,8 +167,16 @@ fn row_range_selects_the_same_outputs() {
     let mut full = vec![0.0; 40];
     let mut part = vec![0.0; 8];
     let isa = Isa::detect();
-    matmul::matvec(isa, &w, &x, None, &mut full).unwrap();
-    matmul::matvec(isa, &w.row_range(16, 8).unwrap(), &x, None, &mut part).unwrap();
+    matmul::matvec(m2tok_kernels::Par::Seq, isa, &w, &x, None, &mut full).unwrap();
+    matmul::matvec(
+        m2tok_kernels::Par::Seq,
+        isa,
+        &w.row_range(16, 8).unwrap(),
+        &x,
+        None,
+        &mut part,
+    )
+    .unwrap();
     assert_close("row_range", &part, &full[16..24], 0.0, 0.0);
 }
 
@@ -186,17 +226,27 @@ fn amx_bf16_matches_rounded_reference() {
         let wm = Matrix::f32(&wr, n, k).unwrap();
         let mut want = vec![0.0; m * n];
         scalar::matmul(&wm, &xr, m, bias, &mut want);
-        let mut scratch = vec![0u16; amx::scratch_len(m, k)];
+        let mut scratch = vec![0u16; amx::scratch_len(m, k, 1)];
         let mut got = vec![f32::NAN; m * n];
-        amx::matmul_bf16(Isa::detect(), &w, &x, m, bias, &mut got, &mut scratch).unwrap();
+        amx::matmul_bf16(
+            m2tok_kernels::Par::Seq,
+            Isa::detect(),
+            &w,
+            &x,
+            m,
+            bias,
+            &mut got,
+            &mut scratch,
+        )
+        .unwrap();
         check_against_reference(&wm, &xr, m, &got, &want, 1e-5);
         // Both threads: packing split by row blocks, panels split by columns; the
         // per-element sums are the same, so the result must be bit-equal.
         let mut pool = m2tok_kernels::pool::ThreadPool::new(2).unwrap();
-        let mut scratch = vec![0u16; amx::scratch_len_par(m, k, 2)];
+        let mut scratch = vec![0u16; amx::scratch_len(m, k, 2)];
         let mut par = vec![f32::NAN; m * n];
-        amx::matmul_bf16_par(
-            &mut pool,
+        amx::matmul_bf16(
+            m2tok_kernels::Par::Pool(&mut pool),
             Isa::detect(),
             &w,
             &x,
@@ -214,7 +264,7 @@ fn amx_bf16_matches_rounded_reference() {
         // Weights packed once: the layout reads back every weight, and the products on
         // one and two threads equal the per-call packing bit for bit.
         let isa = Isa::detect();
-        let packed = amx::PackedWeights::pack(isa, &w).unwrap();
+        let packed = amx::PackedWeights::pack(m2tok_kernels::Par::Seq, isa, &w).unwrap();
         assert_eq!((packed.rows(), packed.cols()), (n, k));
         let mut row = vec![0u16; k];
         for j in 0..n {
@@ -229,7 +279,8 @@ fn amx_bf16_matches_rounded_reference() {
         }
         // Packing on two threads lays out the same tiles.
         let mut pool2 = m2tok_kernels::pool::ThreadPool::new(2).unwrap();
-        let packed2 = amx::PackedWeights::pack_par(&mut pool2, isa, &w).unwrap();
+        let packed2 =
+            amx::PackedWeights::pack(m2tok_kernels::Par::Pool(&mut pool2), isa, &w).unwrap();
         for j in 0..n {
             for kk in 0..k {
                 assert_eq!(
@@ -245,8 +296,17 @@ fn amx_bf16_matches_rounded_reference() {
         for threads in [1, 2] {
             let mut pool = m2tok_kernels::pool::ThreadPool::new(threads).unwrap();
             let mut out = vec![f32::NAN; m * n];
-            amx::matmul_packed_par(&mut pool, isa, &packed, &x, m, bias, &mut out, &mut scratch)
-                .unwrap();
+            amx::matmul_packed(
+                m2tok_kernels::Par::Pool(&mut pool),
+                isa,
+                &packed,
+                &x,
+                m,
+                bias,
+                &mut out,
+                &mut scratch,
+            )
+            .unwrap();
             let differ = bits_differ(&out, &got);
             assert_eq!(
                 differ, 0,
@@ -257,6 +317,7 @@ fn amx_bf16_matches_rounded_reference() {
         let mut out = vec![0.0; m * n];
         assert!(
             amx::matmul_packed(
+                m2tok_kernels::Par::Seq,
                 isa,
                 &packed,
                 &x[..m * k - 1],
@@ -269,6 +330,7 @@ fn amx_bf16_matches_rounded_reference() {
         );
         assert!(
             amx::matmul_packed(
+                m2tok_kernels::Par::Seq,
                 isa,
                 &packed,
                 &x,
@@ -280,8 +342,30 @@ fn amx_bf16_matches_rounded_reference() {
             .is_err()
         );
         assert!(
-            amx::matmul_packed(isa, &packed, &x, m, bias, &mut out, &mut scratch[..1]).is_err()
+            amx::matmul_packed(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &packed,
+                &x,
+                m,
+                bias,
+                &mut out,
+                &mut scratch[..1]
+            )
+            .is_err()
         );
-        assert!(amx::matmul_packed(isa, &packed, &x, 0, bias, &mut out, &mut scratch).is_err());
+        assert!(
+            amx::matmul_packed(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &packed,
+                &x,
+                0,
+                bias,
+                &mut out,
+                &mut scratch
+            )
+            .is_err()
+        );
     }
 }

@@ -60,6 +60,14 @@ pub enum RuntimeError {
         /// One past the highest valid id there.
         hi: u32,
     },
+    /// The compute threads could not be started.
+    #[error("cannot start {threads} compute threads: {source}")]
+    Threads {
+        /// Threads asked for.
+        threads: usize,
+        /// What the OS said.
+        source: std::io::Error,
+    },
     /// The model file holds another kind of model than the caller needs.
     #[error("model file: {0}")]
     WrongModel(String),

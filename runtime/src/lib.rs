@@ -5,6 +5,8 @@
 #![warn(missing_docs)]
 
 pub mod arena;
+pub mod blocks;
+pub mod compute;
 pub mod daemon;
 pub mod error;
 pub mod m2tok;

@@ -41,7 +41,7 @@ fn converted_weights_are_views_that_kernels_consume() {
         matmul::scalar::matmul(&w, &x, 1, None, &mut want);
         for isa in Isa::all_supported() {
             let mut y = vec![0.0; 96];
-            matmul::matvec(isa, &w, &x, None, &mut y).unwrap();
+            matmul::matvec(m2tok_kernels::Par::Seq, isa, &w, &x, None, &mut y).unwrap();
             for (a, b) in y.iter().zip(&want) {
                 assert!(
                     (a - b).abs() <= 1e-5 * (1.0 + b.abs()),

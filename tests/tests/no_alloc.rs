@@ -33,7 +33,7 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
     let wq = Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap();
     let x: Vec<f32> = (0..8 * k).map(|i| (i % 7) as f32 * 0.1).collect();
     let mut y = vec![0.0; 8 * n];
-    let mut amx_scratch = vec![0u16; amx::scratch_len(8, k)];
+    let mut amx_scratch = vec![0u16; amx::scratch_len(8, k, 1)];
     let mut pool = ThreadPool::new(2).unwrap();
     let shape = AttnShape {
         n_q: 2,
@@ -97,12 +97,49 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
 
     let mut run = || {
         for m in [1usize, 3, 8] {
-            matmul::matmul(isa, &wf, &x[..m * k], m, None, &mut y[..m * n]).unwrap();
-            matmul::matmul(isa, &wq, &x[..m * k], m, None, &mut y[..m * n]).unwrap();
-            matmul::matmul_par(&mut pool, isa, &wq, &x[..m * k], m, None, &mut y[..m * n]).unwrap();
+            matmul::matmul(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &wf,
+                &x[..m * k],
+                m,
+                None,
+                &mut y[..m * n],
+            )
+            .unwrap();
+            matmul::matmul(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &wq,
+                &x[..m * k],
+                m,
+                None,
+                &mut y[..m * n],
+            )
+            .unwrap();
+            matmul::matmul(
+                m2tok_kernels::Par::Pool(&mut pool),
+                isa,
+                &wq,
+                &x[..m * k],
+                m,
+                None,
+                &mut y[..m * n],
+            )
+            .unwrap();
         }
         if amx_ok {
-            amx::matmul_bf16(isa, &wq, &x, 8, None, &mut y, &mut amx_scratch).unwrap();
+            amx::matmul_bf16(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &wq,
+                &x,
+                8,
+                None,
+                &mut y,
+                &mut amx_scratch,
+            )
+            .unwrap();
         }
         matmul::row_to_bf16(isa, &wq, 3, &mut bf).unwrap();
         let vis = Visibility::Masked {
@@ -117,7 +154,7 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
             vis,
             scale: 0.25,
         };
-        attention::attention(isa, &shape, &inp, &mut ao).unwrap();
+        attention::attention(m2tok_kernels::Par::Seq, isa, &shape, &inp, &mut ao).unwrap();
         attention::attention_gemm(isa, &shape, &inp, &mut ao, &mut attn_scratch).unwrap();
         codebook::l2_normalize_rows(isa, &mut books, 16).unwrap();
         codebook::nearest_codes_gemm(

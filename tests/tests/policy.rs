@@ -80,7 +80,10 @@ fn every_weight_type_combination_runs() {
             let mut p = Policy::load(&file, opts).unwrap();
             assert_eq!(
                 p.uses_int8(),
-                int8 && require("vnni", m2tok_kernels::matmul::int8::vnni_available()),
+                int8 && require(
+                    "vnni",
+                    m2tok_kernels::Isa::detect().has(m2tok_kernels::Cap::Vnni512)
+                ),
                 "{name}: int8 activations in use"
             );
             assert_eq!(

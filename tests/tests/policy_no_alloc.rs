@@ -43,7 +43,7 @@ fn policy_steps_do_not_allocate() {
                     p.uses_int8(),
                     m2tok_kernels::cpu::require(
                         "vnni",
-                        m2tok_kernels::matmul::int8::vnni_available()
+                        m2tok_kernels::Isa::detect().has(m2tok_kernels::Cap::Vnni512)
                     )
                 );
             }

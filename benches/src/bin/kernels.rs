@@ -224,7 +224,7 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
             corr: &mut corr,
             scale: &mut scale,
         };
-        int8::quantize(layout, black_box(&x), 1, k, &mut a).expect("shapes");
+        int8::quantize(Isa::detect(), layout, black_box(&x), 1, k, &mut a).expect("shapes");
     });
     let acts = QuantizedActs {
         qs: &mut qs,
@@ -235,7 +235,16 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
     let scalar =
         ctx.t_slow(|| int8::scalar::matmul(&w, &acts, 1, None, &mut want).expect("shapes"));
     let mut f32_acts = vec![0.0; n];
-    matmul::matmul(Isa::best(), &w, &x, 1, None, &mut f32_acts).expect("shapes");
+    matmul::matmul(
+        m2tok_kernels::Par::Seq,
+        Isa::best(),
+        &w,
+        &x,
+        1,
+        None,
+        &mut f32_acts,
+    )
+    .expect("shapes");
     let vs_f32 = max_rel_err(&want, &f32_acts);
     let pool_w = cold_copies(ctx, dtype, &vals, k, w.bytes());
     let copies = pool_w.len();
@@ -245,18 +254,38 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
         "int8 activations: needs AVX-512 VNNI (absent: scalar only); vs f32 activations {vs_f32:.1e}"
     );
     let best = Isa::best();
-    if best.kind() == IsaKind::Avx512 && int8::vnni_available() {
-        int8::matmul(best, &w, &acts, 1, None, &mut y).expect("shapes");
+    if best.kind() == IsaKind::Avx512
+        && m2tok_kernels::Isa::detect().has(m2tok_kernels::Cap::Vnni512)
+    {
+        int8::matmul(m2tok_kernels::Par::Seq, best, &w, &acts, 1, None, &mut y).expect("shapes");
         let err = max_rel_err(&y, &want);
         let mut i = 0;
         let t = ctx.t(|| {
             let m = pool_w[i % copies].matrix(n, k);
             i += 1;
-            int8::matmul(best, &m, black_box(&acts), 1, None, &mut y).expect("shapes");
+            int8::matmul(
+                m2tok_kernels::Par::Seq,
+                best,
+                &m,
+                black_box(&acts),
+                1,
+                None,
+                &mut y,
+            )
+            .expect("shapes");
             black_box(&y);
         });
         let th = ctx.t(|| {
-            int8::matmul(best, &w, black_box(&acts), 1, None, &mut y).expect("shapes");
+            int8::matmul(
+                m2tok_kernels::Par::Seq,
+                best,
+                &w,
+                black_box(&acts),
+                1,
+                None,
+                &mut y,
+            )
+            .expect("shapes");
             black_box(&y);
         });
         let mut pool = ThreadPool::new(2).expect("spawn a worker thread");
@@ -264,8 +293,16 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
         let t2 = ctx.t(|| {
             let m = pool_w[i % copies].matrix(n, k);
             i += 1;
-            int8::matmul_par(&mut pool, best, &m, black_box(&acts), 1, None, &mut y)
-                .expect("shapes");
+            int8::matmul(
+                m2tok_kernels::Par::Pool(&mut pool),
+                best,
+                &m,
+                black_box(&acts),
+                1,
+                None,
+                &mut y,
+            )
+            .expect("shapes");
             black_box(&y);
         });
         let floor = w.bytes() as f64 / ctx.read_bw;
@@ -319,17 +356,33 @@ fn matvec_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str) {
     let mut simd = Vec::new();
     let mut hot = Vec::new();
     for &isa in &ctx.isas {
-        matmul::matvec(isa, &w, &x, None, &mut y).expect("shapes");
+        matmul::matvec(m2tok_kernels::Par::Seq, isa, &w, &x, None, &mut y).expect("shapes");
         let err = max_rel_err(&y, &want);
         let mut i = 0;
         let t = ctx.t(|| {
             let m = pool_w[i % copies].matrix(n, k);
             i += 1;
-            matmul::matvec(isa, &m, black_box(&x), None, &mut y).expect("shapes");
+            matmul::matvec(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &m,
+                black_box(&x),
+                None,
+                &mut y,
+            )
+            .expect("shapes");
             black_box(&y);
         });
         let th = ctx.t(|| {
-            matmul::matvec(isa, &w, black_box(&x), None, &mut y).expect("shapes");
+            matmul::matvec(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &w,
+                black_box(&x),
+                None,
+                &mut y,
+            )
+            .expect("shapes");
             black_box(&y);
         });
         simd.push((isa, t, err));
@@ -343,7 +396,16 @@ fn matvec_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str) {
     let t2 = ctx.t(|| {
         let m = pool_w[i % copies].matrix(n, k);
         i += 1;
-        matmul::matmul_par(&mut pool, best, &m, black_box(&x), 1, None, &mut y).expect("shapes");
+        matmul::matmul(
+            m2tok_kernels::Par::Pool(&mut pool),
+            best,
+            &m,
+            black_box(&x),
+            1,
+            None,
+            &mut y,
+        )
+        .expect("shapes");
         black_box(&y);
     });
     let floor = w.bytes() as f64 / ctx.read_bw;
@@ -375,10 +437,19 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
     let mut y = vec![0.0; m * n];
     let mut simd = Vec::new();
     for &isa in &ctx.isas {
-        matmul::matmul(isa, &w, &x, m, None, &mut y).expect("shapes");
+        matmul::matmul(m2tok_kernels::Par::Seq, isa, &w, &x, m, None, &mut y).expect("shapes");
         let err = max_rel_err(&y, &want);
         let t = ctx.t(|| {
-            matmul::matmul(isa, &w, black_box(&x), m, None, &mut y).expect("shapes");
+            matmul::matmul(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &w,
+                black_box(&x),
+                m,
+                None,
+                &mut y,
+            )
+            .expect("shapes");
             black_box(&y);
         });
         simd.push((isa, t, err));
@@ -386,20 +457,39 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
     let flops = 2.0 * (m * n * k) as f64;
     let mut note = "packed f32 FMA".to_string();
     if amx::is_available() {
-        let mut scratch = vec![0u16; amx::scratch_len(m, k)];
+        let mut scratch = vec![0u16; amx::scratch_len(m, k, 1)];
         let isa = Isa::detect();
-        amx::matmul_bf16(isa, &w, &x, m, None, &mut y, &mut scratch).expect("shapes");
+        amx::matmul_bf16(
+            m2tok_kernels::Par::Seq,
+            isa,
+            &w,
+            &x,
+            m,
+            None,
+            &mut y,
+            &mut scratch,
+        )
+        .expect("shapes");
         let err = max_rel_err(&y, &want);
         let t = ctx.t(|| {
-            amx::matmul_bf16(isa, &w, black_box(&x), m, None, &mut y, &mut scratch)
-                .expect("shapes");
+            amx::matmul_bf16(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &w,
+                black_box(&x),
+                m,
+                None,
+                &mut y,
+                &mut scratch,
+            )
+            .expect("shapes");
             black_box(&y);
         });
         let mut pool = ThreadPool::new(2).expect("threads");
-        let mut scratch2 = vec![0u16; amx::scratch_len_par(m, k, 2)];
+        let mut scratch2 = vec![0u16; amx::scratch_len(m, k, 2)];
         let t2 = ctx.t(|| {
-            amx::matmul_bf16_par(
-                &mut pool,
+            amx::matmul_bf16(
+                m2tok_kernels::Par::Pool(&mut pool),
                 isa,
                 &w,
                 black_box(&x),
@@ -412,18 +502,28 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
             black_box(&y);
         });
         // Weights packed once at load: the same tiles without the per-call expansion.
-        let packed = amx::PackedWeights::pack(isa, &w).expect("AMX available");
+        let packed =
+            amx::PackedWeights::pack(m2tok_kernels::Par::Seq, isa, &w).expect("AMX available");
         let mut scratch3 = vec![0u16; amx::packed_scratch_len(m, k)];
         let mut yp = vec![0.0; m * n];
-        amx::matmul_packed_par(&mut pool, isa, &packed, &x, m, None, &mut yp, &mut scratch3)
-            .expect("shapes");
+        amx::matmul_packed(
+            m2tok_kernels::Par::Pool(&mut pool),
+            isa,
+            &packed,
+            &x,
+            m,
+            None,
+            &mut yp,
+            &mut scratch3,
+        )
+        .expect("shapes");
         assert!(
             yp.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
             "packed AMX product differs from the per-call one"
         );
         let tp = ctx.t(|| {
-            amx::matmul_packed_par(
-                &mut pool,
+            amx::matmul_packed(
+                m2tok_kernels::Par::Pool(&mut pool),
                 isa,
                 &packed,
                 black_box(&x),
@@ -644,6 +744,7 @@ fn attention_rows(ctx: &mut Ctx) {
             twin,
             |isa, o| {
                 attention::attention(
+                    m2tok_kernels::Par::Seq,
                     isa,
                     &shape,
                     &AttnInputs {
@@ -989,7 +1090,10 @@ fn main() {
     let gx = values(gm * gk, 10);
     let gmat = Matrix::f32(&gw, gn, gk).expect("shape");
     let mut gy = vec![0.0; gm * gn];
-    let g = ctx.t(|| matmul::matmul(best, &gmat, &gx, gm, None, &mut gy).expect("shapes"));
+    let g = ctx.t(|| {
+        matmul::matmul(m2tok_kernels::Par::Seq, best, &gmat, &gx, gm, None, &mut gy)
+            .expect("shapes")
+    });
     let gemm_flops = 2.0 * (gm * gn * gk) as f64 / g.median;
 
     if want("matvec") {

@@ -24,6 +24,7 @@ use crate::cpu::Isa;
 use crate::dtype::{BlockQ4_0, BlockQ8_0, QK, f16_to_f32};
 use crate::error::{KernelError, check, check_len};
 use crate::matmul::{Matrix, WeightData};
+use crate::par::Par;
 
 /// Values per block pair.
 const PAIR: usize = 2 * QK;
@@ -84,23 +85,10 @@ pub struct QuantizedActs<'a> {
     pub scale: &'a mut [f32],
 }
 
-/// Whether the fast path runs: this CPU has the instructions it needs (AVX-512 F/BW/VL +
-/// VNNI) and the instruction set in use ([`crate::Isa::detect`], which honours
-/// `M2TOK_ISA`) is AVX-512.
-pub fn vnni_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        crate::cpu::Isa::detect().kind() == crate::cpu::IsaKind::Avx512
-            && std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-            && std::arch::is_x86_feature_detected!("avx512vnni")
-            && std::arch::is_x86_feature_detected!("f16c")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+/// Whether `isa` runs the vector path of [`quantize`] and [`matmul`] (AVX-512 with VNNI);
+/// other tokens run the scalar twin.
+pub fn fast_path(isa: Isa) -> bool {
+    isa.kind() == crate::cpu::IsaKind::Avx512 && isa.has(crate::cpu::Cap::Vnni512)
 }
 
 /// Position in the pair layout of value `i` (0..64) of a pair.
@@ -119,6 +107,7 @@ fn pair_pos(layout: ActLayout, i: usize) -> usize {
 /// block, scale `d = max|x| / 127` and values `round(x / d)` (ties to even), laid out as
 /// the module doc says. The SIMD path's output is bit-equal to [`scalar::quantize`]'s.
 pub fn quantize(
+    isa: Isa,
     layout: ActLayout,
     x: &[f32],
     m: usize,
@@ -127,11 +116,12 @@ pub fn quantize(
 ) -> Result<(), KernelError> {
     check_quantize(x, m, k, out)?;
     #[cfg(target_arch = "x86_64")]
-    if vnni_available() {
-        // SAFETY: the features were detected just above; shapes were checked.
+    if fast_path(isa) {
+        // SAFETY: `isa` proves AVX-512 with VNNI; shapes were checked.
         unsafe { avx512::quantize(layout, x, m, k, out) };
         return Ok(());
     }
+    let _ = isa;
     scalar::quantize_rows(layout, x, m, k, out);
     Ok(())
 }
@@ -153,22 +143,6 @@ fn check_quantize(
     check_len("int8::quantize", "qs", out.qs.len(), nq)?;
     check_len("int8::quantize", "corr", out.corr.len(), nl)?;
     check_len("int8::quantize", "scale", out.scale.len(), nl)?;
-    Ok(())
-}
-
-/// `y[r, j] = Σ_k x[r, k] · w[j, k] (+ bias[j])` for the `m` rows [`quantize`] prepared
-/// (`k = w.cols()`), on this thread.
-pub fn matmul(
-    isa: Isa,
-    w: &Matrix<'_>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: &mut [f32],
-) -> Result<(), KernelError> {
-    check_acts(w, acts, m, bias, y)?;
-    // SAFETY: y is m × n (checked) and this thread writes all of it.
-    unsafe { rows(isa, w, 0..w.rows(), acts, m, bias, y.as_mut_ptr(), w.rows()) };
     Ok(())
 }
 
@@ -213,8 +187,8 @@ unsafe fn rows(
     n: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa.kind() == crate::cpu::IsaKind::Avx512 && vnni_available() {
-        // SAFETY: the features were detected just above; the rest is the caller's promise.
+    if fast_path(isa) {
+        // SAFETY: `isa` proves AVX-512 with VNNI; the rest is the caller's promise.
         unsafe { avx512::rows(w, js, acts, m, bias, y, n) };
         return;
     }
@@ -223,9 +197,10 @@ unsafe fn rows(
     unsafe { scalar::rows(w, js, acts, m, bias, y, n) };
 }
 
-/// [`matmul`] spread over `pool`: output rows split between the threads.
-pub fn matmul_par(
-    pool: &mut crate::pool::ThreadPool,
+/// `y[r, j] = Σ_k x[r, k] · w[j, k] (+ bias[j])` for the `m` rows [`quantize`] prepared
+/// (`k = w.cols()`), output rows split between the threads of `par`.
+pub fn matmul(
+    mut par: Par<'_>,
     isa: Isa,
     w: &Matrix<'_>,
     acts: &QuantizedActs<'_>,
@@ -234,7 +209,7 @@ pub fn matmul_par(
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     check_acts(w, acts, m, bias, y)?;
-    let t = pool.threads();
+    let t = par.threads();
     let n = w.rows();
     if t == 1 {
         // SAFETY: y is m × n (checked) and this thread writes all of it.
@@ -251,10 +226,7 @@ pub fn matmul_par(
         // different threads are disjoint and inside y (m × n, checked above).
         unsafe { rows(isa, w, r, acts, m, bias, out.get(), n) };
     };
-    pool.run(&job).map_err(|_| KernelError::Shape {
-        kernel: "int8::matmul_par",
-        reason: "a pool thread panicked",
-    })
+    par.run("int8::matmul", &job)
 }
 
 /// The plain twin: integer dot product per block, f32 scale per block.

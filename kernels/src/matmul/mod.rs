@@ -18,6 +18,7 @@ pub use matrix::{Matrix, WeightData};
 use crate::cpu::Isa;
 use crate::dispatch::simd_dispatch;
 use crate::error::{KernelError, check_len};
+use crate::par::Par;
 use crate::pool::SendPtr;
 
 /// Rows of `x` at or below which the weight-streaming kernel is used.
@@ -58,8 +59,11 @@ pub fn row_to_bf16(isa: Isa, w: &Matrix<'_>, r: usize, out: &mut [u16]) -> Resul
     Ok(())
 }
 
-/// `y[i, j] = Σ_k x[i, k] · w[j, k] (+ bias[j])` for `i < m`, `j < w.rows()`.
+/// `y[i, j] = Σ_k x[i, k] · w[j, k] (+ bias[j])` for `i < m`, `j < w.rows()`, on the
+/// threads of `par`: one input row splits the output rows (the weights are read once in
+/// all), several input rows split the input rows. The result does not depend on `par`.
 pub fn matmul(
+    mut par: Par<'_>,
     isa: Isa,
     w: &Matrix<'_>,
     x: &[f32],
@@ -68,34 +72,7 @@ pub fn matmul(
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     check_shapes("matmul", w, x, m, bias, y)?;
-    matmul_dispatch(isa, w, x, m, bias, y);
-    Ok(())
-}
-
-/// `y = W x (+ b)` for one input vector.
-pub fn matvec(
-    isa: Isa,
-    w: &Matrix<'_>,
-    x: &[f32],
-    bias: Option<&[f32]>,
-    y: &mut [f32],
-) -> Result<(), KernelError> {
-    matmul(isa, w, x, 1, bias, y)
-}
-
-/// [`matmul`] spread over the threads of `pool`: one input row splits the output rows
-/// (weights are read once in all), several input rows split the input rows.
-pub fn matmul_par(
-    pool: &mut crate::pool::ThreadPool,
-    isa: Isa,
-    w: &Matrix<'_>,
-    x: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: &mut [f32],
-) -> Result<(), KernelError> {
-    check_shapes("matmul_par", w, x, m, bias, y)?;
-    let t = pool.threads();
+    let t = par.threads();
     if t == 1 {
         matmul_dispatch(isa, w, x, m, bias, y);
         return Ok(());
@@ -125,8 +102,17 @@ pub fn matmul_par(
             matmul_dispatch(isa, w, &x[r.start * k..r.end * k], r.len(), bias, ys);
         }
     };
-    pool.run(&job).map_err(|_| KernelError::Shape {
-        kernel: "matmul_par",
-        reason: "a pool thread panicked",
-    })
+    par.run("matmul", &job)
+}
+
+/// `y = W x (+ b)` for one input vector ([`matmul`] with `m = 1`).
+pub fn matvec(
+    par: Par<'_>,
+    isa: Isa,
+    w: &Matrix<'_>,
+    x: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    matmul(par, isa, w, x, 1, bias, y)
 }

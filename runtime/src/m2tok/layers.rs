@@ -176,11 +176,19 @@ impl<'a> SwiGlu<'a> {
     ) -> Result<()> {
         let hid = self.gate.rows();
         let (g, u) = (&mut g[..m * hid], &mut u[..m * hid]);
-        matmul::matmul(isa, &self.gate, x, m, None, g)?;
-        matmul::matmul(isa, &self.up, x, m, None, u)?;
+        matmul::matmul(m2tok_kernels::Par::Seq, isa, &self.gate, x, m, None, g)?;
+        matmul::matmul(m2tok_kernels::Par::Seq, isa, &self.up, x, m, None, u)?;
         activation::silu(isa, g);
         elementwise::mul_inplace(isa, g, u)?;
-        matmul::matmul(isa, &self.down, g, m, None, &mut y[..m * self.down.rows()])?;
+        matmul::matmul(
+            m2tok_kernels::Par::Seq,
+            isa,
+            &self.down,
+            g,
+            m,
+            None,
+            &mut y[..m * self.down.rows()],
+        )?;
         Ok(())
     }
 }
@@ -281,9 +289,9 @@ impl<'a> ProcessLayer<'a> {
             &mut b.k[..rows * d],
             &mut b.v[..rows * d],
         );
-        matmul::matmul(isa, &self.q, xn, rows, None, q)?;
-        matmul::matmul(isa, &self.k, xn, rows, None, k)?;
-        matmul::matmul(isa, &self.v, xn, rows, None, v)?;
+        matmul::matmul(m2tok_kernels::Par::Seq, isa, &self.q, xn, rows, None, q)?;
+        matmul::matmul(m2tok_kernels::Par::Seq, isa, &self.k, xn, rows, None, k)?;
+        matmul::matmul(m2tok_kernels::Par::Seq, isa, &self.v, xn, rows, None, v)?;
         let hd = d / self.heads;
         let shape = AttnShape {
             n_q: r,
@@ -300,6 +308,7 @@ impl<'a> ProcessLayer<'a> {
             let s = i * r * d..(i + 1) * r * d;
             let (qi, ki, vi) = (&q[s.clone()], &k[s.clone()], &v[s.clone()]);
             attention::attention(
+                m2tok_kernels::Par::Seq,
                 isa,
                 &shape,
                 &AttnInputs {
@@ -314,7 +323,7 @@ impl<'a> ProcessLayer<'a> {
             )?;
         }
         let h = &mut y[..rows * d];
-        matmul::matmul(isa, &self.o, attn, rows, None, h)?;
+        matmul::matmul(m2tok_kernels::Par::Seq, isa, &self.o, attn, rows, None, h)?;
         // Parallel branch: MLP_a on the same normalised input, added to the attention.
         self.mlp_input.forward(isa, rows, xn, attn, b.g, b.u)?;
         elementwise::add_inplace(isa, h, attn)?;

@@ -6,7 +6,6 @@
 //! [`Policy`] owns one arena sized at load; [`Policy::step`] allocates nothing.
 //! `tools/vla/reference.py` is the PyTorch definition each stage is compared with.
 
-mod linear;
 pub mod preprocess;
 pub mod projector;
 pub mod prompt;
@@ -14,12 +13,11 @@ pub mod qwen2;
 pub mod siglip;
 
 use crate::arena::{Arena, ArenaLayout, Buf};
+use crate::blocks::pack_for_amx;
+pub use crate::compute::{Compute, ComputeNeeds};
 use crate::error::{Result, RuntimeError};
 use crate::m2tok::{ARMS, M2Tok, Workspace};
-pub use linear::{Compute, Int8Scratch};
 use m2tok_kernels::fpenv::FlushDenormals;
-use m2tok_kernels::matmul::{amx, int8};
-use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{Isa, rope};
 use m2tok_weights::{AnchorMode, ModelConfig, ModelFile, ModelKind, VlaConfig};
 use preprocess::Preprocess;
@@ -345,37 +343,22 @@ impl<'a> Policy<'a> {
             let [cos, sin] = arena.get_many_mut([b.cos, b.sin])?;
             rope::rope_tables(lm_cfg.rope_theta, lm_cfg.head_dim, cos, sin)?;
         }
-        let amx_scratch = if opts.amx && amx::is_available() {
-            let rows = n.max(t_img).max(heads * codes);
-            let depth = [per, hv, vi, h, qw, iw, pw].into_iter().max().unwrap_or(0);
-            let t = opts.threads.max(1);
-            let attn = vision.attn_amx_len().max(lm.attn_amx_len(n, positions));
-            Some(vec![
-                0u16;
-                amx::scratch_len_par(rows, depth, t).max(t * attn)
-            ])
-        } else {
-            None
+        let mut compute = Compute::new(isa, opts.threads)?;
+        let needs = ComputeNeeds {
+            rows: n.max(t_img).max(heads * codes),
+            depth: [per, hv, vi, h, qw, iw, pw].into_iter().max().unwrap_or(0),
+            attention_amx: vision.attn_amx_len().max(lm.attn_amx_len(n, positions)),
         };
-        let mut pool = ThreadPool::new(opts.threads.max(1))
-            .map_err(|e| wrong(format!("cannot start {} threads: {e}", opts.threads)))?;
-        let int8 = (opts.int8_activations && int8::vnni_available()).then(|| {
-            let depth = [per, hv, vi, h, qw, iw, pw].into_iter().max().unwrap_or(0);
-            Int8Scratch::new(depth)
-        });
-        let packed_bytes = if amx_scratch.is_some() && opts.pack_amx_weights {
-            let p = &mut pool;
-            vision.pack_for_amx(p, isa)?
-                + image_proj.pack_for_amx(p, isa)?
-                + lm.pack_for_amx(p, isa)?
+        let amx_on = opts.amx && compute.enable_amx(&needs);
+        if opts.int8_activations {
+            compute.enable_int8(&needs);
+        }
+        let packed_bytes = if amx_on && opts.pack_amx_weights {
+            pack_for_amx(&mut compute, &mut vision)?
+                + pack_for_amx(&mut compute, &mut image_proj)?
+                + pack_for_amx(&mut compute, &mut lm)?
         } else {
             0
-        };
-        let mut compute = Compute {
-            isa,
-            pool,
-            amx: amx_scratch,
-            int8,
         };
         // The conversion module's output for every (head, code) is a constant of the
         // weights: compute the table once instead of three products per action token.
@@ -431,12 +414,12 @@ impl<'a> Policy<'a> {
 
     /// Threads the products use.
     pub fn threads(&self) -> usize {
-        self.compute.pool.threads()
+        self.compute.threads()
     }
 
     /// Whether prefill-sized products go through AMX.
     pub fn uses_amx(&self) -> bool {
-        self.compute.amx.is_some()
+        self.compute.amx_on()
     }
 
     /// Bytes of weights laid out as AMX tiles at load ([`PolicyOptions::pack_amx_weights`]).
@@ -446,7 +429,7 @@ impl<'a> Policy<'a> {
 
     /// Whether decode-sized quantized products run on int8 activations (VNNI).
     pub fn uses_int8(&self) -> bool {
-        self.compute.int8.is_some()
+        self.compute.int8_on()
     }
 
     /// Checks an observation without running the model: joint count, finite joints within

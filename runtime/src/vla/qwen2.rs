@@ -5,25 +5,18 @@
 //! Positions are absolute slots of the cache; a call processes `n` new positions starting
 //! at `start` and sees every earlier cached position.
 
-use super::linear::{Compute, Linear, vector};
+use crate::blocks::{AttentionNames, AttentionProjections, GatedMlp, Linear, Linears, vector};
+use crate::compute::Compute;
 use crate::error::{Result, RuntimeError};
-use m2tok_kernels::attention::{self, AttnInputs, AttnShape, KvLayout, Visibility};
-use m2tok_kernels::{Matrix, activation, elementwise, norm, rope};
+use m2tok_kernels::attention::{AttnInputs, AttnShape, KvLayout, Visibility};
+use m2tok_kernels::{Matrix, elementwise, norm, rope};
 use m2tok_weights::{ModelFile, Qwen2Config};
-
-/// Queries from which attention runs as matrix products.
-const GEMM_ATTN_MIN: usize = 8;
 
 struct Layer<'a> {
     ln1: &'a [f32],
-    q: Linear<'a>,
-    k: Linear<'a>,
-    v: Linear<'a>,
-    o: Linear<'a>,
+    attn: AttentionProjections<'a>,
     ln2: &'a [f32],
-    gate: Linear<'a>,
-    up: Linear<'a>,
-    down: Linear<'a>,
+    mlp: GatedMlp<'a>,
 }
 
 /// The language model's weights, borrowed from the model file.
@@ -91,22 +84,19 @@ impl<'a> Qwen2<'a> {
             t.expect_shape(&[cfg.vocab, h])?;
             t.matrix()?
         };
+        let names = AttentionNames {
+            out: "o_proj",
+            qkv_bias: true,
+            out_bias: false,
+        };
         let mut layers = Vec::with_capacity(cfg.layers);
         for l in 0..cfg.layers {
             let p = format!("model.layers.{l}");
-            let lin = |n: &str, o: usize, inp: usize, b: bool| {
-                Linear::load(f, &format!("{p}.{n}"), o, inp, b)
-            };
             layers.push(Layer {
                 ln1: vector(f, &format!("{p}.input_layernorm.weight"), h)?,
-                q: lin("self_attn.q_proj", q, h, true)?,
-                k: lin("self_attn.k_proj", kv, h, true)?,
-                v: lin("self_attn.v_proj", kv, h, true)?,
-                o: lin("self_attn.o_proj", h, q, false)?,
+                attn: AttentionProjections::load(f, &format!("{p}.self_attn"), names, h, q, kv, h)?,
                 ln2: vector(f, &format!("{p}.post_attention_layernorm.weight"), h)?,
-                gate: lin("mlp.gate_proj", i, h, false)?,
-                up: lin("mlp.up_proj", i, h, false)?,
-                down: lin("mlp.down_proj", h, i, false)?,
+                mlp: GatedMlp::load(f, &format!("{p}.mlp"), h, i, h)?,
             });
         }
         Ok(Qwen2 {
@@ -116,30 +106,6 @@ impl<'a> Qwen2<'a> {
             lm_head,
             layers,
         })
-    }
-
-    /// Lays every layer's product weights out as AMX tiles ([`Linear::pack_for_amx`]) for
-    /// prefill; decode keeps reading the file's weights. Returns the bytes added.
-    pub fn pack_for_amx(
-        &mut self,
-        pool: &mut m2tok_kernels::pool::ThreadPool,
-        isa: m2tok_kernels::Isa,
-    ) -> Result<usize> {
-        let mut bytes = 0;
-        for l in &mut self.layers {
-            for lin in [
-                &mut l.q,
-                &mut l.k,
-                &mut l.v,
-                &mut l.o,
-                &mut l.gate,
-                &mut l.up,
-                &mut l.down,
-            ] {
-                bytes += lin.pack_for_amx(pool, isa)?;
-            }
-        }
-        Ok(bytes)
     }
 
     /// Attention scratch for `n` queries over up to `positions` keys on `threads` threads.
@@ -166,16 +132,7 @@ impl<'a> Qwen2<'a> {
     /// output matrix).
     pub fn decode_bytes(&self, logit_rows: usize) -> usize {
         let per_row = self.lm_head.bytes() / self.lm_head.rows().max(1);
-        self.layers
-            .iter()
-            .map(|l| {
-                [&l.q, &l.k, &l.v, &l.o, &l.gate, &l.up, &l.down]
-                    .iter()
-                    .map(|x| x.w.bytes())
-                    .sum::<usize>()
-            })
-            .sum::<usize>()
-            + logit_rows * per_row
+        self.weight_bytes() + logit_rows * per_row
     }
 
     /// Writes the embedding of token `id` into `out` (`hidden` values).
@@ -212,27 +169,32 @@ impl<'a> Qwen2<'a> {
             });
         }
         let (h, hd) = (cfg.hidden, cfg.head_dim);
-        let (qw, kvw, iw) = (cfg.heads * hd, cfg.kv_heads * hd, cfg.intermediate);
+        let (qw, kvw) = (cfg.heads * hd, cfg.kv_heads * hd);
         let half = hd / 2;
         let stride = cache.positions * kvw;
         let scale = 1.0 / (hd as f32).sqrt();
         for (l, layer) in self.layers.iter().enumerate() {
             let x = &mut b.x[..n * h];
             let xn = &mut b.xn[..n * h];
-            norm::rmsnorm(c.isa, x, layer.ln1, cfg.rms_eps, xn)?;
-            layer.q.forward(c, xn, n, b.q)?;
+            norm::rmsnorm(c.isa(), x, layer.ln1, cfg.rms_eps, xn)?;
             let kc = &mut cache.k[l * stride..(l + 1) * stride];
             let vc = &mut cache.v[l * stride..(l + 1) * stride];
-            layer.k.forward(c, xn, n, &mut kc[start * kvw..end * kvw])?;
-            layer.v.forward(c, xn, n, &mut vc[start * kvw..end * kvw])?;
+            layer.attn.project(
+                c,
+                xn,
+                n,
+                b.q,
+                &mut kc[start * kvw..end * kvw],
+                &mut vc[start * kvw..end * kvw],
+            )?;
             for i in 0..n {
                 let p = start + i;
                 let (cs, sn) = (
                     &cache.cos[p * half..(p + 1) * half],
                     &cache.sin[p * half..(p + 1) * half],
                 );
-                rope::rope(c.isa, &mut b.q[i * qw..(i + 1) * qw], hd, cs, sn)?;
-                rope::rope(c.isa, &mut kc[p * kvw..(p + 1) * kvw], hd, cs, sn)?;
+                rope::rope(c.isa(), &mut b.q[i * qw..(i + 1) * qw], hd, cs, sn)?;
+                rope::rope(c.isa(), &mut kc[p * kvw..(p + 1) * kvw], hd, cs, sn)?;
             }
             let shape = self.attn_shape(n, end);
             let inp = AttnInputs {
@@ -246,29 +208,20 @@ impl<'a> Qwen2<'a> {
                 },
                 scale,
             };
-            let a = &mut b.a[..n * qw];
-            if n >= GEMM_ATTN_MIN {
-                let need = Compute::attention_scratch_len(&shape, c.pool.threads());
-                c.attention(&shape, &inp, a, &mut b.attn[..need])?;
-            } else {
-                attention::attention_par(&mut c.pool, c.isa, &shape, &inp, a)?;
-            }
-            layer.o.forward(c, a, n, xn)?;
-            elementwise::add_inplace(c.isa, x, xn)?;
-            norm::rmsnorm(c.isa, x, layer.ln2, cfg.rms_eps, xn)?;
-            let (g, u) = (&mut b.g[..n * iw], &mut b.u[..n * iw]);
-            layer.gate.forward(c, xn, n, g)?;
-            layer.up.forward(c, xn, n, u)?;
-            c.par_zip(g, u, activation::swiglu_inplace)?;
-            layer.down.forward(c, g, n, xn)?;
-            elementwise::add_inplace(c.isa, x, xn)?;
+            let need = Compute::attention_scratch_len(&shape, c.threads());
+            c.attention(&shape, &inp, &mut b.a[..n * qw], &mut b.attn[..need])?;
+            layer.attn.o.forward(c, b.a, n, xn)?;
+            elementwise::add_inplace(c.isa(), x, xn)?;
+            norm::rmsnorm(c.isa(), x, layer.ln2, cfg.rms_eps, xn)?;
+            layer.mlp.forward_in_place(c, xn, n, b.g, b.u)?;
+            elementwise::add_inplace(c.isa(), x, xn)?;
         }
         Ok(())
     }
 
     /// The final RMSNorm of one hidden state `x` into `out`.
     pub fn final_norm(&self, c: &Compute, x: &[f32], out: &mut [f32]) -> Result<()> {
-        norm::rmsnorm(c.isa, x, self.final_norm, self.cfg.rms_eps, out)?;
+        norm::rmsnorm(c.isa(), x, self.final_norm, self.cfg.rms_eps, out)?;
         Ok(())
     }
 
@@ -283,5 +236,21 @@ impl<'a> Qwen2<'a> {
     ) -> Result<()> {
         let rows = self.lm_head.row_range(first, out.len())?;
         c.matmul(&rows, hidden, 1, None, out)
+    }
+}
+
+impl<'a> Linears<'a> for Qwen2<'a> {
+    fn each_linear(&self, f: &mut dyn FnMut(&Linear<'a>)) {
+        for l in &self.layers {
+            l.attn.layers().into_iter().for_each(&mut *f);
+            l.mlp.layers().into_iter().for_each(&mut *f);
+        }
+    }
+    fn each_linear_mut(&mut self, f: &mut dyn FnMut(&mut Linear<'a>) -> Result<()>) -> Result<()> {
+        for l in &mut self.layers {
+            l.attn.layers_mut().into_iter().try_for_each(&mut *f)?;
+            l.mlp.layers_mut().into_iter().try_for_each(&mut *f)?;
+        }
+        Ok(())
     }
 }

@@ -5,24 +5,22 @@
 //! stored layer's, without the post-layernorm (`hidden_states[-2]` of the full tower when
 //! the converter kept all but the last layer).
 
-use super::linear::{Compute, Linear, vector};
+use crate::blocks::{
+    Activation, AttentionNames, AttentionProjections, Linear, Linears, Mlp, vector,
+};
+use crate::compute::Compute;
 use crate::error::Result;
 use m2tok_kernels::attention::{AttnInputs, AttnShape, KvLayout, Visibility};
-use m2tok_kernels::pool::ThreadPool;
-use m2tok_kernels::{Isa, Matrix, activation, elementwise, norm};
+use m2tok_kernels::{Matrix, elementwise, norm};
 use m2tok_weights::{ModelFile, SiglipConfig};
 
 struct Layer<'a> {
     ln1_w: &'a [f32],
     ln1_b: &'a [f32],
-    q: Linear<'a>,
-    k: Linear<'a>,
-    v: Linear<'a>,
-    o: Linear<'a>,
+    attn: AttentionProjections<'a>,
     ln2_w: &'a [f32],
     ln2_b: &'a [f32],
-    fc1: Linear<'a>,
-    fc2: Linear<'a>,
+    mlp: Mlp<'a>,
 }
 
 /// The tower's weights, borrowed from the model file.
@@ -71,23 +69,28 @@ impl<'a> Siglip<'a> {
         let pos_t = f.tensor(&format!("{e}.position_embedding.weight"))?;
         pos_t.expect_shape(&[cfg.tokens(), h])?;
         let pos = pos_t.as_f32()?;
+        let names = AttentionNames {
+            out: "out_proj",
+            qkv_bias: true,
+            out_bias: true,
+        };
         let mut layers = Vec::with_capacity(cfg.layers);
         for l in 0..cfg.layers {
             let p = format!("vision_model.encoder.layers.{l}");
-            let lin =
-                |n: &str, o: usize, inp: usize| Linear::load(f, &format!("{p}.{n}"), o, inp, true);
             let v = |n: &str| vector(f, &format!("{p}.{n}"), h);
             layers.push(Layer {
                 ln1_w: v("layer_norm1.weight")?,
                 ln1_b: v("layer_norm1.bias")?,
-                q: lin("self_attn.q_proj", h, h)?,
-                k: lin("self_attn.k_proj", h, h)?,
-                v: lin("self_attn.v_proj", h, h)?,
-                o: lin("self_attn.out_proj", h, h)?,
+                attn: AttentionProjections::load(f, &format!("{p}.self_attn"), names, h, h, h, h)?,
                 ln2_w: v("layer_norm2.weight")?,
                 ln2_b: v("layer_norm2.bias")?,
-                fc1: lin("mlp.fc1", i, h)?,
-                fc2: lin("mlp.fc2", h, i)?,
+                mlp: Mlp::load(
+                    f,
+                    &format!("{p}.mlp"),
+                    &["fc1", "fc2"],
+                    &[h, i, h],
+                    Activation::GeluTanh,
+                )?,
             });
         }
         Ok(Siglip {
@@ -96,20 +99,6 @@ impl<'a> Siglip<'a> {
             pos,
             layers,
         })
-    }
-
-    /// Lays every product's weights out as AMX tiles ([`Linear::pack_for_amx`]); returns
-    /// the bytes added.
-    pub fn pack_for_amx(&mut self, pool: &mut ThreadPool, isa: Isa) -> Result<usize> {
-        let mut bytes = self.patch.pack_for_amx(pool, isa)?;
-        for l in &mut self.layers {
-            for lin in [
-                &mut l.q, &mut l.k, &mut l.v, &mut l.o, &mut l.fc1, &mut l.fc2,
-            ] {
-                bytes += lin.pack_for_amx(pool, isa)?;
-            }
-        }
-        Ok(bytes)
     }
 
     fn attn_shape(&self) -> AttnShape {
@@ -144,16 +133,14 @@ impl<'a> Siglip<'a> {
         let (t, h, i) = (cfg.tokens(), cfg.hidden, cfg.intermediate);
         let x = &mut b.x[..t * h];
         self.patch.forward(c, b.patches, t, x)?;
-        elementwise::add_inplace(c.isa, x, self.pos)?;
+        elementwise::add_inplace(c.isa(), x, self.pos)?;
         let shape = self.attn_shape();
         let scale = 1.0 / (shape.head_dim as f32).sqrt();
-        let need = Compute::attention_scratch_len(&shape, c.pool.threads());
+        let need = Compute::attention_scratch_len(&shape, c.threads());
         for layer in &self.layers {
             let xn = &mut b.xn[..t * h];
-            norm::layernorm(c.isa, x, layer.ln1_w, layer.ln1_b, cfg.ln_eps, xn)?;
-            layer.q.forward(c, xn, t, b.q)?;
-            layer.k.forward(c, xn, t, b.k)?;
-            layer.v.forward(c, xn, t, b.v)?;
+            norm::layernorm(c.isa(), x, layer.ln1_w, layer.ln1_b, cfg.ln_eps, xn)?;
+            layer.attn.project(c, xn, t, b.q, b.k, b.v)?;
             let inp = AttnInputs {
                 q: &b.q[..t * h],
                 k: &b.k[..t * h],
@@ -163,14 +150,31 @@ impl<'a> Siglip<'a> {
                 scale,
             };
             c.attention(&shape, &inp, &mut b.a[..t * h], &mut b.attn[..need])?;
-            layer.o.forward(c, b.a, t, xn)?;
-            elementwise::add_inplace(c.isa, x, xn)?;
-            norm::layernorm(c.isa, x, layer.ln2_w, layer.ln2_b, cfg.ln_eps, xn)?;
-            let hb = &mut b.h[..t * i];
-            layer.fc1.forward(c, xn, t, hb)?;
-            c.par_map(hb, activation::gelu_tanh)?;
-            layer.fc2.forward(c, hb, t, xn)?;
-            elementwise::add_inplace(c.isa, x, xn)?;
+            layer.attn.o.forward(c, b.a, t, xn)?;
+            elementwise::add_inplace(c.isa(), x, xn)?;
+            norm::layernorm(c.isa(), x, layer.ln2_w, layer.ln2_b, cfg.ln_eps, xn)?;
+            layer
+                .mlp
+                .forward(c, xn, t, &mut b.h[..t * i], &mut [], b.a)?;
+            elementwise::add_inplace(c.isa(), x, &b.a[..t * h])?;
+        }
+        Ok(())
+    }
+}
+
+impl<'a> Linears<'a> for Siglip<'a> {
+    fn each_linear(&self, f: &mut dyn FnMut(&Linear<'a>)) {
+        f(&self.patch);
+        for l in &self.layers {
+            l.attn.layers().into_iter().for_each(&mut *f);
+            l.mlp.layers.iter().for_each(&mut *f);
+        }
+    }
+    fn each_linear_mut(&mut self, f: &mut dyn FnMut(&mut Linear<'a>) -> Result<()>) -> Result<()> {
+        f(&mut self.patch)?;
+        for l in &mut self.layers {
+            l.attn.layers_mut().into_iter().try_for_each(&mut *f)?;
+            l.mlp.layers.iter_mut().try_for_each(&mut *f)?;
         }
         Ok(())
     }

@@ -9,10 +9,10 @@
 //! the child (SIGILL), not in the daemon.
 
 use super::Matrix;
-use crate::cpu::Isa;
+use crate::cpu::{Cap, Isa};
 use crate::error::KernelError;
+use crate::par::Par;
 use crate::pool::SendPtr;
-use std::sync::OnceLock;
 
 /// Rows of `x` per AMX block (two 16-row tiles).
 const MB: usize = 32;
@@ -25,16 +25,16 @@ fn round_up(v: usize, to: usize) -> usize {
     v.div_ceil(to) * to
 }
 
-/// Whether AMX BF16 can be used in this process (CPU support, kernel permission, and a
-/// successful probe). Set `M2TOK_AMX=0` to refuse it. Decided once per process.
+/// Whether AMX BF16 can be used in this process: [`Isa::detect`] carries [`Cap::Amx`]
+/// (CPU support, kernel permission, a passing probe, not refused by `M2TOK_AMX=0` and not
+/// capped by `M2TOK_ISA`).
 pub fn is_available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| {
-        if std::env::var("M2TOK_AMX").is_ok_and(|v| v == "0") {
-            return false;
-        }
-        detect()
-    })
+    Isa::detect().has(Cap::Amx)
+}
+
+/// The probe behind [`Cap::Amx`]: CPU flags, then one tile product in a forked child.
+pub(crate) fn probe() -> bool {
+    detect()
 }
 
 /// Packed-activation part of the scratch: `m` rows of depth `k` as whole bf16 tiles.
@@ -47,20 +47,20 @@ fn panel_len(k: usize) -> usize {
     2 * NB * round_up(k, KB)
 }
 
-/// Scratch (`u16` elements) that [`matmul_bf16`] needs for `m` rows of depth `k`.
-pub fn scratch_len(m: usize, k: usize) -> usize {
-    scratch_len_par(m, k, 1)
-}
-
-/// Scratch (`u16` elements) that [`matmul_bf16_par`] needs for `m` rows of depth `k` on
+/// Scratch (`u16` elements) that [`matmul_bf16`] needs for `m` rows of depth `k` on
 /// `threads` threads: the packed activations once, plus one weight panel per thread.
-pub fn scratch_len_par(m: usize, k: usize, threads: usize) -> usize {
+pub fn scratch_len(m: usize, k: usize, threads: usize) -> usize {
     packed_a_len(m, k) + threads.max(1) * panel_len(k)
 }
 
-/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles; shapes as in [`super::matmul`].
-/// `scratch` must hold at least [`scratch_len`]`(m, k)` elements.
+/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles; shapes as in [`super::matmul`]. On
+/// several threads, they first pack the activations (row blocks split), then take
+/// disjoint ranges of 32-row weight panels: two threads on one core's AMX unit overlap
+/// one thread's weight streaming with the other's tiles. `scratch` must hold at least
+/// [`scratch_len`]`(m, k, par.threads())` elements.
+#[allow(clippy::too_many_arguments)] // the product's operands, the threads and the scratch
 pub fn matmul_bf16(
+    mut par: Par<'_>,
     isa: Isa,
     w: &Matrix<'_>,
     x: &[f32],
@@ -70,46 +70,32 @@ pub fn matmul_bf16(
     scratch: &mut [u16],
 ) -> Result<(), KernelError> {
     const K: &str = "matmul_amx_bf16";
-    super::check_shapes(K, w, x, m, bias, y)?;
-    crate::error::check_scratch(K, scratch.len(), scratch_len(m, w.cols()))?;
-    check_available(K)?;
-    let k = w.cols();
-    let (a, panel) = scratch.split_at_mut(packed_a_len(m, k));
-    imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
-    let panels = w.rows().div_ceil(NB);
-    // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
-    unsafe { imp::panels(isa, w, a, m, bias, y.as_mut_ptr(), 0..panels, panel) };
-    Ok(())
-}
-
-/// [`matmul_bf16`] on every thread of `pool`: the threads first pack the activations
-/// (row blocks split), then take disjoint ranges of 32-row weight panels. Two threads on
-/// one core's AMX unit overlap one thread's weight streaming with the other's tiles.
-/// `scratch` must hold at least [`scratch_len_par`]`(m, k, pool.threads())` elements.
-#[allow(clippy::too_many_arguments)] // matmul_bf16 plus the pool: one argument more than clippy likes
-pub fn matmul_bf16_par(
-    pool: &mut crate::pool::ThreadPool,
-    isa: Isa,
-    w: &Matrix<'_>,
-    x: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: &mut [f32],
-    scratch: &mut [u16],
-) -> Result<(), KernelError> {
-    const K: &str = "matmul_amx_bf16_par";
-    let t = pool.threads();
+    let t = par.threads();
     super::check_shapes(K, w, x, m, bias, y)?;
     let k = w.cols();
-    crate::error::check_scratch(K, scratch.len(), scratch_len_par(m, k, t))?;
-    check_available(K)?;
-    if t == 1 {
-        return matmul_bf16(isa, w, x, m, bias, y, scratch);
-    }
+    crate::error::check_scratch(K, scratch.len(), scratch_len(m, k, t))?;
+    check_available(K, isa)?;
     let (a, panels_scratch) = scratch.split_at_mut(packed_a_len(m, k));
-    pack_a_par(pool, isa, x, m, k, a).map_err(|_| panicked(K))?;
-    let a: &[u16] = a;
     let n_panels = w.rows().div_ceil(NB);
+    if t == 1 {
+        imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
+        // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
+        unsafe {
+            imp::panels(
+                isa,
+                w,
+                a,
+                m,
+                bias,
+                y.as_mut_ptr(),
+                0..n_panels,
+                panels_scratch,
+            )
+        };
+        return Ok(());
+    }
+    pack_a_on(par.reborrow(), isa, x, m, k, a)?;
+    let a: &[u16] = a;
     let pl = panel_len(k);
     let ps = SendPtr(panels_scratch.as_mut_ptr());
     let out = SendPtr(y.as_mut_ptr());
@@ -125,7 +111,7 @@ pub fn matmul_bf16_par(
             imp::panels(isa, w, a, m, bias, out.get(), r, panel);
         }
     };
-    pool.run(&work).map_err(|_| panicked(K))
+    par.run(K, &work)
 }
 
 /// A weight matrix (`n × k`, any stored type) expanded to bfloat16 and laid out once as
@@ -140,28 +126,12 @@ pub struct PackedWeights {
 }
 
 impl PackedWeights {
-    /// Packs `w`. Needs AMX ([`is_available`]), since nothing else reads this layout.
-    pub fn pack(isa: Isa, w: &Matrix<'_>) -> Result<Self, KernelError> {
-        Self::pack_with(None, isa, w)
-    }
-
-    /// [`PackedWeights::pack`] with the panels shared between the threads of `pool`
-    /// (packing is bound by memory traffic and page faults, which two threads overlap).
-    pub fn pack_par(
-        pool: &mut crate::pool::ThreadPool,
-        isa: Isa,
-        w: &Matrix<'_>,
-    ) -> Result<Self, KernelError> {
-        Self::pack_with(Some(pool), isa, w)
-    }
-
-    fn pack_with(
-        pool: Option<&mut crate::pool::ThreadPool>,
-        isa: Isa,
-        w: &Matrix<'_>,
-    ) -> Result<Self, KernelError> {
+    /// Packs `w`, the panels shared between the threads of `par` (packing is bound by
+    /// memory traffic and page faults, which two threads overlap). Needs [`Cap::Amx`],
+    /// since nothing else reads this layout.
+    pub fn pack(mut par: Par<'_>, isa: Isa, w: &Matrix<'_>) -> Result<Self, KernelError> {
         const K: &str = "amx_pack_weights";
-        check_available(K)?;
+        check_available(K, isa)?;
         let (n, k) = (w.rows(), w.cols());
         let kp = round_up(k, KB);
         let panels = n.div_ceil(NB);
@@ -172,7 +142,7 @@ impl PackedWeights {
                 bytes: panels.saturating_mul(panel_len).saturating_mul(2),
             },
         )?;
-        let t = pool.as_ref().map_or(1, |p| p.threads());
+        let t = par.threads();
         let mut rows = vec![0u16; t * panel_len];
         let all = SendPtr(tiles.as_mut_slice().as_mut_ptr());
         let rows_ptr = SendPtr(rows.as_mut_ptr());
@@ -183,16 +153,14 @@ impl PackedWeights {
                 std::slice::from_raw_parts_mut(rows_ptr.get().add(i * panel_len), panel_len)
             };
             for p in crate::pool::split_range(panels, t, 1, i) {
+                // SAFETY: as above: panel p belongs to this thread's range only.
                 let panel = unsafe {
                     std::slice::from_raw_parts_mut(all.get().add(p * panel_len), panel_len)
                 };
                 imp::pack_panel(isa, w, p, mine, panel);
             }
         };
-        match pool {
-            Some(pool) => pool.run(&job).map_err(|_| panicked(K))?,
-            None => job(0),
-        }
+        par.run(K, &job)?;
         Ok(PackedWeights { n, k, tiles })
     }
 
@@ -230,16 +198,19 @@ impl PackedWeights {
     }
 }
 
-/// Scratch (`u16` elements) that [`matmul_packed`] and [`matmul_packed_par`] need for
-/// `m` rows of depth `k`: the packed activations.
+/// Scratch (`u16` elements) that [`matmul_packed`] needs for `m` rows of depth `k`: the
+/// packed activations.
 pub fn packed_scratch_len(m: usize, k: usize) -> usize {
     packed_a_len(m, k)
 }
 
-/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles on weights packed once; the result is
-/// bit-equal to [`matmul_bf16`] on the matrix `w` was packed from. `scratch` must hold
-/// [`packed_scratch_len`]`(m, k)` elements.
+/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles on weights packed once (activations
+/// packed by row blocks, then disjoint ranges of weight panels per thread of `par`); the
+/// result is bit-equal to [`matmul_bf16`] on the matrix `w` was packed from, on any
+/// number of threads. `scratch` must hold [`packed_scratch_len`]`(m, k)` elements.
+#[allow(clippy::too_many_arguments)] // the product's operands, the threads and the scratch
 pub fn matmul_packed(
+    mut par: Par<'_>,
     isa: Isa,
     w: &PackedWeights,
     x: &[f32],
@@ -248,37 +219,19 @@ pub fn matmul_packed(
     y: &mut [f32],
     scratch: &mut [u16],
 ) -> Result<(), KernelError> {
-    let k = check_packed("matmul_amx_packed", w, x, m, bias, y, scratch.len())?;
+    const K: &str = "matmul_amx_packed";
+    let k = check_packed(K, isa, w, x, m, bias, y, scratch.len())?;
     let a = &mut scratch[..packed_a_len(m, k)];
-    imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
-    // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
-    unsafe { imp::packed_panels(w, a, m, bias, y.as_mut_ptr(), 0..w.rows().div_ceil(NB)) };
-    Ok(())
-}
-
-/// [`matmul_packed`] on every thread of `pool` (activations packed by row blocks, then
-/// disjoint ranges of weight panels per thread); bit-equal to the one-thread result.
-#[allow(clippy::too_many_arguments)] // matmul_packed plus the pool
-pub fn matmul_packed_par(
-    pool: &mut crate::pool::ThreadPool,
-    isa: Isa,
-    w: &PackedWeights,
-    x: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: &mut [f32],
-    scratch: &mut [u16],
-) -> Result<(), KernelError> {
-    const K: &str = "matmul_amx_packed_par";
-    let t = pool.threads();
-    if t == 1 {
-        return matmul_packed(isa, w, x, m, bias, y, scratch);
-    }
-    let k = check_packed(K, w, x, m, bias, y, scratch.len())?;
-    let a = &mut scratch[..packed_a_len(m, k)];
-    pack_a_par(pool, isa, x, m, k, a).map_err(|_| panicked(K))?;
-    let a: &[u16] = a;
     let n_panels = w.rows().div_ceil(NB);
+    let t = par.threads();
+    if t == 1 {
+        imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
+        // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
+        unsafe { imp::packed_panels(w, a, m, bias, y.as_mut_ptr(), 0..n_panels) };
+        return Ok(());
+    }
+    pack_a_on(par.reborrow(), isa, x, m, k, a)?;
+    let a: &[u16] = a;
     let out = SendPtr(y.as_mut_ptr());
     let work = |i: usize| {
         let r = crate::pool::split_range(n_panels, t, 1, i);
@@ -288,19 +241,19 @@ pub fn matmul_packed_par(
         // SAFETY: the panel ranges are disjoint, so the threads write disjoint columns.
         unsafe { imp::packed_panels(w, a, m, bias, out.get(), r) };
     };
-    pool.run(&work).map_err(|_| panicked(K))
+    par.run(K, &work)
 }
 
-/// Packs the activations on every pool thread, each a disjoint range of 16-row blocks.
-fn pack_a_par(
-    pool: &mut crate::pool::ThreadPool,
+/// Packs the activations on every thread of `par`, each a disjoint range of 16-row blocks.
+fn pack_a_on(
+    mut par: Par<'_>,
     isa: Isa,
     x: &[f32],
     m: usize,
     k: usize,
     a: &mut [u16],
-) -> Result<(), crate::pool::PoolPanicked> {
-    let t = pool.threads();
+) -> Result<(), KernelError> {
+    let t = par.threads();
     let blocks = round_up(m, MB) / 16;
     let per = 16 * round_up(k, KB);
     let a_ptr = SendPtr(a.as_mut_ptr());
@@ -317,12 +270,14 @@ fn pack_a_par(
         let xs = x.get(r.start * 16 * k..).unwrap_or(&[]);
         imp::pack_a(isa, xs, rows, k, part, 0..r.len());
     };
-    pool.run(&pack)
+    par.run("amx_pack_activations", &pack)
 }
 
 /// The checks of a packed product: shapes, scratch and AMX; returns the depth `k`.
+#[allow(clippy::too_many_arguments)] // the product's operands and the scratch length
 fn check_packed(
     kernel: &'static str,
+    isa: Isa,
     w: &PackedWeights,
     x: &[f32],
     m: usize,
@@ -338,24 +293,17 @@ fn check_packed(
         crate::error::check_len(kernel, "bias", b.len(), n)?;
     }
     crate::error::check_scratch(kernel, scratch_len, packed_scratch_len(m, k))?;
-    check_available(kernel)?;
+    check_available(kernel, isa)?;
     Ok(k)
 }
 
-fn panicked(kernel: &'static str) -> KernelError {
-    KernelError::Shape {
-        kernel,
-        reason: "a pool thread panicked",
-    }
-}
-
-fn check_available(kernel: &'static str) -> Result<(), KernelError> {
-    if is_available() {
+fn check_available(kernel: &'static str, isa: Isa) -> Result<(), KernelError> {
+    if isa.has(Cap::Amx) {
         Ok(())
     } else {
         Err(KernelError::Unsupported {
             kernel,
-            reason: "no usable AMX-BF16",
+            reason: "no usable AMX-BF16 under this instruction-set token",
         })
     }
 }

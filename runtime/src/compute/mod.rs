@@ -1,0 +1,132 @@
+//! The one compute layer every model stage runs on: the thread pool, the instruction-set
+//! token with its capabilities, and the scratch of the fast paths, all sized at load.
+//!
+//! Which kernel runs a given product or attention is decided in one place, [`paths`]
+//! (a table in its doc and one function per operation); [`Compute::product`] and
+//! [`Compute::attention`] only carry that choice out. Threads are an explicit argument
+//! ([`Par`]) of every kernel, handed down from here.
+
+mod attention;
+pub mod paths;
+mod pointwise;
+mod product;
+
+pub use paths::{AttentionPath, ProductPath};
+pub use pointwise::ZipKernel;
+pub use product::Int8Scratch;
+
+use crate::error::{Result, RuntimeError};
+use m2tok_kernels::attention::AttnShape;
+use m2tok_kernels::matmul::amx;
+use m2tok_kernels::pool::ThreadPool;
+use m2tok_kernels::{Cap, Isa, Par};
+
+/// What the fast paths must hold room for, stated by the model at load (faer's scratch
+/// query): the largest product and the largest attention a step runs.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ComputeNeeds {
+    /// Most rows of any product (prefill positions, image tokens, codebook entries).
+    pub rows: usize,
+    /// Deepest product (values per input row).
+    pub depth: usize,
+    /// AMX scratch (u16) one thread's attention products need
+    /// ([`Compute::attention_amx_len`] of the largest attention).
+    pub attention_amx: usize,
+}
+
+/// Where a stage runs: the ISA token, the pool, and the fast paths' scratch.
+pub struct Compute {
+    isa: Isa,
+    pool: ThreadPool,
+    /// AMX BF16 scratch when the AMX path is on.
+    amx: Option<Vec<u16>>,
+    /// Activation buffers of the int8 path when it is on.
+    int8: Option<Int8Scratch>,
+}
+
+impl Compute {
+    /// `threads` threads (the caller's included) under `isa`, no fast path switched on.
+    pub fn new(isa: Isa, threads: usize) -> Result<Self> {
+        let pool = ThreadPool::new(threads.max(1))
+            .map_err(|e| RuntimeError::Threads { threads, source: e })?;
+        Ok(Compute {
+            isa,
+            pool,
+            amx: None,
+            int8: None,
+        })
+    }
+
+    /// Switches the AMX BF16 path on for products of at least
+    /// [`paths::AMX_MIN_ROWS`] rows, if `isa` carries [`Cap::Amx`]; returns whether it is
+    /// on. Those products then round their inputs to bfloat16.
+    pub fn enable_amx(&mut self, needs: &ComputeNeeds) -> bool {
+        if !self.isa.has(Cap::Amx) {
+            return false;
+        }
+        let t = self.pool.threads();
+        let len = amx::scratch_len(needs.rows, needs.depth, t).max(t * needs.attention_amx);
+        self.amx = Some(vec![0u16; len]);
+        true
+    }
+
+    /// Switches the int8-activation path on for decode-sized products (at most
+    /// [`m2tok_kernels::matmul::int8::MAX_ROWS`] rows) of Q8_0/Q4_0 weights, if `isa`
+    /// has a vector path for it; returns whether it is on.
+    pub fn enable_int8(&mut self, needs: &ComputeNeeds) -> bool {
+        if !m2tok_kernels::matmul::int8::fast_path(self.isa) {
+            return false;
+        }
+        self.int8 = Some(Int8Scratch::new(needs.depth));
+        true
+    }
+
+    /// The instruction-set token every kernel gets.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Threads of the pool, the caller's included.
+    pub fn threads(&self) -> usize {
+        self.pool.threads()
+    }
+
+    /// All the pool's threads, for a kernel call.
+    pub fn par(&mut self) -> Par<'_> {
+        Par::Pool(&mut self.pool)
+    }
+
+    /// Whether products of prefill size go through AMX.
+    pub fn amx_on(&self) -> bool {
+        self.amx.is_some()
+    }
+
+    /// Whether decode-sized quantized products run on int8 activations.
+    pub fn int8_on(&self) -> bool {
+        self.int8.is_some()
+    }
+
+    /// AMX scratch (u16) each thread of [`Compute::attention`] needs for its products.
+    pub fn attention_amx_len(shape: &AttnShape) -> usize {
+        let group = shape.heads / shape.kv_heads.max(1);
+        amx::scratch_len(shape.n_q * group, shape.n_kv.max(shape.head_dim), 1)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    /// Deterministic values in [-1, 1).
+    pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,129 @@
+//! Which kernel runs each operation: the whole policy of the compute layer, in one file.
+//!
+//! | operation | condition (first that holds) | path |
+//! |---|---|---|
+//! | product, `m` rows | `m ≥ AMX_MIN_ROWS`, AMX on, weights packed at load | [`ProductPath::AmxPacked`] |
+//! | | `m ≥ AMX_MIN_ROWS`, AMX on | [`ProductPath::AmxBf16`] (weights expanded per call) |
+//! | | `m ≤ int8::MAX_ROWS`, int8 on, Q8_0/Q4_0 weights | [`ProductPath::Int8`] |
+//! | | otherwise | [`ProductPath::F32`] (streaming for ≤ 4 rows, packed-panel above) |
+//! | attention, `n_q` queries | `n_q ≥ GEMM_ATTENTION_MIN_QUERIES` | [`AttentionPath::Gemm`] (KV heads split over threads; its products through AMX when on) |
+//! | | otherwise | [`AttentionPath::PerQuery`] (KV heads split over threads) |
+//!
+//! "AMX on" and "int8 on" are load-time choices ([`super::Compute::enable_amx`],
+//! [`super::Compute::enable_int8`]) that need the capability in the [`m2tok_kernels::Isa`]
+//! token, so `M2TOK_ISA` and `M2TOK_AMX` reach every path. A fast path whose scratch is
+//! too small for a call (a shape the load-time sizing did not foresee) falls through to
+//! the next row, never to an error.
+
+use m2tok_kernels::Matrix;
+use m2tok_kernels::matmul::int8::{self, ActLayout};
+
+/// Input rows from which a product goes through AMX when it is on.
+pub const AMX_MIN_ROWS: usize = 32;
+
+/// Queries from which attention runs as matrix products.
+pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
+
+/// The kernel a matrix product runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ProductPath {
+    /// AMX BF16 tiles on weights laid out as tiles at load.
+    AmxPacked,
+    /// AMX BF16 tiles, weights expanded to bfloat16 per call.
+    AmxBf16,
+    /// Activations quantized to int8 per 32-value block, integer dot products.
+    Int8(ActLayout),
+    /// f32 activations, f32 accumulation, weights of any type widened on the fly.
+    F32,
+}
+
+/// What the choice depends on besides the shapes: what is on, and which scratch fits.
+#[derive(Clone, Copy, Debug)]
+pub struct Available {
+    /// AMX is on and its scratch holds this product (per-call expansion).
+    pub amx_fits: bool,
+    /// AMX is on and its scratch holds this product's packed activations.
+    pub amx_packed_fits: bool,
+    /// int8 is on and its scratch holds rows of this depth.
+    pub int8_fits: bool,
+}
+
+/// The product path for `m` rows times `w` (`packed`: `w` was laid out as AMX tiles).
+pub fn product_path(m: usize, w: &Matrix<'_>, packed: bool, a: Available) -> ProductPath {
+    if m >= AMX_MIN_ROWS && packed && a.amx_packed_fits {
+        return ProductPath::AmxPacked;
+    }
+    if m >= AMX_MIN_ROWS && a.amx_fits {
+        return ProductPath::AmxBf16;
+    }
+    if m <= int8::MAX_ROWS
+        && a.int8_fits
+        && let Some(layout) = ActLayout::for_weights(w)
+    {
+        return ProductPath::Int8(layout);
+    }
+    ProductPath::F32
+}
+
+/// The way attention is computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionPath {
+    /// Two matrix products per KV head (`Q·Kᵀ`, then `P·V`), heads split over threads.
+    Gemm,
+    /// Query by query, KV heads split over threads.
+    PerQuery,
+}
+
+/// The attention path for `n_q` queries.
+pub fn attention_path(n_q: usize) -> AttentionPath {
+    if n_q >= GEMM_ATTENTION_MIN_QUERIES {
+        AttentionPath::Gemm
+    } else {
+        AttentionPath::PerQuery
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The table, row by row, including the fall-through when a scratch is too small.
+    #[test]
+    fn the_table_picks_each_path_where_it_says() {
+        let block = m2tok_kernels::dtype::BlockQ8_0 { d: 0, qs: [0; 32] };
+        let (w8, w32) = ([block; 2], vec![0.0f32; 64]);
+        let q8 = Matrix::new(m2tok_kernels::WeightData::Q8_0(&w8), 1, 64).unwrap();
+        let f32m = Matrix::f32(&w32, 1, 64).unwrap();
+        let all = Available {
+            amx_fits: true,
+            amx_packed_fits: true,
+            int8_fits: true,
+        };
+        let none = Available {
+            amx_fits: false,
+            amx_packed_fits: false,
+            int8_fits: false,
+        };
+        assert_eq!(product_path(32, &q8, true, all), ProductPath::AmxPacked);
+        assert_eq!(product_path(32, &q8, false, all), ProductPath::AmxBf16);
+        let no_packed_room = Available {
+            amx_packed_fits: false,
+            ..all
+        };
+        assert_eq!(
+            product_path(32, &q8, true, no_packed_room),
+            ProductPath::AmxBf16
+        );
+        assert_eq!(product_path(31, &q8, true, all), ProductPath::F32);
+        assert_eq!(
+            product_path(4, &q8, true, all),
+            ProductPath::Int8(ActLayout::Q8_0)
+        );
+        assert_eq!(product_path(5, &q8, true, all), ProductPath::F32);
+        assert_eq!(product_path(1, &f32m, false, all), ProductPath::F32);
+        assert_eq!(product_path(1, &q8, false, none), ProductPath::F32);
+        assert_eq!(product_path(64, &q8, true, none), ProductPath::F32);
+        assert_eq!(attention_path(8), AttentionPath::Gemm);
+        assert_eq!(attention_path(3), AttentionPath::PerQuery);
+    }
+}

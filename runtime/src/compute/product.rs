@@ -1,0 +1,111 @@
+//! Matrix products on the path [`super::paths::product_path`] picks.
+
+use super::Compute;
+use super::paths::{self, Available, ProductPath};
+use crate::error::Result;
+use m2tok_kernels::matmul::amx::{self, PackedWeights};
+use m2tok_kernels::matmul::int8::{self, QuantizedActs};
+use m2tok_kernels::{KernelError, Matrix, matmul};
+
+/// Buffers for up to [`int8::MAX_ROWS`] quantized activation rows, sized at load.
+pub struct Int8Scratch {
+    qs: Vec<i8>,
+    corr: Vec<i32>,
+    scale: Vec<f32>,
+    depth: usize,
+}
+
+impl Int8Scratch {
+    /// Room for rows of up to `depth` values.
+    pub fn new(depth: usize) -> Self {
+        let (nq, nl) = int8::acts_len(int8::MAX_ROWS, depth);
+        Int8Scratch {
+            qs: vec![0; nq],
+            corr: vec![0; nl],
+            scale: vec![0.0; nl],
+            depth,
+        }
+    }
+}
+
+impl Compute {
+    /// The path a product of `m` rows times `w` takes now (`packed`: `w` has AMX tiles).
+    pub fn product_path(&self, w: &Matrix<'_>, packed: bool, m: usize) -> ProductPath {
+        let k = w.cols();
+        let amx_len = self.amx.as_ref().map_or(0, Vec::len);
+        let a = Available {
+            amx_fits: amx_len > 0 && amx_len >= amx::scratch_len(m, k, self.threads()),
+            amx_packed_fits: amx_len > 0 && amx_len >= amx::packed_scratch_len(m, k),
+            int8_fits: self.int8.as_ref().is_some_and(|s| k <= s.depth),
+        };
+        paths::product_path(m, w, packed, a)
+    }
+
+    /// `y[..m · n] = x[..m · k] · wᵀ (+ b)` on the pool, on the path the table picks.
+    /// `packed`, when given, is `w` laid out once as AMX tiles (same result, bit for bit,
+    /// as expanding `w`). Shapes are checked before anything is sliced.
+    pub fn product(
+        &mut self,
+        w: &Matrix<'_>,
+        packed: Option<&PackedWeights>,
+        x: &[f32],
+        m: usize,
+        b: Option<&[f32]>,
+        y: &mut [f32],
+    ) -> Result<()> {
+        let (n, k) = (w.rows(), w.cols());
+        let short = |what, got, expected| KernelError::Len {
+            kernel: "product",
+            what,
+            got,
+            expected,
+        };
+        let x = x.get(..m * k).ok_or(short("x", x.len(), m * k))?;
+        let y_len = y.len();
+        let y = y.get_mut(..m * n).ok_or(short("y", y_len, m * n))?;
+        if let Some(p) = packed
+            && (p.rows(), p.cols()) != (n, k)
+        {
+            return Err(KernelError::Shape {
+                kernel: "product",
+                reason: "packed weights of another shape",
+            }
+            .into());
+        }
+        let path = self.product_path(w, packed.is_some(), m);
+        let isa = self.isa;
+        let par = m2tok_kernels::Par::Pool(&mut self.pool);
+        match (path, packed, self.amx.as_mut(), self.int8.as_mut()) {
+            (ProductPath::AmxPacked, Some(p), Some(scratch), _) => {
+                amx::matmul_packed(par, isa, p, x, m, b, y, scratch)?
+            }
+            (ProductPath::AmxBf16, _, Some(scratch), _) => {
+                amx::matmul_bf16(par, isa, w, x, m, b, y, scratch)?
+            }
+            (ProductPath::Int8(layout), _, _, Some(s)) => {
+                let (nq, nl) = int8::acts_len(m, k);
+                let mut acts = QuantizedActs {
+                    qs: &mut s.qs[..nq],
+                    corr: &mut s.corr[..nl],
+                    scale: &mut s.scale[..nl],
+                };
+                int8::quantize(isa, layout, x, m, k, &mut acts)?;
+                int8::matmul(par, isa, w, &acts, m, b, y)?
+            }
+            _ => matmul::matmul(par, isa, w, x, m, b, y)?,
+        }
+        Ok(())
+    }
+
+    /// [`Compute::product`] without packed weights.
+    pub fn matmul(
+        &mut self,
+        w: &Matrix<'_>,
+        x: &[f32],
+        m: usize,
+        b: Option<&[f32]>,
+        y: &mut [f32],
+    ) -> Result<()> {
+        self.product(w, None, x, m, b, y)
+    }
+}
