@@ -247,10 +247,114 @@ impl Arena {
         }
     }
 
+    /// Hands out buffers one by one, each at most once, for as long as `self` is
+    /// borrowed: how a stage's buffer struct ([`arena_buffers!`]) is filled by name.
+    pub fn split(&mut self) -> Split<'_> {
+        Split {
+            base: self.lines.as_mut_ptr() as *mut u8,
+            layout: &self.layout,
+            taken: std::cell::Cell::new([0; SPLIT_WORDS]),
+        }
+    }
+
     /// Buffer name, for error messages.
     pub fn name<T>(&self, b: Buf<T>) -> &'static str {
         self.entry(b).map_or("?", |e| e.name)
     }
+}
+
+/// Words of the taken-set of a [`Split`]: 64 buffers each.
+const SPLIT_WORDS: usize = 4;
+
+/// Mutable views of distinct buffers of one arena, taken by handle while the arena is
+/// borrowed ([`Arena::split`]). Taking a buffer twice is an error, not aliasing.
+pub struct Split<'b> {
+    base: *mut u8,
+    layout: &'b ArenaLayout,
+    taken: std::cell::Cell<[u64; SPLIT_WORDS]>,
+}
+
+impl<'b> Split<'b> {
+    /// The buffer `b`, for the rest of the arena's borrow.
+    pub fn take<T: Pod>(&self, b: Buf<T>) -> Result<&'b mut [T], ArenaError> {
+        let bad = || {
+            let name = self.layout.entries.get(b.index).map_or("?", |e| e.name);
+            ArenaError::BadHandle(format!("{name} (#{})", b.index))
+        };
+        if b.layout_id != self.layout.id || b.index >= SPLIT_WORDS * 64 {
+            return Err(bad());
+        }
+        let e = self.layout.entries.get(b.index).ok_or_else(bad)?;
+        let mut taken = self.taken.get();
+        let (word, bit) = (b.index / 64, 1u64 << (b.index % 64));
+        if taken[word] & bit != 0 {
+            return Err(bad());
+        }
+        taken[word] |= bit;
+        self.taken.set(taken);
+        // SAFETY: entries of distinct buffers never overlap and this one is handed out
+        // once per split; it lies inside the allocation, is aligned, and T is Pod. The
+        // split holds the arena's exclusive borrow for 'b.
+        Ok(unsafe { std::slice::from_raw_parts_mut(self.base.add(e.offset) as *mut T, e.len) })
+    }
+}
+
+/// Declares the buffers one stage receives: a struct of borrowed slices (what the stage
+/// works on, each field documented with its shape) and a struct of their arena handles
+/// with a `borrow` method that fills the first from an arena by name. A buffer may appear
+/// in several stages' structs; one borrow takes each of its buffers once.
+///
+/// ```
+/// m2tok_runtime::arena_buffers! {
+///     /// Buffers of a toy stage.
+///     pub struct ToyBuffers / ToyHandles {
+///         /// `[n]` input.
+///         x: f32,
+///         /// `[n]` token ids.
+///         ids: u32,
+///     }
+/// }
+/// let mut l = m2tok_runtime::ArenaLayout::new();
+/// let h = ToyHandles { x: l.add("x", 4), ids: l.add("ids", 2) };
+/// let mut arena = m2tok_runtime::Arena::new(l).unwrap();
+/// let b = h.borrow(&mut arena).unwrap();
+/// b.x[3] = 1.0;
+/// b.ids[1] = 7;
+/// assert_eq!((b.x.len(), b.ids.len()), (4, 2));
+/// ```
+#[macro_export]
+macro_rules! arena_buffers {
+    (
+        $(#[$meta:meta])*
+        pub struct $bufs:ident / $handles:ident {
+            $( $(#[$fmeta:meta])* $field:ident : $ty:ty ),* $(,)?
+        }
+    ) => {
+        $(#[$meta])*
+        pub struct $bufs<'b> {
+            $( $(#[$fmeta])* pub $field: &'b mut [$ty], )*
+        }
+
+        #[doc = concat!("Arena handles of [`", stringify!($bufs), "`], issued by the layout.")]
+        #[derive(Clone, Copy, Debug)]
+        pub struct $handles {
+            $(
+                #[doc = concat!("Handle of `", stringify!($field), "`.")]
+                pub $field: $crate::arena::Buf<$ty>,
+            )*
+        }
+
+        impl $handles {
+            /// Borrows every buffer of the stage from `arena` at once.
+            pub fn borrow<'b>(
+                &self,
+                arena: &'b mut $crate::arena::Arena,
+            ) -> ::std::result::Result<$bufs<'b>, $crate::arena::ArenaError> {
+                let split = arena.split();
+                Ok($bufs { $( $field: split.take(self.$field)?, )* })
+            }
+        }
+    };
 }
 
 #[cfg(test)]
@@ -275,6 +379,14 @@ mod tests {
         assert!(arena.get(c).unwrap().iter().all(|&v| v == 2.0));
         assert!(arena.get_many_mut([a, a]).is_err());
         assert_eq!(arena.name(c), "logits");
+        // A split hands each buffer out once; a second take is an error.
+        let split = arena.split();
+        let x = split.take(a).unwrap();
+        assert!(split.take(a).is_err());
+        let y = split.take(c).unwrap();
+        x[0] = 3.0;
+        y[0] = 4.0;
+        assert_eq!((x.len(), y.len()), (896, 256));
     }
 
     #[test]
@@ -285,6 +397,8 @@ mod tests {
         l2.add::<f32>("b", 4);
         let arena2 = Arena::new(l2).unwrap();
         assert!(arena2.get(a).is_err());
+        let mut arena2 = arena2;
+        assert!(arena2.split().take(a).is_err());
         let mut huge = ArenaLayout::new();
         huge.add::<f32>("too big", usize::MAX / 2);
         assert!(matches!(Arena::new(huge), Err(ArenaError::Alloc { .. })));

@@ -15,7 +15,7 @@ pub mod robot;
 pub mod text;
 pub mod vla;
 
-pub use arena::{Arena, ArenaError, ArenaLayout, Buf};
+pub use arena::{Arena, ArenaError, ArenaLayout, Buf, Split};
 pub use error::{Result, RuntimeError};
 pub use m2tok::M2Tok;
 pub use vla::{Observation, Policy, PolicyOptions};

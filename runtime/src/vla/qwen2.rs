@@ -31,38 +31,35 @@ pub struct Qwen2<'a> {
     final_norm: &'a [f32],
 }
 
-/// The buffers one LM call uses, borrowed from the policy's arena. `n` rows each.
-pub struct LmBuffers<'b> {
-    /// `[n, hidden]` residual stream (input embeddings in, hidden states out).
-    pub x: &'b mut [f32],
-    /// `[n, hidden]`.
-    pub xn: &'b mut [f32],
-    /// `[n, heads · head_dim]`.
-    pub q: &'b mut [f32],
-    /// `[n, heads · head_dim]` attention output.
-    pub a: &'b mut [f32],
-    /// `[n, intermediate]`.
-    pub g: &'b mut [f32],
-    /// `[n, intermediate]`.
-    pub u: &'b mut [f32],
-    /// Attention GEMM scratch for the longest call.
-    pub attn: &'b mut [f32],
-}
-
-/// The KV cache and what each cached position may be seen by.
-pub struct KvCache<'b> {
-    /// `[layers, positions, kv_heads · head_dim]` keys (RoPE applied).
-    pub k: &'b mut [f32],
-    /// Same layout, values.
-    pub v: &'b mut [f32],
-    /// `[positions]`: `false` for pads, which no query attends to.
-    pub visible: &'b [bool],
-    /// `cos`/`sin` tables, `[positions, head_dim / 2]`.
-    pub cos: &'b [f32],
-    /// See `cos`.
-    pub sin: &'b [f32],
-    /// Cache capacity in positions.
-    pub positions: usize,
+crate::arena_buffers! {
+    /// The buffers one LM call uses, borrowed from the policy's arena: `n` rows of each
+    /// activation for a call over `n` positions, and the KV cache.
+    pub struct LmBuffers / LmHandles {
+        /// `[n, hidden]` residual stream (input embeddings in, hidden states out).
+        x: f32,
+        /// `[n, hidden]` normalised residual, then each sublayer's output.
+        xn: f32,
+        /// `[n, heads · head_dim]` queries (RoPE applied).
+        q: f32,
+        /// `[n, heads · head_dim]` attention output.
+        a: f32,
+        /// `[n, intermediate]` MLP gate, then `silu(gate) · up`.
+        g: f32,
+        /// `[n, intermediate]` MLP up product.
+        u: f32,
+        /// Attention scratch for the longest call ([`Qwen2::attn_scratch_len`]).
+        attn: f32,
+        /// `[layers, positions, kv_heads · head_dim]` keys (RoPE applied).
+        k_cache: f32,
+        /// `[layers, positions, kv_heads · head_dim]` values.
+        v_cache: f32,
+        /// `[positions, head_dim / 2]` RoPE cosines.
+        rope_cos: f32,
+        /// `[positions, head_dim / 2]` RoPE sines.
+        rope_sin: f32,
+        /// `[hidden]` the final-norm hidden state of the call's last position.
+        hidden: f32,
+    }
 }
 
 impl<'a> Qwen2<'a> {
@@ -149,36 +146,47 @@ impl<'a> Qwen2<'a> {
     }
 
     /// Runs every layer on `n` new positions `start .. start + n` whose input embeddings
-    /// are in `b.x`; leaves the last layer's output (before the final norm) in `b.x` and
-    /// the new keys/values in the cache.
+    /// are in `b.x`, then the final norm of the last one into `b.hidden`; leaves the last
+    /// layer's output (before the final norm) in `b.x` and the new keys/values in the
+    /// cache. `visible` (`[positions]`, the cache's capacity) is `false` for pads, which
+    /// no query attends to.
     pub fn forward(
         &self,
         c: &mut Compute,
         b: &mut LmBuffers<'_>,
-        cache: &mut KvCache<'_>,
+        visible: &[bool],
         start: usize,
         n: usize,
     ) -> Result<()> {
         let cfg = &self.cfg;
         let end = start + n;
-        if n == 0 || end > cache.positions {
+        let positions = visible.len();
+        let kv_len = cfg.layers * positions * cfg.kv_heads * cfg.head_dim;
+        if n == 0 || end > positions {
             return Err(RuntimeError::WrongSize {
                 what: "LM positions",
                 got: end,
-                expected: cache.positions,
+                expected: positions,
+            });
+        }
+        if b.k_cache.len() < kv_len || b.v_cache.len() < kv_len {
+            return Err(RuntimeError::WrongSize {
+                what: "KV cache values",
+                got: b.k_cache.len().min(b.v_cache.len()),
+                expected: kv_len,
             });
         }
         let (h, hd) = (cfg.hidden, cfg.head_dim);
         let (qw, kvw) = (cfg.heads * hd, cfg.kv_heads * hd);
         let half = hd / 2;
-        let stride = cache.positions * kvw;
+        let stride = positions * kvw;
         let scale = 1.0 / (hd as f32).sqrt();
         for (l, layer) in self.layers.iter().enumerate() {
             let x = &mut b.x[..n * h];
             let xn = &mut b.xn[..n * h];
             norm::rmsnorm(c.isa(), x, layer.ln1, cfg.rms_eps, xn)?;
-            let kc = &mut cache.k[l * stride..(l + 1) * stride];
-            let vc = &mut cache.v[l * stride..(l + 1) * stride];
+            let kc = &mut b.k_cache[l * stride..(l + 1) * stride];
+            let vc = &mut b.v_cache[l * stride..(l + 1) * stride];
             layer.attn.project(
                 c,
                 xn,
@@ -190,8 +198,8 @@ impl<'a> Qwen2<'a> {
             for i in 0..n {
                 let p = start + i;
                 let (cs, sn) = (
-                    &cache.cos[p * half..(p + 1) * half],
-                    &cache.sin[p * half..(p + 1) * half],
+                    &b.rope_cos[p * half..(p + 1) * half],
+                    &b.rope_sin[p * half..(p + 1) * half],
                 );
                 rope::rope(c.isa(), &mut b.q[i * qw..(i + 1) * qw], hd, cs, sn)?;
                 rope::rope(c.isa(), &mut kc[p * kvw..(p + 1) * kvw], hd, cs, sn)?;
@@ -203,7 +211,7 @@ impl<'a> Qwen2<'a> {
                 v: &vc[..end * kvw],
                 kv: KvLayout::packed(&shape),
                 vis: Visibility::Masked {
-                    mask: &cache.visible[..end],
+                    mask: &visible[..end],
                     causal_offset: Some(start),
                 },
                 scale,
@@ -216,12 +224,8 @@ impl<'a> Qwen2<'a> {
             layer.mlp.forward_in_place(c, xn, n, b.g, b.u)?;
             elementwise::add_inplace(c.isa(), x, xn)?;
         }
-        Ok(())
-    }
-
-    /// The final RMSNorm of one hidden state `x` into `out`.
-    pub fn final_norm(&self, c: &Compute, x: &[f32], out: &mut [f32]) -> Result<()> {
-        norm::rmsnorm(c.isa(), x, self.final_norm, self.cfg.rms_eps, out)?;
+        let last = &b.x[(n - 1) * cfg.hidden..n * cfg.hidden];
+        norm::rmsnorm(c.isa(), last, self.final_norm, cfg.rms_eps, b.hidden)?;
         Ok(())
     }
 

@@ -32,26 +32,28 @@ pub struct Siglip<'a> {
     layers: Vec<Layer<'a>>,
 }
 
-/// Buffers of one tower pass (`tokens` rows each), borrowed from the policy's arena.
-pub struct VisionBuffers<'b> {
-    /// `[tokens, 3 · patch²]` normalised patch rows (input).
-    pub patches: &'b [f32],
-    /// `[tokens, hidden]` residual stream (output).
-    pub x: &'b mut [f32],
-    /// `[tokens, hidden]`.
-    pub xn: &'b mut [f32],
-    /// `[tokens, hidden]` each.
-    pub q: &'b mut [f32],
-    /// See `q`.
-    pub k: &'b mut [f32],
-    /// See `q`.
-    pub v: &'b mut [f32],
-    /// `[tokens, hidden]` attention output.
-    pub a: &'b mut [f32],
-    /// `[tokens, intermediate]`.
-    pub h: &'b mut [f32],
-    /// Attention GEMM scratch.
-    pub attn: &'b mut [f32],
+crate::arena_buffers! {
+    /// Buffers of one tower pass (`tokens` rows each), borrowed from the policy's arena.
+    pub struct VisionBuffers / VisionHandles {
+        /// `[tokens, 3 · patch²]` normalised patch rows (input).
+        patches: f32,
+        /// `[tokens, hidden]` residual stream (output).
+        x: f32,
+        /// `[tokens, hidden]` normalised residual, then the attention's projection.
+        xn: f32,
+        /// `[tokens, hidden]` queries.
+        q: f32,
+        /// `[tokens, hidden]` keys.
+        k: f32,
+        /// `[tokens, hidden]` values.
+        v: f32,
+        /// `[tokens, hidden]` attention output, then the MLP's.
+        a: f32,
+        /// `[tokens, intermediate]` MLP hidden activations.
+        h: f32,
+        /// Attention scratch ([`Siglip::attn_scratch_len`]).
+        attn: f32,
+    }
 }
 
 impl<'a> Siglip<'a> {
