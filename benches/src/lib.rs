@@ -117,10 +117,10 @@ pub fn amx_ceiling(threads: usize) -> Option<f64> {
     let mut scratch = vec![0u16; amx::packed_scratch_len(m, k)];
     let mut y = vec![0.0; m * n];
     let t = time(9, Duration::from_millis(200), || {
-        amx::matmul_packed(
+        amx::matmul(
             m2tok_kernels::Par::Pool(&mut pool),
             isa,
-            &packed,
+            amx::AmxWeights::Packed(&packed),
             black_box(&x),
             m,
             None,

@@ -228,10 +228,10 @@ fn amx_bf16_matches_rounded_reference() {
         scalar::matmul(&wm, &xr, m, bias, &mut want);
         let mut scratch = vec![0u16; amx::scratch_len(m, k, 1)];
         let mut got = vec![f32::NAN; m * n];
-        amx::matmul_bf16(
+        amx::matmul(
             m2tok_kernels::Par::Seq,
             Isa::detect(),
-            &w,
+            amx::AmxWeights::Expand(&w),
             &x,
             m,
             bias,
@@ -245,10 +245,10 @@ fn amx_bf16_matches_rounded_reference() {
         let mut pool = m2tok_kernels::pool::ThreadPool::new(2).unwrap();
         let mut scratch = vec![0u16; amx::scratch_len(m, k, 2)];
         let mut par = vec![f32::NAN; m * n];
-        amx::matmul_bf16(
+        amx::matmul(
             m2tok_kernels::Par::Pool(&mut pool),
             Isa::detect(),
-            &w,
+            amx::AmxWeights::Expand(&w),
             &x,
             m,
             bias,
@@ -296,10 +296,10 @@ fn amx_bf16_matches_rounded_reference() {
         for threads in [1, 2] {
             let mut pool = m2tok_kernels::pool::ThreadPool::new(threads).unwrap();
             let mut out = vec![f32::NAN; m * n];
-            amx::matmul_packed(
+            amx::matmul(
                 m2tok_kernels::Par::Pool(&mut pool),
                 isa,
-                &packed,
+                amx::AmxWeights::Packed(&packed),
                 &x,
                 m,
                 bias,
@@ -316,10 +316,10 @@ fn amx_bf16_matches_rounded_reference() {
         // Wrong shapes and short scratch are errors, not panics.
         let mut out = vec![0.0; m * n];
         assert!(
-            amx::matmul_packed(
+            amx::matmul(
                 m2tok_kernels::Par::Seq,
                 isa,
-                &packed,
+                amx::AmxWeights::Packed(&packed),
                 &x[..m * k - 1],
                 m,
                 bias,
@@ -329,10 +329,10 @@ fn amx_bf16_matches_rounded_reference() {
             .is_err()
         );
         assert!(
-            amx::matmul_packed(
+            amx::matmul(
                 m2tok_kernels::Par::Seq,
                 isa,
-                &packed,
+                amx::AmxWeights::Packed(&packed),
                 &x,
                 m,
                 bias,
@@ -342,10 +342,10 @@ fn amx_bf16_matches_rounded_reference() {
             .is_err()
         );
         assert!(
-            amx::matmul_packed(
+            amx::matmul(
                 m2tok_kernels::Par::Seq,
                 isa,
-                &packed,
+                amx::AmxWeights::Packed(&packed),
                 &x,
                 m,
                 bias,
@@ -355,10 +355,10 @@ fn amx_bf16_matches_rounded_reference() {
             .is_err()
         );
         assert!(
-            amx::matmul_packed(
+            amx::matmul(
                 m2tok_kernels::Par::Seq,
                 isa,
-                &packed,
+                amx::AmxWeights::Packed(&packed),
                 &x,
                 0,
                 bias,

@@ -129,10 +129,10 @@ fn kernels_pool_and_arena_do_not_allocate_per_call() {
             .unwrap();
         }
         if amx_ok {
-            amx::matmul_bf16(
+            amx::matmul(
                 m2tok_kernels::Par::Seq,
                 isa,
-                &wq,
+                amx::AmxWeights::Expand(&wq),
                 &x,
                 8,
                 None,

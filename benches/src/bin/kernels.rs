@@ -459,10 +459,10 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
     if amx::is_available() {
         let mut scratch = vec![0u16; amx::scratch_len(m, k, 1)];
         let isa = Isa::detect();
-        amx::matmul_bf16(
+        amx::matmul(
             m2tok_kernels::Par::Seq,
             isa,
-            &w,
+            amx::AmxWeights::Expand(&w),
             &x,
             m,
             None,
@@ -472,10 +472,10 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
         .expect("shapes");
         let err = max_rel_err(&y, &want);
         let t = ctx.t(|| {
-            amx::matmul_bf16(
+            amx::matmul(
                 m2tok_kernels::Par::Seq,
                 isa,
-                &w,
+                amx::AmxWeights::Expand(&w),
                 black_box(&x),
                 m,
                 None,
@@ -488,10 +488,10 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
         let mut pool = ThreadPool::new(2).expect("threads");
         let mut scratch2 = vec![0u16; amx::scratch_len(m, k, 2)];
         let t2 = ctx.t(|| {
-            amx::matmul_bf16(
+            amx::matmul(
                 m2tok_kernels::Par::Pool(&mut pool),
                 isa,
-                &w,
+                amx::AmxWeights::Expand(&w),
                 black_box(&x),
                 m,
                 None,
@@ -506,10 +506,10 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
             amx::PackedWeights::pack(m2tok_kernels::Par::Seq, isa, &w).expect("AMX available");
         let mut scratch3 = vec![0u16; amx::packed_scratch_len(m, k)];
         let mut yp = vec![0.0; m * n];
-        amx::matmul_packed(
+        amx::matmul(
             m2tok_kernels::Par::Pool(&mut pool),
             isa,
-            &packed,
+            amx::AmxWeights::Packed(&packed),
             &x,
             m,
             None,
@@ -522,10 +522,10 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
             "packed AMX product differs from the per-call one"
         );
         let tp = ctx.t(|| {
-            amx::matmul_packed(
+            amx::matmul(
                 m2tok_kernels::Par::Pool(&mut pool),
                 isa,
-                &packed,
+                amx::AmxWeights::Packed(&packed),
                 black_box(&x),
                 m,
                 None,

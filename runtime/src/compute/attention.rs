@@ -102,7 +102,7 @@ impl Compute {
                 .as_deref_mut()
             {
                 Some(a) if m >= AMX_MIN_ROWS => {
-                    amx::matmul_bf16(Par::Seq, isa, w, x, m, None, y, a)
+                    amx::matmul(Par::Seq, isa, amx::AmxWeights::Expand(w), x, m, None, y, a)
                 }
                 _ => matmul::matmul(Par::Seq, isa, w, x, m, None, y),
             };

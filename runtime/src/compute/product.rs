@@ -77,10 +77,10 @@ impl Compute {
         let par = m2tok_kernels::Par::Pool(&mut self.pool);
         match (path, packed, self.amx.as_mut(), self.int8.as_mut()) {
             (ProductPath::AmxPacked, Some(p), Some(scratch), _) => {
-                amx::matmul_packed(par, isa, p, x, m, b, y, scratch)?
+                amx::matmul(par, isa, amx::AmxWeights::Packed(p), x, m, b, y, scratch)?
             }
             (ProductPath::AmxBf16, _, Some(scratch), _) => {
-                amx::matmul_bf16(par, isa, w, x, m, b, y, scratch)?
+                amx::matmul(par, isa, amx::AmxWeights::Expand(w), x, m, b, y, scratch)?
             }
             (ProductPath::Int8(layout), _, _, Some(s)) => {
                 let (nq, nl) = int8::acts_len(m, k);

@@ -33,8 +33,9 @@ pub fn is_available() -> bool {
 }
 
 /// The probe behind [`Cap::Amx`]: CPU flags, then one tile product in a forked child.
+#[cfg(target_arch = "x86_64")]
 pub(crate) fn probe() -> bool {
-    detect()
+    probe::detect()
 }
 
 /// Packed-activation part of the scratch: `m` rows of depth `k` as whole bf16 tiles.
@@ -47,75 +48,103 @@ fn panel_len(k: usize) -> usize {
     2 * NB * round_up(k, KB)
 }
 
-/// Scratch (`u16` elements) that [`matmul_bf16`] needs for `m` rows of depth `k` on
+/// Scratch (`u16` elements) that [`matmul`] needs when expanding the weights for `m` rows of depth `k` on
 /// `threads` threads: the packed activations once, plus one weight panel per thread.
 pub fn scratch_len(m: usize, k: usize, threads: usize) -> usize {
     packed_a_len(m, k) + threads.max(1) * panel_len(k)
 }
 
-/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles; shapes as in [`super::matmul`]. On
-/// several threads, they first pack the activations (row blocks split), then take
-/// disjoint ranges of 32-row weight panels: two threads on one core's AMX unit overlap
-/// one thread's weight streaming with the other's tiles. `scratch` must hold at least
-/// [`scratch_len`]`(m, k, par.threads())` elements.
+/// The weights of an AMX product: expanded to bfloat16 tiles per call, or packed once.
+#[derive(Clone, Copy)]
+pub enum AmxWeights<'w> {
+    /// Any stored type, expanded and laid out as tiles panel by panel during the call.
+    Expand(&'w Matrix<'w>),
+    /// Laid out as tiles at load ([`PackedWeights`]); bit-equal results to `Expand` of the
+    /// matrix they were packed from.
+    Packed(&'w PackedWeights),
+}
+
+impl AmxWeights<'_> {
+    /// `(n, k)`: output width and depth.
+    pub fn shape(&self) -> (usize, usize) {
+        match self {
+            AmxWeights::Expand(w) => (w.rows(), w.cols()),
+            AmxWeights::Packed(p) => (p.rows(), p.cols()),
+        }
+    }
+
+    /// Scratch (`u16` elements) a product of `m` rows needs on `threads` threads: the
+    /// packed activations, plus one weight panel per thread when expanding.
+    pub fn scratch_len(&self, m: usize, threads: usize) -> usize {
+        let k = self.shape().1;
+        match self {
+            AmxWeights::Expand(_) => scratch_len(m, k, threads),
+            AmxWeights::Packed(_) => packed_scratch_len(m, k),
+        }
+    }
+}
+
+/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles; shapes as in [`super::matmul`]. The
+/// threads of `par` first pack the activations (row blocks split), then take disjoint
+/// ranges of 32-row weight panels: two threads on one core's AMX unit overlap one
+/// thread's weight streaming with the other's tiles. The result does not depend on the
+/// thread count. `scratch` must hold [`AmxWeights::scratch_len`] elements.
 #[allow(clippy::too_many_arguments)] // the product's operands, the threads and the scratch
-pub fn matmul_bf16(
+pub fn matmul(
     mut par: Par<'_>,
     isa: Isa,
-    w: &Matrix<'_>,
+    w: AmxWeights<'_>,
     x: &[f32],
     m: usize,
     bias: Option<&[f32]>,
     y: &mut [f32],
     scratch: &mut [u16],
 ) -> Result<(), KernelError> {
-    const K: &str = "matmul_amx_bf16";
+    const K: &str = "matmul_amx";
     let t = par.threads();
-    super::check_shapes(K, w, x, m, bias, y)?;
-    let k = w.cols();
-    crate::error::check_scratch(K, scratch.len(), scratch_len(m, k, t))?;
+    let (n, k) = w.shape();
+    crate::error::check(K, m > 0, "m must be positive")?;
+    crate::error::check_len(K, "x", x.len(), m.saturating_mul(k))?;
+    crate::error::check_len(K, "y", y.len(), m.saturating_mul(n))?;
+    if let Some(b) = bias {
+        crate::error::check_len(K, "bias", b.len(), n)?;
+    }
+    crate::error::check_scratch(K, scratch.len(), w.scratch_len(m, t))?;
     check_available(K, isa)?;
-    let (a, panels_scratch) = scratch.split_at_mut(packed_a_len(m, k));
-    let n_panels = w.rows().div_ceil(NB);
+    let (a, panel_scratch) = scratch.split_at_mut(packed_a_len(m, k));
+    let a = &mut a[..];
     if t == 1 {
         imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
-        // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
-        unsafe {
-            imp::panels(
-                isa,
-                w,
-                a,
-                m,
-                bias,
-                y.as_mut_ptr(),
-                0..n_panels,
-                panels_scratch,
-            )
-        };
-        return Ok(());
+    } else {
+        pack_a_on(par.reborrow(), isa, x, m, k, a)?;
     }
-    pack_a_on(par.reborrow(), isa, x, m, k, a)?;
     let a: &[u16] = a;
+    let n_panels = n.div_ceil(NB);
     let pl = panel_len(k);
-    let ps = SendPtr(panels_scratch.as_mut_ptr());
+    let ps = SendPtr(panel_scratch.as_mut_ptr());
     let out = SendPtr(y.as_mut_ptr());
     let work = |i: usize| {
         let r = crate::pool::split_range(n_panels, t, 1, i);
         if r.is_empty() {
             return;
         }
-        // SAFETY: thread i owns panel scratch i; the panel ranges are disjoint, so the
-        // threads write disjoint columns of `y`.
+        // SAFETY: the panel ranges of different threads are disjoint, so they write
+        // disjoint columns of `y` (`m × n`, checked); thread i owns panel scratch i.
         unsafe {
-            let panel = std::slice::from_raw_parts_mut(ps.get().add(i * pl), pl);
-            imp::panels(isa, w, a, m, bias, out.get(), r, panel);
+            match w {
+                AmxWeights::Expand(w) => {
+                    let panel = std::slice::from_raw_parts_mut(ps.get().add(i * pl), pl);
+                    imp::panels(isa, w, a, m, bias, out.get(), r, panel)
+                }
+                AmxWeights::Packed(p) => imp::packed_panels(p, a, m, bias, out.get(), r),
+            }
         }
     };
     par.run(K, &work)
 }
 
 /// A weight matrix (`n × k`, any stored type) expanded to bfloat16 and laid out once as
-/// the AMX tiles [`matmul_packed`] reads: panel after panel of 32 weight rows, each as
+/// the AMX tiles [`matmul`] reads ([`AmxWeights::Packed`]): panel after panel of 32 weight rows, each as
 /// `2 · ⌈k/32⌉` VNNI tiles of 1 KiB (rows past `n` and depth past `k` zero). About
 /// 2 bytes per weight; built at load so a product no longer expands and transposes its
 /// weights on every call.
@@ -198,50 +227,10 @@ impl PackedWeights {
     }
 }
 
-/// Scratch (`u16` elements) that [`matmul_packed`] needs for `m` rows of depth `k`: the
+/// Scratch (`u16` elements) that [`matmul`] on packed weights needs for `m` rows of depth `k`: the
 /// packed activations.
 pub fn packed_scratch_len(m: usize, k: usize) -> usize {
     packed_a_len(m, k)
-}
-
-/// `y = x · wᵀ (+ bias)` through AMX BF16 tiles on weights packed once (activations
-/// packed by row blocks, then disjoint ranges of weight panels per thread of `par`); the
-/// result is bit-equal to [`matmul_bf16`] on the matrix `w` was packed from, on any
-/// number of threads. `scratch` must hold [`packed_scratch_len`]`(m, k)` elements.
-#[allow(clippy::too_many_arguments)] // the product's operands, the threads and the scratch
-pub fn matmul_packed(
-    mut par: Par<'_>,
-    isa: Isa,
-    w: &PackedWeights,
-    x: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: &mut [f32],
-    scratch: &mut [u16],
-) -> Result<(), KernelError> {
-    const K: &str = "matmul_amx_packed";
-    let k = check_packed(K, isa, w, x, m, bias, y, scratch.len())?;
-    let a = &mut scratch[..packed_a_len(m, k)];
-    let n_panels = w.rows().div_ceil(NB);
-    let t = par.threads();
-    if t == 1 {
-        imp::pack_a(isa, x, m, k, a, 0..round_up(m, MB) / 16);
-        // SAFETY: `y` is `m × n` (checked) and only this thread writes it.
-        unsafe { imp::packed_panels(w, a, m, bias, y.as_mut_ptr(), 0..n_panels) };
-        return Ok(());
-    }
-    pack_a_on(par.reborrow(), isa, x, m, k, a)?;
-    let a: &[u16] = a;
-    let out = SendPtr(y.as_mut_ptr());
-    let work = |i: usize| {
-        let r = crate::pool::split_range(n_panels, t, 1, i);
-        if r.is_empty() {
-            return;
-        }
-        // SAFETY: the panel ranges are disjoint, so the threads write disjoint columns.
-        unsafe { imp::packed_panels(w, a, m, bias, out.get(), r) };
-    };
-    par.run(K, &work)
 }
 
 /// Packs the activations on every thread of `par`, each a disjoint range of 16-row blocks.
@@ -273,30 +262,6 @@ fn pack_a_on(
     par.run("amx_pack_activations", &pack)
 }
 
-/// The checks of a packed product: shapes, scratch and AMX; returns the depth `k`.
-#[allow(clippy::too_many_arguments)] // the product's operands and the scratch length
-fn check_packed(
-    kernel: &'static str,
-    isa: Isa,
-    w: &PackedWeights,
-    x: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: &[f32],
-    scratch_len: usize,
-) -> Result<usize, KernelError> {
-    let (n, k) = (w.rows(), w.cols());
-    crate::error::check(kernel, m > 0, "m must be positive")?;
-    crate::error::check_len(kernel, "x", x.len(), m.saturating_mul(k))?;
-    crate::error::check_len(kernel, "y", y.len(), m.saturating_mul(n))?;
-    if let Some(b) = bias {
-        crate::error::check_len(kernel, "bias", b.len(), n)?;
-    }
-    crate::error::check_scratch(kernel, scratch_len, packed_scratch_len(m, k))?;
-    check_available(kernel, isa)?;
-    Ok(k)
-}
-
 fn check_available(kernel: &'static str, isa: Isa) -> Result<(), KernelError> {
     if isa.has(Cap::Amx) {
         Ok(())
@@ -308,18 +273,10 @@ fn check_available(kernel: &'static str, isa: Isa) -> Result<(), KernelError> {
     }
 }
 
+mod pack;
 #[cfg(target_arch = "x86_64")]
 mod probe;
 #[cfg(target_arch = "x86_64")]
 mod tiles;
-#[cfg(target_arch = "x86_64")]
-use probe::detect;
-#[cfg(target_arch = "x86_64")]
-use tiles as imp;
 
-#[cfg(not(target_arch = "x86_64"))]
-mod portable;
-#[cfg(not(target_arch = "x86_64"))]
-use portable as imp;
-#[cfg(not(target_arch = "x86_64"))]
-use portable::detect;
+use pack as imp;

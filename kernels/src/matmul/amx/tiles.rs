@@ -1,9 +1,8 @@
-//! The AMX BF16 tile code (x86-64 inline assembly): activation and weight packing into
-//! VNNI tiles, and the panel products. The public API and its checks are in `mod.rs`.
+//! The AMX BF16 tile code (x86-64 only): the tile configuration, the AVX-512 transpose of
+//! weight tiles, and the panel product in inline assembly. Packing and the panel loops
+//! are in `pack.rs`, the public API and its checks in `mod.rs`.
 
-use super::{KB, MB, Matrix, NB, round_up};
-use crate::cpu::Isa;
-use crate::matmul::rows_to_bf16;
+use super::{KB, MB, NB, round_up};
 use std::arch::asm;
 
 /// All eight tiles as 16 rows × 64 bytes.
@@ -19,17 +18,6 @@ impl TileConfig {
             c[48 + t] = 16; // rows
         }
         TileConfig(c)
-    }
-}
-
-/// Scalar twin of [`vnni_tile_avx512`]: tile row `r` holds, for each of the 16 source
-/// rows `j`, the pair of values `(src[j][2r], src[j][2r + 1])` (bf16 bits).
-pub(super) fn vnni_tile_scalar(src: &[u16], stride: usize, tile: &mut [u16]) {
-    for r in 0..16 {
-        for j in 0..16 {
-            tile[r * 32 + 2 * j] = src[j * stride + 2 * r];
-            tile[r * 32 + 2 * j + 1] = src[j * stride + 2 * r + 1];
-        }
     }
 }
 
@@ -76,129 +64,13 @@ pub(super) unsafe fn vnni_tile_avx512(src: *const u16, stride: usize, dst: *mut 
     }
 }
 
-/// Packs 16-row blocks `blocks` of `x` (`m` valid rows of depth `k`, relative to the
-/// first block) as bf16 tiles: tile (block b, k-step t) is 16 rows × 32 values,
-/// contiguous (1 KiB) at `(b · steps + t) · 512`, rows past `m` and depth past `k` zero,
-/// so every tile load reads one contiguous block.
-pub(super) fn pack_a(
-    isa: Isa,
-    x: &[f32],
-    m: usize,
-    k: usize,
-    a: &mut [u16],
-    blocks: std::ops::Range<usize>,
-) {
-    let steps = round_up(k, KB) / KB;
-    for b in blocks {
-        for r in 0..16 {
-            let i = b * 16 + r;
-            for t in 0..steps {
-                let at = (b * steps + t) * 512 + r * KB;
-                let dst = &mut a[at..at + KB];
-                if i < m {
-                    let (lo, hi) = (t * KB, ((t + 1) * KB).min(k));
-                    crate::elementwise::f32_to_bf16_slice(
-                        isa,
-                        &x[i * k + lo..i * k + hi],
-                        &mut dst[..hi - lo],
-                    );
-                    dst[hi - lo..].fill(0);
-                } else {
-                    dst.fill(0);
-                }
-            }
-        }
-    }
-}
-
-/// Packs weight panel `p` (rows `32p .. 32p + 32` of `w`) as `2 · steps` VNNI tiles
-/// into `panel` (`NB · kp` values): for k-step t and column tile h, tile row r holds
-/// the pairs `(w[j, 32t + 2r], w[j, 32t + 2r + 1])` of its 16 columns j; rows past
-/// `w.rows()` and depth past `w.cols()` are zero. `rows` is `NB · kp` of workspace.
-pub(super) fn pack_panel(isa: Isa, w: &Matrix<'_>, p: usize, rows: &mut [u16], panel: &mut [u16]) {
-    let (n, k) = (w.rows(), w.cols());
-    let kp = round_up(k, KB);
-    let j0 = p * NB;
-    let nv = (n - j0).min(NB);
-    for jj in 0..NB {
-        let dst = &mut rows[jj * kp..(jj + 1) * kp];
-        if jj < nv {
-            rows_to_bf16(isa, w, j0 + jj, &mut dst[..k]);
-            dst[k..].fill(0);
-        } else {
-            dst.fill(0);
-        }
-    }
-    for t in 0..kp / KB {
-        for h in 0..2 {
-            let tile = &mut panel[(t * 2 + h) * 512..(t * 2 + h + 1) * 512];
-            let src = &rows[h * 16 * kp + t * KB..];
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: AVX-512F is present; `src` holds 16 rows of stride kp from
-                // offset t·KB with 32 values each, `tile` holds 512 values.
-                unsafe { vnni_tile_avx512(src.as_ptr(), kp, tile.as_mut_ptr()) };
-            } else {
-                vnni_tile_scalar(src, kp, tile);
-            }
-        }
-    }
-}
-
-/// Runs the weight panels `panels` (32 weight rows each) against the packed
-/// activations `a` and writes their columns of `y` (`m × w.rows()`, plus bias),
-/// packing each panel into `scratch` first.
-///
-/// # Safety
-/// AMX must be available (checked by the caller); `y` must be valid for `m · w.rows()`
-/// f32 and no other thread may touch the columns of these panels meanwhile.
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn panels(
-    isa: Isa,
-    w: &Matrix<'_>,
-    a: &[u16],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    panels: std::ops::Range<usize>,
-    scratch: &mut [u16],
-) {
-    let kp = round_up(w.cols(), KB);
-    let (rows, panel) = scratch.split_at_mut(NB * kp);
-    let panel = &mut panel[..NB * kp];
-    let _tiles = Tiles::configure();
-    for p in panels {
-        pack_panel(isa, w, p, rows, panel);
-        // SAFETY: as this function's contract; `panel` holds the packed panel p.
-        unsafe { panel_product(a, m, w.rows(), w.cols(), bias, y, p, panel) };
-    }
-}
-
-/// [`panels`] on weights packed once ([`super::PackedWeights`]).
-///
-/// # Safety
-/// As [`panels`].
-pub(super) unsafe fn packed_panels(
-    w: &super::PackedWeights,
-    a: &[u16],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    panels: std::ops::Range<usize>,
-) {
-    let _tiles = Tiles::configure();
-    for p in panels {
-        // SAFETY: as this function's contract; `w.panel(p)` is packed panel p.
-        unsafe { panel_product(a, m, w.rows(), w.cols(), bias, y, p, w.panel(p)) };
-    }
-}
-
 /// The tile configuration of this thread, released when dropped.
-struct Tiles;
+pub(super) struct Tiles;
 
 impl Tiles {
     /// Loads the configuration of eight 16 × 64-byte tiles. Callers have checked that
     /// AMX is available.
-    fn configure() -> Self {
+    pub(super) fn configure() -> Self {
         let cfg = TileConfig::full();
         // SAFETY: AMX availability was checked by the caller; the config is valid.
         unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack)) };
@@ -225,7 +97,7 @@ const PREFETCH_STEPS: usize = 2;
 /// `k`; `a` holds the packed activations of `m` rows; `y` is valid for `m · n` f32 and
 /// these columns are this thread's.
 #[allow(clippy::too_many_arguments)]
-unsafe fn panel_product(
+pub(super) unsafe fn panel_product(
     a: &[u16],
     m: usize,
     n: usize,
@@ -356,7 +228,8 @@ unsafe fn panel_product(
 
 #[cfg(all(test, target_arch = "x86_64"))]
 mod tests {
-    use super::{vnni_tile_avx512, vnni_tile_scalar};
+    use super::super::pack::vnni_tile_scalar;
+    use super::vnni_tile_avx512;
 
     #[test]
     fn vnni_repack_matches_its_scalar_twin() {
