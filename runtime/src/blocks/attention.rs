@@ -19,7 +19,7 @@ pub struct AttentionProjections<'a> {
     pub o: Linear<'a>,
 }
 
-/// Names and shapes of one checkpoint's attention block.
+/// How one checkpoint names its attention block and which projections carry biases.
 #[derive(Clone, Copy, Debug)]
 pub struct AttentionNames<'n> {
     /// Name of the output projection (`o_proj`, SigLIP's `out_proj`).
@@ -28,6 +28,27 @@ pub struct AttentionNames<'n> {
     pub qkv_bias: bool,
     /// Whether the output projection carries one.
     pub out_bias: bool,
+}
+
+impl AttentionNames<'static> {
+    /// Hugging Face `Qwen2Attention`: biases on q/k/v only.
+    pub const QWEN2: Self = AttentionNames {
+        out: "o_proj",
+        qkv_bias: true,
+        out_bias: false,
+    };
+    /// Hugging Face `SiglipAttention`: every projection biased, `out_proj`.
+    pub const SIGLIP: Self = AttentionNames {
+        out: "out_proj",
+        qkv_bias: true,
+        out_bias: true,
+    };
+    /// M²Tok's ProcessLayer attention: no biases.
+    pub const M2TOK: Self = AttentionNames {
+        out: "o_proj",
+        qkv_bias: false,
+        out_bias: false,
+    };
 }
 
 impl<'a> AttentionProjections<'a> {
@@ -54,16 +75,15 @@ impl<'a> AttentionProjections<'a> {
         })
     }
 
-    /// `q`, `k`, `v` of `m` rows of `x`, into the three buffers.
+    /// `q`, `k`, `v` of `m` rows of `x`, into the three buffers of `qkv` in that order.
     pub fn project(
         &self,
         c: &mut Compute,
         x: &[f32],
         m: usize,
-        q: &mut [f32],
-        k: &mut [f32],
-        v: &mut [f32],
+        qkv: [&mut [f32]; 3],
     ) -> Result<()> {
+        let [q, k, v] = qkv;
         self.q.forward(c, x, m, q)?;
         self.k.forward(c, x, m, k)?;
         self.v.forward(c, x, m, v)

@@ -2,7 +2,7 @@
 //! `fc1 → gelu → fc2`, the projectors' `Linear, GELU, Linear, GELU, Linear`), and the gated
 //! SwiGLU of Qwen2 and M²Tok (`down(silu(gate(x)) · up(x))`).
 
-use super::linear::Linear;
+use super::linear::{Linear, Linears};
 use crate::compute::Compute;
 use crate::error::Result;
 use m2tok_kernels::{Isa, activation};
@@ -61,23 +61,23 @@ impl<'a> Mlp<'a> {
         self.layers.last().map_or(0, Linear::out)
     }
 
-    /// `y = MLP(x)` for `m` rows; the hidden activations ping-pong through `a` and `b`
-    /// (`m ×` [`Mlp::widest`] each; `b` is not touched by a two-layer MLP).
+    /// `y = MLP(x)` for `m` rows; the hidden activations ping-pong through the two
+    /// buffers of `hidden` (`m ×` [`Mlp::widest`] each; the second is not touched by a
+    /// two-layer MLP).
     pub fn forward(
         &self,
         c: &mut Compute,
         x: &[f32],
         m: usize,
-        a: &mut [f32],
-        b: &mut [f32],
+        hidden: [&mut [f32]; 2],
         y: &mut [f32],
     ) -> Result<()> {
-        let Some((last, hidden)) = self.layers.split_last() else {
+        let Some((last, inner)) = self.layers.split_last() else {
             return Ok(());
         };
         // Layer i reads what layer i - 1 wrote: x, then a, b, a, … alternately.
-        let mut bufs = [a, b];
-        for (i, l) in hidden.iter().enumerate() {
+        let mut bufs = hidden;
+        for (i, l) in inner.iter().enumerate() {
             let n = m * l.out();
             let [a, b] = &mut bufs;
             let (src, dst): (&[f32], &mut [f32]) = match i {
@@ -88,7 +88,7 @@ impl<'a> Mlp<'a> {
             l.forward(c, src, m, dst)?;
             c.map(dst, self.act.kernel())?;
         }
-        let src: &[f32] = match hidden.len() {
+        let src: &[f32] = match inner.len() {
             0 => x,
             n if n % 2 == 1 => &*bufs[0],
             _ => &*bufs[1],
@@ -130,22 +130,8 @@ impl<'a> GatedMlp<'a> {
         self.gate.out()
     }
 
-    /// `y[..m · out] = MLP(x[..m · in])`, through `g` and `u` (`m × hidden` each).
-    pub fn forward(
-        &self,
-        c: &mut Compute,
-        x: &[f32],
-        m: usize,
-        g: &mut [f32],
-        u: &mut [f32],
-        y: &mut [f32],
-    ) -> Result<()> {
-        let g = self.gated(c, x, m, g, u)?;
-        self.down.forward(c, g, m, y)
-    }
-
-    /// [`GatedMlp::forward`] with the output written over the input (`in == out`): the
-    /// input is read in full by `gate` and `up` before `down` writes.
+    /// `xy[..m · out] = MLP(xy[..m · in])` (`in == out`), through `g` and `u` (`m × hidden`
+    /// each): the input is read in full by `gate` and `up` before `down` writes.
     pub fn forward_in_place(
         &self,
         c: &mut Compute,
@@ -183,5 +169,14 @@ impl<'a> GatedMlp<'a> {
     /// See [`GatedMlp::layers_mut`].
     pub fn layers(&self) -> [&Linear<'a>; 3] {
         [&self.gate, &self.up, &self.down]
+    }
+}
+
+impl<'a> Linears<'a> for Mlp<'a> {
+    fn each_linear(&self, f: &mut dyn FnMut(&Linear<'a>)) {
+        self.layers.iter().for_each(f);
+    }
+    fn each_linear_mut(&mut self, f: &mut dyn FnMut(&mut Linear<'a>) -> Result<()>) -> Result<()> {
+        self.layers.iter_mut().try_for_each(f)
     }
 }

@@ -36,24 +36,11 @@ impl Compute {
         out: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<()> {
-        match paths::attention_path(shape.n_q) {
-            AttentionPath::PerQuery => {
-                let isa = self.isa;
-                Ok(attention::attention(self.par(), isa, shape, inp, out)?)
-            }
-            AttentionPath::Gemm => self.attention_gemm(shape, inp, out, scratch),
-        }
-    }
-
-    fn attention_gemm(
-        &mut self,
-        shape: &AttnShape,
-        inp: &AttnInputs<'_>,
-        out: &mut [f32],
-        scratch: &mut [f32],
-    ) -> Result<()> {
         const K: &str = "attention (matrix products)";
         let isa = self.isa;
+        if paths::attention_path(shape.n_q) == AttentionPath::PerQuery {
+            return Ok(attention::attention(self.par(), isa, shape, inp, out)?);
+        }
         let t = self.threads().min(shape.kv_heads).max(1);
         let part = part_len(shape, t);
         let need = t * part;

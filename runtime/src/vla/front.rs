@@ -31,8 +31,7 @@ impl Policy<'_> {
                 &mut self.compute,
                 p.features,
                 tokens,
-                p.a,
-                p.b,
+                [p.a, p.b],
                 p.embeddings,
             )?;
         }

@@ -97,8 +97,8 @@ impl<'a> Policy<'a> {
         }
         let isa = opts.isa;
         let mut vision = Siglip::load(file, vis_cfg.clone())?;
-        let mut image_proj = Projector::load(file, "image_projector", &proj_cfg.image_dims)?;
-        let action_proj = Projector::load(file, "action_projector", &proj_cfg.action_dims)?;
+        let mut image_proj = projector::load(file, "image_projector", &proj_cfg.image_dims)?;
+        let action_proj = projector::load(file, "action_projector", &proj_cfg.action_dims)?;
         let mut lm = Qwen2::load(file, lm_cfg.clone())?;
         let m2tok = M2Tok::load(file, isa)?;
         let m2ws = m2tok.workspace()?;
@@ -194,7 +194,7 @@ impl<'a> Policy<'a> {
         {
             let cb = m2tok.normalized_codebooks();
             let t = hs.actions.borrow(&mut arena)?;
-            action_proj.forward(&mut compute, cb, heads * codes, t.a, t.b, t.table)?;
+            action_proj.forward(&mut compute, cb, heads * codes, [t.a, t.b], t.table)?;
         }
         let visible = vec![true; positions];
         Ok(Policy {

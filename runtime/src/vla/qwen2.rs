@@ -81,17 +81,20 @@ impl<'a> Qwen2<'a> {
             t.expect_shape(&[cfg.vocab, h])?;
             t.matrix()?
         };
-        let names = AttentionNames {
-            out: "o_proj",
-            qkv_bias: true,
-            out_bias: false,
-        };
         let mut layers = Vec::with_capacity(cfg.layers);
         for l in 0..cfg.layers {
             let p = format!("model.layers.{l}");
             layers.push(Layer {
                 ln1: vector(f, &format!("{p}.input_layernorm.weight"), h)?,
-                attn: AttentionProjections::load(f, &format!("{p}.self_attn"), names, h, q, kv, h)?,
+                attn: AttentionProjections::load(
+                    f,
+                    &format!("{p}.self_attn"),
+                    AttentionNames::QWEN2,
+                    h,
+                    q,
+                    kv,
+                    h,
+                )?,
                 ln2: vector(f, &format!("{p}.post_attention_layernorm.weight"), h)?,
                 mlp: GatedMlp::load(f, &format!("{p}.mlp"), h, i, h)?,
             });
@@ -187,14 +190,11 @@ impl<'a> Qwen2<'a> {
             norm::rmsnorm(c.isa(), x, layer.ln1, cfg.rms_eps, xn)?;
             let kc = &mut b.k_cache[l * stride..(l + 1) * stride];
             let vc = &mut b.v_cache[l * stride..(l + 1) * stride];
-            layer.attn.project(
-                c,
-                xn,
-                n,
-                b.q,
+            let (k_new, v_new) = (
                 &mut kc[start * kvw..end * kvw],
                 &mut vc[start * kvw..end * kvw],
-            )?;
+            );
+            layer.attn.project(c, xn, n, [b.q, k_new, v_new])?;
             for i in 0..n {
                 let p = start + i;
                 let (cs, sn) = (

@@ -71,11 +71,6 @@ impl<'a> Siglip<'a> {
         let pos_t = f.tensor(&format!("{e}.position_embedding.weight"))?;
         pos_t.expect_shape(&[cfg.tokens(), h])?;
         let pos = pos_t.as_f32()?;
-        let names = AttentionNames {
-            out: "out_proj",
-            qkv_bias: true,
-            out_bias: true,
-        };
         let mut layers = Vec::with_capacity(cfg.layers);
         for l in 0..cfg.layers {
             let p = format!("vision_model.encoder.layers.{l}");
@@ -83,7 +78,15 @@ impl<'a> Siglip<'a> {
             layers.push(Layer {
                 ln1_w: v("layer_norm1.weight")?,
                 ln1_b: v("layer_norm1.bias")?,
-                attn: AttentionProjections::load(f, &format!("{p}.self_attn"), names, h, h, h, h)?,
+                attn: AttentionProjections::load(
+                    f,
+                    &format!("{p}.self_attn"),
+                    AttentionNames::SIGLIP,
+                    h,
+                    h,
+                    h,
+                    h,
+                )?,
                 ln2_w: v("layer_norm2.weight")?,
                 ln2_b: v("layer_norm2.bias")?,
                 mlp: Mlp::load(
@@ -142,7 +145,9 @@ impl<'a> Siglip<'a> {
         for layer in &self.layers {
             let xn = &mut b.xn[..t * h];
             norm::layernorm(c.isa(), x, layer.ln1_w, layer.ln1_b, cfg.ln_eps, xn)?;
-            layer.attn.project(c, xn, t, b.q, b.k, b.v)?;
+            layer
+                .attn
+                .project(c, xn, t, [&mut *b.q, &mut *b.k, &mut *b.v])?;
             let inp = AttnInputs {
                 q: &b.q[..t * h],
                 k: &b.k[..t * h],
@@ -157,7 +162,7 @@ impl<'a> Siglip<'a> {
             norm::layernorm(c.isa(), x, layer.ln2_w, layer.ln2_b, cfg.ln_eps, xn)?;
             layer
                 .mlp
-                .forward(c, xn, t, &mut b.h[..t * i], &mut [], b.a)?;
+                .forward(c, xn, t, [&mut b.h[..t * i], &mut []], b.a)?;
             elementwise::add_inplace(c.isa(), x, &b.a[..t * h])?;
         }
         Ok(())
