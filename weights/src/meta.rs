@@ -103,3 +103,141 @@ pub fn dims_value(d: &[usize]) -> Value {
 pub fn floats_value(f: &[f32]) -> Value {
     Value::Array(ValueType::F32, f.iter().map(|&x| Value::F32(x)).collect())
 }
+
+/// How one kind of config value is read from and written to a header: the one row per
+/// value type behind [`config_keys!`].
+pub trait KeyKind {
+    /// The Rust value.
+    type T;
+    /// Reads and checks `key`.
+    fn read(h: &impl MetaRead, key: &str) -> Result<Self::T>;
+    /// The stored form of `v`.
+    fn write(v: &Self::T) -> Value;
+}
+
+/// Value kinds of config keys.
+pub mod kinds {
+    use super::{KeyKind, MetaRead, Value, dims_value, floats_value};
+    use crate::error::Result;
+
+    /// A positive integer at most 2^32, stored as u32.
+    pub struct Dim;
+    /// A non-negative integer at most `MAX`, stored as u32.
+    pub struct AtMost<const MAX: usize>;
+    /// A token id, stored as u32.
+    pub struct Id;
+    /// A finite float, stored as f32.
+    pub struct Float;
+    /// A bool.
+    pub struct Flag;
+    /// 1 to 16 positive integers, stored as a u32 array.
+    pub struct Dims;
+    /// Up to 16 finite floats, stored as an f32 array.
+    pub struct Floats;
+
+    impl KeyKind for Dim {
+        type T = usize;
+        fn read(h: &impl MetaRead, key: &str) -> Result<usize> {
+            h.dim(key)
+        }
+        fn write(v: &usize) -> Value {
+            Value::U32(*v as u32)
+        }
+    }
+    impl<const MAX: usize> KeyKind for AtMost<MAX> {
+        type T = usize;
+        fn read(h: &impl MetaRead, key: &str) -> Result<usize> {
+            h.usize_at_most(key, MAX)
+        }
+        fn write(v: &usize) -> Value {
+            Value::U32(*v as u32)
+        }
+    }
+    impl KeyKind for Id {
+        type T = u32;
+        fn read(h: &impl MetaRead, key: &str) -> Result<u32> {
+            h.id(key)
+        }
+        fn write(v: &u32) -> Value {
+            Value::U32(*v)
+        }
+    }
+    impl KeyKind for Float {
+        type T = f32;
+        fn read(h: &impl MetaRead, key: &str) -> Result<f32> {
+            h.float(key)
+        }
+        fn write(v: &f32) -> Value {
+            Value::F32(*v)
+        }
+    }
+    impl KeyKind for Flag {
+        type T = bool;
+        fn read(h: &impl MetaRead, key: &str) -> Result<bool> {
+            h.boolean(key)
+        }
+        fn write(v: &bool) -> Value {
+            Value::Bool(*v)
+        }
+    }
+    impl KeyKind for Dims {
+        type T = Vec<usize>;
+        fn read(h: &impl MetaRead, key: &str) -> Result<Vec<usize>> {
+            h.dims(key)
+        }
+        fn write(v: &Vec<usize>) -> Value {
+            dims_value(v)
+        }
+    }
+    impl KeyKind for Floats {
+        type T = Vec<f32>;
+        fn read(h: &impl MetaRead, key: &str) -> Result<Vec<f32>> {
+            h.floats(key)
+        }
+        fn write(v: &Vec<f32>) -> Value {
+            floats_value(v)
+        }
+    }
+}
+
+/// Declares a config struct whose fields are header keys: each field names its key
+/// (under the struct's prefix) and its [`KeyKind`], and the macro writes the struct,
+/// `KEYS` (every full key name), `write_keys` and `read_keys`. Checks across fields stay
+/// hand-written in the config's `validate`.
+macro_rules! config_keys {
+    (
+        $(#[$meta:meta])*
+        $vis:vis struct $name:ident under $prefix:literal {
+            $( $(#[$fmeta:meta])* $field:ident : $kind:ty = $key:literal ),* $(,)?
+        }
+    ) => {
+        $(#[$meta])*
+        $vis struct $name {
+            $( $(#[$fmeta])* pub $field: <$kind as $crate::meta::KeyKind>::T, )*
+        }
+
+        impl $name {
+            /// Every header key of this config, in field order.
+            pub const KEYS: &'static [&'static str] = &[$(concat!($prefix, ".", $key)),*];
+
+            /// Writes every field under its key.
+            fn write_keys(&self, w: &mut $crate::gguf::GgufWriter) {
+                $(
+                    w.set(
+                        concat!($prefix, ".", $key),
+                        <$kind as $crate::meta::KeyKind>::write(&self.$field),
+                    );
+                )*
+            }
+
+            /// Reads every field from its key (types and ranges checked per key).
+            fn read_keys(h: &impl $crate::meta::MetaRead) -> $crate::error::Result<Self> {
+                Ok($name {
+                    $( $field: <$kind as $crate::meta::KeyKind>::read(h, concat!($prefix, ".", $key))?, )*
+                })
+            }
+        }
+    };
+}
+
+pub(crate) use config_keys;

@@ -43,12 +43,6 @@ impl AttentionNames<'static> {
         qkv_bias: true,
         out_bias: true,
     };
-    /// M²Tok's ProcessLayer attention: no biases.
-    pub const M2TOK: Self = AttentionNames {
-        out: "o_proj",
-        qkv_bias: false,
-        out_bias: false,
-    };
 }
 
 impl<'a> AttentionProjections<'a> {
