@@ -77,3 +77,54 @@ impl ModelKind {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gguf::GgufWriter;
+
+    /// Each config writes exactly its declared keys and reads back equal; a file missing
+    /// any one key is refused with that key's name.
+    #[test]
+    fn every_declared_key_round_trips_and_is_required() {
+        let m2 = M2TokConfig::released();
+        let vla = VlaConfig {
+            tokens: SpecialTokens::after_base(100, 256, 2048),
+            text_len: 12,
+            state_bins: 256,
+            state_min: -3.2,
+            state_max: 3.2,
+            anchor: AnchorMode::QposNow,
+            action_scale: 1.0,
+        };
+        let mut w = GgufWriter::new();
+        m2.write(&mut w);
+        vla.write(&mut w);
+        let dir = std::env::temp_dir().join(format!("m2tok-config-keys-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("keys.gguf");
+        let parse = |w: &GgufWriter| {
+            w.write(&path, |_, _| unreachable!("no tensors")).unwrap();
+            Gguf::parse(&std::fs::read(&path).unwrap()).unwrap()
+        };
+        let h = parse(&w);
+        assert_eq!(M2TokConfig::read(&h).unwrap(), m2);
+        assert_eq!(VlaConfig::read(&h).unwrap(), vla);
+        let written: Vec<&str> = h.metadata.iter().map(|(k, _)| k.as_str()).collect();
+        let declared = M2TokConfig::KEYS.iter().copied().chain(VlaConfig::keys());
+        for key in declared {
+            assert!(written.contains(&key), "{key} declared but not written");
+            let mut w2 = GgufWriter::new();
+            for (k, v) in h.metadata.iter().filter(|(k, _)| k != key) {
+                w2.set(k, v.clone());
+            }
+            let without = parse(&w2);
+            let e = M2TokConfig::read(&without)
+                .err()
+                .or(VlaConfig::read(&without).err())
+                .unwrap_or_else(|| panic!("a file without {key} was accepted"));
+            assert!(e.to_string().contains(key), "{key}: {e}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
