@@ -1,6 +1,9 @@
 //! Shared pieces of the bench programs: robust timing (median of samples), this
 //! machine's ceilings measured in the same run, deterministic data, and a table printer.
 
+pub mod kernel_table;
+pub mod latency;
+
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
@@ -26,7 +29,7 @@ pub fn time(samples: usize, sample_time: Duration, mut f: impl FnMut()) -> Timin
     for _ in 0..reps.min(3) {
         f();
     }
-    let mut per_call: Vec<f64> = (0..samples.max(1))
+    let per_call: Vec<f64> = (0..samples.max(1))
         .map(|_| {
             let t = Instant::now();
             for _ in 0..reps {
@@ -35,12 +38,11 @@ pub fn time(samples: usize, sample_time: Duration, mut f: impl FnMut()) -> Timin
             t.elapsed().as_secs_f64() / reps as f64
         })
         .collect();
-    per_call.sort_by(|a, b| a.total_cmp(b));
-    let q = |p: f64| per_call[((per_call.len() - 1) as f64 * p).round() as usize];
+    let s = m2tok_runtime::stats::Summary::of(&per_call);
     Timing {
-        median: q(0.5),
-        p10: q(0.1),
-        p90: q(0.9),
+        median: s.median,
+        p10: s.p10,
+        p90: s.p90,
     }
 }
 

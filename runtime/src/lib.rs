@@ -12,6 +12,7 @@ pub mod error;
 pub mod m2tok;
 pub mod npy;
 pub mod robot;
+pub mod stats;
 pub mod text;
 pub mod vla;
 

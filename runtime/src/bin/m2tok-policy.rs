@@ -145,11 +145,10 @@ fn step_cmd(model: &str, input: &Path, out: &Path, mut a: Args) -> Result<()> {
     Ok(())
 }
 
-/// Median and 99th percentile of `v` (sorted in place).
+/// Median and 99th percentile of `v`.
 fn med_p99(v: &mut [f64]) -> (f64, f64) {
-    v.sort_by(f64::total_cmp);
-    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-    (at(0.5), at(0.99))
+    let s = m2tok_runtime::stats::Summary::of(v);
+    (s.median, s.p99)
 }
 
 fn bench_cmd(model: &str, a: Args) -> Result<()> {

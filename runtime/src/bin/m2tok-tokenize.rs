@@ -207,13 +207,10 @@ fn run(args: &[String]) -> Result<()> {
                 model.decode_chunk(&mut ws, chunk, &mut out)?;
                 us.push(t.elapsed().as_secs_f64() * 1e6);
             }
-            us.sort_by(f64::total_cmp);
-            let pick = |q: f64| us[((us.len() - 1) as f64 * q).round() as usize];
+            let s = m2tok_runtime::stats::Summary::of(&us);
             println!(
                 "{{\"chunks\": {}, \"median_us\": {:.1}, \"p99_us\": {:.1}, \"threads\": 1}}",
-                us.len(),
-                pick(0.5),
-                pick(0.99)
+                s.n, s.median, s.p99
             );
         }
         ("roundtrip", [input]) => {
