@@ -17,10 +17,9 @@ M2TOK_EXPECT=neon CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gn
 CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu" \
     cargo test -p m2tok-kernels --target aarch64-unknown-linux-gnu 2>&1 | tee target/test-aarch64.log
 cargo test --workspace 2>&1 | tee target/test-rust.log
-cargo build -q -p m2tok-weights --bin m2tok-model
-.venv/bin/python tools/check_gguf.py target/debug/m2tok-model target/check_gguf | tee target/test-python.log
-# The Rust M²Tok against the PyTorch reference on the same weights (tiny and released widths).
 cargo build -q --release -p m2tok-weights -p m2tok-runtime -p m2tok-client
+.venv/bin/python tools/check_gguf.py target/release/m2tok-model target/check_gguf | tee target/test-python.log
+# The Rust M²Tok against the PyTorch reference on the same weights (tiny and released widths).
 (cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_tiny) | tee -a target/test-python.log
 (cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_released --released --chunks 64) | tee -a target/test-python.log
 # The trainer: two DDP processes (gloo) follow the one-process loss curve.

@@ -79,7 +79,19 @@ impl Ctx {
         time(self.samples(), self.sample_time(), f)
     }
     /// One scalar run is enough for slow references.
-    fn t_slow(&self, f: impl FnMut()) -> Timing {
+    fn t_slow(&self, mut f: impl FnMut()) -> Timing {
+        if self.verify {
+            // One call: `--verify` needs the twin's output, not its time (the timing
+            // helper's warm-up would triple the slowest part of CI's run).
+            let t = std::time::Instant::now();
+            f();
+            let s = t.elapsed().as_secs_f64();
+            return Timing {
+                median: s,
+                p10: s,
+                p90: s,
+            };
+        }
         time(if self.quick { 1 } else { 3 }, Duration::ZERO, f)
     }
 }

@@ -202,12 +202,16 @@ pub mod kinds {
 
 /// Declares a config struct whose fields are header keys: each field names its key
 /// (under the struct's prefix) and its [`KeyKind`], and the macro writes the struct,
-/// `KEYS` (every full key name), `write_keys` and `read_keys`. Checks across fields stay
-/// hand-written in the config's `validate`.
+/// `KEYS` (every full key name), `write` and `read`. `read` then calls the config's own
+/// `validate` (checks across fields, hand-written); `derived { method = "key" }` values
+/// are written too, so that readers need not know the derivation, and a file whose stored
+/// value disagrees with the geometry is refused.
 macro_rules! config_keys {
     (
         $(#[$meta:meta])*
-        $vis:vis struct $name:ident under $prefix:literal {
+        $vis:vis struct $name:ident under $prefix:literal
+        $(derived { $($dfn:ident = $dkey:literal),* $(,)? })?
+        {
             $( $(#[$fmeta:meta])* $field:ident : $kind:ty = $key:literal ),* $(,)?
         }
     ) => {
@@ -217,24 +221,46 @@ macro_rules! config_keys {
         }
 
         impl $name {
-            /// Every header key of this config, in field order.
-            pub const KEYS: &'static [&'static str] = &[$(concat!($prefix, ".", $key)),*];
+            /// Every header key of this config, in field order (derived values last).
+            pub const KEYS: &'static [&'static str] = &[
+                $(concat!($prefix, ".", $key),)*
+                $($(concat!($prefix, ".", $dkey),)*)?
+            ];
 
-            /// Writes every field under its key.
-            fn write_keys(&self, w: &mut $crate::gguf::GgufWriter) {
+            /// Writes every field under its key, then the derived values.
+            pub fn write(&self, w: &mut $crate::gguf::GgufWriter) {
                 $(
                     w.set(
                         concat!($prefix, ".", $key),
                         <$kind as $crate::meta::KeyKind>::write(&self.$field),
                     );
                 )*
+                $($(
+                    w.set(
+                        concat!($prefix, ".", $dkey),
+                        $crate::gguf::Value::U32(self.$dfn() as u32),
+                    );
+                )*)?
             }
 
-            /// Reads every field from its key (types and ranges checked per key).
-            fn read_keys(h: &impl $crate::meta::MetaRead) -> $crate::error::Result<Self> {
-                Ok($name {
+            /// Reads every field from its key (types and ranges checked per key), then
+            /// validates the whole and compares the stored derived values.
+            pub fn read(h: &impl $crate::meta::MetaRead) -> $crate::error::Result<Self> {
+                let c = $name {
                     $( $field: <$kind as $crate::meta::KeyKind>::read(h, concat!($prefix, ".", $key))?, )*
-                })
+                };
+                c.validate()?;
+                $($(
+                    let key = concat!($prefix, ".", $dkey);
+                    let (stored, derived) = (h.usize_at_most(key, 1 << 32)?, c.$dfn());
+                    if stored != derived {
+                        return Err($crate::error::WeightsError::input(
+                            stringify!($name),
+                            format!("{key} is {stored} but the geometry gives {derived}"),
+                        ));
+                    }
+                )*)?
+                Ok(c)
             }
         }
     };

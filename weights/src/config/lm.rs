@@ -2,7 +2,6 @@
 
 use super::{MAX_HEADS, MAX_LAYERS, MAX_WIDTH, bounded, invalid};
 use crate::error::Result;
-use crate::gguf::{Gguf, GgufWriter};
 use crate::meta::{config_keys, kinds};
 
 config_keys! {
@@ -78,15 +77,5 @@ impl Qwen2Config {
             return Err(invalid(w, "rms_eps must be positive and rope_theta > 1"));
         }
         Ok(())
-    }
-    /// Writes the `m2tok.lm.*` keys.
-    pub fn write(&self, w: &mut GgufWriter) {
-        self.write_keys(w);
-    }
-    /// Reads and validates the `m2tok.lm.*` keys.
-    pub fn read(h: &Gguf) -> Result<Self> {
-        let c = Self::read_keys(h)?;
-        c.validate()?;
-        Ok(c)
     }
 }

@@ -2,13 +2,14 @@
 
 use super::{MAX_HEADS, MAX_LAYERS, MAX_WIDTH, bounded, invalid};
 use crate::error::Result;
-use crate::gguf::{Gguf, GgufWriter, Value};
-use crate::meta::{MetaRead, config_keys, kinds};
+use crate::meta::{config_keys, kinds};
 
 config_keys! {
     /// M²Tok action tokenizer geometry (SPEC §1; released values in [`M2TokConfig::released`]).
     #[derive(Clone, Debug, PartialEq)]
-    pub struct M2TokConfig under "m2tok.tokenizer" {
+    pub struct M2TokConfig under "m2tok.tokenizer"
+    derived { latent_steps = "latent_steps", tokens_per_arm = "tokens_per_arm" }
+    {
         /// Dimensions per arm and step (6 joints + gripper).
         action_dim: kinds::Dim = "action_dim",
         /// Steps per chunk (k).
@@ -37,19 +38,6 @@ config_keys! {
         rms_eps: kinds::Float = "rms_eps",
     }
 }
-
-/// A value computed from the geometry.
-type Derive = fn(&M2TokConfig) -> usize;
-
-/// Values derived from the geometry, stored too so that readers need not know the
-/// derivation; a file whose stored value disagrees is refused.
-const DERIVED: [(&str, Derive); 2] = [
-    ("m2tok.tokenizer.latent_steps", M2TokConfig::latent_steps),
-    (
-        "m2tok.tokenizer.tokens_per_arm",
-        M2TokConfig::tokens_per_arm,
-    ),
-];
 
 impl M2TokConfig {
     /// The released configuration (k = 8, 512 channels, 2048-wide latent, 8 × 256 codes).
@@ -169,27 +157,5 @@ impl M2TokConfig {
             return Err(invalid(w, "rms_eps must be positive"));
         }
         Ok(())
-    }
-    /// Writes the `m2tok.tokenizer.*` keys, derived values included.
-    pub fn write(&self, w: &mut GgufWriter) {
-        self.write_keys(w);
-        for (key, derive) in DERIVED {
-            w.set(key, Value::U32(derive(self) as u32));
-        }
-    }
-    /// Reads and validates the `m2tok.tokenizer.*` keys.
-    pub fn read(h: &Gguf) -> Result<Self> {
-        let c = Self::read_keys(h)?;
-        c.validate()?;
-        for (key, derive) in DERIVED {
-            let (stored, derived) = (h.usize_at_most(key, MAX_WIDTH)?, derive(&c));
-            if stored != derived {
-                return Err(invalid(
-                    "m2tok config",
-                    format!("{key} is {stored} but the geometry gives {derived}"),
-                ));
-            }
-        }
-        Ok(c)
     }
 }

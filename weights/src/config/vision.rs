@@ -3,7 +3,6 @@
 
 use super::{MAX_HEADS, MAX_LAYERS, MAX_WIDTH, bounded, invalid};
 use crate::error::Result;
-use crate::gguf::{Gguf, GgufWriter};
 use crate::meta::{config_keys, kinds};
 
 config_keys! {
@@ -102,16 +101,6 @@ impl SiglipConfig {
         }
         Ok(())
     }
-    /// Writes the `m2tok.vision.*` keys.
-    pub fn write(&self, w: &mut GgufWriter) {
-        self.write_keys(w);
-    }
-    /// Reads and validates the `m2tok.vision.*` keys.
-    pub fn read(h: &Gguf) -> Result<Self> {
-        let c = Self::read_keys(h)?;
-        c.validate()?;
-        Ok(c)
-    }
 }
 
 config_keys! {
@@ -126,19 +115,14 @@ config_keys! {
 }
 
 impl ProjectorConfig {
-    /// Writes the `m2tok.projector.*` keys.
-    pub fn write(&self, w: &mut GgufWriter) {
-        self.write_keys(w);
-    }
-    /// Reads the `m2tok.projector.*` keys.
-    pub fn read(h: &Gguf) -> Result<Self> {
-        let c = Self::read_keys(h)?;
-        if c.image_dims.len() < 2 || c.action_dims.len() < 2 {
+    /// Each projector has at least one layer.
+    pub fn validate(&self) -> Result<()> {
+        if self.image_dims.len() < 2 || self.action_dims.len() < 2 {
             return Err(invalid(
                 "projector config",
                 "a projector needs at least one layer",
             ));
         }
-        Ok(c)
+        Ok(())
     }
 }

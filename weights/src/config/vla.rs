@@ -98,6 +98,10 @@ pub const SPECIAL_TOKEN_NAMES: [&str; 15] = [
 ];
 
 impl SpecialTokens {
+    /// Ids are checked against the state bins by [`VlaConfig::read`].
+    pub fn validate(&self) -> Result<()> {
+        Ok(())
+    }
     /// The ids appended after a base tokenizer of `base_len` tokens, with `state_bins`
     /// state tokens and `action_tokens` (heads × codes) action tokens.
     pub fn after_base(base_len: u32, state_bins: u32, action_tokens: u32) -> Self {
@@ -143,6 +147,13 @@ config_keys! {
     }
 }
 
+impl VlaNumbers {
+    /// Checked with the token ids by [`VlaConfig::read`].
+    fn validate(&self) -> Result<()> {
+        Ok(())
+    }
+}
+
 /// The only action representation the runtime decodes.
 const REPRESENTATION: &str = "delta_in_chunk";
 
@@ -176,7 +187,7 @@ impl VlaConfig {
     }
     /// Writes the `m2tok.vla.*` keys.
     pub fn write(&self, w: &mut GgufWriter) {
-        self.tokens.write_keys(w);
+        self.tokens.write(w);
         VlaNumbers {
             text_len: self.text_len,
             state_bins: self.state_bins,
@@ -184,7 +195,7 @@ impl VlaConfig {
             state_max: self.state_max,
             action_scale: self.action_scale,
         }
-        .write_keys(w);
+        .write(w);
         w.set(
             "m2tok.vla.action.representation",
             Value::String(REPRESENTATION.into()),
@@ -196,7 +207,7 @@ impl VlaConfig {
     }
     /// Reads and validates the `m2tok.vla.*` keys.
     pub fn read(h: &Gguf) -> Result<Self> {
-        let tokens = SpecialTokens::read_keys(h)?;
+        let tokens = SpecialTokens::read(h)?;
         let rep = h.string("m2tok.vla.action.representation")?;
         if rep != REPRESENTATION {
             return Err(invalid(
@@ -207,7 +218,7 @@ impl VlaConfig {
         let anchor_name = h.string("m2tok.vla.action.anchor")?;
         let anchor = AnchorMode::from_name(anchor_name)
             .ok_or_else(|| invalid("vla config", format!("unknown anchor {anchor_name:?}")))?;
-        let n = VlaNumbers::read_keys(h)?;
+        let n = VlaNumbers::read(h)?;
         let c = VlaConfig {
             tokens,
             text_len: n.text_len,
