@@ -31,6 +31,9 @@ cargo build -q --release -p m2tok-weights -p m2tok-runtime -p m2tok-client
 (cd tools && ../.venv/bin/python -m vla.test_text_tokenizer ../target/release) 2>/dev/null | tee -a target/test-python.log
 # The daemon with the Python client: layouts, chunks equal to the policy's, bad input, a dead client.
 (cd tools && ../.venv/bin/python -m client.test_client ../target/release ../target/test_client) 2>/dev/null | tee -a target/test-python.log
+# The VLA trainer: bad episodes refused, the loss falls, two DDP processes follow one, and
+# the exported model, converted, gives the Rust policy the reference's tokens.
+(cd tools && ../.venv/bin/python -m vla.test_train ../target/test_vla_train) | tee -a target/test-python.log
 # The Rust policy against transformers' Qwen2 + SigLIP (tiny random weights), stage by stage.
 (cd tools && ../.venv/bin/python -m vla.compare_rust --bin ../target/release --obs 8 \
     --out ../target/vla_compare.md) 2>/dev/null | tee -a target/test-python.log

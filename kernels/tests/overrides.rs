@@ -1,6 +1,9 @@
 //! The run-time overrides reach every path: under `M2TOK_ISA=avx2` nothing beyond AVX2
 //! (AVX-512 VNNI, BF16, AMX) is used, and under `M2TOK_AMX=0` no AMX, whatever the CPU
-//! has. Each case runs in a child process (the detection is once per process).
+//! has. Each case runs in a child process (the detection is once per process). x86-64
+//! only: the capabilities capped are x86's, and a cross-built test binary cannot re-run
+//! itself without its emulator.
+#![cfg(target_arch = "x86_64")]
 
 use m2tok_kernels::matmul::{amx, int8};
 use m2tok_kernels::{Cap, Isa, IsaKind};

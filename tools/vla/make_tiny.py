@@ -34,6 +34,26 @@ def tokenizer_json(base):
             "model": {"type": "BPE", "vocab": vocab, "merges": []}}
 
 
+def byte_level_tokenizer_json():
+    """A byte-level BPE tokenizer (the 256 byte tokens, no merges, `<|endoftext|>`) with
+    Qwen's kind of pre-tokenizer, so the runtime's text tokenizer runs on it: for models
+    trained on instruction text (the weights crate's fixture tokenizer, without merges)."""
+    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    cs = bs[:]
+    extra = 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + extra)
+            extra += 1
+    alphabet = dict(zip(bs, (chr(c) for c in cs)))
+    return {"version": "1.0", "added_tokens": [{"id": 256, "content": "<|endoftext|>", "special": True}],
+            "normalizer": None,
+            "pre_tokenizer": {"type": "ByteLevel", "add_prefix_space": False, "trim_offsets": False,
+                              "use_regex": False},
+            "model": {"type": "BPE", "vocab": {alphabet[b]: b for b in range(256)}, "merges": []}}
+
+
 # Qwen2.5-0.5B and SigLIP so400m-patch14-224 (SPEC §2), for latency benchmarks.
 FULL_LM = dict(hidden_size=896, intermediate_size=4864, num_hidden_layers=24, num_attention_heads=14,
                num_key_value_heads=2, max_position_embeddings=32768)
@@ -53,8 +73,9 @@ def qwen_tokenizer_json():
     return Path(spec.submodule_search_locations[0]) / "tokenizer_files" / "tokenizer.json"
 
 
-def make(out, seed=0, full=False, save_dtype=torch.float32):
-    """Writes random checkpoints: tiny (default) or the full-size shapes."""
+def make(out, seed=0, full=False, save_dtype=torch.float32, byte_tokenizer=False):
+    """Writes random checkpoints: tiny (default) or the full-size shapes; `byte_tokenizer`
+    gives the tiny model a byte-level tokenizer the runtime can run on instruction text."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
@@ -63,6 +84,9 @@ def make(out, seed=0, full=False, save_dtype=torch.float32):
         tok = json.loads(qwen_tokenizer_json().read_text())
         base = max([*tok["model"]["vocab"].values(), *(t["id"] for t in tok["added_tokens"])]) + 1
         (out / "tokenizer.json").write_text(json.dumps(tok))
+    elif byte_tokenizer:
+        base = 257
+        (out / "tokenizer.json").write_text(json.dumps(byte_level_tokenizer_json()))
     else:
         base = BASE_TOKENS + 1
         (out / "tokenizer.json").write_text(json.dumps(tokenizer_json(BASE_TOKENS)))

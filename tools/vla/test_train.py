@@ -1,0 +1,156 @@
+#!/usr/bin/env python3
+"""The VLA trainer on a tiny model and small generated episodes:
+1. bad episodes (a missing key, NaN actions, frames of the wrong shape, an episode shorter
+   than a chunk) are refused with a message naming the episode and the key;
+2. the loss falls on a fixed dataset, and the exported model has the converter's layout;
+3. two DistributedDataParallel processes (torchrun, gloo) follow the one-process loss
+   curve on the same global batches.
+
+usage: python -m vla.test_train WORKDIR
+"""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from vla.episodes import EpisodeError, read_episode, write_episode
+from vla.make_tiny import make
+
+FRAME = (48, 64)
+STEPS = 40  # episode length
+
+
+def episode(path, rng, *, steps=STEPS, frame=FRAME, nan=False, drop=None):
+    t = np.arange(steps)[:, None]
+    phase = rng.uniform(0, 2 * np.pi, 14)
+    action = (0.3 * np.sin(0.1 * t + phase)).astype(np.float32)
+    qpos = np.roll(action, 1, axis=0)
+    qpos[0] = action[0]
+    frame_steps = np.arange(0, steps, 4)
+    # Frames that depend on the state, so the policy has something to see.
+    frames = np.zeros((len(frame_steps), *frame, 3), np.uint8)
+    for i, s in enumerate(frame_steps):
+        frames[i, ..., 0] = int(127 + 120 * action[s, 0] / 0.3)
+        frames[i, : frame[0] // 2, :, 1] = int(127 + 120 * action[s, 7] / 0.3)
+    if nan:
+        action[steps // 2, 3] = np.nan
+    write_episode(path, action, qpos, frames, frame_steps, "pick up the cube")
+    if drop:
+        import h5py
+        with h5py.File(path, "a") as f:
+            del f[drop]
+
+
+def expect_refused(path, what):
+    try:
+        read_episode(path, FRAME, 8)
+    except EpisodeError as e:
+        msg = str(e)
+        assert path.name in msg and what in msg, f"{path.name}: message {msg!r} does not name {what!r}"
+        return msg
+    raise AssertionError(f"{path.name} was accepted")
+
+
+def curve(run):
+    return [json.loads(l) for l in open(run / "log.jsonl")]
+
+
+def main():
+    work = Path(sys.argv[1])
+    work.mkdir(parents=True, exist_ok=True)
+    passed, failed = 0, 0
+
+    def check(name, ok, detail=""):
+        nonlocal passed, failed
+        passed, failed = passed + bool(ok), failed + (not ok)
+        print(f"{'ok' if ok else 'FAILED'}: {name} {detail}")
+
+    rng = np.random.default_rng(0)
+    bad = work / "bad"
+    bad.mkdir(exist_ok=True)
+    episode(bad / "no_qpos.hdf5", rng, drop="observations/qpos")
+    episode(bad / "nan.hdf5", rng, nan=True)
+    episode(bad / "small_frames.hdf5", rng, frame=(24, 32))
+    episode(bad / "short.hdf5", rng, steps=5)
+    for name, what in [("no_qpos", "observations/qpos"), ("nan", "/action"),
+                       ("small_frames", "images/top"), ("short", "shorter than one chunk")]:
+        msg = expect_refused(bad / f"{name}.hdf5", what)
+        check(f"refuses {name}", True, f"({msg})")
+
+    init = make(work / "init", seed=1, byte_tokenizer=True)
+    data = work / "data"
+    data.mkdir(exist_ok=True)
+    paths = []
+    for e in range(6):
+        p = data / f"ep_{e:02d}.hdf5"
+        episode(p, rng)
+        paths.append(str(p))
+    py = sys.executable
+    common = ["--init", str(init), "--data", *paths, "--frame", f"{FRAME[0]}x{FRAME[1]}", "--batch", "8",
+              "--lr", "2e-3", "--seed", "3", "--threads", "1", "--val", "0.2", "--val-every", "10"]
+    r = subprocess.run([py, "-m", "vla.train", "--out", str(work / "one"), "--steps", "30", *common],
+                       capture_output=True, text=True)
+    if r.returncode:
+        print(r.stderr[-3000:])
+    check("trains on one process", r.returncode == 0)
+    one = curve(work / "one")
+    first, last = np.mean([e["loss"] for e in one[:3]]), np.mean([e["loss"] for e in one[-3:]])
+    check("loss falls", last < 0.8 * first, f"(first 3 steps {first:.3f}, last 3 {last:.3f})")
+    model = work / "one" / "model"
+    layout = all((model / n).exists() for n in ("lm", "vision", "projectors.safetensors", "m2tok.safetensors",
+                                                 "tokenizer.json", "vla.json"))
+    check("exports the converter's inputs", layout)
+    check("validates on held-out episodes", "val_loss" in one[-1])
+
+    # The exported model, converted, in the Rust policy against the PyTorch reference on
+    # observations from the episodes: the same tokens (F32 weights).
+    release = Path(__file__).resolve().parents[2] / "target" / "release"
+    gguf = work / "trained.gguf"
+    conv = subprocess.run([str(release / "m2tok-model"), "convert", "--m2tok", str(model / "m2tok.safetensors"),
+                           "--lm", str(model / "lm"), "--vision", str(model / "vision"),
+                           "--projectors", str(model / "projectors.safetensors"),
+                           "--tokenizer", str(model / "tokenizer.json"), "--out", str(gguf), "--type", "all=f32"],
+                          capture_output=True, text=True)
+    check("the exported model converts", conv.returncode == 0, conv.stderr[-500:])
+    if conv.returncode == 0:
+        import h5py
+        from vla.compare_rust import run_rust
+        from vla.reference import load_dir
+        from vla.train import text_ids
+        ref = load_dir(model)
+        words = np.array(text_ids(model / "tokenizer.json", release / "m2tok-text")("pick up the cube"), np.uint32)
+        agree = []
+        for p in paths[:3]:
+            with h5py.File(p) as f:
+                frame, qpos = f["observations/images/top"][2], f["observations/qpos"][8]
+            want = ref.step(frame, qpos, words)["action_ids"]
+            got = run_rust(release, gguf, (frame, qpos, words), work)["action_ids"]
+            agree.append(float((got.astype(np.int64) == want).mean()))
+        check("Rust and PyTorch choose the same tokens on the trained model", min(agree) == 1.0,
+              f"(agreement per observation {agree})")
+
+    ddp = [py, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "vla.train",
+           "--out", str(work / "two"), "--steps", "6", *common]
+    for attempt in range(2):
+        # One retry: the rendezvous can lose a race for its port on a busy machine.
+        r = subprocess.run(ddp, capture_output=True, text=True)
+        if r.returncode == 0:
+            break
+        print(f"torchrun attempt {attempt + 1} failed:\n{r.stderr[-2000:]}")
+    check("trains under torchrun (2 gloo processes)", r.returncode == 0)
+    if r.returncode == 0:
+        r1 = subprocess.run([py, "-m", "vla.train", "--out", str(work / "one6"), "--steps", "6", *common],
+                            capture_output=True, text=True)
+        a = np.array([e["loss"] for e in curve(work / "one6")])
+        b = np.array([e["loss"] for e in curve(work / "two")])
+        worst = float(np.max(np.abs(a - b) / np.abs(a))) if len(a) == len(b) else float("inf")
+        check("2 processes follow 1 on the same global batches", r1.returncode == 0 and worst < 1e-3,
+              f"(max relative loss difference over {len(a)} steps {worst:.1e})")
+    print(f"vla train: {passed} passed, {failed} failed")
+    raise SystemExit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()

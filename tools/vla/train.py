@@ -1,0 +1,335 @@
+#!/usr/bin/env python3
+"""Trains the VLA the Rust runtime serves: transformers' `Qwen2ForCausalLM` +
+`SiglipVisionModel` + the two projectors, with a frozen M²Tok turning each action chunk into
+its codes, on demonstration episodes (`vla.episodes`).
+
+Every sample is what the daemon would see and do: the top frame resized exactly as the
+runtime does (PIL bicubic to the tower's size, ×1/255, (x − mean)/std), then a random shift
+(pad 4 px by edge replication, crop back; training only, DrQ's augmentation), the prompt of
+SPEC §2 with the instruction's ids and the binned joint state, and the answer
+[<soa> a(h0) … a(h7) <eoa>] per latent step and arm, each action token's input embedding
+the conversion module applied to its normalised code. The loss is the cross-entropy at each
+action slot over **that head's codes only** (the restriction the runtime decodes with); the
+specials are forced, so they carry no loss. Targets: the M²Tok ids of the in-chunk deltas
+(`a[t..t+k] − a[t]`) of the commanded joints from the sample's step, per arm.
+
+AdamW with linear warm-up then cosine decay, gradient clipping at 1.0, validation on whole
+held-out episodes, a progress bar with loss and token accuracy, `checkpoint.pt` every
+`--ckpt-every` steps (`--resume` continues from it), and at the end `model/` in the layout
+`vla.make_tiny` writes, which `m2tok-model convert` turns into a model file.
+
+Runs on the CPU, on CUDA when present, and under `torchrun` (DistributedDataParallel: each
+process takes its slice of the same global batches, so results do not depend on the number
+of processes; `vla.test_train` checks two gloo processes against one).
+
+usage: python -m vla.train --init DIR --data EP.hdf5 [EP.hdf5 ...] --out RUN
+       [--frame 480x640] [--steps 1000] [--batch 16] [--lr 3e-4] [--val 0.1] [--seed 0]
+"""
+import argparse
+import json
+import math
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
+
+from m2tok.model import to_deltas
+from m2tok.train import global_batches, setup_distributed
+from vla.episodes import read_episode, samples, split_by_episode
+from vla.reference import load_dir, pil_bicubic
+
+SHIFT = 4  # pixels of random shift (each side)
+
+
+class TrainableVLA(nn.Module):
+    """The reference policy's modules, as one trainable module (M²Tok frozen)."""
+
+    def __init__(self, ref):
+        super().__init__()
+        self.lm, self.vision = ref.lm, ref.vision
+        self.image_projector, self.action_projector = ref.image_projector, ref.action_projector
+        self.ref = ref
+        for p in ref.m2tok.parameters():
+            p.requires_grad_(False)
+        # The runtime keeps the tower up to its last layer (`hidden_states[-2]`): the last
+        # layer, the post-norm and the pooling head get no gradient and stay as loaded.
+        vm = getattr(ref.vision, "vision_model", ref.vision)
+        for p in ref.vision.parameters():
+            p.requires_grad_(False)
+        for p in list(vm.embeddings.parameters()) + list(vm.encoder.layers[:-1].parameters()):
+            p.requires_grad_(True)
+        self.register_buffer("codebooks", ref.codebooks.clone(), persistent=False)  # [h, N, d]
+        self.heads, self.codes, self.steps = ref.heads, ref.codes, ref.latent_steps
+
+    def vision_features(self, pix):
+        """`hidden_states[-2]` of the tower for a batch (as the runtime's stored layers)."""
+        vm = getattr(self.vision, "vision_model", self.vision)
+        x = vm.embeddings(pix)
+        for layer in vm.encoder.layers[:-1]:
+            x = layer(x, None)
+            x = x[0] if isinstance(x, tuple) else x
+        return x
+
+    def forward(self, pix, prompt, mask, img_at, ids):
+        """pix [B, 3, S, S], prompt/mask [B, P], ids [B, 2, R·h] (offset by head·codes) →
+        (mean loss, correct slots, slots)."""
+        t, h, n = self.ref.t, self.heads, self.codes
+        b = pix.shape[0]
+        embed = self.lm.get_input_embeddings()
+        img = self.image_projector(self.vision_features(pix))  # [B, tokens, H]
+        x = embed(prompt)
+        x = torch.cat([x[:, :img_at], img, x[:, img_at + img.shape[1]:]], 1)
+        # Answer: per arm and latent step, <soa> then the step's h codes then <eoa>.
+        local = ids.view(b, 2, self.steps, h) - torch.arange(h, device=ids.device) * n
+        codes = self.codebooks[torch.arange(h, device=ids.device), local]  # [B, 2, R, h, d]
+        acts = self.action_projector(codes)  # [B, 2, R, h, H]
+        soa = embed(torch.tensor([t.left_soa, t.right_soa], device=ids.device))  # [2, H]
+        eoa = embed(torch.tensor([t.left_eoa, t.right_eoa], device=ids.device))
+        hid = acts.shape[-1]
+        soa = soa[None, :, None, None].expand(b, 2, self.steps, 1, hid)
+        eoa = eoa[None, :, None, None].expand(b, 2, self.steps, 1, hid)
+        answer = torch.cat([soa, acts, eoa], 3).reshape(b, -1, hid)  # groups of h + 2
+        x = torch.cat([x, answer], 1)
+        full_mask = torch.cat([mask, torch.ones(b, answer.shape[1], dtype=mask.dtype, device=mask.device)], 1)
+        hidden = self.lm.model(inputs_embeds=x, attention_mask=full_mask).last_hidden_state
+        # The state before action slot i of a group is at the group's offset + i (the <soa>
+        # or the previous code); only that head's rows of the output matrix are eligible.
+        p0 = prompt.shape[1]
+        g = torch.arange(2 * self.steps, device=ids.device)[:, None] * (h + 2)
+        before = p0 + g + torch.arange(h, device=ids.device)[None]  # [groups, h]
+        hsel = hidden[:, before.flatten()].view(b, 2 * self.steps, h, hid)
+        lo = t.act_base
+        w = self.lm.lm_head.weight[lo:lo + h * n].view(h, n, hid)
+        logits = torch.einsum("bghd,hcd->bghc", hsel, w)
+        target = local.reshape(b, 2 * self.steps, h)
+        loss = F.cross_entropy(logits.reshape(-1, n).float(), target.reshape(-1))
+        correct = (logits.argmax(-1) == target).sum()
+        return loss, correct, target.numel()
+
+
+def text_ids(tokenizer_path, text_bin):
+    """Instruction text → ids exactly as the daemon tokenizes it: the runtime's own
+    tokenizer (`m2tok-text`), called once per distinct instruction."""
+    cache = {}
+
+    def ids(text):
+        if text not in cache:
+            r = subprocess.run([str(text_bin), str(tokenizer_path)], input=text.replace("\n", "\\n") + "\n",
+                               capture_output=True, text=True)
+            if r.returncode:
+                raise SystemExit(f"m2tok-text failed on {text!r}: {r.stderr.strip()}")
+            cache[text] = json.loads(r.stdout.splitlines()[0])
+        return cache[text]
+
+    return ids
+
+
+def build_samples(ref, paths, frame_hw, text_of):
+    """Everything a step needs that does not change between epochs: the resized u8 frames,
+    the prompts and masks, and the M²Tok ids of every sample of `paths`."""
+    cfg = ref.vision.config
+    k = ref.m2tok.config.chunk_len
+    frames, prompts, masks, chunks, where = [], [], [], [], []
+    img_at = None
+    for p in paths:
+        ep = read_episode(p, frame_hw, k)
+        words = text_of(ep.instruction)
+        for i, t in samples(ep, k):
+            frames.append(pil_bicubic(ep.frames[i], cfg.image_size))
+            # The prompt up to <eoi>; the answer (from the first <soa>) is built per batch.
+            ids, at, mask = ref.prompt_ids(words, ep.qpos[t])
+            img_at = at
+            prompts.append(ids)
+            masks.append(mask)
+            chunks.append(ep.action[t:t + k])
+            where.append((str(p), t))
+    if not frames:
+        raise SystemExit("no samples: no stored frame starts a whole chunk")
+    chunks = torch.from_numpy(np.stack(chunks))  # [N, k, 14]
+    deltas = to_deltas(chunks)
+    ids = []
+    with torch.no_grad():
+        for arm in (slice(0, 7), slice(7, 14)):
+            ids.append(torch.cat([ref.m2tok.encode(deltas[i:i + 256, :, arm]) for i in range(0, len(deltas), 256)]))
+    return {"frames": torch.from_numpy(np.stack(frames)), "prompt": torch.tensor(prompts),
+            "mask": torch.tensor(masks), "ids": torch.stack(ids, 1), "img_at": img_at, "where": where}
+
+
+def pixels(frames, mean, std, shift_seeds=None):
+    """u8 [B, S, S, 3] → normalised [B, 3, S, S]; with seeds, each sample shifted by up to
+    SHIFT pixels (edge-replicated), the shift drawn from its own seed."""
+    x = frames.permute(0, 3, 1, 2).float() * (1 / 255)
+    x = (x - torch.tensor(mean).view(1, 3, 1, 1)) / torch.tensor(std).view(1, 3, 1, 1)
+    if shift_seeds is None:
+        return x
+    s = x.shape[-1]
+    padded = F.pad(x, (SHIFT,) * 4, mode="replicate")
+    out = torch.empty_like(x)
+    for i, seed in enumerate(shift_seeds):
+        g = torch.Generator().manual_seed(int(seed))
+        dy, dx = torch.randint(0, 2 * SHIFT + 1, (2,), generator=g).tolist()
+        out[i] = padded[i, :, dy:dy + s, dx:dx + s]
+    return out
+
+
+def lr_at(step, total, warmup, base):
+    if step < warmup:
+        return base * (step + 1) / warmup
+    p = (step - warmup) / max(1, total - warmup)
+    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def export(model, ref_dir, out):
+    """`out/` in `vla.make_tiny`'s layout, the trained weights in place of the initial ones."""
+    out.mkdir(parents=True, exist_ok=True)
+    model.lm.save_pretrained(out / "lm")
+    model.vision.save_pretrained(out / "vision")
+    proj = {f"image_projector.{k}": v for k, v in model.image_projector.state_dict().items()}
+    proj.update({f"action_projector.{k}": v for k, v in model.action_projector.state_dict().items()})
+    save_file({k: v.detach().contiguous().cpu() for k, v in proj.items()}, str(out / "projectors.safetensors"))
+    for name in ("m2tok.safetensors", "tokenizer.json", "vla.json"):
+        shutil.copy(ref_dir / name, out / name)
+
+
+@torch.no_grad()
+def evaluate(model, data, mean, std, batch, device):
+    model.eval()
+    loss, correct, slots, n = 0.0, 0, 0, len(data["frames"])
+    for i in range(0, n, batch):
+        sl = slice(i, min(n, i + batch))
+        l, c, s = model(pixels(data["frames"][sl], mean, std).to(device), data["prompt"][sl].to(device),
+                        data["mask"][sl].to(device), data["img_at"], data["ids"][sl].to(device))
+        loss += l.item() * (sl.stop - sl.start)
+        correct, slots = correct + int(c), slots + s
+    model.train()
+    return loss / n, correct / slots
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--init", type=Path, required=True, help="initial checkpoints (vla.make_tiny layout)")
+    ap.add_argument("--m2tok", type=Path, help="trained M²Tok weights (m2tok.safetensors) replacing the init's")
+    ap.add_argument("--data", type=Path, nargs="+", required=True, help="episode files (vla.episodes layout)")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--text-bin", type=Path, default=Path(__file__).resolve().parents[2] / "target/release/m2tok-text",
+                    help="the runtime's tokenizer program (cargo build --release)")
+    ap.add_argument("--frame", default="480x640", help="HEIGHTxWIDTH of the stored frames")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--batch", type=int, default=16, help="global batch (split across processes)")
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--warmup", type=float, default=0.05, help="fraction of the steps")
+    ap.add_argument("--val", type=float, default=0.1, help="fraction of episodes held out")
+    ap.add_argument("--val-every", type=int, default=200)
+    ap.add_argument("--ckpt-every", type=int, default=500)
+    ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0)
+    a = ap.parse_args()
+
+    rank, world = setup_distributed()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    if a.batch % world:
+        raise SystemExit(f"global batch {a.batch} is not divisible by {world} processes")
+    device = torch.device(f"cuda:{rank % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu")
+    frame_hw = tuple(int(v) for v in a.frame.split("x"))
+    torch.manual_seed(a.seed)
+    ref = load_dir(a.init)
+    if a.m2tok:
+        ref.m2tok.load_state_dict(load_file(a.m2tok))
+        ref.codebooks = ref.m2tok.quantizer.normalized_codes().detach()
+    text_of = text_ids(a.init / "tokenizer.json", a.text_bin)
+    train_paths, val_paths = split_by_episode(a.data, a.val, a.seed)
+    train = build_samples(ref, train_paths, frame_hw, text_of)
+    val = build_samples(ref, val_paths, frame_hw, text_of) if val_paths else None
+    model = TrainableVLA(ref).to(device).train()
+    net = DDP(model) if world > 1 else model
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
+                            lr=a.lr)
+    mean, std = ref.mean, ref.std
+    a.out.mkdir(parents=True, exist_ok=True)
+    step, log = 0, []
+    if a.resume and (a.out / "checkpoint.pt").exists():
+        ck = torch.load(a.out / "checkpoint.pt", map_location=device, weights_only=False)
+        model.load_state_dict(ck["model"], strict=False)
+        opt.load_state_dict(ck["opt"])
+        step, log = ck["step"], ck["log"]
+    n_params = sum(p.numel() for p in params)
+    if rank == 0:
+        (a.out / "run.json").write_text(json.dumps({
+            "init": str(a.init), "train_episodes": [str(p) for p in train_paths],
+            "val_episodes": [str(p) for p in val_paths], "train_samples": len(train["frames"]),
+            "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
+            "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
+            "augment": not a.no_augment}, indent=1))
+    local = a.batch // world
+    warmup = max(1, int(a.warmup * a.steps))
+    bar = tqdm(total=a.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
+    t0, epoch = time.time(), 0
+    n = len(train["frames"])
+    if n < a.batch:
+        raise SystemExit(f"{n} training samples are fewer than one global batch of {a.batch}")
+    while step < a.steps:
+        for gb in global_batches(n, a.batch, a.seed, epoch):
+            if step >= a.steps:
+                break
+            mine = gb[rank * local:(rank + 1) * local]
+            seeds = None if a.no_augment else [a.seed * 1_000_003 + step * 7919 + int(i) for i in mine]
+            pix = pixels(train["frames"][mine], mean, std, seeds).to(device)
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, a.steps, warmup, a.lr)
+            loss, correct, slots = net(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
+                                       train["img_at"], train["ids"][mine].to(device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            step += 1
+            stats = torch.tensor([loss.item(), float(correct), float(slots)])
+            if world > 1:
+                dist.all_reduce(stats)
+                stats[0] /= world
+            entry = {"step": step, "loss": stats[0].item(), "acc": (stats[1] / stats[2]).item(),
+                     "lr": opt.param_groups[0]["lr"], "grad_norm": float(gnorm), "epoch": epoch,
+                     "seconds": time.time() - t0}
+            if val is not None and rank == 0 and (step % a.val_every == 0 or step == a.steps):
+                entry["val_loss"], entry["val_acc"] = evaluate(model, val, mean, std, a.batch, device)
+            log.append(entry)
+            if rank == 0:
+                bar.update(1)
+                bar.set_postfix(loss=f"{entry['loss']:.4f}", acc=f"{entry['acc']:.3f}")
+                if step % a.ckpt_every == 0 or step == a.steps:
+                    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "log": log},
+                               a.out / "checkpoint.pt")
+                    with open(a.out / "log.jsonl", "w") as f:
+                        f.write("".join(json.dumps(e) + "\n" for e in log))
+        epoch += 1
+    if rank == 0:
+        bar.close()
+        with open(a.out / "log.jsonl", "w") as f:
+            f.write("".join(json.dumps(e) + "\n" for e in log))
+        export(model, a.init, a.out / "model")
+        last = log[-1]
+        val_txt = f", val loss {last['val_loss']:.4f} acc {last['val_acc']:.3f}" if "val_loss" in last else ""
+        print(f"trained {step} steps ({n_params / 1e6:.2f} M parameters, {len(train['frames'])} samples) in "
+              f"{time.time() - t0:.1f} s; loss {last['loss']:.4f}, token accuracy {last['acc']:.3f}{val_txt}; "
+              f"model in {a.out / 'model'}")
+    if world > 1:
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()
