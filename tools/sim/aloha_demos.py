@@ -7,17 +7,24 @@ grippers; the measured joint positions and the commanded (normalised) gripper op
 form a 14-dim joint trajectory at 50 Hz; that trajectory is replayed in the joint-space
 scene with the same object pose, and the episode counts as a success if the task's reward
 is 4 at the **final** step (not at the first step it reaches 4). Successful episodes are
-written in the RDT-style HDF5 layout (`/action`, `/observations/qpos`) that
-`m2tok.data` reads. Images are not rendered (only actions are needed).
+written in the HDF5 layout of `tools/vla/episodes.py` — the RDT-style `/action` and
+`/observations/qpos` that `m2tok.data` reads, plus what the robot would publish: the top
+camera frame at the daemon's resolution (640×480, rendered as `sim/closed_loop.py`
+renders it, shadows off), the instruction and the success flag. Frames are rendered only
+every `--frames-every` steps (the steps the VLA trainer samples); `--frames-every 0` skips
+rendering (the tokenizer needs actions only).
 
-usage: aloha_demos.py OUT_DIR [--task transfer_cube|insertion] [--episodes N] [--seed S]
+usage: MUJOCO_GL=egl aloha_demos.py OUT_DIR [--task transfer_cube|insertion] [--episodes N]
+       [--seed S] [--frames-every 10]
 """
 import argparse
 import collections
 import json
 from pathlib import Path
 
-import h5py
+import sys
+import time
+
 import numpy as np
 from dm_control import mujoco
 from dm_control.rl import control
@@ -29,6 +36,9 @@ import gym_aloha.tasks.sim_end_effector as see
 from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask
 
 EPISODE_STEPS = 400  # 8 s at 50 Hz
+FRAME_HW = (480, 640)  # what the simulated robot publishes (sim/closed_loop.py)
+INSTRUCTIONS = {"transfer_cube": "transfer the cube to the other arm",
+                "insertion": "insert the peg into the socket"}
 # Height of the cube's, peg's and socket's centres once resting on the table (m).
 RESTING_Z = 0.02
 # Fingertip target below the cube's centre when grasping (m).
@@ -170,7 +180,7 @@ def stiffen_welds(physics):
     physics.model.eq_solimp[:, :3] = [0.95, 0.99, 0.001]
 
 
-def record(task, seed):
+def record(task, seed, frames_every=0):
     ee_xml, ee_task, joint_xml, joint_task, script = TASKS[task]
     # The end-effector tasks sample object poses from an unseeded RNG: make them the seeded
     # samplers' poses so that an episode is reproducible from its seed.
@@ -199,15 +209,23 @@ def record(task, seed):
 
     joint_sim.BOX_POSE[0] = objects
     jphys = mujoco.Physics.from_xml_path(str(ASSETS_DIR / joint_xml))
+    jphys.model.vis.quality.shadowsize = 0  # as the closed loop renders
     jenv = control.Environment(jphys, no_image_joint_task(joint_task), float("inf"), control_timestep=DT,
                                n_sub_steps=None, flat_observation=False)
     ts = jenv.reset()
-    measured, rewards = [], []
-    for cmd in commands:
+    measured, rewards, frames, frame_steps, render_s = [], [], [], [], 0.0
+    for t, cmd in enumerate(commands):
         measured.append(ts.observation["qpos"])
+        if frames_every and t % frames_every == 0:
+            t0 = time.perf_counter()
+            frames.append(jphys.render(height=FRAME_HW[0], width=FRAME_HW[1], camera_id="top"))
+            render_s += time.perf_counter() - t0
+            frame_steps.append(t)
         ts = jenv.step(cmd)
         rewards.append(ts.reward)
+    frames = np.stack(frames) if frames else np.zeros((0, *FRAME_HW, 3), np.uint8)
     return {"action": commands.astype(np.float32), "qpos": np.array(measured, np.float32),
+            "frames": frames, "frame_steps": np.array(frame_steps, np.int64), "render_s": render_s,
             "objects": objects, "ee_final_reward": ee_rewards[-1], "final_reward": rewards[-1],
             "max_reward": max(rewards)}
 
@@ -218,22 +236,28 @@ def main():
     ap.add_argument("--task", choices=sorted(TASKS), default="transfer_cube")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--frames-every", type=int, default=10, help="render the top camera every N steps (0: never)")
     a = ap.parse_args()
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from vla.episodes import write_episode
     a.out.mkdir(parents=True, exist_ok=True)
     summary = []
     for e in range(a.episodes):
-        ep = record(a.task, a.seed + e)
+        t0 = time.perf_counter()
+        ep = record(a.task, a.seed + e, a.frames_every)
+        wall = time.perf_counter() - t0
         ok = ep["final_reward"] == 4
+        n_frames = len(ep["frames"])
         summary.append({"episode": e, "seed": a.seed + e, "success": bool(ok), "final_reward": float(ep["final_reward"]),
-                        "max_reward": float(ep["max_reward"]), "ee_final_reward": float(ep["ee_final_reward"])})
+                        "max_reward": float(ep["max_reward"]), "ee_final_reward": float(ep["ee_final_reward"]),
+                        "frames": n_frames, "render_s": round(ep["render_s"], 3), "wall_s": round(wall, 2)})
+        render = f", {n_frames} frames in {ep['render_s']:.2f} s" if n_frames else ""
         print(f"{a.task} episode {e}: final reward {ep['final_reward']} (max {ep['max_reward']}, "
-              f"end-effector run {ep['ee_final_reward']}) {'success' if ok else 'failed'}", flush=True)
+              f"end-effector run {ep['ee_final_reward']}) {'success' if ok else 'failed'}; {wall:.1f} s{render}",
+              flush=True)
         if ok:
-            with h5py.File(a.out / f"{a.task}_{e:04d}.hdf5", "w") as f:
-                f["action"] = ep["action"]
-                f["observations/qpos"] = ep["qpos"]
-                f.attrs["task"] = a.task
-                f.attrs["seed"] = a.seed + e
+            write_episode(a.out / f"{a.task}_{e:04d}.hdf5", ep["action"], ep["qpos"], ep["frames"],
+                          ep["frame_steps"], INSTRUCTIONS[a.task], success=True, task=a.task, seed=a.seed + e)
     n_ok = sum(s["success"] for s in summary)
     (a.out / f"{a.task}_summary.json").write_text(json.dumps(summary, indent=1))
     print(f"{a.task}: {n_ok}/{a.episodes} successful episodes written to {a.out}")

@@ -96,8 +96,10 @@ def write_episode(path, action, qpos, frames, frame_steps, instruction, success=
     with h5py.File(path, "w") as f:
         f["action"] = np.asarray(action, np.float32)
         f["observations/qpos"] = np.asarray(qpos, np.float32)
-        f.create_dataset("observations/images/top", data=np.asarray(frames, np.uint8),
-                         chunks=(1, *np.asarray(frames).shape[1:]) if len(frames) else None)
+        frames = np.asarray(frames, np.uint8)
+        # One chunk per frame, LZF-compressed (fast; rendered frames compress well).
+        f.create_dataset("observations/images/top", data=frames, compression="lzf" if len(frames) else None,
+                         chunks=(1, *frames.shape[1:]) if len(frames) else None)
         f["observations/images/steps"] = np.asarray(frame_steps, np.int64)
         f.attrs["instruction"] = instruction
         f.attrs["success"] = bool(success)

@@ -61,6 +61,11 @@ FULL_VISION = dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=2
 TINY_LM = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=3, num_attention_heads=4,
                num_key_value_heads=2, max_position_embeddings=512)
 TINY_VISION = dict(hidden_size=48, intermediate_size=96, num_hidden_layers=3, num_attention_heads=4)
+# A small VLA that trains on one CPU core in about an hour (tools/train_policy.sh): 196
+# image tokens (224 px, 16 px patches), ~3.9 M parameters.
+SMALL_LM = dict(hidden_size=192, intermediate_size=512, num_hidden_layers=3, num_attention_heads=4,
+                num_key_value_heads=2, max_position_embeddings=512)
+SMALL_VISION = dict(hidden_size=128, intermediate_size=256, num_hidden_layers=4, num_attention_heads=4)
 
 
 def qwen_tokenizer_json():
@@ -73,13 +78,15 @@ def qwen_tokenizer_json():
     return Path(spec.submodule_search_locations[0]) / "tokenizer_files" / "tokenizer.json"
 
 
-def make(out, seed=0, full=False, save_dtype=torch.float32, byte_tokenizer=False):
-    """Writes random checkpoints: tiny (default) or the full-size shapes; `byte_tokenizer`
-    gives the tiny model a byte-level tokenizer the runtime can run on instruction text."""
+def make(out, seed=0, full=False, save_dtype=torch.float32, byte_tokenizer=False, small=False, m2tok=None):
+    """Writes random checkpoints: tiny (default), small (`small`: for training a policy)
+    or the full-size shapes; `byte_tokenizer` (implied by `small`) gives the model a
+    byte-level tokenizer the runtime can run on instruction text."""
+    byte_tokenizer = byte_tokenizer or small
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
-    m2cfg = M2TokConfig() if full else M2TokConfig(**TINY)
+    m2cfg = M2TokConfig() if full else M2TokConfig(**{**TINY, **(m2tok or {})})
     if full:
         tok = json.loads(qwen_tokenizer_json().read_text())
         base = max([*tok["model"]["vocab"].values(), *(t["id"] for t in tok["added_tokens"])]) + 1
@@ -92,16 +99,18 @@ def make(out, seed=0, full=False, save_dtype=torch.float32, byte_tokenizer=False
         (out / "tokenizer.json").write_text(json.dumps(tokenizer_json(BASE_TOKENS)))
     sp = Specials(base, STATE_BINS, m2cfg.quant_heads * m2cfg.codes)
     lm_cfg = Qwen2Config(vocab_size=sp.vocab_size, rms_norm_eps=1e-6, rope_theta=1e6, tie_word_embeddings=True,
-                         initializer_range=0.02 if full else 0.05, **(FULL_LM if full else TINY_LM))
+                         initializer_range=0.02 if full or small else 0.05,
+                         **(FULL_LM if full else SMALL_LM if small else TINY_LM))
     lm = Qwen2ForCausalLM(lm_cfg).to(save_dtype)
     lm.save_pretrained(out / "lm")
     del lm
-    vis_cfg = SiglipVisionConfig(image_size=224, patch_size=14, hidden_act="gelu_pytorch_tanh",
-                                 layer_norm_eps=1e-6, **(FULL_VISION if full else TINY_VISION))
+    vis_cfg = SiglipVisionConfig(image_size=224, patch_size=16 if small else 14, hidden_act="gelu_pytorch_tanh",
+                                 layer_norm_eps=1e-6, **(FULL_VISION if full else SMALL_VISION if small else TINY_VISION))
     SiglipVisionModel(vis_cfg).to(save_dtype).save_pretrained(out / "vision")
     hv, h = vis_cfg.hidden_size, lm_cfg.hidden_size
-    image_dims = [hv, 1024, 1024, h] if full else [48, 96, 96, 64]
-    action_dims = [m2cfg.code_dim, 512, 1024, h] if full else [m2cfg.code_dim, 32, 64, 64]
+    image_dims = [hv, 1024, 1024, h] if full else [hv, 256, 256, h] if small else [48, 96, 96, 64]
+    action_dims = ([m2cfg.code_dim, 512, 1024, h] if full else [m2cfg.code_dim, 128, 256, h] if small
+                   else [m2cfg.code_dim, 32, 64, 64])
     proj = {f"image_projector.{k}": v for k, v in mlp(image_dims).state_dict().items()}
     proj.update({f"action_projector.{k}": v for k, v in mlp(action_dims).state_dict().items()})
     save_file({k: v.contiguous() for k, v in proj.items()}, str(out / "projectors.safetensors"))
@@ -117,9 +126,13 @@ def main():
     ap.add_argument("out", type=Path)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--full", action="store_true", help="Qwen2.5-0.5B + SigLIP so400m shapes (stored as bf16)")
+    ap.add_argument("--small", action="store_true", help="the small VLA a policy is trained in (byte tokenizer)")
+    ap.add_argument("--m2tok", type=str, default="", help="JSON overrides of the M²Tok config (tiny/small)")
     a = ap.parse_args()
     dtype = torch.bfloat16 if a.full else torch.float32
-    print(f"{'full-size' if a.full else 'tiny'} VLA checkpoints in {make(a.out, a.seed, a.full, dtype)}")
+    kind = "full-size" if a.full else "small" if a.small else "tiny"
+    out = make(a.out, a.seed, a.full, dtype, small=a.small, m2tok=json.loads(a.m2tok) if a.m2tok else None)
+    print(f"{kind} VLA checkpoints in {out}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# The whole road to a policy that drives the simulated robot, on this machine:
+# scripted TransferCube demonstrations with camera frames → M²Tok tokenizer → the small
+# VLA (tools/vla/train.py) → conversion → m2tokd serving it to the simulated robot in
+# real time at 50 Hz over shared memory, on seeds never used for training.
+#
+# Sizes and lengths come from the environment (defaults in brackets): EPISODES [50]
+# demonstrations from seed 0, FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
+# tokenizer steps, VLA_STEPS [1500] VLA steps at BATCH [16], EVAL_EPISODES [10] closed-loop
+# episodes from seed EVAL_SEED [1000]. Everything lands in POLICY_DIR [target/policy]; a
+# stage whose output exists is skipped (delete it to redo).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+tools/setup.sh --sim
+dir=$(realpath -m "${POLICY_DIR:-target/policy}")
+episodes=${EPISODES:-50}
+bin=target/release
+mkdir -p "$dir"
+
+echo "== demonstrations ($episodes TransferCube episodes, a frame every ${FRAMES_EVERY:-5} steps)"
+if [ ! -f "$dir/demos/transfer_cube_summary.json" ]; then
+    MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/demos" --episodes "$episodes" --seed 0 \
+        --frames-every "${FRAMES_EVERY:-5}" | tail -1
+fi
+
+echo "== M²Tok tokenizer"
+if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
+    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/*.hdf5 --k 8 --val 0.1)
+    # lr 1e-3 instead of the released 5e-5, at which the codebooks collapse (issue 16).
+    (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
+        --steps "${TOK_STEPS:-1500}" --batch 1024 --lr 1e-3 --threads 2) | tail -1
+fi
+
+echo "== VLA"
+if [ ! -f "$dir/vla/model/vla.json" ]; then
+    [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1)
+    (cd tools && ../.venv/bin/python -m vla.train --init "$dir/init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
+        --data "$dir"/demos/*.hdf5 --out "$dir/vla" --steps "${VLA_STEPS:-1500}" --batch "${BATCH:-16}" \
+        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text") 2> >(tail -c 2000 >&2)
+fi
+m="$dir/vla/model"
+for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embed=q8_0"; do
+    name=${spec%%:*}
+    [ -f "$dir/policy-$name.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
+        --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
+        --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
+done
+
+echo "== closed loop through m2tokd (${EVAL_EPISODES:-10} held-out seeds from ${EVAL_SEED:-1000})"
+for name in f32 q8_0; do
+    prefix="m2tok-policy-$$-$name"
+    cat > "$dir/m2tokd-$name.json" <<JSON
+{"model": "$dir/policy-$name.gguf", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
+ "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch"}
+JSON
+    $bin/m2tokd "$dir/m2tokd-$name.json" 2> "$dir/m2tokd-$name.log" &
+    daemon=$!
+    trap 'kill -INT $daemon 2>/dev/null || true' EXIT
+    MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" \
+        --episodes "${EVAL_EPISODES:-10}" --seed "${EVAL_SEED:-1000}" --steps 400 \
+        --instruction "transfer the cube to the other arm" --json "$dir/closed_loop-$name.json" \
+        2> >(grep -v -e GLFW -e warnings.warn -e "config" >&2) | grep -e '^episode' -e 'success' || true
+    kill -INT $daemon
+    wait $daemon || true
+    trap - EXIT
+    .venv/bin/python -c "import json,sys; r=json.load(open(sys.argv[1])); e=r['episodes'] if isinstance(r,dict) else r; \
+n=sum(x['success'] for x in e); print(f'$name: {n}/{len(e)} held-out episodes solved')" "$dir/closed_loop-$name.json"
+done
