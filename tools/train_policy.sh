@@ -5,8 +5,8 @@
 # real time at 50 Hz over shared memory, on seeds never used for training.
 #
 # Sizes and lengths come from the environment (defaults in brackets): EPISODES [50]
-# demonstrations from seed 0, FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
-# tokenizer steps, VLA_STEPS [1500] VLA steps at BATCH [16], EVAL_EPISODES [10] closed-loop
+# demonstrations from seed 0, FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [800]
+# tokenizer steps, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3], EVAL_EPISODES [10] closed-loop
 # episodes from seed EVAL_SEED [1000]. Everything lands in POLICY_DIR [target/policy]; a
 # stage whose output exists is skipped (delete it to redo).
 set -euo pipefail
@@ -25,17 +25,22 @@ fi
 
 echo "== M²Tok tokenizer"
 if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
-    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/*.hdf5 --k 8 --val 0.1)
-    # lr 1e-3 instead of the released 5e-5, at which the codebooks collapse (issue 16).
+    # Chunks relative to the joints measured at their first step (what the runtime's
+    # qpos_now anchor reproduces), not the released in-chunk deltas (vla/train.py says why).
+    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/*.hdf5 --k 8 --val 0.1 --to-qpos)
+    # Deviations from the released recipe, both needed here: lr 1e-3 (at 5e-5 nothing
+    # trains in this budget) and dead-code restarts every 20 steps (without them 2–4 of
+    # 16 codes per head stay in use and the reconstructed demonstrations fail).
     (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
-        --steps "${TOK_STEPS:-1500}" --batch 1024 --lr 1e-3 --threads 2) | tail -1
+        --steps "${TOK_STEPS:-800}" --batch 1024 --lr 1e-3 --threads 2 --codebook-restart 20 \
+        --representation to_qpos) | tail -1
 fi
 
 echo "== VLA"
 if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1)
     (cd tools && ../.venv/bin/python -m vla.train --init "$dir/init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
-        --data "$dir"/demos/*.hdf5 --out "$dir/vla" --steps "${VLA_STEPS:-1500}" --batch "${BATCH:-16}" \
+        --data "$dir"/demos/*.hdf5 --out "$dir/vla" --steps "${VLA_STEPS:-2000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
         --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text") 2> >(tail -c 2000 >&2)
 fi
 m="$dir/vla/model"
@@ -46,9 +51,13 @@ for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embe
         --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
 done
 
-echo "== closed loop through m2tokd (${EVAL_EPISODES:-10} held-out seeds from ${EVAL_SEED:-1000})"
-for name in f32 q8_0; do
-    prefix="m2tok-policy-$$-$name"
+echo "== closed loop through m2tokd (${EVAL_EPISODES:-10} held-out seeds from ${EVAL_SEED:-1000}; real time, and synchronous)"
+for run in f32 q8_0 f32:--sync; do
+    name=${run%%:*}
+    mode=${run#*:}
+    [ "$mode" = "$run" ] && mode=""
+    tag=$name${mode:+-sync}
+    prefix="m2tok-policy-$$-$tag"
     cat > "$dir/m2tokd-$name.json" <<JSON
 {"model": "$dir/policy-$name.gguf", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
  "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch"}
@@ -58,11 +67,11 @@ JSON
     trap 'kill -INT $daemon 2>/dev/null || true' EXIT
     MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" \
         --episodes "${EVAL_EPISODES:-10}" --seed "${EVAL_SEED:-1000}" --steps 400 \
-        --instruction "transfer the cube to the other arm" --json "$dir/closed_loop-$name.json" \
+        --instruction "transfer the cube to the other arm" $mode --json "$dir/closed_loop-$tag.json" \
         2> >(grep -v -e GLFW -e warnings.warn -e "config" >&2) | grep -e '^episode' -e 'success' || true
     kill -INT $daemon
     wait $daemon || true
     trap - EXIT
     .venv/bin/python -c "import json,sys; r=json.load(open(sys.argv[1])); e=r['episodes'] if isinstance(r,dict) else r; \
-n=sum(x['success'] for x in e); print(f'$name: {n}/{len(e)} held-out episodes solved')" "$dir/closed_loop-$name.json"
+n=sum(x['success'] for x in e); print(f'$tag: {n}/{len(e)} held-out episodes solved')" "$dir/closed_loop-$tag.json"
 done

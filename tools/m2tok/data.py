@@ -56,15 +56,37 @@ def split_episodes(paths, val_fraction, seed):
     return [p for i, p in enumerate(paths) if i not in val], [paths[i] for i in val]
 
 
-def build(out, paths, k=8, val_fraction=0.1, seed=0, stride=1):
+def read_qpos(path):
+    """The episode's [T, 14] measured joints (`/observations/qpos`)."""
+    with h5py.File(path, "r") as f:
+        if "observations/qpos" not in f:
+            raise ValueError(f"{path}: missing key /observations/qpos (needed by --to-qpos)")
+        q = np.asarray(f["observations/qpos"], dtype=np.float32)
+    if not np.isfinite(q).all():
+        raise ValueError(f"{path}: /observations/qpos contains NaN or infinity")
+    return q
+
+
+def chunks_to_qpos(actions, qpos, k, stride=1):
+    """Windows of k commanded steps minus the joints measured at each window's first step:
+    [n, k, 14], the targets when the runtime anchors at the measured joints (qpos_now)."""
+    c = chunks_of(actions, k, stride)
+    return c - qpos[np.arange(0, len(c) * stride, stride)][:, None, :]
+
+
+def build(out, paths, k=8, val_fraction=0.1, seed=0, stride=1, to_qpos=False):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     train, val = split_episodes([str(p) for p in paths], val_fraction, seed)
     for name, eps in (("train", train), ("val", val)):
-        parts = [chunks_of(read_actions(p), k, stride) for p in eps]
+        if to_qpos:
+            parts = [chunks_to_qpos(read_actions(p), read_qpos(p), k, stride) for p in eps]
+        else:
+            parts = [chunks_of(read_actions(p), k, stride) for p in eps]
         arr = np.concatenate(parts) if parts else np.zeros((0, k, 14), np.float32)
         np.save(out / f"{name}.npy", arr.astype(np.float32))
     (out / "split.json").write_text(json.dumps({"k": k, "seed": seed, "stride": stride,
+                                                "representation": "to_qpos" if to_qpos else "absolute",
                                                 "train": train, "val": val}, indent=1))
     return train, val
 
@@ -77,8 +99,11 @@ def main():
     ap.add_argument("--val", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stride", type=int, default=1)
+    ap.add_argument("--to-qpos", action="store_true",
+                    help="write chunks minus the measured joints at their first step (train with "
+                         "m2tok.train --representation to_qpos)")
     a = ap.parse_args()
-    train, val = build(a.out, a.episodes, a.k, a.val, a.seed, a.stride)
+    train, val = build(a.out, a.episodes, a.k, a.val, a.seed, a.stride, a.to_qpos)
     print(f"{len(train)} training and {len(val)} validation episodes → {a.out}")
 
 

@@ -40,10 +40,13 @@ from m2tok.vq_baselines import VqBet, VqBetConfig, VqVla, VqVlaConfig
 TINY = dict(hidden=32, quant_dims=[32, 64, 64], post_quant_dims=[64, 64, 32], codes=16)
 
 
-def arm_samples(chunks, action_dim=7):
-    """[N, T, 2A] absolute → [2N, T, A] deltas (left arms, then right arms)."""
+def arm_samples(chunks, action_dim=7, in_chunk=True):
+    """[N, T, 2A] → [2N, T, A] per-arm samples (left arms, then right arms): absolute
+    chunks made in-chunk deltas (`in_chunk`), or chunks already relative to the measured
+    joints (`m2tok.data --to-qpos`) taken as they are."""
     x = torch.from_numpy(np.ascontiguousarray(chunks, dtype=np.float32))
-    return torch.cat([to_deltas(x[..., :action_dim]), to_deltas(x[..., action_dim:2 * action_dim])], 0)
+    f = to_deltas if in_chunk else (lambda v: v)
+    return torch.cat([f(x[..., :action_dim]), f(x[..., action_dim:2 * action_dim])], 0)
 
 
 MODELS = {"m2tok": (M2Tok, M2TokConfig), "vqbet": (VqBet, VqBetConfig), "vqvla": (VqVla, VqVlaConfig)}
@@ -100,6 +103,9 @@ def main():
     ap.add_argument("--codebook-restart", type=int, default=0, metavar="STEPS",
                     help="M²Tok only, not the released recipe: re-seed codes unused for STEPS steps "
                          "from the batch (0: off, as released)")
+    ap.add_argument("--representation", choices=["in_chunk", "to_qpos"], default="in_chunk",
+                    help="in_chunk: a[t+i] − a[t] (released); to_qpos: chunks from m2tok.data --to-qpos, "
+                         "a[t+i] − qpos[t] (what the runtime's qpos_now anchor reproduces on a lagging arm)")
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--threads", type=int, default=0)
     a = ap.parse_args()
@@ -122,13 +128,14 @@ def main():
     net = DDP(model) if world > 1 else model
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01)
 
-    samples = arm_samples(np.load(a.data), cfg.action_dim)
+    samples = arm_samples(np.load(a.data), cfg.action_dim, a.representation == "in_chunk")
     local = a.batch // world
     a.out.mkdir(parents=True, exist_ok=True)
     if rank == 0:
         (a.out / "model.json").write_text(json.dumps({"model": a.model, "config": asdict(cfg), "lr": a.lr,
                                                       "batch": a.batch, "seed": a.seed,
-                                                      "codebook_restart": a.codebook_restart}, indent=1))
+                                                      "codebook_restart": a.codebook_restart,
+                                                      "representation": a.representation}, indent=1))
     log = []
     step = 0
     total = a.steps or a.epochs * (len(samples) // a.batch)

@@ -10,8 +10,12 @@ misses (a chunk whose steps were all in the past on arrival, or no chunk at all 
 playing one ran out), observation-to-chunk latency, the daemon's per-stage times, and
 IPC time. With the demo model this proves the plumbing; success needs a trained policy.
 
+`--sync` runs the same episodes synchronously instead, the simulation paused while the
+daemon answers: each chunk is played whole from its first step, then the next
+observation is sent. The difference in success is what asynchronous execution costs.
+
 usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--prefix m2tok] [--episodes 2]
-       [--steps 200] [--instruction TEXT] [--seed 0] [--json OUT.json]
+       [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
 """
 import argparse
 import collections
@@ -71,6 +75,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--connect-timeout", type=float, default=60)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--sync", action="store_true", help="pause the simulation while the daemon answers")
     a = ap.parse_args()
     client = connect(a.prefix, a.connect_timeout)
     period = DT  # 50 Hz
@@ -87,6 +92,22 @@ def main():
         reward = 0
         render_s = []
         for tick in range(a.steps):
+            if a.sync:
+                if playing is None or tick - play_from >= 8:
+                    frame = physics.render(height=480, width=640, camera_id="top")
+                    seq = client.send_observation(frame, qpos, a.instruction)
+                    c = client.wait_chunk(seq, timeout=30)
+                    chunks += 1
+                    latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
+                    if c.error == 0:
+                        playing, play_from = np.ctypeslib.as_array(c.actions).copy(), tick
+                    else:
+                        playing, misses = None, misses + 1
+                action = np.clip(playing[tick - play_from] if playing is not None else qpos, LOW, HIGH)
+                ts = env.step(action)
+                qpos = np.asarray(ts.observation["qpos"], np.float32)
+                reward = ts.reward or 0
+                continue
             due = t0 + tick * period
             now = time.monotonic()
             if now < due:

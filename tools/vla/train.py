@@ -10,8 +10,12 @@ SPEC §2 with the instruction's ids and the binned joint state, and the answer
 [<soa> a(h0) … a(h7) <eoa>] per latent step and arm, each action token's input embedding
 the conversion module applied to its normalised code. The loss is the cross-entropy at each
 action slot over **that head's codes only** (the restriction the runtime decodes with); the
-specials are forced, so they carry no loss. Targets: the M²Tok ids of the in-chunk deltas
-(`a[t..t+k] − a[t]`) of the commanded joints from the sample's step, per arm.
+specials are forced, so they carry no loss. Targets: the M²Tok ids, per arm, of the
+commanded joints `a[t..t+k]` minus the joints measured at the sample's step (`--targets
+to_qpos`, default): what the runtime's anchor (`qpos_now + deltas`) must reproduce. The
+released in-chunk deltas (`a[t..t+k] − a[t]`, `--targets in_chunk`) re-anchor every chunk
+at a measured position that lags the commands: replayed that way, exact demonstrations fail
+TransferCube 10 of 10 times here, against 10 of 10 successes with `to_qpos`.
 
 AdamW with linear warm-up then cosine decay, gradient clipping at 1.0, validation on whole
 held-out episodes, a progress bar with loss and token accuracy, `checkpoint.pt` every
@@ -42,7 +46,6 @@ from safetensors.torch import load_file, save_file
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
-from m2tok.model import to_deltas
 from m2tok.train import global_batches, setup_distributed
 from vla.episodes import read_episode, samples, split_by_episode
 from vla.reference import load_dir, pil_bicubic
@@ -133,7 +136,7 @@ def text_ids(tokenizer_path, text_bin):
     return ids
 
 
-def build_samples(ref, paths, frame_hw, text_of):
+def build_samples(ref, paths, frame_hw, text_of, targets="to_qpos"):
     """Everything a step needs that does not change between epochs: the resized u8 frames,
     the prompts and masks, and the M²Tok ids of every sample of `paths`."""
     cfg = ref.vision.config
@@ -150,12 +153,14 @@ def build_samples(ref, paths, frame_hw, text_of):
             img_at = at
             prompts.append(ids)
             masks.append(mask)
-            chunks.append(ep.action[t:t + k])
+            # to_qpos: what qpos_now + deltas must give on the robot, whose measured joints
+            # lag the commands; in_chunk: a[t+i] − a[t] (the released representation).
+            base = ep.qpos[t] if targets == "to_qpos" else ep.action[t]
+            chunks.append(ep.action[t:t + k] - base)
             where.append((str(p), t))
     if not frames:
         raise SystemExit("no samples: no stored frame starts a whole chunk")
-    chunks = torch.from_numpy(np.stack(chunks))  # [N, k, 14]
-    deltas = to_deltas(chunks)
+    deltas = torch.from_numpy(np.stack(chunks))  # [N, k, 14]
     ids = []
     with torch.no_grad():
         for arm in (slice(0, 7), slice(7, 14)):
@@ -222,6 +227,9 @@ def main():
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--text-bin", type=Path, default=Path(__file__).resolve().parents[2] / "target/release/m2tok-text",
                     help="the runtime's tokenizer program (cargo build --release)")
+    ap.add_argument("--targets", choices=["to_qpos", "in_chunk"], default="to_qpos",
+                    help="deltas against the joints measured at the sample's step (to_qpos) or against "
+                         "its first command (in_chunk); must match the tokenizer's --representation")
     ap.add_argument("--frame", default="480x640", help="HEIGHTxWIDTH of the stored frames")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--batch", type=int, default=16, help="global batch (split across processes)")
@@ -250,8 +258,8 @@ def main():
         ref.codebooks = ref.m2tok.quantizer.normalized_codes().detach()
     text_of = text_ids(a.init / "tokenizer.json", a.text_bin)
     train_paths, val_paths = split_by_episode(a.data, a.val, a.seed)
-    train = build_samples(ref, train_paths, frame_hw, text_of)
-    val = build_samples(ref, val_paths, frame_hw, text_of) if val_paths else None
+    train = build_samples(ref, train_paths, frame_hw, text_of, a.targets)
+    val = build_samples(ref, val_paths, frame_hw, text_of, a.targets) if val_paths else None
     model = TrainableVLA(ref).to(device).train()
     net = DDP(model) if world > 1 else model
     params = [p for p in model.parameters() if p.requires_grad]
