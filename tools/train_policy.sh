@@ -5,7 +5,7 @@
 # real time at 50 Hz over shared memory, on seeds never used for training.
 #
 # Sizes and lengths come from the environment (defaults in brackets): EPISODES [50]
-# demonstrations from seed 0, FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [800]
+# demonstrations from seed 0, FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
 # tokenizer steps, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3], EVAL_EPISODES [10] closed-loop
 # episodes from seed EVAL_SEED [1000]. Everything lands in POLICY_DIR [target/policy]; a
 # stage whose output exists is skipped (delete it to redo).
@@ -16,6 +16,7 @@ dir=$(realpath -m "${POLICY_DIR:-target/policy}")
 episodes=${EPISODES:-50}
 bin=target/release
 mkdir -p "$dir"
+M2TOK='{"down_blocks": 1, "codes": 32}'
 
 echo "== demonstrations ($episodes TransferCube episodes, a frame every ${FRAMES_EVERY:-5} steps)"
 if [ ! -f "$dir/demos/transfer_cube_summary.json" ]; then
@@ -31,14 +32,17 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # Deviations from the released recipe, both needed here: lr 1e-3 (at 5e-5 nothing
     # trains in this budget) and dead-code restarts every 20 steps (without them 2–4 of
     # 16 codes per head stay in use and the reconstructed demonstrations fail).
+    # Four latent steps of 8 heads × 32 codes per arm-chunk (the tiny widths otherwise):
+    # at 2 steps × 16 codes the reconstruction (0.025 rad RMS) fails every replay.
     (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
-        --steps "${TOK_STEPS:-800}" --batch 1024 --lr 1e-3 --threads 2 --codebook-restart 20 \
+        --config "$M2TOK" --steps "${TOK_STEPS:-1500}" --batch 1024 --lr 1e-3 --threads 2 --codebook-restart 20 \
         --representation to_qpos) | tail -1
 fi
 
 echo "== VLA"
 if [ ! -f "$dir/vla/model/vla.json" ]; then
-    [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1)
+    [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
+        --m2tok "$M2TOK")
     (cd tools && ../.venv/bin/python -m vla.train --init "$dir/init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
         --data "$dir"/demos/*.hdf5 --out "$dir/vla" --steps "${VLA_STEPS:-2000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
         --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text") 2> >(tail -c 2000 >&2)

@@ -196,13 +196,19 @@ class ReferencePolicy:
         return out
 
     def vision_features(self, pix):
-        """`hidden_states[-2]` of the tower: the embeddings and all layers but the last."""
-        vm = getattr(self.vision, "vision_model", self.vision)
-        x = vm.embeddings(pix)
-        for layer in vm.encoder.layers[:-1]:
-            x = layer(x, None)
-            x = x[0] if isinstance(x, tuple) else x
-        return x[0]
+        """`hidden_states[-2]` of the tower for one image."""
+        return tower_features(self.vision, pix)[0]
+
+
+def tower_features(vision, pix):
+    """`hidden_states[-2]` of the tower for a batch `pix` [B, 3, S, S]: the embeddings and
+    all layers but the last (the layers the Rust file stores)."""
+    vm = getattr(vision, "vision_model", vision)
+    x = vm.embeddings(pix)
+    for layer in vm.encoder.layers[:-1]:
+        x = layer(x, None)
+        x = x[0] if isinstance(x, tuple) else x
+    return x
 
 
 def load_dir(d, dtype=torch.float32):

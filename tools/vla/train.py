@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from m2tok.train import global_batches, setup_distributed
 from vla.episodes import read_episode, samples, split_by_episode
-from vla.reference import load_dir, pil_bicubic
+from vla.reference import load_dir, pil_bicubic, tower_features
 
 SHIFT = 4  # pixels of random shift (each side)
 
@@ -73,22 +73,13 @@ class TrainableVLA(nn.Module):
         self.register_buffer("codebooks", ref.codebooks.clone(), persistent=False)  # [h, N, d]
         self.heads, self.codes, self.steps = ref.heads, ref.codes, ref.latent_steps
 
-    def vision_features(self, pix):
-        """`hidden_states[-2]` of the tower for a batch (as the runtime's stored layers)."""
-        vm = getattr(self.vision, "vision_model", self.vision)
-        x = vm.embeddings(pix)
-        for layer in vm.encoder.layers[:-1]:
-            x = layer(x, None)
-            x = x[0] if isinstance(x, tuple) else x
-        return x
-
     def forward(self, pix, prompt, mask, img_at, ids):
         """pix [B, 3, S, S], prompt/mask [B, P], ids [B, 2, R·h] (offset by head·codes) →
         (mean loss, correct slots, slots)."""
         t, h, n = self.ref.t, self.heads, self.codes
         b = pix.shape[0]
         embed = self.lm.get_input_embeddings()
-        img = self.image_projector(self.vision_features(pix))  # [B, tokens, H]
+        img = self.image_projector(tower_features(self.vision, pix))  # [B, tokens, H]
         x = embed(prompt)
         x = torch.cat([x[:, :img_at], img, x[:, img_at + img.shape[1]:]], 1)
         # Answer: per arm and latent step, <soa> then the step's h codes then <eoa>.
