@@ -39,6 +39,11 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
         --representation to_qpos) | tail -1
 fi
 
+echo "== replay bound: demonstrations replayed through each representation and the tokenizer"
+(cd tools && ../.venv/bin/python -m m2tok.replay_targets "$dir/replay" $(ls "$dir"/demos/*.hdf5 | head -10) \
+    --m2tok "$dir/tokenizer" >/dev/null)
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" 2> >(grep -v GLFW >&2)
+
 echo "== VLA"
 if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
