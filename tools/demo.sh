@@ -17,17 +17,6 @@ $bin/m2tok-model convert --m2tok "$demo/m2tok.safetensors" --lm "$demo/lm" --vis
     --out "$demo/demo-vla.gguf" --type lm=q8_0 --type vision=bf16
 $bin/m2tok-model verify "$demo/demo-vla.gguf"
 
-prefix="m2tok-demo-$$"
-cat > "$demo/m2tokd.json" <<JSON
-{"model": "$demo/demo-vla.gguf", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
- "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch"}
-JSON
-$bin/m2tokd "$demo/m2tokd.json" 2> "$demo/m2tokd.log" &
-daemon=$!
-trap 'kill -INT $daemon 2>/dev/null || true' EXIT
-MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" --episodes 2 --steps 250 \
-    --json "$demo/closed_loop.json" 2> >(grep -v -e GLFW -e warnings.warn -e "config" >&2)
-kill -INT $daemon
-wait $daemon || true
-trap - EXIT
+tools/serve_closed_loop.sh "$demo/demo-vla.gguf" "$demo/m2tokd.log" --episodes 2 --steps 250 \
+    --json "$demo/closed_loop.json"
 grep -e "ready in" -e "control ticks" "$demo/m2tokd.log"

@@ -66,21 +66,10 @@ for run in f32 q8_0 f32:--sync; do
     mode=${run#*:}
     [ "$mode" = "$run" ] && mode=""
     tag=$name${mode:+-sync}
-    prefix="m2tok-policy-$$-$tag"
-    cat > "$dir/m2tokd-$name.json" <<JSON
-{"model": "$dir/policy-$name.gguf", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
- "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch"}
-JSON
-    $bin/m2tokd "$dir/m2tokd-$name.json" 2> "$dir/m2tokd-$name.log" &
-    daemon=$!
-    trap 'kill -INT $daemon 2>/dev/null || true' EXIT
-    MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" \
+    tools/serve_closed_loop.sh "$dir/policy-$name.gguf" "$dir/m2tokd-$tag.log" \
         --episodes "${EVAL_EPISODES:-10}" --seed "${EVAL_SEED:-1000}" --steps 400 \
         --instruction "transfer the cube to the other arm" $mode --json "$dir/closed_loop-$tag.json" \
-        2> >(grep -v -e GLFW -e warnings.warn -e "config" >&2) | grep -e '^episode' -e 'success' || true
-    kill -INT $daemon
-    wait $daemon || true
-    trap - EXIT
+        | grep -e '^episode' || true
     .venv/bin/python -c "import json,sys; r=json.load(open(sys.argv[1])); e=r['episodes'] if isinstance(r,dict) else r; \
 n=sum(x['success'] for x in e); print(f'$tag: {n}/{len(e)} held-out episodes solved')" "$dir/closed_loop-$tag.json"
 done

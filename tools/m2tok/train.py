@@ -80,6 +80,17 @@ def global_batches(n, batch, seed, epoch):
     return [perm[i:i + batch] for i in range(0, n - batch + 1, batch)]
 
 
+def start_processes(threads, batch):
+    """This process's rank and the number of processes (torchrun's, or one), with the
+    thread count set and the global batch checked to split evenly."""
+    rank, world = setup_distributed()
+    if threads:
+        torch.set_num_threads(threads)
+    if batch % world:
+        raise SystemExit(f"global batch {batch} is not divisible by {world} processes")
+    return rank, world
+
+
 def setup_distributed():
     if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1:
         backend = "nccl" if torch.cuda.is_available() else "gloo"
@@ -110,11 +121,7 @@ def main():
     ap.add_argument("--threads", type=int, default=0)
     a = ap.parse_args()
 
-    rank, world = setup_distributed()
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    if a.batch % world:
-        raise SystemExit(f"global batch {a.batch} is not divisible by {world} processes")
+    rank, world = start_processes(a.threads, a.batch)
     torch.manual_seed(a.seed)  # same initial weights on every rank
     if a.model != "m2tok" and world > 1:
         raise SystemExit("the RVQ baselines update codebooks by EMA per process; train them on one process")

@@ -46,7 +46,7 @@ from safetensors.torch import load_file, save_file
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
-from m2tok.train import global_batches, setup_distributed
+from m2tok.train import global_batches, start_processes
 from vla.episodes import read_episode, samples, split_by_episode
 from vla.reference import load_dir, pil_bicubic, tower_features
 
@@ -235,11 +235,7 @@ def main():
     ap.add_argument("--threads", type=int, default=0)
     a = ap.parse_args()
 
-    rank, world = setup_distributed()
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    if a.batch % world:
-        raise SystemExit(f"global batch {a.batch} is not divisible by {world} processes")
+    rank, world = start_processes(a.threads, a.batch)
     device = torch.device(f"cuda:{rank % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu")
     frame_hw = tuple(int(v) for v in a.frame.split("x"))
     torch.manual_seed(a.seed)

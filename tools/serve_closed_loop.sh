@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Serves MODEL.gguf with m2tokd (50 Hz, 640×480 frames, 2 threads) and drives the simulated
+# robot against it with tools/sim/closed_loop.py ARGS...; the daemon's log goes to LOG, and
+# the daemon is stopped however the closed loop ends.
+#
+# usage: tools/serve_closed_loop.sh MODEL.gguf LOG [closed_loop.py args...]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+model=$1 log=$2
+shift 2
+prefix="m2tok-sim-$$"
+config="${log%.log}.json"
+cat > "$config" <<JSON
+{"model": "$model", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
+ "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch"}
+JSON
+target/release/m2tokd "$config" 2> "$log" &
+daemon=$!
+trap 'kill -INT $daemon 2>/dev/null || true; wait $daemon 2>/dev/null || true' EXIT
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" "$@" \
+    2> >(grep -v -e GLFW -e warnings.warn -e "config" >&2)
