@@ -439,6 +439,20 @@ fn matvec_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str) {
     );
 }
 
+/// `y = x · wᵀ` through AMX, for timing (the result stays observable).
+fn amx_product(
+    par: m2tok_kernels::Par<'_>,
+    isa: Isa,
+    w: amx::AmxWeights<'_>,
+    x: &[f32],
+    m: usize,
+    y: &mut [f32],
+    scratch: &mut [u16],
+) {
+    amx::matmul(par, isa, w, black_box(x), m, None, y, scratch).expect("shapes");
+    black_box(&*y);
+}
+
 fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, label: &str) {
     let vals = values(n * k, 5);
     let x = values(m * k, 6);
@@ -469,83 +483,49 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
     let flops = 2.0 * (m * n * k) as f64;
     let mut note = "packed f32 FMA".to_string();
     if amx::is_available() {
-        let mut scratch = vec![0u16; amx::scratch_len(m, k, 1)];
         let isa = Isa::detect();
-        amx::matmul(
-            m2tok_kernels::Par::Seq,
-            isa,
-            amx::AmxWeights::Expand(&w),
-            &x,
-            m,
-            None,
-            &mut y,
-            &mut scratch,
-        )
-        .expect("shapes");
+        // One AMX product of this shape into `y` (the five calls differ only in threads,
+        // weights and buffers).
+        let run = |par: m2tok_kernels::Par<'_>,
+                   w: amx::AmxWeights<'_>,
+                   y: &mut [f32],
+                   s: &mut [u16]| { amx_product(par, isa, w, &x, m, y, s) };
+        let seq = || m2tok_kernels::Par::Seq;
+        let mut scratch = vec![0u16; amx::scratch_len(m, k, 1)];
+        run(seq(), amx::AmxWeights::Expand(&w), &mut y, &mut scratch);
         let err = max_rel_err(&y, &want);
-        let t = ctx.t(|| {
-            amx::matmul(
-                m2tok_kernels::Par::Seq,
-                isa,
-                amx::AmxWeights::Expand(&w),
-                black_box(&x),
-                m,
-                None,
-                &mut y,
-                &mut scratch,
-            )
-            .expect("shapes");
-            black_box(&y);
-        });
+        let t = ctx.t(|| run(seq(), amx::AmxWeights::Expand(&w), &mut y, &mut scratch));
         let mut pool = ThreadPool::new(2).expect("threads");
         let mut scratch2 = vec![0u16; amx::scratch_len(m, k, 2)];
         let t2 = ctx.t(|| {
-            amx::matmul(
-                m2tok_kernels::Par::Pool(&mut pool),
-                isa,
+            run(
+                (&mut pool).into(),
                 amx::AmxWeights::Expand(&w),
-                black_box(&x),
-                m,
-                None,
                 &mut y,
                 &mut scratch2,
             )
-            .expect("shapes");
-            black_box(&y);
         });
         // Weights packed once at load: the same tiles without the per-call expansion.
-        let packed =
-            amx::PackedWeights::pack(m2tok_kernels::Par::Seq, isa, &w).expect("AMX available");
+        let packed = amx::PackedWeights::pack(seq(), isa, &w).expect("AMX available");
         let mut scratch3 = vec![0u16; amx::packed_scratch_len(m, k)];
         let mut yp = vec![0.0; m * n];
-        amx::matmul(
-            m2tok_kernels::Par::Pool(&mut pool),
-            isa,
+        run(
+            (&mut pool).into(),
             amx::AmxWeights::Packed(&packed),
-            &x,
-            m,
-            None,
             &mut yp,
             &mut scratch3,
-        )
-        .expect("shapes");
+        );
         assert!(
             yp.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
             "packed AMX product differs from the per-call one"
         );
         let tp = ctx.t(|| {
-            amx::matmul(
-                m2tok_kernels::Par::Pool(&mut pool),
-                isa,
+            run(
+                (&mut pool).into(),
                 amx::AmxWeights::Packed(&packed),
-                black_box(&x),
-                m,
-                None,
                 &mut yp,
                 &mut scratch3,
             )
-            .expect("shapes");
-            black_box(&yp);
         });
         ctx.verify(
             &format!("{label} {m}×{k}→{n} {dtype:?} (AMX)"),
