@@ -216,11 +216,12 @@ fn row(
     ctx.table.row(cells);
 }
 
-/// Decode-sized products with int8-quantized activations (Q8_0/Q4_0 weights, AVX-512
-/// VNNI), cold as [`matvec_cold`]; verified against the int8 scalar twin, and the note
-/// gives the activation quantization's own time and its distance to f32 activations.
+/// Decode-sized products with int8-quantized activations (Q8_0/Q4_0 weights), each vector
+/// family's best int8 kernel, cold as [`matvec_cold`]; verified against the int8 scalar
+/// twin, and the note gives the kernels, the activation quantization's own time, the
+/// fastest kernel hot and on 2 threads, and the distance to f32 activations.
 fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str) {
-    use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs, acts_len};
+    use m2tok_kernels::matmul::int8::{self, ActLayout, Int8Kernel, QuantizedActs, acts_len};
     let vals = values(n * k, 3);
     let x = values(k, 4);
     let one = Store::new(dtype, &vals, k);
@@ -262,14 +263,12 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
     let copies = pool_w.len();
     let mut y = vec![0.0; n];
     let mut simd = Vec::new();
-    let mut note = format!(
-        "int8 activations: needs AVX-512 VNNI (absent: scalar only); vs f32 activations {vs_f32:.1e}"
-    );
-    let best = Isa::best();
-    if best.kind() == IsaKind::Avx512
-        && m2tok_kernels::Isa::detect().has(m2tok_kernels::Cap::Vnni512)
+    let mut kernels = Vec::new();
+    for isa in [IsaKind::Avx2, IsaKind::Avx512, IsaKind::Neon]
+        .into_iter()
+        .filter_map(Isa::new)
     {
-        int8::matmul(m2tok_kernels::Par::Seq, best, &w, &acts, 1, None, &mut y).expect("shapes");
+        int8::matmul(m2tok_kernels::Par::Seq, isa, &w, &acts, 1, None, &mut y).expect("shapes");
         let err = max_rel_err(&y, &want);
         let mut i = 0;
         let t = ctx.t(|| {
@@ -277,7 +276,7 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
             i += 1;
             int8::matmul(
                 m2tok_kernels::Par::Seq,
-                best,
+                isa,
                 &m,
                 black_box(&acts),
                 1,
@@ -287,6 +286,11 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
             .expect("shapes");
             black_box(&y);
         });
+        kernels.push(Int8Kernel::for_isa(isa).name());
+        simd.push((isa, t, err));
+    }
+    let mut note = format!("int8 activations; vs f32 activations {vs_f32:.1e}");
+    if let Some(&(best, ..)) = simd.iter().min_by(|a, b| a.1.median.total_cmp(&b.1.median)) {
         let th = ctx.t(|| {
             int8::matmul(
                 m2tok_kernels::Par::Seq,
@@ -319,13 +323,14 @@ fn matvec_int8_cold(ctx: &mut Ctx, dtype: DType, n: usize, k: usize, label: &str
         });
         let floor = w.bytes() as f64 / ctx.read_bw;
         note = format!(
-            "int8 activations (VNNI), cold; quantize x {}; hot {}; 2 threads cold {} = {:.2}× floor; vs f32 activations {vs_f32:.1e}",
+            "int8 activations ({}), cold; quantize x {}; {} hot {}; 2 threads cold {} = {:.2}× floor; vs f32 activations {vs_f32:.1e}",
+            kernels.join(", "),
             fmt_time(tq.median),
+            Int8Kernel::for_isa(best).name(),
             fmt_time(th.median),
             fmt_time(t2.median),
             t2.median / floor
         );
-        simd.push((best, t, err));
     }
     row(
         ctx,

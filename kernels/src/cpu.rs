@@ -67,7 +67,7 @@ impl IsaKind {
 
 /// An extension beyond the vector width that some kernels use. An [`Isa`] carries the
 /// ones usable under it: each needs its family (AVX-512 for `Vnni512`, `Bf16` and `Amx`;
-/// AVX2 or AVX-512 for `AvxVnni`; NEON for `DotProd`), so capping the family with
+/// AVX2 or AVX-512 for `AvxVnni`; NEON for `DotProd` and `I8mm`), so capping the family with
 /// `M2TOK_ISA` also turns off what lies beyond it, as on a machine that lacks them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Cap {
@@ -82,16 +82,19 @@ pub enum Cap {
     Amx,
     /// The AArch64 dot-product extension (`sdot`/`udot`).
     DotProd,
+    /// The AArch64 int8 matrix-multiply extension (`smmla`).
+    I8mm,
 }
 
 impl Cap {
     /// Every capability, in bit order.
-    pub const ALL: [Cap; 5] = [
+    pub const ALL: [Cap; 6] = [
         Cap::Vnni512,
         Cap::AvxVnni,
         Cap::Bf16,
         Cap::Amx,
         Cap::DotProd,
+        Cap::I8mm,
     ];
 
     /// Lower-case name, as benches print it.
@@ -102,6 +105,7 @@ impl Cap {
             Cap::Bf16 => "bf16",
             Cap::Amx => "amx",
             Cap::DotProd => "dotprod",
+            Cap::I8mm => "i8mm",
         }
     }
 
@@ -131,6 +135,8 @@ impl Cap {
             Cap::DotProd => {
                 kind == IsaKind::Neon && std::arch::is_aarch64_feature_detected!("dotprod")
             }
+            #[cfg(target_arch = "aarch64")]
+            Cap::I8mm => kind == IsaKind::Neon && std::arch::is_aarch64_feature_detected!("i8mm"),
             #[allow(unreachable_patterns)]
             _ => {
                 let _ = kind;

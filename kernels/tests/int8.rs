@@ -1,5 +1,6 @@
-//! The int8-activation products (Q8_0 / Q4_0 weights, AVX-512 VNNI) against their scalar
-//! twin on random shapes (odd and even block counts, ragged output counts, 1–4 rows, with
+//! The int8-activation products (Q8_0 / Q4_0 weights) of every kernel this CPU can run
+//! (each family with and without its dot-product extension) against their scalar twin
+//! on random shapes (odd and even block counts, ragged output counts, 1–4 rows, with
 //! and without bias, 1 and 2 threads), the activation quantizer's rounding and layout,
 //! the distance to the f32-activation product, and shape errors.
 
@@ -7,10 +8,10 @@ mod common;
 
 use common::{Rng, make, view};
 use m2tok_kernels::dtype::QK;
-use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs, acts_len};
+use m2tok_kernels::matmul::int8::{self, ActLayout, Int8Kernel, QuantizedActs, acts_len};
 use m2tok_kernels::matmul::{self, Matrix};
 use m2tok_kernels::pool::ThreadPool;
-use m2tok_kernels::{DType, Isa};
+use m2tok_kernels::{Cap, DType, Isa, IsaKind};
 use proptest::prelude::*;
 
 /// The weight type of a case: Q4_0 (`q4`) or Q8_0.
@@ -42,6 +43,37 @@ impl Acts {
     }
 }
 
+/// Every token this CPU supports, each also without the extension its int8 kernel uses,
+/// so both kernels of a family run where the better one is present. Under
+/// `M2TOK_EXPECT` the expected extension's kernel must be among them.
+fn tokens() -> Vec<Isa> {
+    let mut out: Vec<Isa> = Vec::new();
+    for isa in Isa::all_supported() {
+        for t in [
+            isa,
+            isa.without(Cap::Vnni512)
+                .without(Cap::AvxVnni)
+                .without(Cap::DotProd),
+        ] {
+            if !out.contains(&t) {
+                out.push(t);
+            }
+        }
+    }
+    let kernels: Vec<Int8Kernel> = out.iter().map(|&t| Int8Kernel::for_isa(t)).collect();
+    m2tok_kernels::cpu::require("vnni", kernels.contains(&Int8Kernel::Avx512Vnni));
+    if m2tok_kernels::cpu::expected("avx512") {
+        assert!(kernels.contains(&Int8Kernel::Avx512Bw));
+    }
+    if m2tok_kernels::cpu::expected("avx2") {
+        assert!(kernels.contains(&Int8Kernel::Avx2));
+    }
+    if m2tok_kernels::cpu::expected("neon") {
+        assert!(kernels.contains(&Int8Kernel::Neon));
+    }
+    out
+}
+
 /// Σ_k |w_jk| |x_rk| per output: the scale rounding differences are measured against.
 fn bounds(w: &Matrix<'_>, x: &[f32], m: usize) -> Vec<f32> {
     let (n, k) = (w.rows(), w.cols());
@@ -63,15 +95,19 @@ fn run_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
     let ws = make(dtype(q4), &wv, n, k);
     let w = view(&ws, dtype(q4), n, k);
     let layout = ActLayout::for_weights(&w).unwrap();
-    let mut acts = Acts::new(m, k);
-    int8::quantize(Isa::detect(), layout, &x, m, k, &mut acts.view()).unwrap();
     let mut twin = Acts::new(m, k);
     int8::scalar::quantize(layout, &x, m, k, &mut twin.view()).unwrap();
-    assert_eq!(
-        (&acts.qs, &acts.corr, &acts.scale),
-        (&twin.qs, &twin.corr, &twin.scale),
-        "the quantizer equals its twin"
-    );
+    for isa in tokens() {
+        let mut acts = Acts::new(m, k);
+        int8::quantize(isa, layout, &x, m, k, &mut acts.view()).unwrap();
+        assert_eq!(
+            (&acts.qs, &acts.corr, &acts.scale),
+            (&twin.qs, &twin.corr, &twin.scale),
+            "the {} quantizer equals its twin",
+            Int8Kernel::for_isa(isa).name()
+        );
+    }
+    let mut acts = twin;
     let a = acts.view();
     let mut want = vec![0.0; m * n];
     int8::scalar::matmul(&w, &a, m, b.as_deref(), &mut want).unwrap();
@@ -87,16 +123,7 @@ fn run_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
             );
         }
     };
-    for isa in Isa::all_supported() {
-        if isa.kind() == m2tok_kernels::IsaKind::Avx512 {
-            // The AVX-512 row is the VNNI kernel only where VNNI is usable: under
-            // M2TOK_EXPECT=vnni it must be, or this would compare the scalar path with
-            // itself.
-            m2tok_kernels::cpu::require(
-                "vnni",
-                m2tok_kernels::Isa::detect().has(m2tok_kernels::Cap::Vnni512),
-            );
-        }
+    for isa in tokens() {
         let mut got = vec![f32::NAN; m * n];
         int8::matmul(
             m2tok_kernels::Par::Seq,
@@ -108,7 +135,7 @@ fn run_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
             &mut got,
         )
         .unwrap();
-        check(isa.name(), &got);
+        check(Int8Kernel::for_isa(isa).name(), &got);
         let mut pool = ThreadPool::new(2).unwrap();
         let mut got2 = vec![f32::NAN; m * n];
         int8::matmul(
@@ -279,4 +306,80 @@ fn shape_errors_are_reported_not_panicked() {
     );
     assert!(int8::quantize(Isa::detect(), ActLayout::Q8_0, &f, 1, 48, &mut acts.view()).is_err());
     assert!(int8::quantize(Isa::detect(), ActLayout::Q8_0, &f, 5, 64, &mut acts.view()).is_err());
+}
+
+/// Extreme bytes where `vpmaddubsw` would saturate if the operands were arranged
+/// naively: Q8_0 weights of −128 and 127 against activations of ±127, and Q4_0 nibbles of
+/// 0 and 15. Every kernel must give the twin's result exactly (the sums are integers).
+#[test]
+fn extreme_bytes_do_not_saturate() {
+    use m2tok_kernels::dtype::{BlockQ4_0, BlockQ8_0, f32_to_f16};
+    let (n, k) = (3, 96);
+    let one = f32_to_f16(1.0);
+    let q8: Vec<BlockQ8_0> = (0..n * k / QK)
+        .map(|b| BlockQ8_0 {
+            d: one,
+            qs: std::array::from_fn(|i| if (i + b) % 3 == 0 { 127 } else { -128 }),
+        })
+        .collect();
+    let q4: Vec<BlockQ4_0> = (0..n * k / QK)
+        .map(|b| BlockQ4_0 {
+            d: one,
+            qs: std::array::from_fn(|i| if (i + b) % 2 == 0 { 0xF0 } else { 0x0F }),
+        })
+        .collect();
+    // Activations at the ends of their range, signs mixed so that pairs add up.
+    let x: Vec<f32> = (0..k)
+        .map(|i| if i % 5 == 0 { 1.0 } else { -1.0 })
+        .collect();
+    for w in [
+        Matrix::new(m2tok_kernels::WeightData::Q8_0(&q8), n, k).unwrap(),
+        Matrix::new(m2tok_kernels::WeightData::Q4_0(&q4), n, k).unwrap(),
+    ] {
+        let layout = ActLayout::for_weights(&w).unwrap();
+        let mut acts = Acts::new(1, k);
+        int8::scalar::quantize(layout, &x, 1, k, &mut acts.view()).unwrap();
+        let mut want = vec![0.0; n];
+        int8::scalar::matmul(&w, &acts.view(), 1, None, &mut want).unwrap();
+        for isa in tokens() {
+            let mut got = vec![f32::NAN; n];
+            int8::matmul(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &w,
+                &acts.view(),
+                1,
+                None,
+                &mut got,
+            )
+            .unwrap();
+            assert_eq!(
+                got,
+                want,
+                "{layout:?} on {}",
+                Int8Kernel::for_isa(isa).name()
+            );
+        }
+    }
+}
+
+/// No default leaves int8 products on the scalar twin where a vector kernel exists: every
+/// vector family this CPU supports has one, and the detected token's is the best its
+/// capabilities allow.
+#[test]
+fn every_vector_family_has_a_vector_int8_kernel() {
+    for isa in Isa::all_supported() {
+        let kernel = Int8Kernel::for_isa(isa);
+        let want = match isa.kind() {
+            IsaKind::Scalar => Int8Kernel::Scalar,
+            IsaKind::Avx512 if isa.has(Cap::Vnni512) => Int8Kernel::Avx512Vnni,
+            IsaKind::Avx512 => Int8Kernel::Avx512Bw,
+            IsaKind::Avx2 if isa.has(Cap::AvxVnni) => Int8Kernel::AvxVnni,
+            IsaKind::Avx2 => Int8Kernel::Avx2,
+            IsaKind::Neon if isa.has(Cap::DotProd) => Int8Kernel::NeonDot,
+            IsaKind::Neon => Int8Kernel::Neon,
+        };
+        assert_eq!(kernel, want, "{}", isa.name());
+        assert_eq!(int8::has_vector_kernel(isa), isa.kind() != IsaKind::Scalar);
+    }
 }

@@ -23,14 +23,16 @@ fn child_checks(case: &str) {
                 assert!(!isa.has(cap), "{cap:?} under M2TOK_ISA=avx2");
             }
             assert!(!amx::is_available(), "AMX used under M2TOK_ISA=avx2");
+            let kernel = int8::Int8Kernel::for_isa(isa);
             assert!(
-                !int8::fast_path(isa),
-                "AVX-512 VNNI used under M2TOK_ISA=avx2"
+                matches!(kernel, int8::Int8Kernel::Avx2 | int8::Int8Kernel::AvxVnni),
+                "int8 products on {kernel:?} under M2TOK_ISA=avx2"
             );
         }
         "scalar" => {
             assert_eq!(isa, Isa::SCALAR);
-            assert!(!amx::is_available() && !int8::fast_path(isa));
+            assert!(!amx::is_available());
+            assert_eq!(int8::Int8Kernel::for_isa(isa), int8::Int8Kernel::Scalar);
         }
         "no-amx" => {
             assert!(!isa.has(Cap::Amx) && !amx::is_available());

@@ -80,10 +80,7 @@ fn every_weight_type_combination_runs() {
             let mut p = Policy::load(&file, opts).unwrap();
             assert_eq!(
                 p.uses_int8(),
-                int8 && require(
-                    "vnni",
-                    m2tok_kernels::Isa::detect().has(m2tok_kernels::Cap::Vnni512)
-                ),
+                int8 && m2tok_kernels::matmul::int8::has_vector_kernel(m2tok_kernels::Isa::detect()),
                 "{name}: int8 activations in use"
             );
             assert_eq!(

@@ -20,7 +20,7 @@ fn policy_steps_do_not_allocate() {
     ] {
         let path = tiny_vla(&d, name, &types);
         let file = ModelFile::open(&path).unwrap();
-        // int8 activations only matter for the quantized file (and need VNNI).
+        // int8 activations only matter for the quantized file (on every vector instruction set).
         for (amx, int8) in [(false, false), (true, false), (false, true)] {
             let opts = PolicyOptions {
                 frame_width: FRAME.0,
@@ -41,10 +41,7 @@ fn policy_steps_do_not_allocate() {
             if int8 {
                 assert_eq!(
                     p.uses_int8(),
-                    m2tok_kernels::cpu::require(
-                        "vnni",
-                        m2tok_kernels::Isa::detect().has(m2tok_kernels::Cap::Vnni512)
-                    )
+                    m2tok_kernels::matmul::int8::has_vector_kernel(m2tok_kernels::Isa::detect())
                 );
             }
             let obs: Vec<_> = (0..4)

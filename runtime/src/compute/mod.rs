@@ -74,7 +74,7 @@ impl Compute {
     /// [`m2tok_kernels::matmul::int8::MAX_ROWS`] rows) of Q8_0/Q4_0 weights, if `isa`
     /// has a vector path for it; returns whether it is on.
     pub fn enable_int8(&mut self, needs: &ComputeNeeds) -> bool {
-        if !m2tok_kernels::matmul::int8::fast_path(self.isa) {
+        if !m2tok_kernels::matmul::int8::has_vector_kernel(self.isa) {
             return false;
         }
         self.int8 = Some(Int8Scratch::new(needs.depth));

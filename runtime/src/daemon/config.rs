@@ -72,8 +72,8 @@ pub struct DaemonConfig {
     /// With AMX, lay the product weights out as AMX tiles at load (~2 bytes per weight
     /// more memory, faster vision and prefill; see `PolicyOptions::pack_amx_weights`).
     pub amx_pack: bool,
-    /// int8 activations for decode products with Q8_0/Q4_0 weights (AVX-512 VNNI; on by
-    /// default, not exact, see `PolicyOptions::int8_activations`).
+    /// int8 activations for decode products with Q8_0/Q4_0 weights (every vector
+    /// instruction set; on by default, not exact, see `PolicyOptions::int8_activations`).
     pub int8: bool,
     /// Lock the weights, then every mapped page (`mlockall`), in memory.
     pub mlock: bool,

@@ -133,7 +133,7 @@ impl<'f> InferenceLoop<'f> {
         self.policy.packed_weight_bytes()
     }
 
-    /// Whether decode products run on int8 activations (VNNI).
+    /// Whether decode products run on int8 activations.
     pub fn uses_int8(&self) -> bool {
         self.policy.uses_int8()
     }

@@ -256,7 +256,7 @@ impl<'a> Policy<'a> {
         self.packed_bytes
     }
 
-    /// Whether decode-sized quantized products run on int8 activations (VNNI).
+    /// Whether decode-sized quantized products run on int8 activations.
     pub fn uses_int8(&self) -> bool {
         self.compute.int8_on()
     }

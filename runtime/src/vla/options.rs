@@ -20,8 +20,9 @@ pub struct PolicyOptions {
     /// from the F32 path.
     pub amx: bool,
     /// Quantize the activations of decode-sized products (≤ 4 rows) with Q8_0/Q4_0 weights
-    /// to int8 per 32-value block and use AVX-512 VNNI integer dot products (ignored
-    /// without VNNI; no effect on F32/F16/BF16 weights). On by default, as in llama.cpp's
+    /// to int8 per 32-value block and use integer dot products (VNNI, AVX2 `vpmaddubsw`,
+    /// NEON `sdot`: `m2tok_kernels::matmul::int8::Int8Kernel`; ignored only on the scalar
+    /// path; no effect on F32/F16/BF16 weights). On by default, as in llama.cpp's
     /// quantized products: 1.5–2× faster decode; results differ from the F32-activation
     /// path by the activations' 8-bit rounding, at the same token agreement with the
     /// reference (reported by `tools/vla/compare_rust.py`).

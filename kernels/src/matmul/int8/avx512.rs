@@ -1,0 +1,328 @@
+//! AVX-512 kernels: `vpdpbusd` where AVX-512 VNNI exists, `vpmaddubsw` + `vpmaddwd`
+//! (AVX-512 BW) where it does not. Both compute the same integers as the scalar twin.
+//!
+//! `vpmaddubsw` adds two unsigned × signed byte products into a saturating 16-bit lane,
+//! so the operands must keep `|a₀b₀ + a₁b₁| ≤ 32767`. Q4_0 nibbles (≤ 15) times
+//! activations (≤ 127) always do. Q8_0 weights go in as `|w|` (≤ 128) with the sign moved
+//! onto the activation (`|x| ≤ 127` stays in range): `2 · 128 · 127 = 32512`. The
+//! `w + 128` form that `vpdpbusd` takes would overflow (`2 · 255 · 127`).
+//!
+//! Each variant is one thin `#[target_feature]` entry; the loop is shared and inlined
+//! into it, so the BW entry is compiled without VNNI (LLVM would otherwise fuse
+//! `vpmaddwd` + `vpaddd` into VNNI's `vpdpwssd`).
+
+use super::*;
+use std::arch::x86_64::*;
+
+/// One weight type under one instruction mix: how a block pair is loaded and dotted
+/// with a row of activations.
+trait PairDot {
+    /// The weight block type.
+    type Block;
+    /// A block pair prepared for [`PairDot::dot`].
+    type W: Copy;
+    /// Pair `p` of a row (`nb` blocks) and the 16 lanes' weight scales.
+    ///
+    /// # Safety
+    /// `row` points to `nb` blocks and `2p < nb`; the CPU has the variant's features.
+    unsafe fn load(row: *const Self::Block, p: usize, nb: usize) -> (Self::W, __m512);
+    /// Per lane, the 4-value integer dot product with activations `x` plus `corr`.
+    ///
+    /// # Safety
+    /// The CPU has the variant's features.
+    unsafe fn dot(w: Self::W, x: __m512i, corr: __m512i) -> __m512i;
+}
+
+/// Two Q8_0 blocks as 64 signed bytes and their scales (a zero block past the row's end).
+#[inline(always)]
+unsafe fn q8_pair(row: *const BlockQ8_0, p: usize, nb: usize) -> (__m512i, __m512) {
+    unsafe {
+        let b0 = row.add(2 * p);
+        let lo = _mm256_loadu_si256((*b0).qs.as_ptr() as *const __m256i);
+        let d0 = _mm_set1_epi16((*b0).d as i16);
+        let (hi, d1) = if 2 * p + 1 < nb {
+            let b1 = row.add(2 * p + 1);
+            (
+                _mm256_loadu_si256((*b1).qs.as_ptr() as *const __m256i),
+                _mm_set1_epi16((*b1).d as i16),
+            )
+        } else {
+            (_mm256_setzero_si256(), _mm_setzero_si128())
+        };
+        let v = _mm512_inserti64x4(_mm512_castsi256_si512(lo), hi, 1);
+        (v, _mm512_cvtph_ps(_mm256_set_m128i(d1, d0)))
+    }
+}
+
+/// Two Q4_0 blocks as 64 unsigned nibbles in the activation layout, and their scales.
+#[inline(always)]
+unsafe fn q4_pair(row: *const BlockQ4_0, p: usize, nb: usize) -> (__m512i, __m512) {
+    unsafe {
+        let b0 = row.add(2 * p);
+        let lo = _mm_loadu_si128((*b0).qs.as_ptr() as *const __m128i);
+        let d0 = _mm_set1_epi16((*b0).d as i16);
+        let (hi, d1) = if 2 * p + 1 < nb {
+            let b1 = row.add(2 * p + 1);
+            (
+                _mm_loadu_si128((*b1).qs.as_ptr() as *const __m128i),
+                _mm_set1_epi16((*b1).d as i16),
+            )
+        } else {
+            (_mm_setzero_si128(), _mm_setzero_si128())
+        };
+        let v = _mm256_set_m128i(hi, lo);
+        let mask = _mm256_set1_epi8(15);
+        let low = _mm256_and_si256(v, mask);
+        let high = _mm256_and_si256(_mm256_srli_epi16(v, 4), mask);
+        let u = _mm512_inserti64x4(_mm512_castsi256_si512(low), high, 1);
+        // Lanes: 0..4 block 2p, 4..8 block 2p+1, 8..12 block 2p, 12..16 block 2p+1.
+        let d = _mm512_cvtph_ps(_mm256_set_m128i(
+            _mm_unpacklo_epi64(d0, d1),
+            _mm_unpacklo_epi64(d0, d1),
+        ));
+        (u, d)
+    }
+}
+
+/// Sums of 4 adjacent unsigned × signed byte products per 32-bit lane, without VNNI.
+#[inline(always)]
+unsafe fn maddubs4(u: __m512i, s: __m512i) -> __m512i {
+    unsafe { _mm512_madd_epi16(_mm512_maddubs_epi16(u, s), _mm512_set1_epi16(1)) }
+}
+
+struct VnniQ8;
+impl PairDot for VnniQ8 {
+    type Block = BlockQ8_0;
+    type W = __m512i;
+    #[inline(always)]
+    unsafe fn load(row: *const BlockQ8_0, p: usize, nb: usize) -> (__m512i, __m512) {
+        // `w + 128` as unsigned; the activations' `−128 · Σ x` correction takes it back out.
+        let (v, d) = unsafe { q8_pair(row, p, nb) };
+        (unsafe { _mm512_xor_si512(v, _mm512_set1_epi8(-128)) }, d)
+    }
+    #[inline(always)]
+    unsafe fn dot(w: __m512i, x: __m512i, corr: __m512i) -> __m512i {
+        unsafe { _mm512_dpbusd_epi32(corr, w, x) }
+    }
+}
+
+struct VnniQ4;
+impl PairDot for VnniQ4 {
+    type Block = BlockQ4_0;
+    type W = __m512i;
+    #[inline(always)]
+    unsafe fn load(row: *const BlockQ4_0, p: usize, nb: usize) -> (__m512i, __m512) {
+        unsafe { q4_pair(row, p, nb) }
+    }
+    #[inline(always)]
+    unsafe fn dot(w: __m512i, x: __m512i, corr: __m512i) -> __m512i {
+        unsafe { _mm512_dpbusd_epi32(corr, w, x) }
+    }
+}
+
+struct BwQ8;
+impl PairDot for BwQ8 {
+    type Block = BlockQ8_0;
+    /// `|w|` and the mask of negative weights.
+    type W = (__m512i, __mmask64);
+    #[inline(always)]
+    unsafe fn load(row: *const BlockQ8_0, p: usize, nb: usize) -> (Self::W, __m512) {
+        let (v, d) = unsafe { q8_pair(row, p, nb) };
+        unsafe { ((_mm512_abs_epi8(v), _mm512_movepi8_mask(v)), d) }
+    }
+    #[inline(always)]
+    unsafe fn dot((abs, neg): Self::W, x: __m512i, _corr: __m512i) -> __m512i {
+        unsafe {
+            let sx = _mm512_mask_sub_epi8(x, neg, _mm512_setzero_si512(), x);
+            maddubs4(abs, sx)
+        }
+    }
+}
+
+struct BwQ4;
+impl PairDot for BwQ4 {
+    type Block = BlockQ4_0;
+    type W = __m512i;
+    #[inline(always)]
+    unsafe fn load(row: *const BlockQ4_0, p: usize, nb: usize) -> (__m512i, __m512) {
+        unsafe { q4_pair(row, p, nb) }
+    }
+    #[inline(always)]
+    unsafe fn dot(w: __m512i, x: __m512i, corr: __m512i) -> __m512i {
+        unsafe { _mm512_add_epi32(corr, maddubs4(w, x)) }
+    }
+}
+
+/// One block's 32 values quantized: two 16-byte halves and the scale.
+#[inline(always)]
+unsafe fn block(x: *const f32) -> (__m128i, __m128i, f32) {
+    unsafe {
+        let a = _mm512_loadu_ps(x);
+        let b = _mm512_loadu_ps(x.add(16));
+        let amax = _mm512_reduce_max_ps(_mm512_max_ps(_mm512_abs_ps(a), _mm512_abs_ps(b)));
+        let d = amax / 127.0;
+        let id = _mm512_set1_ps(if d > 0.0 { 1.0 / d } else { 0.0 });
+        let (lo, hi) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0));
+        let q = |v: __m512| {
+            let c = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(v, id), lo), hi);
+            _mm512_cvtsepi32_epi8(_mm512_cvtps_epi32(c))
+        };
+        (q(a), q(b), d)
+    }
+}
+
+/// [`super::quantize`] on AVX-512 BW (VNNI not needed).
+///
+/// # Safety
+/// The CPU has AVX-512 F/BW/VL; shapes were checked.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+pub(super) unsafe fn quantize(
+    layout: ActLayout,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    out: &mut QuantizedActs<'_>,
+) {
+    let (nb, np) = (k / QK, pairs(k));
+    let ones = _mm512_set1_epi8(1);
+    let off = _mm512_set1_epi32(-layout.offset());
+    for r in 0..m {
+        for p in 0..np {
+            let o = (r * np + p) * LANES;
+            // SAFETY: x has m × k values and the buffers m × np pairs (checked).
+            unsafe {
+                let qs = out.qs.as_mut_ptr().add(o * 4);
+                let sc = out.scale.as_mut_ptr().add(o);
+                let (q0, q1, d0) = block(x.as_ptr().add(r * k + 2 * p * QK));
+                let (q2, q3, d1) = if 2 * p + 1 < nb {
+                    block(x.as_ptr().add(r * k + (2 * p + 1) * QK))
+                } else {
+                    (_mm_setzero_si128(), _mm_setzero_si128(), 0.0)
+                };
+                // Halves in the layout's order, and the lanes' scales.
+                let (parts, s) = match layout {
+                    ActLayout::Q8_0 => ([q0, q1, q2, q3], [d0, d0, d1, d1]),
+                    ActLayout::Q4_0 => ([q0, q2, q1, q3], [d0, d1, d0, d1]),
+                };
+                for (i, (part, d)) in parts.iter().zip(s).enumerate() {
+                    _mm_storeu_si128(qs.add(16 * i) as *mut __m128i, *part);
+                    _mm_storeu_ps(sc.add(4 * i), _mm_set1_ps(d));
+                }
+                let v = _mm512_loadu_si512(qs as *const __m512i);
+                _mm512_storeu_si512(
+                    out.corr.as_mut_ptr().add(o) as *mut __m512i,
+                    _mm512_mullo_epi32(maddubs4(ones, v), off),
+                );
+            }
+        }
+    }
+}
+
+/// Output columns `js` with VNNI.
+///
+/// # Safety
+/// As [`super::rows`], and the CPU has AVX-512 VNNI.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn rows_vnni(
+    w: &Matrix<'_>,
+    js: std::ops::Range<usize>,
+    acts: &QuantizedActs<'_>,
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+    n: usize,
+) {
+    match w.data() {
+        WeightData::Q8_0(d) => unsafe { rows_t::<VnniQ8>(d, w.cols(), js, acts, m, bias, y, n) },
+        WeightData::Q4_0(d) => unsafe { rows_t::<VnniQ4>(d, w.cols(), js, acts, m, bias, y, n) },
+        _ => {}
+    }
+}
+
+/// Output columns `js` with AVX-512 BW only.
+///
+/// # Safety
+/// As [`super::rows`], and the CPU has AVX-512 F/BW/VL.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn rows_bw(
+    w: &Matrix<'_>,
+    js: std::ops::Range<usize>,
+    acts: &QuantizedActs<'_>,
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+    n: usize,
+) {
+    match w.data() {
+        WeightData::Q8_0(d) => unsafe { rows_t::<BwQ8>(d, w.cols(), js, acts, m, bias, y, n) },
+        WeightData::Q4_0(d) => unsafe { rows_t::<BwQ4>(d, w.cols(), js, acts, m, bias, y, n) },
+        _ => {}
+    }
+}
+
+/// One dispatch on the row count, none in the loops.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn rows_t<D: PairDot>(
+    w: &[D::Block],
+    k: usize,
+    js: std::ops::Range<usize>,
+    acts: &QuantizedActs<'_>,
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+    n: usize,
+) {
+    match m {
+        1 => unsafe { rows_m::<1, D>(w, k, js, acts, bias, y, n) },
+        2 => unsafe { rows_m::<2, D>(w, k, js, acts, bias, y, n) },
+        3 => unsafe { rows_m::<3, D>(w, k, js, acts, bias, y, n) },
+        _ => unsafe { rows_m::<4, D>(w, k, js, acts, bias, y, n) },
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn rows_m<const M: usize, D: PairDot>(
+    w: &[D::Block],
+    k: usize,
+    js: std::ops::Range<usize>,
+    acts: &QuantizedActs<'_>,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+    n: usize,
+) {
+    let (nb, np) = (k / QK, pairs(k));
+    let qs = acts.qs.as_ptr();
+    let corr = acts.corr.as_ptr();
+    let scale = acts.scale.as_ptr();
+    for j in js {
+        let row = w.as_ptr().wrapping_add(j * nb);
+        let mut acc = [unsafe { _mm512_setzero_ps() }; M];
+        for p in 0..np {
+            // The weights stream from DRAM once: ask for lines well ahead of use (the
+            // hardware prefetcher alone left this loop waiting on loads).
+            let ahead = row.wrapping_add(2 * p) as *const i8;
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(PREFETCH_BYTES)) };
+            // SAFETY: row j has nb blocks (checked shapes) and 2p < nb.
+            let (u, dw) = unsafe { D::load(row, p, nb) };
+            for (r, a) in acc.iter_mut().enumerate() {
+                let o = (r * np + p) * LANES;
+                // SAFETY: the activation buffers hold m rows of np pairs (checked).
+                unsafe {
+                    let xv = _mm512_loadu_si512(qs.add(o * 4) as *const __m512i);
+                    let c = _mm512_loadu_si512(corr.add(o) as *const __m512i);
+                    let dot = D::dot(u, xv, c);
+                    let s = _mm512_mul_ps(dw, _mm512_loadu_ps(scale.add(o)));
+                    *a = _mm512_fmadd_ps(_mm512_cvtepi32_ps(dot), s, *a);
+                }
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            // SAFETY: the caller's promise (r < m, j < n).
+            unsafe { *y.add(r * n + j) = _mm512_reduce_add_ps(*a) + bias.map_or(0.0, |b| b[j]) };
+        }
+    }
+}

@@ -1,0 +1,270 @@
+//! AArch64 kernels: `sdot` where the dot-product extension exists (Cortex-A76 and later:
+//! Jetson Orin, Raspberry Pi 5), widening multiplies (`smull` + pairwise adds) on plain
+//! NEON. Both are signed × signed, so Q4_0 nibbles go in as `q − 8` and no offset
+//! correction is needed; the integers are the scalar twin's.
+//!
+//! `sdot` is written as inline assembly: its intrinsic (`vdotq_s32`) is not stable in
+//! Rust. As on x86, each variant is a thin `#[target_feature]` entry around one inlined
+//! loop.
+
+use super::*;
+use core::arch::aarch64::*;
+
+/// The four 16-byte quarters of a block pair, signed, in the activation layout, and
+/// each quarter's weight scale.
+///
+/// # Safety
+/// `row` points to `nb` blocks and `2p < nb`.
+trait PairLoad: Sized {
+    unsafe fn quarters(row: *const Self, p: usize, nb: usize) -> ([int8x16_t; 4], [f32; 4]);
+}
+
+impl PairLoad for BlockQ8_0 {
+    #[inline(always)]
+    unsafe fn quarters(row: *const Self, p: usize, nb: usize) -> ([int8x16_t; 4], [f32; 4]) {
+        unsafe {
+            let b0 = &*row.add(2 * p);
+            let (q0, q1) = (vld1q_s8(b0.qs.as_ptr()), vld1q_s8(b0.qs.as_ptr().add(16)));
+            let d0 = f16_to_f32(b0.d);
+            let (q2, q3, d1) = if 2 * p + 1 < nb {
+                let b1 = &*row.add(2 * p + 1);
+                let q = b1.qs.as_ptr();
+                (vld1q_s8(q), vld1q_s8(q.add(16)), f16_to_f32(b1.d))
+            } else {
+                (vdupq_n_s8(0), vdupq_n_s8(0), 0.0)
+            };
+            ([q0, q1, q2, q3], [d0, d0, d1, d1])
+        }
+    }
+}
+
+impl PairLoad for BlockQ4_0 {
+    #[inline(always)]
+    unsafe fn quarters(row: *const Self, p: usize, nb: usize) -> ([int8x16_t; 4], [f32; 4]) {
+        unsafe {
+            let nibbles = |b: &BlockQ4_0| {
+                let v = vld1q_u8(b.qs.as_ptr());
+                let eight = vdupq_n_s8(8);
+                let lo = vreinterpretq_s8_u8(vandq_u8(v, vdupq_n_u8(15)));
+                let hi = vreinterpretq_s8_u8(vshrq_n_u8::<4>(v));
+                (vsubq_s8(lo, eight), vsubq_s8(hi, eight))
+            };
+            let b0 = &*row.add(2 * p);
+            let (l0, h0) = nibbles(b0);
+            let d0 = f16_to_f32(b0.d);
+            let (l1, h1, d1) = if 2 * p + 1 < nb {
+                let b1 = &*row.add(2 * p + 1);
+                let (l, h) = nibbles(b1);
+                (l, h, f16_to_f32(b1.d))
+            } else {
+                (vdupq_n_s8(0), vdupq_n_s8(0), 0.0)
+            };
+            ([l0, l1, h0, h1], [d0, d1, d0, d1])
+        }
+    }
+}
+
+/// Sums of 4 adjacent signed byte products per 32-bit lane, on plain NEON: the pair
+/// sums fit 16 bits (`2 · 128 · 127`).
+#[inline(always)]
+unsafe fn dot4_widening(acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
+    unsafe {
+        let lo = vmull_s8(vget_low_s8(w), vget_low_s8(x));
+        let hi = vmull_high_s8(w, x);
+        vaddq_s32(acc, vpaddlq_s16(vpaddq_s16(lo, hi)))
+    }
+}
+
+/// `sdot`: the same sums in one instruction.
+///
+/// # Safety
+/// The CPU has the dot-product extension (the caller's target features say so).
+#[inline(always)]
+unsafe fn dot4_sdot(mut acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
+    unsafe {
+        std::arch::asm!(
+            "sdot {acc:v}.4s, {w:v}.16b, {x:v}.16b",
+            acc = inout(vreg) acc,
+            w = in(vreg) w,
+            x = in(vreg) x,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+    }
+    acc
+}
+
+/// One block's 32 values quantized to two 16-byte halves, and the scale.
+#[inline(always)]
+unsafe fn block(x: *const f32) -> (int8x16_t, int8x16_t, f32) {
+    unsafe {
+        let v: [float32x4_t; 8] = std::array::from_fn(|i| vld1q_f32(x.add(4 * i)));
+        let m = v
+            .iter()
+            .fold(vdupq_n_f32(0.0), |m, &a| vmaxq_f32(m, vabsq_f32(a)));
+        let d = vmaxvq_f32(m) / 127.0;
+        let id = vdupq_n_f32(if d > 0.0 { 1.0 / d } else { 0.0 });
+        let q = v.map(|a| {
+            let c = vminq_f32(
+                vmaxq_f32(vmulq_f32(a, id), vdupq_n_f32(-127.0)),
+                vdupq_n_f32(127.0),
+            );
+            vcvtnq_s32_f32(c)
+        });
+        let h = |i: usize| {
+            let a = vcombine_s16(vmovn_s32(q[i]), vmovn_s32(q[i + 1]));
+            let b = vcombine_s16(vmovn_s32(q[i + 2]), vmovn_s32(q[i + 3]));
+            vcombine_s8(vmovn_s16(a), vmovn_s16(b))
+        };
+        (h(0), h(4), d)
+    }
+}
+
+/// [`super::quantize`] on NEON.
+///
+/// # Safety
+/// Shapes were checked.
+#[target_feature(enable = "neon")]
+pub(super) unsafe fn quantize(
+    layout: ActLayout,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    out: &mut QuantizedActs<'_>,
+) {
+    let (nb, np) = (k / QK, pairs(k));
+    let off = vdupq_n_s32(-layout.offset());
+    for r in 0..m {
+        for p in 0..np {
+            let o = (r * np + p) * LANES;
+            // SAFETY: x has m × k values and the buffers m × np pairs (checked).
+            unsafe {
+                let qs = out.qs.as_mut_ptr().add(o * 4);
+                let (q0, q1, d0) = block(x.as_ptr().add(r * k + 2 * p * QK));
+                let (q2, q3, d1) = if 2 * p + 1 < nb {
+                    block(x.as_ptr().add(r * k + (2 * p + 1) * QK))
+                } else {
+                    (vdupq_n_s8(0), vdupq_n_s8(0), 0.0)
+                };
+                let (parts, s) = match layout {
+                    ActLayout::Q8_0 => ([q0, q1, q2, q3], [d0, d0, d1, d1]),
+                    ActLayout::Q4_0 => ([q0, q2, q1, q3], [d0, d1, d0, d1]),
+                };
+                for (i, (part, d)) in parts.into_iter().zip(s).enumerate() {
+                    vst1q_s8(qs.add(16 * i), part);
+                    vst1q_f32(out.scale.as_mut_ptr().add(o + 4 * i), vdupq_n_f32(d));
+                    let sum4 = vpaddlq_s16(vpaddlq_s8(part));
+                    vst1q_s32(out.corr.as_mut_ptr().add(o + 4 * i), vmulq_s32(sum4, off));
+                }
+            }
+        }
+    }
+}
+
+/// Output columns `js` with `sdot`.
+///
+/// # Safety
+/// As [`super::rows`], and the CPU has the dot-product extension.
+#[target_feature(enable = "neon,dotprod")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn rows_dot(
+    w: &Matrix<'_>,
+    js: std::ops::Range<usize>,
+    acts: &QuantizedActs<'_>,
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+    n: usize,
+) {
+    let dot = |a, w, x| unsafe { dot4_sdot(a, w, x) };
+    match w.data() {
+        WeightData::Q8_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n, dot) },
+        WeightData::Q4_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n, dot) },
+        _ => {}
+    }
+}
+
+/// Output columns `js` on plain NEON.
+///
+/// # Safety
+/// As [`super::rows`].
+#[target_feature(enable = "neon")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn rows_neon(
+    w: &Matrix<'_>,
+    js: std::ops::Range<usize>,
+    acts: &QuantizedActs<'_>,
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+    n: usize,
+) {
+    let dot = |a, w, x| unsafe { dot4_widening(a, w, x) };
+    match w.data() {
+        WeightData::Q8_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n, dot) },
+        WeightData::Q4_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n, dot) },
+        _ => {}
+    }
+}
+
+/// One dispatch on the row count, none in the loops.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn rows_t<B: PairLoad>(
+    w: &[B],
+    k: usize,
+    js: std::ops::Range<usize>,
+    acts: &QuantizedActs<'_>,
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+    n: usize,
+    dot: impl Fn(int32x4_t, int8x16_t, int8x16_t) -> int32x4_t + Copy,
+) {
+    match m {
+        1 => unsafe { rows_m::<1, B>(w, k, js, acts, bias, y, n, dot) },
+        2 => unsafe { rows_m::<2, B>(w, k, js, acts, bias, y, n, dot) },
+        3 => unsafe { rows_m::<3, B>(w, k, js, acts, bias, y, n, dot) },
+        _ => unsafe { rows_m::<4, B>(w, k, js, acts, bias, y, n, dot) },
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn rows_m<const M: usize, B: PairLoad>(
+    w: &[B],
+    k: usize,
+    js: std::ops::Range<usize>,
+    acts: &QuantizedActs<'_>,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+    n: usize,
+    dot: impl Fn(int32x4_t, int8x16_t, int8x16_t) -> int32x4_t,
+) {
+    let (nb, np) = (k / QK, pairs(k));
+    let qs = acts.qs.as_ptr();
+    let scale = acts.scale.as_ptr();
+    for j in js {
+        let row = w.as_ptr().wrapping_add(j * nb);
+        let mut acc = [unsafe { vdupq_n_f32(0.0) }; M];
+        for p in 0..np {
+            // SAFETY: row j has nb blocks (checked shapes) and 2p < nb.
+            let (wq, dw) = unsafe { B::quarters(row, p, nb) };
+            for (r, a) in acc.iter_mut().enumerate() {
+                let o = (r * np + p) * LANES;
+                for (i, (&wv, &d)) in wq.iter().zip(&dw).enumerate() {
+                    // SAFETY: the activation buffers hold m rows of np pairs (checked).
+                    unsafe {
+                        let xv = vld1q_s8(qs.add(o * 4 + 16 * i));
+                        let s = vmulq_n_f32(vld1q_f32(scale.add(o + 4 * i)), d);
+                        let dotv = dot(vdupq_n_s32(0), wv, xv);
+                        *a = vfmaq_f32(*a, vcvtq_f32_s32(dotv), s);
+                    }
+                }
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            // SAFETY: the caller's promise (r < m, j < n).
+            unsafe { *y.add(r * n + j) = vaddvq_f32(*a) + bias.map_or(0.0, |b| b[j]) };
+        }
+    }
+}
