@@ -458,6 +458,116 @@ fn amx_product(
     black_box(&*y);
 }
 
+/// Many-row products with int8 activations (Q8_0/Q4_0 weights), each vector family's
+/// int8 kernel against the int8 twin; the note gives the kernels, the quantization's own
+/// time, the ratio to the f32 packed kernel of the same family (same run), the fastest
+/// on 2 threads, whether the paths table uses it ([`int8::gemm_pays`]) and the distance
+/// to f32 activations.
+fn matmul_int8_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, label: &str) {
+    use m2tok_kernels::matmul::int8;
+    let vals = values(n * k, 5);
+    let x = values(m * k, 6);
+    let st = Store::new(dtype, &vals, k);
+    let w = st.matrix(n, k);
+    let (nq, nd) = int8::gemm_acts_len(m, k);
+    let (mut qs, mut d) = (vec![0i8; nq], vec![0f32; nd]);
+    let tq = ctx.t(|| {
+        int8::quantize_blocks(Isa::detect(), black_box(&x), m, k, &mut qs, &mut d).expect("shapes")
+    });
+    let mut want = vec![0.0; m * n];
+    let scalar = ctx.t_slow(|| int8::scalar_gemm(&w, &qs, &d, m, None, &mut want).expect("shapes"));
+    let mut f32_acts = vec![0.0; m * n];
+    matmul::matmul(
+        m2tok_kernels::Par::Seq,
+        Isa::best(),
+        &w,
+        &x,
+        m,
+        None,
+        &mut f32_acts,
+    )
+    .expect("shapes");
+    let vs_f32 = max_rel_err(&want, &f32_acts);
+    let mut y = vec![0.0; m * n];
+    let mut simd = Vec::new();
+    let mut parts = Vec::new();
+    for &isa in &ctx.isas {
+        int8::gemm(m2tok_kernels::Par::Seq, isa, &w, &qs, &d, m, None, &mut y).expect("shapes");
+        let err = max_rel_err(&y, &want);
+        let t = ctx.t(|| {
+            int8::gemm(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &w,
+                black_box(&qs),
+                &d,
+                m,
+                None,
+                &mut y,
+            )
+            .expect("shapes");
+            black_box(&y);
+        });
+        let tf = ctx.t(|| {
+            matmul::matmul(
+                m2tok_kernels::Par::Seq,
+                isa,
+                &w,
+                black_box(&x),
+                m,
+                None,
+                &mut y,
+            )
+            .expect("shapes");
+            black_box(&y);
+        });
+        parts.push(format!(
+            "{} {:.2}× f32 FMA{}",
+            int8::gemm_kernel(isa).name(),
+            tf.median / t.median,
+            if int8::gemm_pays(isa) {
+                " (used)"
+            } else {
+                " (not used)"
+            }
+        ));
+        simd.push((isa, t, err));
+    }
+    let mut note = format!(
+        "int8 activations: {}; quantize x {}; vs f32 activations {vs_f32:.1e}",
+        parts.join(", "),
+        fmt_time(tq.median)
+    );
+    if let Some(&(best, ..)) = simd.iter().min_by(|a, b| a.1.median.total_cmp(&b.1.median)) {
+        let mut pool = ThreadPool::new(2).expect("threads");
+        let t2 = ctx.t(|| {
+            int8::gemm(
+                (&mut pool).into(),
+                best,
+                &w,
+                black_box(&qs),
+                &d,
+                m,
+                None,
+                &mut y,
+            )
+            .expect("shapes");
+            black_box(&y);
+        });
+        note.push_str(&format!("; 2 threads {}", fmt_time(t2.median)));
+    }
+    row(
+        ctx,
+        &format!("matmul {} × int8", dtype.name()),
+        &format!("{label} {m}×{k}→{n}"),
+        2.0 * (m * n * k) as f64,
+        w.bytes() as f64,
+        scalar,
+        &simd,
+        &note,
+    );
+}
+
 fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, label: &str) {
     let vals = values(n * k, 5);
     let x = values(m * k, 6);
@@ -1116,6 +1226,9 @@ pub fn run(args: &[String]) {
         }
         matmul_prefill(&mut ctx, DType::BF16, 256, 4304, 1152, "SigLIP fc1");
         matmul_prefill(&mut ctx, DType::F32, 2, 2048, 2048, "M²Tok attn");
+        matmul_int8_prefill(&mut ctx, DType::Q8_0, 317, 4864, 896, "Qwen up, prompt");
+        matmul_int8_prefill(&mut ctx, DType::Q4_0, 317, 4864, 896, "Qwen up, prompt");
+        matmul_int8_prefill(&mut ctx, DType::Q8_0, 256, 4304, 1152, "SigLIP fc1");
     }
     if want("conv attention codebook") {
         eprintln!("conv, attention, codebook ...");

@@ -383,3 +383,130 @@ fn every_vector_family_has_a_vector_int8_kernel() {
         assert_eq!(int8::has_vector_kernel(isa), isa.kind() != IsaKind::Scalar);
     }
 }
+
+/// The many-row product of every kernel against its twin: shapes ragged against the
+/// panels (32 or 8 columns), the row tiles (4) and the depth chunks (8 blocks).
+fn run_gemm_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
+    let k = kb * QK;
+    let mut rng = Rng::new(seed);
+    let wv = rng.values(n * k);
+    let x = rng.values(m * k);
+    let b = bias.then(|| rng.values(n));
+    let ws = make(dtype(q4), &wv, n, k);
+    let w = view(&ws, dtype(q4), n, k);
+    let (nq, nd) = int8::gemm_acts_len(m, k);
+    let (mut qs, mut d) = (vec![0i8; nq], vec![0f32; nd]);
+    int8::quantize_blocks(Isa::SCALAR, &x, m, k, &mut qs, &mut d).unwrap();
+    for isa in tokens() {
+        let (mut q2, mut d2) = (vec![0i8; nq], vec![0f32; nd]);
+        int8::quantize_blocks(isa, &x, m, k, &mut q2, &mut d2).unwrap();
+        assert_eq!((&q2, &d2), (&qs, &d), "{}: block quantizer", isa.name());
+    }
+    // The decode quantizer's values and scales, in its Q8_0 (natural-order) layout.
+    for r in 0..m.min(int8::MAX_ROWS) {
+        let mut acts = Acts::new(1, k);
+        int8::scalar::quantize(
+            ActLayout::Q8_0,
+            &x[r * k..(r + 1) * k],
+            1,
+            k,
+            &mut acts.view(),
+        )
+        .unwrap();
+        assert_eq!(&acts.qs[..k], &qs[r * k..(r + 1) * k], "row {r}: values");
+        for blk in 0..kb {
+            assert_eq!(
+                acts.scale[8 * blk],
+                d[r * kb + blk],
+                "row {r} block {blk}: scale"
+            );
+        }
+    }
+    let mut want = vec![0.0; m * n];
+    int8::scalar_gemm(&w, &qs, &d, m, b.as_deref(), &mut want).unwrap();
+    let bound = bounds(&w, &x, m);
+    for isa in tokens() {
+        let name = int8::gemm_kernel(isa).name();
+        let mut got = vec![f32::NAN; m * n];
+        int8::gemm(
+            m2tok_kernels::Par::Seq,
+            isa,
+            &w,
+            &qs,
+            &d,
+            m,
+            b.as_deref(),
+            &mut got,
+        )
+        .unwrap();
+        for i in 0..m * n {
+            assert!(
+                (got[i] - want[i]).abs() <= 1e-5 * bound[i] + 1e-5,
+                "{name} (q4 {q4}, m {m}, n {n}, k {k}): output {i}: {} vs {}",
+                got[i],
+                want[i]
+            );
+        }
+        let mut pool = ThreadPool::new(3).unwrap();
+        let mut got3 = vec![f32::NAN; m * n];
+        int8::gemm(
+            m2tok_kernels::Par::Pool(&mut pool),
+            isa,
+            &w,
+            &qs,
+            &d,
+            m,
+            b.as_deref(),
+            &mut got3,
+        )
+        .unwrap();
+        assert_eq!(
+            got, got3,
+            "{name}: three threads give the one-thread result"
+        );
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(40))]
+    #[test]
+    fn int8_many_row_products_match_the_twin(q4 in any::<bool>(), m in 1usize..14, n in 1usize..75,
+                                             kb in 1usize..20, bias in any::<bool>(), seed in any::<u64>()) {
+        run_gemm_case(q4, m, n, kb, bias, seed);
+    }
+}
+
+#[test]
+fn prefill_sized_int8_products_match() {
+    for (q4, m, n, k) in [(false, 37, 131, 896), (true, 33, 70, 1152)] {
+        run_gemm_case(q4, m, n, k / QK, true, 11);
+    }
+}
+
+/// The many-row kernels on the bytes that would saturate a naive `vpmaddubsw` (as
+/// [`extreme_bytes_do_not_saturate`] for decode): exact integers on every kernel.
+#[test]
+fn many_row_products_do_not_saturate() {
+    use m2tok_kernels::dtype::{BlockQ8_0, f32_to_f16};
+    let (m, n, k) = (5, 40, 96);
+    let q8: Vec<BlockQ8_0> = (0..n * k / QK)
+        .map(|b| BlockQ8_0 {
+            d: f32_to_f16(1.0),
+            qs: std::array::from_fn(|i| if (i + b) % 3 == 0 { 127 } else { -128 }),
+        })
+        .collect();
+    let w = Matrix::new(m2tok_kernels::WeightData::Q8_0(&q8), n, k).unwrap();
+    let x: Vec<f32> = (0..m * k)
+        .map(|i| if i % 5 == 0 { 1.0 } else { -1.0 })
+        .collect();
+    let (nq, nd) = int8::gemm_acts_len(m, k);
+    let (mut qs, mut d) = (vec![0i8; nq], vec![0f32; nd]);
+    int8::quantize_blocks(Isa::SCALAR, &x, m, k, &mut qs, &mut d).unwrap();
+    let mut want = vec![0.0; m * n];
+    int8::scalar_gemm(&w, &qs, &d, m, None, &mut want).unwrap();
+    for isa in tokens() {
+        let mut got = vec![f32::NAN; m * n];
+        int8::gemm(m2tok_kernels::Par::Seq, isa, &w, &qs, &d, m, None, &mut got).unwrap();
+        assert_eq!(got, want, "{}", int8::gemm_kernel(isa).name());
+    }
+}

@@ -56,7 +56,16 @@ fn every_weight_type_combination_runs() {
     // host gave q8 98 %, q4 65 % on other observations. Floors below those with room
     // for AMX's bf16 rounding of the reference itself; a wiring bug (a wrong scale,
     // swapped tensors) falls towards chance, 1/16 for 16 codes per head.
-    let floors = [("bf16", 0.95), ("f16", 0.95), ("q8", 0.90), ("q4", 0.55)];
+    // "q8 all" stores the vision tower and projectors as Q8_0 too, so that with int8
+    // activations for many rows (forced where the default leaves them off) vision and
+    // prefill run on the int8 kernels as well.
+    let floors = [
+        ("bf16", 0.95),
+        ("f16", 0.95),
+        ("q8", 0.90),
+        ("q8 all", 0.90),
+        ("q4", 0.55),
+    ];
     for (name, types) in [
         ("f32", vec![]),
         ("bf16", vec!["all=bf16", "m2tok=f32"]),
@@ -65,6 +74,7 @@ fn every_weight_type_combination_runs() {
             "q8",
             vec!["vision=bf16", "projector=bf16", "lm=q8_0", "embed=q8_0"],
         ),
+        ("q8 all", vec!["all=q8_0", "m2tok=f32"]),
         (
             "q4",
             vec!["vision=bf16", "projector=bf16", "lm=q4_0", "embed=q4_0"],
@@ -72,9 +82,10 @@ fn every_weight_type_combination_runs() {
     ] {
         let path = tiny_vla(&d, name, &types);
         let file = ModelFile::open(&path).unwrap();
-        for int8 in [false, true] {
+        for (int8, many_rows) in [(false, None), (true, None), (true, Some(true))] {
             let opts = PolicyOptions {
                 int8_activations: int8,
+                int8_many_rows: many_rows,
                 ..options(true)
             };
             let mut p = Policy::load(&file, opts).unwrap();
@@ -82,6 +93,12 @@ fn every_weight_type_combination_runs() {
                 p.uses_int8(),
                 int8 && m2tok_kernels::matmul::int8::has_vector_kernel(m2tok_kernels::Isa::detect()),
                 "{name}: int8 activations in use"
+            );
+            let isa = m2tok_kernels::Isa::detect();
+            assert_eq!(
+                p.uses_int8_many_rows(),
+                p.uses_int8() && many_rows.unwrap_or(m2tok_kernels::matmul::int8::gemm_pays(isa)),
+                "{name}: int8 activations for many rows"
             );
             assert_eq!(
                 p.uses_amx(),
@@ -96,7 +113,7 @@ fn every_weight_type_combination_runs() {
                 let agree = same as f64 / ids.len() as f64;
                 let floor = floors.iter().find(|f| f.0 == name).unwrap().1;
                 eprintln!(
-                    "{name} (int8 {int8}): token agreement with F32 {:.1} %",
+                    "{name} (int8 {int8}, many rows {many_rows:?}): token agreement with F32 {:.1} %",
                     agree * 100.0
                 );
                 assert!(
@@ -186,6 +203,7 @@ fn amx_weights_packed_at_load_change_no_output() {
     let d = temp_dir("policy-packed");
     for (name, types) in [
         ("bf16", vec!["all=bf16", "m2tok=f32"]),
+        ("q8 all", vec!["all=q8_0", "m2tok=f32"]),
         (
             "q4",
             vec!["vision=bf16", "projector=bf16", "lm=q4_0", "embed=q4_0"],

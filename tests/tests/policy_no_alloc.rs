@@ -17,17 +17,25 @@ fn policy_steps_do_not_allocate() {
     for (name, types) in [
         ("f32", vec![]),
         ("q8", vec!["vision=bf16", "lm=q8_0", "embed=q8_0"]),
+        ("q8 all", vec!["all=q8_0", "m2tok=f32"]),
     ] {
         let path = tiny_vla(&d, name, &types);
         let file = ModelFile::open(&path).unwrap();
-        // int8 activations only matter for the quantized file (on every vector instruction set).
-        for (amx, int8) in [(false, false), (true, false), (false, true)] {
+        // int8 activations only matter for the quantized files (on every vector
+        // instruction set); the last case forces them for many-row products too.
+        for (amx, int8, many_rows) in [
+            (false, false, None),
+            (true, false, None),
+            (false, true, None),
+            (false, true, Some(true)),
+        ] {
             let opts = PolicyOptions {
                 frame_width: FRAME.0,
                 frame_height: FRAME.1,
                 threads: 2,
                 amx,
                 int8_activations: int8,
+                int8_many_rows: many_rows,
                 ..PolicyOptions::default()
             };
             let mut p = Policy::load(&file, opts).unwrap();
@@ -43,6 +51,9 @@ fn policy_steps_do_not_allocate() {
                     p.uses_int8(),
                     m2tok_kernels::matmul::int8::has_vector_kernel(m2tok_kernels::Isa::detect())
                 );
+                if many_rows == Some(true) {
+                    assert_eq!(p.uses_int8_many_rows(), p.uses_int8());
+                }
             }
             let obs: Vec<_> = (0..4)
                 .map(|i| observation(10 + i, 3 + 5 * i as usize))
@@ -82,7 +93,7 @@ fn policy_steps_do_not_allocate() {
             assert_eq!(
                 after - before,
                 0,
-                "{name} (AMX {amx}, int8 {int8}): allocations in 40 steps"
+                "{name} (AMX {amx}, int8 {int8}, many rows {many_rows:?}): allocations in 40 steps"
             );
         }
     }

@@ -72,12 +72,18 @@ impl Compute {
 
     /// Switches the int8-activation path on for decode-sized products (at most
     /// [`m2tok_kernels::matmul::int8::MAX_ROWS`] rows) of Q8_0/Q4_0 weights, if `isa`
-    /// has a vector path for it; returns whether it is on.
-    pub fn enable_int8(&mut self, needs: &ComputeNeeds) -> bool {
-        if !m2tok_kernels::matmul::int8::has_vector_kernel(self.isa) {
+    /// has a vector kernel for it, and for many-row products too where `many_rows` says
+    /// so (`None`: where the int8 kernel beats the f32 one,
+    /// [`m2tok_kernels::matmul::int8::gemm_pays`]). Returns whether decode products are
+    /// on int8.
+    pub fn enable_int8(&mut self, needs: &ComputeNeeds, many_rows: Option<bool>) -> bool {
+        use m2tok_kernels::matmul::int8;
+        if !int8::has_vector_kernel(self.isa) {
             return false;
         }
-        self.int8 = Some(Int8Scratch::new(needs.depth));
+        let gemm = many_rows.unwrap_or_else(|| int8::gemm_pays(self.isa));
+        let gemm_rows = if gemm { needs.rows } else { 0 };
+        self.int8 = Some(Int8Scratch::new(needs.depth, gemm_rows));
         true
     }
 
@@ -104,6 +110,11 @@ impl Compute {
     /// Whether decode-sized quantized products run on int8 activations.
     pub fn int8_on(&self) -> bool {
         self.int8.is_some()
+    }
+
+    /// Whether many-row quantized products (prefill, vision) run on int8 activations.
+    pub fn int8_many_rows_on(&self) -> bool {
+        self.int8.as_ref().is_some_and(|s| s.gemm_rows > 0)
     }
 
     /// AMX scratch (u16) each thread of [`Compute::attention`] needs for its products.

@@ -5,6 +5,7 @@
 //! | product, `m` rows | `m ≥ AMX_MIN_ROWS`, AMX on, weights packed at load | [`ProductPath::AmxPacked`] |
 //! | | `m ≥ AMX_MIN_ROWS`, AMX on | [`ProductPath::AmxBf16`] (weights expanded per call) |
 //! | | `m ≤ int8::MAX_ROWS`, int8 on, Q8_0/Q4_0 weights | [`ProductPath::Int8`] |
+//! | | int8 on for many rows (by default where `int8::gemm_pays`: VNNI, AVX-VNNI, `sdot`), Q8_0/Q4_0 weights | [`ProductPath::Int8Rows`] |
 //! | | otherwise | [`ProductPath::F32`] (streaming for ≤ 4 rows, packed-panel above) |
 //! | attention, `n_q` queries | `n_q ≥ GEMM_ATTENTION_MIN_QUERIES` | [`AttentionPath::Gemm`] (KV heads split over threads; its products through AMX when on) |
 //! | | otherwise | [`AttentionPath::PerQuery`] (KV heads split over threads) |
@@ -33,6 +34,8 @@ pub enum ProductPath {
     AmxBf16,
     /// Activations quantized to int8 per 32-value block, integer dot products.
     Int8(ActLayout),
+    /// The same for many rows: a register-tiled int8 kernel on weight panels.
+    Int8Rows,
     /// f32 activations, f32 accumulation, weights of any type widened on the fly.
     F32,
 }
@@ -46,6 +49,8 @@ pub struct Available {
     pub amx_packed_fits: bool,
     /// int8 is on and its scratch holds rows of this depth.
     pub int8_fits: bool,
+    /// int8 is on for many rows and its scratch holds this many rows of this depth.
+    pub int8_rows_fit: bool,
 }
 
 /// The product path for `m` rows times `w` (`packed`: `w` was laid out as AMX tiles).
@@ -61,6 +66,9 @@ pub fn product_path(m: usize, w: &Matrix<'_>, packed: bool, a: Available) -> Pro
         && let Some(layout) = ActLayout::for_weights(w)
     {
         return ProductPath::Int8(layout);
+    }
+    if m > int8::MAX_ROWS && a.int8_rows_fit && ActLayout::for_weights(w).is_some() {
+        return ProductPath::Int8Rows;
     }
     ProductPath::F32
 }
@@ -98,11 +106,13 @@ mod tests {
             amx_fits: true,
             amx_packed_fits: true,
             int8_fits: true,
+            int8_rows_fit: false,
         };
         let none = Available {
             amx_fits: false,
             amx_packed_fits: false,
             int8_fits: false,
+            int8_rows_fit: false,
         };
         assert_eq!(product_path(32, &q8, true, all), ProductPath::AmxPacked);
         assert_eq!(product_path(32, &q8, false, all), ProductPath::AmxBf16);
@@ -120,6 +130,25 @@ mod tests {
             ProductPath::Int8(ActLayout::Q8_0)
         );
         assert_eq!(product_path(5, &q8, true, all), ProductPath::F32);
+        let rows = Available {
+            int8_rows_fit: true,
+            ..all
+        };
+        assert_eq!(product_path(5, &q8, false, rows), ProductPath::Int8Rows);
+        assert_eq!(product_path(64, &q8, true, rows), ProductPath::AmxPacked);
+        let rows_no_amx = Available {
+            amx_fits: false,
+            amx_packed_fits: false,
+            ..rows
+        };
+        assert_eq!(
+            product_path(64, &q8, true, rows_no_amx),
+            ProductPath::Int8Rows
+        );
+        assert_eq!(
+            product_path(64, &f32m, false, rows_no_amx),
+            ProductPath::F32
+        );
         assert_eq!(product_path(1, &f32m, false, all), ProductPath::F32);
         assert_eq!(product_path(1, &q8, false, none), ProductPath::F32);
         assert_eq!(product_path(64, &q8, true, none), ProductPath::F32);

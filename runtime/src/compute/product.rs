@@ -7,23 +7,33 @@ use m2tok_kernels::matmul::amx::{self, PackedWeights};
 use m2tok_kernels::matmul::int8::{self, QuantizedActs};
 use m2tok_kernels::{KernelError, Matrix, matmul};
 
-/// Buffers for up to [`int8::MAX_ROWS`] quantized activation rows, sized at load.
+/// Buffers for up to [`int8::MAX_ROWS`] quantized activation rows (decode layout) and,
+/// when the many-row path is on, `gemm_rows` rows in the block layout, sized at load.
 pub struct Int8Scratch {
     qs: Vec<i8>,
     corr: Vec<i32>,
     scale: Vec<f32>,
     depth: usize,
+    gemm_qs: Vec<i8>,
+    gemm_d: Vec<f32>,
+    /// Rows the many-row buffers hold (0: the many-row path is off).
+    pub(super) gemm_rows: usize,
 }
 
 impl Int8Scratch {
-    /// Room for rows of up to `depth` values.
-    pub fn new(depth: usize) -> Self {
+    /// Room for rows of up to `depth` values: decode-sized products, and many-row ones
+    /// of up to `gemm_rows` rows.
+    pub fn new(depth: usize, gemm_rows: usize) -> Self {
         let (nq, nl) = int8::acts_len(int8::MAX_ROWS, depth);
+        let (gq, gd) = int8::gemm_acts_len(gemm_rows, depth);
         Int8Scratch {
             qs: vec![0; nq],
             corr: vec![0; nl],
             scale: vec![0.0; nl],
             depth,
+            gemm_qs: vec![0; gq],
+            gemm_d: vec![0.0; gd],
+            gemm_rows,
         }
     }
 }
@@ -37,6 +47,10 @@ impl Compute {
             amx_fits: amx_len > 0 && amx_len >= amx::scratch_len(m, k, self.threads()),
             amx_packed_fits: amx_len > 0 && amx_len >= amx::packed_scratch_len(m, k),
             int8_fits: self.int8.as_ref().is_some_and(|s| k <= s.depth),
+            int8_rows_fit: self
+                .int8
+                .as_ref()
+                .is_some_and(|s| k <= s.depth && m <= s.gemm_rows),
         };
         paths::product_path(m, w, packed, a)
     }
@@ -91,6 +105,12 @@ impl Compute {
                 };
                 int8::quantize(isa, layout, x, m, k, &mut acts)?;
                 int8::matmul(par, isa, w, &acts, m, b, y)?
+            }
+            (ProductPath::Int8Rows, _, _, Some(s)) => {
+                let (nq, nd) = int8::gemm_acts_len(m, k);
+                let (qs, d) = (&mut s.gemm_qs[..nq], &mut s.gemm_d[..nd]);
+                int8::quantize_blocks(isa, x, m, k, qs, d)?;
+                int8::gemm(par, isa, w, qs, d, m, b, y)?
             }
             _ => matmul::matmul(par, isa, w, x, m, b, y)?,
         }

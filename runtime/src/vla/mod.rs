@@ -180,7 +180,7 @@ impl<'a> Policy<'a> {
         };
         let amx_on = opts.amx && compute.enable_amx(&needs);
         if opts.int8_activations {
-            compute.enable_int8(&needs);
+            compute.enable_int8(&needs, opts.int8_many_rows);
         }
         let packed_bytes = if amx_on && opts.pack_amx_weights {
             pack_for_amx(&mut compute, &mut vision)?
@@ -259,6 +259,11 @@ impl<'a> Policy<'a> {
     /// Whether decode-sized quantized products run on int8 activations.
     pub fn uses_int8(&self) -> bool {
         self.compute.int8_on()
+    }
+
+    /// Whether many-row quantized products (prefill, vision) run on int8 activations.
+    pub fn uses_int8_many_rows(&self) -> bool {
+        self.compute.int8_many_rows_on()
     }
 
     /// Checks an observation without running the model: joint count, finite joints within

@@ -27,6 +27,12 @@ pub struct PolicyOptions {
     /// path by the activations' 8-bit rounding, at the same token agreement with the
     /// reference (reported by `tools/vla/compare_rust.py`).
     pub int8_activations: bool,
+    /// With `int8_activations`, also quantize the activations of many-row products
+    /// (prefill, vision, projector) with Q8_0/Q4_0 weights: `None` (default) where the
+    /// int8 kernel beats the f32 one (AVX-512 VNNI, AVX-VNNI, NEON `sdot`:
+    /// `m2tok_kernels::matmul::int8::gemm_pays`), `Some(on)` to force it either way.
+    /// AMX, where on, still takes products of 32+ rows.
+    pub int8_many_rows: Option<bool>,
     /// With AMX on, lay the vision, image-projector and LM product weights out once at
     /// load as AMX tiles (bfloat16, ~2 bytes per weight: ~1.5 GB at full size), so
     /// prefill-sized products stop expanding them on every call. Same outputs bit for
@@ -57,6 +63,7 @@ impl Default for PolicyOptions {
             threads: 2,
             amx: false,
             int8_activations: true,
+            int8_many_rows: None,
             pack_amx_weights: true,
             flush_denormals: true,
             reuse_text_prefix: true,

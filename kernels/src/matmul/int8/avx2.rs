@@ -345,3 +345,127 @@ unsafe fn rows_m<const M: usize, D: HalfDot>(
         }
     }
 }
+
+/// The many-row kernel's tile (`gemm.rs`): 4 rows × 8 columns, per quad one broadcast of
+/// each row's 4 bytes against the column vector.
+struct Tile<const VNNI: bool>;
+
+impl<const VNNI: bool> gemm::GemmTile for Tile<VNNI> {
+    const NC: usize = 8;
+    const MR: usize = 4;
+    #[inline(always)]
+    unsafe fn tile(
+        panel: &gemm::Panel,
+        nblk: usize,
+        x: *const i8,
+        kx: usize,
+        d: *const f32,
+        nd: usize,
+        rows: usize,
+        out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
+    ) {
+        unsafe {
+            match rows {
+                1 => tile_r::<1, VNNI>(panel, nblk, x, kx, d, nd, out),
+                2 => tile_r::<2, VNNI>(panel, nblk, x, kx, d, nd, out),
+                3 => tile_r::<3, VNNI>(panel, nblk, x, kx, d, nd, out),
+                _ => tile_r::<4, VNNI>(panel, nblk, x, kx, d, nd, out),
+            }
+        }
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_r<const R: usize, const VNNI: bool>(
+    panel: &gemm::Panel,
+    nblk: usize,
+    x: *const i8,
+    kx: usize,
+    d: *const f32,
+    nd: usize,
+    out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
+) {
+    const NC: usize = 8;
+    unsafe {
+        let flip = _mm256_set1_epi8(-128);
+        let mut facc = [_mm256_setzero_ps(); R];
+        for b in 0..nblk {
+            let mut iacc = [_mm256_setzero_si256(); R];
+            let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
+            for q in 0..QK / 4 {
+                let w = _mm256_load_si256(qb.add(q * NC * 4) as *const __m256i);
+                let a = _mm256_abs_epi8(w);
+                for (r, acc) in iacc.iter_mut().enumerate() {
+                    let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
+                    let xv = _mm256_set1_epi32(quad);
+                    *acc = if VNNI {
+                        _mm256_dpbusd_avx_epi32(*acc, _mm256_xor_si256(xv, flip), w)
+                    } else {
+                        _mm256_add_epi32(*acc, maddubs4(a, _mm256_sign_epi8(xv, w)))
+                    };
+                }
+            }
+            let dw = _mm256_load_ps(panel.dw.as_ptr().add(b * NC));
+            let sw = _mm256_load_si256(panel.sw.as_ptr().add(b * NC) as *const __m256i);
+            for (r, (f, &i)) in facc.iter_mut().zip(&iacc).enumerate() {
+                let dx = _mm256_set1_ps(*d.add(r * nd + b));
+                let v = if VNNI { _mm256_sub_epi32(i, sw) } else { i };
+                *f = _mm256_fmadd_ps(_mm256_cvtepi32_ps(v), _mm256_mul_ps(dw, dx), *f);
+            }
+        }
+        for (r, f) in facc.iter().enumerate() {
+            _mm256_storeu_ps(out.as_mut_ptr().add(r * NC), *f);
+        }
+    }
+}
+
+/// Columns `cols` of [`gemm::gemm`] with AVX-VNNI.
+///
+/// # Safety
+/// As `gemm::drive`, and the CPU has AVX2 and AVX-VNNI.
+#[target_feature(enable = "avx2,fma,f16c,avxvnni")]
+pub(super) unsafe fn gemm_vnni(
+    w: &Matrix<'_>,
+    cols: std::ops::Range<usize>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    unsafe { gemm::drive::<Tile<true>>(w, cols, qs, d, m, bias, y) }
+}
+
+/// Columns `cols` of [`gemm::gemm`] with AVX2 only.
+///
+/// # Safety
+/// As `gemm::drive`, and the CPU has AVX2.
+#[target_feature(enable = "avx2,fma,f16c")]
+pub(super) unsafe fn gemm_avx2(
+    w: &Matrix<'_>,
+    cols: std::ops::Range<usize>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    unsafe { gemm::drive::<Tile<false>>(w, cols, qs, d, m, bias, y) }
+}
+
+/// [`gemm::quantize_blocks`] on AVX2: `x.len() / 32` blocks into `qs` and `d`.
+///
+/// # Safety
+/// The CPU has AVX2; `qs` holds `x.len()` bytes and `d` `x.len() / 32` floats.
+#[target_feature(enable = "avx2,fma,f16c")]
+pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
+    for (b, db) in d.iter_mut().enumerate().take(x.len() / QK) {
+        // SAFETY: block b lies inside x and qs (the caller's lengths).
+        unsafe {
+            let (v, s) = block(x.as_ptr().add(b * QK));
+            _mm256_storeu_si256(qs.as_mut_ptr().add(b * QK) as *mut __m256i, v);
+            *db = s;
+        }
+    }
+}

@@ -326,3 +326,144 @@ unsafe fn rows_m<const M: usize, D: PairDot>(
         }
     }
 }
+
+/// The many-row kernel's tile (`gemm.rs`): 4 rows × 32 columns (two vectors), per quad
+/// one broadcast of each row's 4 bytes against both column vectors.
+struct Tile<const VNNI: bool>;
+
+impl<const VNNI: bool> gemm::GemmTile for Tile<VNNI> {
+    const NC: usize = 32;
+    const MR: usize = 4;
+    #[inline(always)]
+    unsafe fn tile(
+        panel: &gemm::Panel,
+        nblk: usize,
+        x: *const i8,
+        kx: usize,
+        d: *const f32,
+        nd: usize,
+        rows: usize,
+        out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
+    ) {
+        unsafe {
+            match rows {
+                1 => tile_r::<1, VNNI>(panel, nblk, x, kx, d, nd, out),
+                2 => tile_r::<2, VNNI>(panel, nblk, x, kx, d, nd, out),
+                3 => tile_r::<3, VNNI>(panel, nblk, x, kx, d, nd, out),
+                _ => tile_r::<4, VNNI>(panel, nblk, x, kx, d, nd, out),
+            }
+        }
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_r<const R: usize, const VNNI: bool>(
+    panel: &gemm::Panel,
+    nblk: usize,
+    x: *const i8,
+    kx: usize,
+    d: *const f32,
+    nd: usize,
+    out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
+) {
+    const NC: usize = 32;
+    unsafe {
+        let flip = _mm512_set1_epi8(-128);
+        let zero = _mm512_setzero_si512();
+        let mut facc = [[_mm512_setzero_ps(); 2]; R];
+        for b in 0..nblk {
+            let mut iacc = [[zero; 2]; R];
+            let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
+            for q in 0..QK / 4 {
+                let w0 = _mm512_load_si512(qb.add(q * NC * 4) as *const __m512i);
+                let w1 = _mm512_load_si512(qb.add(q * NC * 4 + 64) as *const __m512i);
+                let (a0, a1) = (_mm512_abs_epi8(w0), _mm512_abs_epi8(w1));
+                let (n0, n1) = (_mm512_movepi8_mask(w0), _mm512_movepi8_mask(w1));
+                for (r, acc) in iacc.iter_mut().enumerate() {
+                    let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
+                    let xv = _mm512_set1_epi32(quad);
+                    if VNNI {
+                        let xu = _mm512_xor_si512(xv, flip);
+                        acc[0] = _mm512_dpbusd_epi32(acc[0], xu, w0);
+                        acc[1] = _mm512_dpbusd_epi32(acc[1], xu, w1);
+                    } else {
+                        let s0 = _mm512_mask_sub_epi8(xv, n0, zero, xv);
+                        let s1 = _mm512_mask_sub_epi8(xv, n1, zero, xv);
+                        acc[0] = _mm512_add_epi32(acc[0], maddubs4(a0, s0));
+                        acc[1] = _mm512_add_epi32(acc[1], maddubs4(a1, s1));
+                    }
+                }
+            }
+            let dw = [0, 16].map(|c| _mm512_load_ps(panel.dw.as_ptr().add(b * NC + c)));
+            let sw = [0, 16]
+                .map(|c| _mm512_load_si512(panel.sw.as_ptr().add(b * NC + c) as *const __m512i));
+            for (r, (f, i)) in facc.iter_mut().zip(&iacc).enumerate() {
+                let dx = _mm512_set1_ps(*d.add(r * nd + b));
+                for c in 0..2 {
+                    let v = if VNNI {
+                        _mm512_sub_epi32(i[c], sw[c])
+                    } else {
+                        i[c]
+                    };
+                    f[c] = _mm512_fmadd_ps(_mm512_cvtepi32_ps(v), _mm512_mul_ps(dw[c], dx), f[c]);
+                }
+            }
+        }
+        for (r, f) in facc.iter().enumerate() {
+            _mm512_storeu_ps(out.as_mut_ptr().add(r * NC), f[0]);
+            _mm512_storeu_ps(out.as_mut_ptr().add(r * NC + 16), f[1]);
+        }
+    }
+}
+
+/// Columns `cols` of [`gemm::gemm`] with VNNI.
+///
+/// # Safety
+/// As `gemm::drive`, and the CPU has AVX-512 VNNI.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+pub(super) unsafe fn gemm_vnni(
+    w: &Matrix<'_>,
+    cols: std::ops::Range<usize>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    unsafe { gemm::drive::<Tile<true>>(w, cols, qs, d, m, bias, y) }
+}
+
+/// Columns `cols` of [`gemm::gemm`] with AVX-512 BW.
+///
+/// # Safety
+/// As `gemm::drive`, and the CPU has AVX-512 F/BW/VL.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+pub(super) unsafe fn gemm_bw(
+    w: &Matrix<'_>,
+    cols: std::ops::Range<usize>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    unsafe { gemm::drive::<Tile<false>>(w, cols, qs, d, m, bias, y) }
+}
+
+/// [`gemm::quantize_blocks`] on AVX-512: `x.len() / 32` blocks into `qs` and `d`.
+///
+/// # Safety
+/// The CPU has AVX-512 F/BW/VL; `qs` holds `x.len()` bytes and `d` `x.len() / 32` floats.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
+    for (b, db) in d.iter_mut().enumerate().take(x.len() / QK) {
+        // SAFETY: block b lies inside x and qs (the caller's lengths).
+        unsafe {
+            let (lo, hi, s) = block(x.as_ptr().add(b * QK));
+            _mm_storeu_si128(qs.as_mut_ptr().add(b * QK) as *mut __m128i, lo);
+            _mm_storeu_si128(qs.as_mut_ptr().add(b * QK + 16) as *mut __m128i, hi);
+            *db = s;
+        }
+    }
+}

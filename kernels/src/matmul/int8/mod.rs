@@ -37,9 +37,14 @@
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+mod gemm;
 #[cfg(target_arch = "aarch64")]
 mod neon;
 pub mod scalar;
+
+pub use gemm::{
+    KC_BLOCKS, gemm, gemm_acts_len, gemm_kernel, gemm_pays, quantize_blocks, scalar_gemm,
+};
 
 use crate::cpu::{Cap, Isa, IsaKind};
 use crate::dtype::{BlockQ4_0, BlockQ8_0, QK, f16_to_f32};

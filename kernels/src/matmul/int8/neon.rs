@@ -268,3 +268,144 @@ unsafe fn rows_m<const M: usize, B: PairLoad>(
         }
     }
 }
+
+/// `sdot` by element: lane `L`'s 4 bytes of `x` against each 4-byte column of `w`.
+///
+/// # Safety
+/// As [`dot4_sdot`].
+#[inline(always)]
+unsafe fn sdot_lane<const L: u32>(mut acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
+    unsafe {
+        std::arch::asm!(
+            "sdot {acc:v}.4s, {w:v}.16b, {x:v}.4b[{l}]",
+            acc = inout(vreg) acc,
+            w = in(vreg) w,
+            x = in(vreg) x,
+            l = const L,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+    }
+    acc
+}
+
+/// The many-row kernel's tile (`gemm.rs`): 4 rows × 8 columns (two vectors of 4), one
+/// 16-byte load per row for 4 quads, each quad by element against both column vectors.
+struct Tile;
+
+impl gemm::GemmTile for Tile {
+    const NC: usize = 8;
+    const MR: usize = 4;
+    #[inline(always)]
+    unsafe fn tile(
+        panel: &gemm::Panel,
+        nblk: usize,
+        x: *const i8,
+        kx: usize,
+        d: *const f32,
+        nd: usize,
+        rows: usize,
+        out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
+    ) {
+        unsafe {
+            match rows {
+                1 => tile_r::<1>(panel, nblk, x, kx, d, nd, out),
+                2 => tile_r::<2>(panel, nblk, x, kx, d, nd, out),
+                3 => tile_r::<3>(panel, nblk, x, kx, d, nd, out),
+                _ => tile_r::<4>(panel, nblk, x, kx, d, nd, out),
+            }
+        }
+    }
+}
+
+#[inline(always)]
+unsafe fn tile_r<const R: usize>(
+    panel: &gemm::Panel,
+    nblk: usize,
+    x: *const i8,
+    kx: usize,
+    d: *const f32,
+    nd: usize,
+    out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
+) {
+    const NC: usize = 8;
+    unsafe {
+        let mut facc = [[vdupq_n_f32(0.0); 2]; R];
+        for b in 0..nblk {
+            let mut iacc = [[vdupq_n_s32(0); 2]; R];
+            let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
+            for g in 0..2 {
+                let xs: [int8x16_t; R] =
+                    std::array::from_fn(|r| vld1q_s8(x.add(r * kx + b * QK + 16 * g)));
+                let quad = |l: usize| {
+                    let p = qb.add((4 * g + l) * NC * 4);
+                    (vld1q_s8(p), vld1q_s8(p.add(16)))
+                };
+                let (w0, w1) = quad(0);
+                for (acc, &xv) in iacc.iter_mut().zip(&xs) {
+                    acc[0] = sdot_lane::<0>(acc[0], w0, xv);
+                    acc[1] = sdot_lane::<0>(acc[1], w1, xv);
+                }
+                let (w0, w1) = quad(1);
+                for (acc, &xv) in iacc.iter_mut().zip(&xs) {
+                    acc[0] = sdot_lane::<1>(acc[0], w0, xv);
+                    acc[1] = sdot_lane::<1>(acc[1], w1, xv);
+                }
+                let (w0, w1) = quad(2);
+                for (acc, &xv) in iacc.iter_mut().zip(&xs) {
+                    acc[0] = sdot_lane::<2>(acc[0], w0, xv);
+                    acc[1] = sdot_lane::<2>(acc[1], w1, xv);
+                }
+                let (w0, w1) = quad(3);
+                for (acc, &xv) in iacc.iter_mut().zip(&xs) {
+                    acc[0] = sdot_lane::<3>(acc[0], w0, xv);
+                    acc[1] = sdot_lane::<3>(acc[1], w1, xv);
+                }
+            }
+            let dw = [0, 4].map(|c| vld1q_f32(panel.dw.as_ptr().add(b * NC + c)));
+            for (r, (f, i)) in facc.iter_mut().zip(&iacc).enumerate() {
+                let dx = *d.add(r * nd + b);
+                for c in 0..2 {
+                    f[c] = vfmaq_f32(f[c], vcvtq_f32_s32(i[c]), vmulq_n_f32(dw[c], dx));
+                }
+            }
+        }
+        for (r, f) in facc.iter().enumerate() {
+            vst1q_f32(out.as_mut_ptr().add(r * NC), f[0]);
+            vst1q_f32(out.as_mut_ptr().add(r * NC + 4), f[1]);
+        }
+    }
+}
+
+/// Columns `cols` of [`gemm::gemm`] with `sdot`.
+///
+/// # Safety
+/// As `gemm::drive`, and the CPU has the dot-product extension.
+#[target_feature(enable = "neon,dotprod")]
+pub(super) unsafe fn gemm_dot(
+    w: &Matrix<'_>,
+    cols: std::ops::Range<usize>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    unsafe { gemm::drive::<Tile>(w, cols, qs, d, m, bias, y) }
+}
+
+/// [`gemm::quantize_blocks`] on NEON: `x.len() / 32` blocks into `qs` and `d`.
+///
+/// # Safety
+/// `qs` holds `x.len()` bytes and `d` `x.len() / 32` floats.
+#[target_feature(enable = "neon")]
+pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
+    for (b, db) in d.iter_mut().enumerate().take(x.len() / QK) {
+        // SAFETY: block b lies inside x and qs (the caller's lengths).
+        unsafe {
+            let (lo, hi, s) = block(x.as_ptr().add(b * QK));
+            vst1q_s8(qs.as_mut_ptr().add(b * QK), lo);
+            vst1q_s8(qs.as_mut_ptr().add(b * QK + 16), hi);
+            *db = s;
+        }
+    }
+}

@@ -97,14 +97,12 @@ pub(super) fn quantize_rows(
         qs.fill(0);
         scale.fill(0.0);
         for (b, blk) in xr.chunks_exact(QK).enumerate() {
-            let amax = blk.iter().fold(0.0f32, |a, v| a.max(v.abs()));
-            let d = amax / 127.0;
-            let id = if d > 0.0 { 1.0 / d } else { 0.0 };
+            let mut q = [0i8; QK];
+            let d = quantize_block(blk, &mut q);
             let (p, half) = (b / 2, b % 2);
-            for (v, &xv) in blk.iter().enumerate() {
-                let q = (xv * id).round_ties_even().clamp(-127.0, 127.0) as i8;
+            for (v, &qv) in q.iter().enumerate() {
                 let pos = p * PAIR + pair_pos(layout, half * QK + v);
-                qs[pos] = q;
+                qs[pos] = qv;
                 scale[pos / 4] = d;
             }
         }
@@ -112,6 +110,18 @@ pub(super) fn quantize_rows(
             *c = -off * q4.iter().map(|&q| q as i32).sum::<i32>();
         }
     }
+}
+
+/// One block's values `round(x / d)` (ties to even) into `q`, and its scale
+/// `d = max|x| / 127` (0 for an all-zero block).
+pub(super) fn quantize_block(x: &[f32], q: &mut [i8]) -> f32 {
+    let amax = x.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+    let d = amax / 127.0;
+    let id = if d > 0.0 { 1.0 / d } else { 0.0 };
+    for (o, &v) in q.iter_mut().zip(x) {
+        *o = (v * id).round_ties_even().clamp(-127.0, 127.0) as i8;
+    }
+    d
 }
 
 /// The whole product on this thread.

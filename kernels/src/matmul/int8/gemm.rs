@@ -1,0 +1,389 @@
+//! Many-row products (prefill, vision, projector) of Q8_0 / Q4_0 weights with int8
+//! activations: the decode scheme (32-value blocks, one f32 scale each, integer dot
+//! products per block) on a register-tiled kernel that reuses each weight load across
+//! several input rows.
+//!
+//! Weights are laid out per panel of [`GemmTile::NC`] output columns and up to
+//! [`KC_BLOCKS`] blocks of depth, once per panel and reused by every row tile (the f32
+//! packed kernel's scheme, so there is no persistent copy of the weights): for block `b`
+//! and quad `q` (values `4q..4q+4`), the 4 bytes of every column side by side, as signed
+//! values (Q4_0 nibbles as `q − 8`), and per column and block the scale and `128 · Σ w`.
+//! A kernel broadcasts 4 activation bytes of one row against a vector of columns:
+//!
+//! | kernel | one quad × a vector of columns |
+//! |---|---|
+//! | AVX-512 VNNI, AVX-VNNI | `vpdpbusd` on `x + 128` (unsigned), minus `128 · Σ w` per block |
+//! | AVX-512 BW, AVX2 | `vpmaddubsw(|w|, x · sign w)` + `vpmaddwd` (no saturation: `2 · 128 · 127`) |
+//! | NEON dot product | `sdot` by element (signed × signed) |
+//!
+//! The integers are the twin's ([`scalar_gemm`]); each block's sum is scaled by
+//! `d_w · d_x` in f32 in block order. The activations are quantized per row as the decode
+//! path's are ([`quantize_blocks`]: `round(x / d)`, `d = max|x| / 127`, ties to even).
+
+use super::*;
+
+/// Blocks of depth per panel (256 values): the panel (`NC × 256` bytes plus scales)
+/// stays in L1 while every row tile streams past it.
+pub const KC_BLOCKS: usize = 8;
+/// Quads (4 values) per block.
+const QUADS: usize = QK / 4;
+/// The widest panel any kernel uses, columns.
+pub(super) const MAX_NC: usize = 32;
+/// The most rows a tile has.
+pub(super) const MAX_MR: usize = 6;
+
+/// One panel of weights in the broadcast layout (module doc), cache-line aligned.
+#[repr(C, align(64))]
+pub(super) struct Panel {
+    /// `[block][quad][column][4]`, `NC` columns per quad.
+    pub qs: [i8; KC_BLOCKS * QUADS * MAX_NC * 4],
+    /// `[block][column]` weight scales.
+    pub dw: [f32; KC_BLOCKS * MAX_NC],
+    /// `[block][column]` `128 · Σ w` over the block.
+    pub sw: [i32; KC_BLOCKS * MAX_NC],
+}
+
+/// What a micro-kernel computes: for `rows` (≤ `MR`) activation rows and the panel's
+/// `NC` columns, over `nblk` blocks, `out[r · NC + c] = Σ_b dw · dx · Σ w · x`.
+pub(super) trait GemmTile {
+    /// Columns of a panel.
+    const NC: usize;
+    /// Rows of a tile.
+    const MR: usize;
+    /// # Safety
+    /// `x` points to `rows` rows of `nblk · 32` bytes with stride `kx`, `d` to their
+    /// `nblk` scales with stride `nd`; `out` has `MR · NC` floats; the CPU has the
+    /// kernel's features.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile(
+        panel: &Panel,
+        nblk: usize,
+        x: *const i8,
+        kx: usize,
+        d: *const f32,
+        nd: usize,
+        rows: usize,
+        out: &mut [f32; MAX_MR * MAX_NC],
+    );
+}
+
+/// Which kernel runs [`gemm`] under `isa`, if any: one whose integer dot product beats
+/// the f32 packed kernel per instruction (VNNI, AVX-VNNI, `sdot`), or the `vpmaddubsw`
+/// kernels, which run (and are tested) everywhere AVX2 does but are chosen by
+/// [`gemm_pays`] only where they win.
+pub fn gemm_kernel(isa: Isa) -> Int8Kernel {
+    match Int8Kernel::for_isa(isa) {
+        Int8Kernel::Neon => Int8Kernel::Scalar,
+        k => k,
+    }
+}
+
+/// Whether the int8 many-row product is expected to beat the f32 packed kernel under
+/// `isa`: where one instruction does a 4-value dot product per lane (VNNI, AVX-VNNI,
+/// `sdot`: 4× the multiply-adds of an f32 FMA). The `vpmaddubsw` forms need four
+/// instructions for the same work and measured no faster than f32 FMAs on an AVX-512
+/// server core (README, "int8 products"), so they stay off by default.
+pub fn gemm_pays(isa: Isa) -> bool {
+    matches!(
+        gemm_kernel(isa),
+        Int8Kernel::Avx512Vnni | Int8Kernel::AvxVnni | Int8Kernel::NeonDot
+    )
+}
+
+/// Activation buffers for [`gemm`]: `(qs bytes, scales)` for `m` rows of `k` values.
+pub fn gemm_acts_len(m: usize, k: usize) -> (usize, usize) {
+    (m * k, m * (k / QK))
+}
+
+/// Quantizes `m × k` activations per 32-value block into `qs` (row-major, natural order)
+/// and `d` (one scale per row and block), as [`quantize`] does per value.
+pub fn quantize_blocks(
+    isa: Isa,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    qs: &mut [i8],
+    d: &mut [f32],
+) -> Result<(), KernelError> {
+    const K: &str = "int8::quantize_blocks";
+    check(
+        K,
+        k.is_multiple_of(QK) && k > 0,
+        "k must be a positive multiple of 32",
+    )?;
+    check_len(K, "x", x.len(), m * k)?;
+    let (nq, nd) = gemm_acts_len(m, k);
+    check_len(K, "qs", qs.len(), nq)?;
+    check_len(K, "d", d.len(), nd)?;
+    // SAFETY (each arm): the instruction set is proven by `isa`; the lengths were checked.
+    match Int8Kernel::for_isa(isa) {
+        #[cfg(target_arch = "x86_64")]
+        Int8Kernel::Avx512Vnni | Int8Kernel::Avx512Bw => unsafe {
+            super::avx512::quantize_blocks(x, qs, d)
+        },
+        #[cfg(target_arch = "x86_64")]
+        Int8Kernel::AvxVnni | Int8Kernel::Avx2 => unsafe { super::avx2::quantize_blocks(x, qs, d) },
+        #[cfg(target_arch = "aarch64")]
+        Int8Kernel::NeonDot | Int8Kernel::Neon => unsafe { super::neon::quantize_blocks(x, qs, d) },
+        _ => {
+            for ((xb, qb), db) in x.chunks_exact(QK).zip(qs.chunks_exact_mut(QK)).zip(d) {
+                *db = scalar::quantize_block(xb, qb);
+            }
+        }
+    }
+    Ok(())
+}
+
+fn check_gemm(
+    w: &Matrix<'_>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &[f32],
+) -> Result<(), KernelError> {
+    const K: &str = "int8::gemm";
+    check(
+        K,
+        ActLayout::for_weights(w).is_some(),
+        "weights must be Q8_0 or Q4_0",
+    )?;
+    check(K, m > 0, "m must be positive")?;
+    let (nq, nd) = gemm_acts_len(m, w.cols());
+    check_len(K, "qs", qs.len(), nq)?;
+    check_len(K, "d", d.len(), nd)?;
+    check_len(K, "y", y.len(), m * w.rows())?;
+    if let Some(b) = bias {
+        check_len(K, "bias", b.len(), w.rows())?;
+    }
+    Ok(())
+}
+
+/// Column `j`'s signed values of block `b` into `out`, and the block's scale.
+fn weight_block(w: &Matrix<'_>, j: usize, b: usize, out: &mut [i8; QK]) -> f32 {
+    let nb = w.cols() / QK;
+    match w.data() {
+        WeightData::Q8_0(d) => {
+            let blk = &d[j * nb + b];
+            *out = blk.qs;
+            f16_to_f32(blk.d)
+        }
+        WeightData::Q4_0(d) => {
+            let blk = &d[j * nb + b];
+            for (v, o) in out.iter_mut().enumerate() {
+                let q = if v < 16 {
+                    blk.qs[v] & 15
+                } else {
+                    blk.qs[v - 16] >> 4
+                };
+                *o = q as i8 - 8;
+            }
+            f16_to_f32(blk.d)
+        }
+        _ => 0.0,
+    }
+}
+
+/// Lays out columns `j0 .. j0 + nc` (missing ones zero) and blocks `b0 .. b0 + nblk` of
+/// `w` as a panel of `nc` columns.
+fn pack(w: &Matrix<'_>, j0: usize, nc: usize, b0: usize, nblk: usize, panel: &mut Panel) {
+    let mut vals = [0i8; QK];
+    for c in 0..nc {
+        let j = j0 + c;
+        for b in 0..nblk {
+            let (d, sum) = if j < w.rows() {
+                let d = weight_block(w, j, b0 + b, &mut vals);
+                (d, vals.iter().map(|&v| v as i32).sum::<i32>())
+            } else {
+                vals = [0; QK];
+                (0.0, 0)
+            };
+            for q in 0..QUADS {
+                let o = ((b * QUADS + q) * nc + c) * 4;
+                panel.qs[o..o + 4].copy_from_slice(&vals[4 * q..4 * q + 4]);
+            }
+            panel.dw[b * nc + c] = d;
+            panel.sw[b * nc + c] = 128 * sum;
+        }
+    }
+}
+
+/// `y = x · wᵀ (+ bias)` for `m` rows quantized by [`quantize_blocks`], on the kernel
+/// [`gemm_kernel`] names (the twin where there is none), panels of output columns split
+/// between the threads of `par`.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm(
+    mut par: Par<'_>,
+    isa: Isa,
+    w: &Matrix<'_>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    check_gemm(w, qs, d, m, bias, y)?;
+    let kernel = gemm_kernel(isa);
+    let nc = match kernel {
+        #[cfg(target_arch = "x86_64")]
+        Int8Kernel::Avx512Vnni | Int8Kernel::Avx512Bw => 32,
+        #[cfg(target_arch = "x86_64")]
+        Int8Kernel::AvxVnni | Int8Kernel::Avx2 => 8,
+        #[cfg(target_arch = "aarch64")]
+        Int8Kernel::NeonDot => 8,
+        _ => 1,
+    };
+    let n = w.rows();
+    let t = par.threads();
+    let out = crate::pool::SendPtr(y.as_mut_ptr());
+    let job = |i: usize| {
+        let cols = crate::pool::split_range(n, t, nc, i);
+        if cols.is_empty() {
+            return;
+        }
+        // SAFETY: each thread writes only columns `cols` of y (m × n, checked), disjoint
+        // from the other threads'; the kernel's features are proven by `isa`.
+        unsafe {
+            match kernel {
+                #[cfg(target_arch = "x86_64")]
+                Int8Kernel::Avx512Vnni => {
+                    super::avx512::gemm_vnni(w, cols, qs, d, m, bias, out.get())
+                }
+                #[cfg(target_arch = "x86_64")]
+                Int8Kernel::Avx512Bw => super::avx512::gemm_bw(w, cols, qs, d, m, bias, out.get()),
+                #[cfg(target_arch = "x86_64")]
+                Int8Kernel::AvxVnni => super::avx2::gemm_vnni(w, cols, qs, d, m, bias, out.get()),
+                #[cfg(target_arch = "x86_64")]
+                Int8Kernel::Avx2 => super::avx2::gemm_avx2(w, cols, qs, d, m, bias, out.get()),
+                #[cfg(target_arch = "aarch64")]
+                Int8Kernel::NeonDot => super::neon::gemm_dot(w, cols, qs, d, m, bias, out.get()),
+                _ => scalar_columns(w, cols, qs, d, m, bias, out.get()),
+            }
+        }
+    };
+    if t == 1 {
+        job(0);
+        return Ok(());
+    }
+    par.run("int8::gemm", &job)
+}
+
+/// The driver every kernel shares: panels of `T::NC` columns of `cols`, depth in
+/// chunks of [`KC_BLOCKS`], row tiles of `T::MR`.
+///
+/// # Safety
+/// As [`gemm`]'s job: `y` is `m × w.rows()`, this thread owns columns `cols`, the
+/// shapes were checked, and the CPU has `T`'s features.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn drive<T: GemmTile>(
+    w: &Matrix<'_>,
+    cols: std::ops::Range<usize>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    let (n, k) = (w.rows(), w.cols());
+    let nb = k / QK;
+    let mut panel = Panel {
+        qs: [0; KC_BLOCKS * QUADS * MAX_NC * 4],
+        dw: [0.0; KC_BLOCKS * MAX_NC],
+        sw: [0; KC_BLOCKS * MAX_NC],
+    };
+    let mut tile = [0.0f32; MAX_MR * MAX_NC];
+    let mut j0 = cols.start;
+    while j0 < cols.end {
+        let nv = (cols.end - j0).min(T::NC);
+        let mut b0 = 0;
+        while b0 < nb {
+            let nblk = (nb - b0).min(KC_BLOCKS);
+            pack(w, j0, T::NC, b0, nblk, &mut panel);
+            let mut i0 = 0;
+            while i0 < m {
+                let rows = (m - i0).min(T::MR);
+                // SAFETY: rows i0 .. i0 + rows exist; blocks b0 .. b0 + nblk lie in them.
+                unsafe {
+                    T::tile(
+                        &panel,
+                        nblk,
+                        qs.as_ptr().add(i0 * k + b0 * QK),
+                        k,
+                        d.as_ptr().add(i0 * nb + b0),
+                        nb,
+                        rows,
+                        &mut tile,
+                    )
+                };
+                for r in 0..rows {
+                    for c in 0..nv {
+                        let j = j0 + c;
+                        // SAFETY: (i0 + r, j) is inside y and in this thread's columns.
+                        let o = unsafe { &mut *y.add((i0 + r) * n + j) };
+                        let v = tile[r * T::NC + c];
+                        *o = if b0 == 0 {
+                            v + bias.map_or(0.0, |b| b[j])
+                        } else {
+                            *o + v
+                        };
+                    }
+                }
+                i0 += rows;
+            }
+            b0 += nblk;
+        }
+        j0 += nv;
+    }
+}
+
+/// The twin on columns `cols`.
+///
+/// # Safety
+/// As [`drive`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn scalar_columns(
+    w: &Matrix<'_>,
+    cols: std::ops::Range<usize>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    let (n, k) = (w.rows(), w.cols());
+    let nb = k / QK;
+    let mut vals = [0i8; QK];
+    for j in cols {
+        for r in 0..m {
+            let mut acc = 0.0f32;
+            for b in 0..nb {
+                let dw = weight_block(w, j, b, &mut vals);
+                let xq = &qs[r * k + b * QK..r * k + (b + 1) * QK];
+                let isum: i32 = vals
+                    .iter()
+                    .zip(xq)
+                    .map(|(&a, &b)| a as i32 * b as i32)
+                    .sum();
+                acc += dw * d[r * nb + b] * isum as f32;
+            }
+            // SAFETY: the caller's promise.
+            unsafe { *y.add(r * n + j) = acc + bias.map_or(0.0, |b| b[j]) };
+        }
+    }
+}
+
+/// The plain twin of [`gemm`] on this thread.
+pub fn scalar_gemm(
+    w: &Matrix<'_>,
+    qs: &[i8],
+    d: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    check_gemm(w, qs, d, m, bias, y)?;
+    // SAFETY: y is m × n (checked) and this thread writes all of it.
+    unsafe { scalar_columns(w, 0..w.rows(), qs, d, m, bias, y.as_mut_ptr()) };
+    Ok(())
+}
