@@ -7,7 +7,9 @@
 //! usage: vla_latency --model NAME=FILE.gguf ... [--torch NAME=FILE.json ...]
 //!        [--steps 5] [--threads 2] [--fast-len 69.2] [--baselines-on NAME] [--out FILE.md] [--title TEXT]
 //!        [--no-amx-row NAME]   (that model also without AMX, and without text-prefix reuse)
-//!        [--int8-row NAME ...] (that model also with int8 decode activations, VNNI)
+//!        [--int8-row NAME ...] (that model also with int8 activations for decode products)
+//!        [--int8-all-row NAME ...] (that model also with int8 activations for every
+//!                                  quantized product, forced where the default is off)
 
 use crate::{amx_ceiling, peak_flops, read_bandwidth};
 use m2tok_kernels::Isa;
@@ -35,8 +37,33 @@ struct Args {
     baselines_on: Option<String>,
     no_amx_row: Option<String>,
     int8_rows: Vec<String>,
+    int8_all_rows: Vec<String>,
     out: Option<PathBuf>,
     title: String,
+}
+
+/// One column of the table: a model file under one set of options.
+struct Run {
+    label: String,
+    path: PathBuf,
+    amx: bool,
+    reuse: bool,
+    int8: bool,
+    many_rows: Option<bool>,
+}
+
+impl Run {
+    /// AMX where usable, text-prefix reuse, f32 activations.
+    fn plain(label: String, path: &std::path::Path) -> Run {
+        Run {
+            label,
+            path: path.to_path_buf(),
+            amx: true,
+            reuse: true,
+            int8: false,
+            many_rows: None,
+        }
+    }
 }
 
 fn parse(args: Vec<String>) -> Result<Args, String> {
@@ -49,6 +76,7 @@ fn parse(args: Vec<String>) -> Result<Args, String> {
         baselines_on: None,
         no_amx_row: None,
         int8_rows: Vec::new(),
+        int8_all_rows: Vec::new(),
         out: None,
         title: "full-size shapes (Qwen2.5-0.5B + SigLIP so400m + released M²Tok, random weights)"
             .into(),
@@ -81,6 +109,7 @@ fn parse(args: Vec<String>) -> Result<Args, String> {
             "--baselines-on" => a.baselines_on = it.next(),
             "--no-amx-row" => a.no_amx_row = it.next(),
             "--int8-row" => a.int8_rows.extend(it.next()),
+            "--int8-all-row" => a.int8_all_rows.extend(it.next()),
             "--out" => a.out = it.next().map(PathBuf::from),
             "--title" => a.title = it.next().ok_or("--title TEXT")?,
             other => return Err(format!("unknown argument {other}")),
@@ -261,30 +290,42 @@ pub fn run(args: Vec<String>) {
     let mut columns: Vec<(String, Samples)> = Vec::new();
     let mut floors = String::new();
     let mut baselines = String::new();
-    // (label, file, AMX, text-prefix reuse, int8 activations)
-    let mut runs: Vec<(String, PathBuf, bool, bool, bool)> = a
+    let mut runs: Vec<Run> = a
         .models
         .iter()
-        .map(|(n, p)| (n.clone(), p.clone(), true, true, false))
+        .map(|(n, p)| Run::plain(n.clone(), p))
         .collect();
     if let Some(n) = &a.no_amx_row
         && let Some((_, p)) = a.models.iter().find(|(m, _)| m == n)
     {
-        runs.push((format!("{n}, AMX off"), p.clone(), false, true, false));
-        runs.push((
-            format!("{n}, no prefix reuse"),
-            p.clone(),
-            true,
-            false,
-            false,
-        ));
+        runs.push(Run {
+            amx: false,
+            ..Run::plain(format!("{n}, AMX off"), p)
+        });
+        runs.push(Run {
+            reuse: false,
+            ..Run::plain(format!("{n}, no prefix reuse"), p)
+        });
     }
     for n in &a.int8_rows {
         if let Some((_, p)) = a.models.iter().find(|(m, _)| m == n) {
-            runs.push((format!("{n} + int8 act."), p.clone(), true, true, true));
+            runs.push(Run {
+                int8: true,
+                ..Run::plain(format!("{n} + int8 act."), p)
+            });
         }
     }
-    for (name, path, amx, reuse, int8) in &runs {
+    for n in &a.int8_all_rows {
+        if let Some((_, p)) = a.models.iter().find(|(m, _)| m == n) {
+            runs.push(Run {
+                int8: true,
+                many_rows: Some(true),
+                ..Run::plain(format!("{n} + int8 act. everywhere"), p)
+            });
+        }
+    }
+    for run in &runs {
+        let (name, path) = (&run.label, &run.path);
         let file = match ModelFile::open(path) {
             Ok(f) => f,
             Err(e) => {
@@ -301,9 +342,10 @@ pub fn run(args: Vec<String>) {
         };
         let opts = PolicyOptions {
             threads: a.threads,
-            amx: *amx,
-            reuse_text_prefix: *reuse,
-            int8_activations: *int8,
+            amx: run.amx,
+            reuse_text_prefix: run.reuse,
+            int8_activations: run.int8,
+            int8_many_rows: run.many_rows,
             extra_positions: 8 * 14 + 8,
             ..PolicyOptions::default()
         };

@@ -5,7 +5,7 @@
 //! | product, `m` rows | `m ≥ AMX_MIN_ROWS`, AMX on, weights packed at load | [`ProductPath::AmxPacked`] |
 //! | | `m ≥ AMX_MIN_ROWS`, AMX on | [`ProductPath::AmxBf16`] (weights expanded per call) |
 //! | | `m ≤ int8::MAX_ROWS`, int8 on, Q8_0/Q4_0 weights | [`ProductPath::Int8`] |
-//! | | int8 on for many rows (by default where `int8::gemm_pays`: VNNI, AVX-VNNI, `sdot`), Q8_0/Q4_0 weights | [`ProductPath::Int8Rows`] |
+//! | | int8 on for many rows (by default where `int8::gemm_pays`: every vector kernel but plain NEON's), Q8_0/Q4_0 weights | [`ProductPath::Int8Rows`] |
 //! | | otherwise | [`ProductPath::F32`] (streaming for ≤ 4 rows, packed-panel above) |
 //! | attention, `n_q` queries | `n_q ≥ GEMM_ATTENTION_MIN_QUERIES` | [`AttentionPath::Gemm`] (KV heads split over threads; its products through AMX when on) |
 //! | | otherwise | [`AttentionPath::PerQuery`] (KV heads split over threads) |

@@ -29,7 +29,7 @@ pub struct PolicyOptions {
     pub int8_activations: bool,
     /// With `int8_activations`, also quantize the activations of many-row products
     /// (prefill, vision, projector) with Q8_0/Q4_0 weights: `None` (default) where the
-    /// int8 kernel beats the f32 one (AVX-512 VNNI, AVX-VNNI, NEON `sdot`:
+    /// int8 kernel beats the f32 one (every vector kernel but plain NEON's:
     /// `m2tok_kernels::matmul::int8::gemm_pays`), `Some(on)` to force it either way.
     /// AMX, where on, still takes products of 32+ rows.
     pub int8_many_rows: Option<bool>,

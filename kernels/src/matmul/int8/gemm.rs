@@ -67,10 +67,8 @@ pub(super) trait GemmTile {
     );
 }
 
-/// Which kernel runs [`gemm`] under `isa`, if any: one whose integer dot product beats
-/// the f32 packed kernel per instruction (VNNI, AVX-VNNI, `sdot`), or the `vpmaddubsw`
-/// kernels, which run (and are tested) everywhere AVX2 does but are chosen by
-/// [`gemm_pays`] only where they win.
+/// Which kernel runs [`gemm`] under `isa`: the decode kernel's family, except plain
+/// NEON, which has no many-row kernel (the twin runs; [`gemm_pays`] is false there).
 pub fn gemm_kernel(isa: Isa) -> Int8Kernel {
     match Int8Kernel::for_isa(isa) {
         Int8Kernel::Neon => Int8Kernel::Scalar,
@@ -79,15 +77,13 @@ pub fn gemm_kernel(isa: Isa) -> Int8Kernel {
 }
 
 /// Whether the int8 many-row product is expected to beat the f32 packed kernel under
-/// `isa`: where one instruction does a 4-value dot product per lane (VNNI, AVX-VNNI,
-/// `sdot`: 4× the multiply-adds of an f32 FMA). The `vpmaddubsw` forms need four
-/// instructions for the same work and measured no faster than f32 FMAs on an AVX-512
-/// server core (README, "int8 products"), so they stay off by default.
+/// `isa`: wherever it has a vector kernel. One VNNI/AVX-VNNI/`sdot` instruction does a
+/// 4-value dot per lane (4× the multiply-adds of an f32 FMA); the `vpmaddubsw` forms need
+/// four instructions for that, yet on an AVX-512 server core without VNNI they took the
+/// full-size vision tower + prefill 1.3–1.4× faster than f32 FMAs (README, "int8
+/// products per CPU profile"): a quarter of the bytes to move and no widening.
 pub fn gemm_pays(isa: Isa) -> bool {
-    matches!(
-        gemm_kernel(isa),
-        Int8Kernel::Avx512Vnni | Int8Kernel::AvxVnni | Int8Kernel::NeonDot
-    )
+    gemm_kernel(isa) != Int8Kernel::Scalar
 }
 
 /// Activation buffers for [`gemm`]: `(qs bytes, scales)` for `m` rows of `k` values.
