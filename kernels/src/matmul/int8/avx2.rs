@@ -242,19 +242,10 @@ pub(super) unsafe fn quantize(
 /// # Safety
 /// As [`super::rows`], and the CPU has AVX2 and AVX-VNNI.
 #[target_feature(enable = "avx2,fma,f16c,avxvnni")]
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn rows_vnni(
-    w: &Matrix<'_>,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-) {
-    match w.data() {
-        WeightData::Q8_0(d) => unsafe { rows_t::<VnniQ8>(d, w.cols(), js, acts, m, bias, y, n) },
-        WeightData::Q4_0(d) => unsafe { rows_t::<VnniQ4>(d, w.cols(), js, acts, m, bias, y, n) },
+pub(super) unsafe fn rows_vnni(job: &RowsJob<'_>) {
+    match job.w.data() {
+        WeightData::Q8_0(d) => unsafe { for_rows!(job.m, rows_m::<_, VnniQ8>(d, job)) },
+        WeightData::Q4_0(d) => unsafe { for_rows!(job.m, rows_m::<_, VnniQ4>(d, job)) },
         _ => {}
     }
 }
@@ -264,60 +255,22 @@ pub(super) unsafe fn rows_vnni(
 /// # Safety
 /// As [`super::rows`], and the CPU has AVX2.
 #[target_feature(enable = "avx2,fma,f16c")]
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn rows_avx2(
-    w: &Matrix<'_>,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-) {
-    match w.data() {
-        WeightData::Q8_0(d) => unsafe { rows_t::<MaddQ8>(d, w.cols(), js, acts, m, bias, y, n) },
-        WeightData::Q4_0(d) => unsafe { rows_t::<MaddQ4>(d, w.cols(), js, acts, m, bias, y, n) },
+pub(super) unsafe fn rows_avx2(job: &RowsJob<'_>) {
+    match job.w.data() {
+        WeightData::Q8_0(d) => unsafe { for_rows!(job.m, rows_m::<_, MaddQ8>(d, job)) },
+        WeightData::Q4_0(d) => unsafe { for_rows!(job.m, rows_m::<_, MaddQ4>(d, job)) },
         _ => {}
     }
 }
 
-/// One dispatch on the row count, none in the loops.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn rows_t<D: HalfDot>(
-    w: &[D::Block],
-    k: usize,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-) {
-    match m {
-        1 => unsafe { rows_m::<1, D>(w, k, js, acts, bias, y, n) },
-        2 => unsafe { rows_m::<2, D>(w, k, js, acts, bias, y, n) },
-        3 => unsafe { rows_m::<3, D>(w, k, js, acts, bias, y, n) },
-        _ => unsafe { rows_m::<4, D>(w, k, js, acts, bias, y, n) },
-    }
-}
-
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn rows_m<const M: usize, D: HalfDot>(
-    w: &[D::Block],
-    k: usize,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-) {
+unsafe fn rows_m<const M: usize, D: HalfDot>(w: &[D::Block], job: &RowsJob<'_>) {
+    let (k, n, bias, y) = (job.w.cols(), job.n, job.bias, job.y);
     let (nb, np) = (k / QK, pairs(k));
-    let qs = acts.qs.as_ptr();
-    let corr = acts.corr.as_ptr();
-    let scale = acts.scale.as_ptr();
-    for j in js {
+    let qs = job.qs.as_ptr();
+    let corr = job.corr.as_ptr();
+    let scale = job.scale.as_ptr();
+    for j in job.js.clone() {
         let row = w.as_ptr().wrapping_add(j * nb);
         let mut acc = [unsafe { _mm256_setzero_ps() }; M];
         for p in 0..np {
@@ -364,14 +317,7 @@ impl<const VNNI: bool> gemm::GemmTile for Tile<VNNI> {
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
     ) {
-        unsafe {
-            match rows {
-                1 => tile_r::<1, VNNI>(panel, nblk, x, kx, d, nd, out),
-                2 => tile_r::<2, VNNI>(panel, nblk, x, kx, d, nd, out),
-                3 => tile_r::<3, VNNI>(panel, nblk, x, kx, d, nd, out),
-                _ => tile_r::<4, VNNI>(panel, nblk, x, kx, d, nd, out),
-            }
-        }
+        unsafe { for_rows!(rows, tile_r::<_, VNNI>(panel, nblk, x, kx, d, nd, out)) }
     }
 }
 
@@ -425,16 +371,8 @@ unsafe fn tile_r<const R: usize, const VNNI: bool>(
 /// # Safety
 /// As `gemm::drive`, and the CPU has AVX2 and AVX-VNNI.
 #[target_feature(enable = "avx2,fma,f16c,avxvnni")]
-pub(super) unsafe fn gemm_vnni(
-    w: &Matrix<'_>,
-    cols: std::ops::Range<usize>,
-    qs: &[i8],
-    d: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-) {
-    unsafe { gemm::drive::<Tile<true>>(w, cols, qs, d, m, bias, y) }
+pub(super) unsafe fn gemm_vnni(job: &gemm::GemmJob<'_>) {
+    unsafe { gemm::drive::<Tile<true>>(job) }
 }
 
 /// Columns `cols` of [`gemm::gemm`] with AVX2 only.
@@ -442,16 +380,8 @@ pub(super) unsafe fn gemm_vnni(
 /// # Safety
 /// As `gemm::drive`, and the CPU has AVX2.
 #[target_feature(enable = "avx2,fma,f16c")]
-pub(super) unsafe fn gemm_avx2(
-    w: &Matrix<'_>,
-    cols: std::ops::Range<usize>,
-    qs: &[i8],
-    d: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-) {
-    unsafe { gemm::drive::<Tile<false>>(w, cols, qs, d, m, bias, y) }
+pub(super) unsafe fn gemm_avx2(job: &gemm::GemmJob<'_>) {
+    unsafe { gemm::drive::<Tile<false>>(job) }
 }
 
 /// [`gemm::quantize_blocks`] on AVX2: `x.len() / 32` blocks into `qs` and `d`.

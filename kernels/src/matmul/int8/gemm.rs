@@ -232,55 +232,66 @@ pub fn gemm(
     let n = w.rows();
     let t = par.threads();
     let out = crate::pool::SendPtr(y.as_mut_ptr());
-    let job = |i: usize| {
+    let part = |i: usize| {
         let cols = crate::pool::split_range(n, t, nc, i);
         if cols.is_empty() {
             return;
         }
+        let job = GemmJob {
+            w,
+            cols,
+            qs,
+            d,
+            m,
+            bias,
+            y: out.get(),
+        };
         // SAFETY: each thread writes only columns `cols` of y (m × n, checked), disjoint
         // from the other threads'; the kernel's features are proven by `isa`.
         unsafe {
             match kernel {
                 #[cfg(target_arch = "x86_64")]
-                Int8Kernel::Avx512Vnni => {
-                    super::avx512::gemm_vnni(w, cols, qs, d, m, bias, out.get())
-                }
+                Int8Kernel::Avx512Vnni => super::avx512::gemm_vnni(&job),
                 #[cfg(target_arch = "x86_64")]
-                Int8Kernel::Avx512Bw => super::avx512::gemm_bw(w, cols, qs, d, m, bias, out.get()),
+                Int8Kernel::Avx512Bw => super::avx512::gemm_bw(&job),
                 #[cfg(target_arch = "x86_64")]
-                Int8Kernel::AvxVnni => super::avx2::gemm_vnni(w, cols, qs, d, m, bias, out.get()),
+                Int8Kernel::AvxVnni => super::avx2::gemm_vnni(&job),
                 #[cfg(target_arch = "x86_64")]
-                Int8Kernel::Avx2 => super::avx2::gemm_avx2(w, cols, qs, d, m, bias, out.get()),
+                Int8Kernel::Avx2 => super::avx2::gemm_avx2(&job),
                 #[cfg(target_arch = "aarch64")]
-                Int8Kernel::NeonDot => super::neon::gemm_dot(w, cols, qs, d, m, bias, out.get()),
-                _ => scalar_columns(w, cols, qs, d, m, bias, out.get()),
+                Int8Kernel::NeonDot => super::neon::gemm_dot(&job),
+                _ => scalar_columns(&job),
             }
         }
     };
     if t == 1 {
-        job(0);
+        part(0);
         return Ok(());
     }
-    par.run("int8::gemm", &job)
+    par.run("int8::gemm", &part)
+}
+
+/// One thread's share of a many-row product: output columns `cols` of `y` (`m ×
+/// w.rows()`) for the `m` rows of `qs`/`d` ([`quantize_blocks`]).
+pub(super) struct GemmJob<'a> {
+    pub w: &'a Matrix<'a>,
+    pub cols: std::ops::Range<usize>,
+    pub qs: &'a [i8],
+    pub d: &'a [f32],
+    pub m: usize,
+    pub bias: Option<&'a [f32]>,
+    pub y: *mut f32,
 }
 
 /// The driver every kernel shares: panels of `T::NC` columns of `cols`, depth in
 /// chunks of [`KC_BLOCKS`], row tiles of `T::MR`.
 ///
 /// # Safety
-/// As [`gemm`]'s job: `y` is `m × w.rows()`, this thread owns columns `cols`, the
+/// As [`gemm`]'s part: `job.y` is `m × w.rows()`, this thread owns columns `job.cols`, the
 /// shapes were checked, and the CPU has `T`'s features.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn drive<T: GemmTile>(
-    w: &Matrix<'_>,
-    cols: std::ops::Range<usize>,
-    qs: &[i8],
-    d: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-) {
+pub(super) unsafe fn drive<T: GemmTile>(job: &GemmJob<'_>) {
+    let (w, qs, d, m, bias, y) = (job.w, job.qs, job.d, job.m, job.bias, job.y);
     let (n, k) = (w.rows(), w.cols());
     let nb = k / QK;
     let mut panel = Panel {
@@ -289,9 +300,9 @@ pub(super) unsafe fn drive<T: GemmTile>(
         sw: [0; KC_BLOCKS * MAX_NC],
     };
     let mut tile = [0.0f32; MAX_MR * MAX_NC];
-    let mut j0 = cols.start;
-    while j0 < cols.end {
-        let nv = (cols.end - j0).min(T::NC);
+    let mut j0 = job.cols.start;
+    while j0 < job.cols.end {
+        let nv = (job.cols.end - j0).min(T::NC);
         let mut b0 = 0;
         while b0 < nb {
             let nblk = (nb - b0).min(KC_BLOCKS);
@@ -333,24 +344,16 @@ pub(super) unsafe fn drive<T: GemmTile>(
     }
 }
 
-/// The twin on columns `cols`.
+/// The twin on columns `job.cols`.
 ///
 /// # Safety
 /// As [`drive`].
-#[allow(clippy::too_many_arguments)]
-unsafe fn scalar_columns(
-    w: &Matrix<'_>,
-    cols: std::ops::Range<usize>,
-    qs: &[i8],
-    d: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-) {
+unsafe fn scalar_columns(job: &GemmJob<'_>) {
+    let (w, qs, d, m, bias, y) = (job.w, job.qs, job.d, job.m, job.bias, job.y);
     let (n, k) = (w.rows(), w.cols());
     let nb = k / QK;
     let mut vals = [0i8; QK];
-    for j in cols {
+    for j in job.cols.clone() {
         for r in 0..m {
             let mut acc = 0.0f32;
             for b in 0..nb {
@@ -380,6 +383,15 @@ pub fn scalar_gemm(
 ) -> Result<(), KernelError> {
     check_gemm(w, qs, d, m, bias, y)?;
     // SAFETY: y is m × n (checked) and this thread writes all of it.
-    unsafe { scalar_columns(w, 0..w.rows(), qs, d, m, bias, y.as_mut_ptr()) };
+    let job = GemmJob {
+        w,
+        cols: 0..w.rows(),
+        qs,
+        d,
+        m,
+        bias,
+        y: y.as_mut_ptr(),
+    };
+    unsafe { scalar_columns(&job) };
     Ok(())
 }

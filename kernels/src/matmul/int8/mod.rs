@@ -33,6 +33,20 @@
 //! `2p` values 16..32, block `2p + 1` values 16..32 — the order in which two Q4_0 blocks'
 //! nibbles unpack.
 
+/// `f::<R, …>(args)` for a row count of 1 to 4 (4 for anything larger): one match per
+/// call on the row count, none in the loops. Defined before the kernel modules so that
+/// each can use it.
+macro_rules! for_rows {
+    ($m:expr, $f:ident :: <_ $(, $g:tt)*> ($($a:expr),* $(,)?)) => {
+        match $m {
+            1 => $f::<1 $(, $g)*>($($a),*),
+            2 => $f::<2 $(, $g)*>($($a),*),
+            3 => $f::<3 $(, $g)*>($($a),*),
+            _ => $f::<4 $(, $g)*>($($a),*),
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
@@ -247,39 +261,45 @@ fn check_acts(
     Ok(())
 }
 
-/// Output columns `js` of the product into `y` (`m × n` with row stride `n`).
+/// One thread's share of a decode product: output columns `js` of `y` (`m × n`, row
+/// stride `n`) for the `m` activation rows of `qs`/`corr`/`scale` ([`QuantizedActs`]).
+pub(super) struct RowsJob<'a> {
+    pub w: &'a Matrix<'a>,
+    pub js: std::ops::Range<usize>,
+    pub qs: &'a [i8],
+    /// Read by the x86 kernels only (NEON multiplies signed by signed).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub corr: &'a [i32],
+    pub scale: &'a [f32],
+    pub m: usize,
+    pub bias: Option<&'a [f32]>,
+    pub y: *mut f32,
+    pub n: usize,
+}
+
+/// Output columns `job.js` of the product into `job.y`.
 ///
 /// # Safety
-/// `y` points to `m × n` writable floats of which no other thread touches columns `js`;
-/// the shapes were checked by [`check_acts`].
-#[allow(clippy::too_many_arguments)]
-unsafe fn rows(
-    isa: Isa,
-    w: &Matrix<'_>,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-) {
+/// `job.y` points to `m × n` writable floats of which no other thread touches columns
+/// `job.js`; the shapes were checked by [`check_acts`].
+unsafe fn rows(isa: Isa, job: &RowsJob<'_>) {
     // SAFETY (each arm): the kernel's instruction set is proven by `isa`; the rest is
     // the caller's promise.
     unsafe {
         match Int8Kernel::for_isa(isa) {
             #[cfg(target_arch = "x86_64")]
-            Int8Kernel::Avx512Vnni => avx512::rows_vnni(w, js, acts, m, bias, y, n),
+            Int8Kernel::Avx512Vnni => avx512::rows_vnni(job),
             #[cfg(target_arch = "x86_64")]
-            Int8Kernel::Avx512Bw => avx512::rows_bw(w, js, acts, m, bias, y, n),
+            Int8Kernel::Avx512Bw => avx512::rows_bw(job),
             #[cfg(target_arch = "x86_64")]
-            Int8Kernel::AvxVnni => avx2::rows_vnni(w, js, acts, m, bias, y, n),
+            Int8Kernel::AvxVnni => avx2::rows_vnni(job),
             #[cfg(target_arch = "x86_64")]
-            Int8Kernel::Avx2 => avx2::rows_avx2(w, js, acts, m, bias, y, n),
+            Int8Kernel::Avx2 => avx2::rows_avx2(job),
             #[cfg(target_arch = "aarch64")]
-            Int8Kernel::NeonDot => neon::rows_dot(w, js, acts, m, bias, y, n),
+            Int8Kernel::NeonDot => neon::rows_dot(job),
             #[cfg(target_arch = "aarch64")]
-            Int8Kernel::Neon => neon::rows_neon(w, js, acts, m, bias, y, n),
-            _ => scalar::rows(w, js, acts, m, bias, y, n),
+            Int8Kernel::Neon => neon::rows_neon(job),
+            _ => scalar::rows(job),
         }
     }
 }
@@ -298,20 +318,31 @@ pub fn matmul(
     check_acts(w, acts, m, bias, y)?;
     let t = par.threads();
     let n = w.rows();
+    let out = crate::pool::SendPtr(y.as_mut_ptr());
+    let job = |js: std::ops::Range<usize>| RowsJob {
+        w,
+        js,
+        qs: acts.qs,
+        corr: acts.corr,
+        scale: acts.scale,
+        m,
+        bias,
+        y: out.get(),
+        n,
+    };
     if t == 1 {
         // SAFETY: y is m × n (checked) and this thread writes all of it.
-        unsafe { rows(isa, w, 0..n, acts, m, bias, y.as_mut_ptr(), n) };
+        unsafe { rows(isa, &job(0..n)) };
         return Ok(());
     }
-    let out = crate::pool::SendPtr(y.as_mut_ptr());
-    let job = |i: usize| {
+    let part = |i: usize| {
         let r = crate::pool::split_range(n, t, 4, i);
         if r.is_empty() {
             return;
         }
         // SAFETY: each thread writes only columns `r` of each output row; the ranges of
         // different threads are disjoint and inside y (m × n, checked above).
-        unsafe { rows(isa, w, r, acts, m, bias, out.get(), n) };
+        unsafe { rows(isa, &job(r)) };
     };
-    par.run("int8::matmul", &job)
+    par.run("int8::matmul", &part)
 }

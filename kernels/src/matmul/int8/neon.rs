@@ -165,20 +165,11 @@ pub(super) unsafe fn quantize(
 /// # Safety
 /// As [`super::rows`], and the CPU has the dot-product extension.
 #[target_feature(enable = "neon,dotprod")]
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn rows_dot(
-    w: &Matrix<'_>,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-) {
+pub(super) unsafe fn rows_dot(job: &RowsJob<'_>) {
     let dot = |a, w, x| unsafe { dot4_sdot(a, w, x) };
-    match w.data() {
-        WeightData::Q8_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n, dot) },
-        WeightData::Q4_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n, dot) },
+    match job.w.data() {
+        WeightData::Q8_0(d) => unsafe { for_rows!(job.m, rows_m::<_, _>(d, job, dot)) },
+        WeightData::Q4_0(d) => unsafe { for_rows!(job.m, rows_m::<_, _>(d, job, dot)) },
         _ => {}
     }
 }
@@ -188,62 +179,26 @@ pub(super) unsafe fn rows_dot(
 /// # Safety
 /// As [`super::rows`].
 #[target_feature(enable = "neon")]
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn rows_neon(
-    w: &Matrix<'_>,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-) {
+pub(super) unsafe fn rows_neon(job: &RowsJob<'_>) {
     let dot = |a, w, x| unsafe { dot4_widening(a, w, x) };
-    match w.data() {
-        WeightData::Q8_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n, dot) },
-        WeightData::Q4_0(d) => unsafe { rows_t(d, w.cols(), js, acts, m, bias, y, n, dot) },
+    match job.w.data() {
+        WeightData::Q8_0(d) => unsafe { for_rows!(job.m, rows_m::<_, _>(d, job, dot)) },
+        WeightData::Q4_0(d) => unsafe { for_rows!(job.m, rows_m::<_, _>(d, job, dot)) },
         _ => {}
     }
 }
 
-/// One dispatch on the row count, none in the loops.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn rows_t<B: PairLoad>(
-    w: &[B],
-    k: usize,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-    dot: impl Fn(int32x4_t, int8x16_t, int8x16_t) -> int32x4_t + Copy,
-) {
-    match m {
-        1 => unsafe { rows_m::<1, B>(w, k, js, acts, bias, y, n, dot) },
-        2 => unsafe { rows_m::<2, B>(w, k, js, acts, bias, y, n, dot) },
-        3 => unsafe { rows_m::<3, B>(w, k, js, acts, bias, y, n, dot) },
-        _ => unsafe { rows_m::<4, B>(w, k, js, acts, bias, y, n, dot) },
-    }
-}
-
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
 unsafe fn rows_m<const M: usize, B: PairLoad>(
     w: &[B],
-    k: usize,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
+    job: &RowsJob<'_>,
     dot: impl Fn(int32x4_t, int8x16_t, int8x16_t) -> int32x4_t,
 ) {
+    let (k, n, bias, y) = (job.w.cols(), job.n, job.bias, job.y);
     let (nb, np) = (k / QK, pairs(k));
-    let qs = acts.qs.as_ptr();
-    let scale = acts.scale.as_ptr();
-    for j in js {
+    let qs = job.qs.as_ptr();
+    let scale = job.scale.as_ptr();
+    for j in job.js.clone() {
         let row = w.as_ptr().wrapping_add(j * nb);
         let mut acc = [unsafe { vdupq_n_f32(0.0) }; M];
         for p in 0..np {
@@ -306,14 +261,7 @@ impl gemm::GemmTile for Tile {
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
     ) {
-        unsafe {
-            match rows {
-                1 => tile_r::<1>(panel, nblk, x, kx, d, nd, out),
-                2 => tile_r::<2>(panel, nblk, x, kx, d, nd, out),
-                3 => tile_r::<3>(panel, nblk, x, kx, d, nd, out),
-                _ => tile_r::<4>(panel, nblk, x, kx, d, nd, out),
-            }
-        }
+        unsafe { for_rows!(rows, tile_r::<_>(panel, nblk, x, kx, d, nd, out)) }
     }
 }
 
@@ -381,16 +329,8 @@ unsafe fn tile_r<const R: usize>(
 /// # Safety
 /// As `gemm::drive`, and the CPU has the dot-product extension.
 #[target_feature(enable = "neon,dotprod")]
-pub(super) unsafe fn gemm_dot(
-    w: &Matrix<'_>,
-    cols: std::ops::Range<usize>,
-    qs: &[i8],
-    d: &[f32],
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-) {
-    unsafe { gemm::drive::<Tile>(w, cols, qs, d, m, bias, y) }
+pub(super) unsafe fn gemm_dot(job: &gemm::GemmJob<'_>) {
+    unsafe { gemm::drive::<Tile>(job) }
 }
 
 /// [`gemm::quantize_blocks`] on NEON: `x.len() / 32` blocks into `qs` and `d`.

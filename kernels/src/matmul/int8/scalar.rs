@@ -28,25 +28,17 @@ fn weight(w: &Matrix<'_>, j: usize, i: usize) -> (i32, f32) {
 ///
 /// # Safety
 /// As [`super::rows`].
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn rows(
-    w: &Matrix<'_>,
-    js: std::ops::Range<usize>,
-    acts: &QuantizedActs<'_>,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-    n: usize,
-) {
+pub(super) unsafe fn rows(job: &RowsJob<'_>) {
+    let (w, m, n, bias, y) = (job.w, job.m, job.n, job.bias, job.y);
     let Some(layout) = ActLayout::for_weights(w) else {
         return;
     };
     let k = w.cols();
     let np = pairs(k);
     for r in 0..m {
-        let qs = &acts.qs[r * np * PAIR..];
-        let sc = &acts.scale[r * np * LANES..];
-        for j in js.clone() {
+        let qs = &job.qs[r * np * PAIR..];
+        let sc = &job.scale[r * np * LANES..];
+        for j in job.js.clone() {
             let mut acc = 0.0f32;
             for b in 0..k / QK {
                 let (p, half) = (b / 2, b % 2);
@@ -134,6 +126,17 @@ pub fn matmul(
 ) -> Result<(), KernelError> {
     check_acts(w, acts, m, bias, y)?;
     // SAFETY: y is m × n (checked) and this thread writes all of it.
-    unsafe { rows(w, 0..w.rows(), acts, m, bias, y.as_mut_ptr(), w.rows()) };
+    let job = RowsJob {
+        w,
+        js: 0..w.rows(),
+        qs: acts.qs,
+        corr: acts.corr,
+        scale: acts.scale,
+        m,
+        bias,
+        y: y.as_mut_ptr(),
+        n: w.rows(),
+    };
+    unsafe { rows(&job) };
     Ok(())
 }
