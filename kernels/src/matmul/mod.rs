@@ -42,8 +42,20 @@ pub(crate) fn check_shapes(
 }
 
 simd_dispatch! {
-    fn matmul_dispatch(w: &Matrix<'_>, x: &[f32], m: usize, bias: Option<&[f32]>, y: &mut [f32])
-        = simd_impl::matmul, scalar scalar::matmul;
+    fn matmul_dispatch(w: &Matrix<'_>, x: &[f32], m: usize, bias: Option<&[f32]>, y: &mut [f32], packed: bool)
+        = simd_impl::matmul, scalar scalar_any_kernel;
+}
+
+/// The scalar twin, which has one kernel whatever the row count.
+fn scalar_any_kernel(
+    w: &Matrix<'_>,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    _packed: bool,
+) {
+    scalar::matmul(w, x, m, bias, y)
 }
 
 simd_dispatch! {
@@ -61,7 +73,8 @@ pub fn row_to_bf16(isa: Isa, w: &Matrix<'_>, r: usize, out: &mut [u16]) -> Resul
 
 /// `y[i, j] = Σ_k x[i, k] · w[j, k] (+ bias[j])` for `i < m`, `j < w.rows()`, on the
 /// threads of `par`: one input row splits the output rows (the weights are read once in
-/// all), several input rows split the input rows. The result does not depend on `par`.
+/// all), several input rows split the input rows, each share on the kernel the whole
+/// product would take. The result does not depend on `par` (`tests/threads.rs`).
 pub fn matmul(
     mut par: Par<'_>,
     isa: Isa,
@@ -74,7 +87,7 @@ pub fn matmul(
     check_shapes("matmul", w, x, m, bias, y)?;
     let t = par.threads();
     if t == 1 {
-        matmul_dispatch(isa, w, x, m, bias, y);
+        matmul_dispatch(isa, w, x, m, bias, y, false);
         return Ok(());
     }
     let (n, k) = (w.rows(), w.cols());
@@ -90,7 +103,7 @@ pub fn matmul(
             };
             // SAFETY: ranges of different threads are disjoint and inside y (len n).
             let ys = unsafe { std::slice::from_raw_parts_mut(out.get().add(r.start), r.len()) };
-            matmul_dispatch(isa, &sub, x, 1, bias.map(|b| &b[r.clone()]), ys);
+            matmul_dispatch(isa, &sub, x, 1, bias.map(|b| &b[r.clone()]), ys, false);
         } else {
             let r = crate::pool::split_range(m, t, 1, i);
             if r.is_empty() {
@@ -99,7 +112,8 @@ pub fn matmul(
             // SAFETY: row ranges of different threads are disjoint and inside y (m × n).
             let ys =
                 unsafe { std::slice::from_raw_parts_mut(out.get().add(r.start * n), r.len() * n) };
-            matmul_dispatch(isa, w, &x[r.start * k..r.end * k], r.len(), bias, ys);
+            let xs = &x[r.start * k..r.end * k];
+            matmul_dispatch(isa, w, xs, r.len(), bias, ys, m > STREAM_MAX_ROWS);
         }
     };
     par.run("matmul", &job)

@@ -174,6 +174,9 @@ impl RowKind for Q4Row {
 
 /// Entry point: picks the element type and the kernel shape.
 #[inline(always)]
+/// `y = x · wᵀ (+ bias)`: the streaming kernel for up to [`STREAM_MAX_ROWS`] rows unless
+/// `packed` (a thread's share of a larger product must take the kernel the whole product
+/// would, so that the result does not depend on the thread count), the packed one above.
 pub(crate) fn matmul<S: Simd>(
     s: S,
     w: &Matrix<'_>,
@@ -181,13 +184,15 @@ pub(crate) fn matmul<S: Simd>(
     m: usize,
     bias: Option<&[f32]>,
     y: &mut [f32],
+    packed: bool,
 ) {
+    let (n, k) = (w.rows(), w.cols());
     match w.data() {
-        WeightData::F32(d) => run::<S, F32Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
-        WeightData::Bf16(d) => run::<S, Bf16Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
-        WeightData::F16(d) => run::<S, F16Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
-        WeightData::Q8_0(d) => run::<S, Q8Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
-        WeightData::Q4_0(d) => run::<S, Q4Row>(s, d, w.rows(), w.cols(), x, m, bias, y),
+        WeightData::F32(d) => run::<S, F32Row>(s, d, n, k, x, m, bias, y, packed),
+        WeightData::Bf16(d) => run::<S, Bf16Row>(s, d, n, k, x, m, bias, y, packed),
+        WeightData::F16(d) => run::<S, F16Row>(s, d, n, k, x, m, bias, y, packed),
+        WeightData::Q8_0(d) => run::<S, Q8Row>(s, d, n, k, x, m, bias, y, packed),
+        WeightData::Q4_0(d) => run::<S, Q4Row>(s, d, n, k, x, m, bias, y, packed),
     }
 }
 
@@ -202,8 +207,9 @@ fn run<S: Simd, R: RowKind>(
     m: usize,
     bias: Option<&[f32]>,
     y: &mut [f32],
+    packed_kernel: bool,
 ) {
-    if m <= STREAM_MAX_ROWS {
+    if m <= STREAM_MAX_ROWS && !packed_kernel {
         match m {
             1 => stream::<S, R, 1>(s, w, n, k, x, bias, y),
             2 => stream::<S, R, 2>(s, w, n, k, x, bias, y),
