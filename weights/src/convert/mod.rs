@@ -186,13 +186,14 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
             && !e.name.contains("codebook")
             && !e.name.contains("position_embedding")
         {
-            report.notes.push(format!(
-                "{}: stored {} ({} rows are not whole {}-value blocks)",
-                e.name,
-                dtype.name(),
-                wanted.name(),
-                QK
-            ));
+            let why = if e.shape.len() == 2 {
+                format!("{} rows are not whole {QK}-value blocks", wanted.name())
+            } else {
+                format!("{} is for matrices", wanted.name())
+            };
+            report
+                .notes
+                .push(format!("{}: stored {} ({why})", e.name, dtype.name()));
         }
         w.add_tensor(PendingTensor {
             name: e.name.clone(),

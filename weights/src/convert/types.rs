@@ -63,8 +63,10 @@ impl TensorClass {
 }
 
 /// Stored type per tensor class. Vectors (norms, biases), codebooks and position
-/// embeddings always stay F32; tensors whose rows are not whole 32-value blocks fall back
-/// to F32 when a quantized type is asked for.
+/// embeddings always stay F32. When a quantized type is asked for, matrices whose rows
+/// are not whole 32-value blocks (SigLIP's `fc2`, 4304 inputs) are stored BF16 instead
+/// (half of F32's bytes, and every product kernel reads it); other shapes (the patch
+/// convolution) stay F32.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TypeChoice(pub BTreeMap<TensorClass, DType>);
 
@@ -122,8 +124,11 @@ impl TypeChoice {
             return DType::F32;
         }
         let inner = shape.last().copied().unwrap_or(0);
-        if wanted.is_quantized() && (shape.len() != 2 || inner % QK != 0) {
+        if wanted.is_quantized() && shape.len() != 2 {
             return DType::F32;
+        }
+        if wanted.is_quantized() && inner % QK != 0 {
+            return DType::BF16;
         }
         wanted
     }
@@ -171,5 +176,21 @@ pub fn encode(vals: &[f32], inner: usize, dtype: DType) -> Vec<u8> {
             }
             out
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ragged_rows_fall_back_to_bf16_and_other_shapes_to_f32() {
+        let t = TypeChoice::all(DType::Q8_0);
+        let fc2 = "vision_model.encoder.layers.0.mlp.fc2.weight";
+        assert_eq!(t.for_tensor(fc2, &[1152, 4304]), DType::BF16);
+        assert_eq!(t.for_tensor(fc2, &[1152, 4288]), DType::Q8_0);
+        let conv = "vision_model.embeddings.patch_embedding.weight";
+        assert_eq!(t.for_tensor(conv, &[1152, 3, 14, 14]), DType::F32);
+        assert_eq!(t.for_tensor("model.norm.weight", &[896]), DType::F32);
     }
 }
