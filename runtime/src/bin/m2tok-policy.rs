@@ -20,7 +20,7 @@ const USAGE: &str = "usage:
   m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
       random observation of the configured frame size, N steps (default 10), per-stage
       median and p99 in ms
-options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)";
+options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)";
 
 fn usage(msg: &str) -> RuntimeError {
     RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
@@ -56,6 +56,8 @@ fn parse(args: &[String]) -> Result<Args> {
             "--amx" => a.opts.amx = true,
             "--int8" => a.opts.int8_activations = true,
             "--no-int8" => a.opts.int8_activations = false,
+            "--no-int8-rows" => a.opts.int8_many_rows = Some(false),
+            "--int8-rows" => a.opts.int8_many_rows = Some(true),
             "--no-prefix-cache" => a.opts.reuse_text_prefix = false,
             "--no-pack" => a.opts.pack_amx_weights = false,
             _ => a.pos.push(s.clone()),
