@@ -9,6 +9,20 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --no-build
 
+mkdir -p target/test-logs
+# One step of Python checks: stdout to the console and target/test-python.log, stderr
+# (library warnings) to target/test-logs/NAME.stderr, printed with the step's name when
+# the step fails. Runs in tools/.
+pystep() {
+    local name=$1
+    shift
+    if ! env -C tools ../.venv/bin/python -m "$@" 2>"target/test-logs/$name.stderr" | tee -a target/test-python.log; then
+        echo "test step '$name' failed (python -m $*); its stderr:" >&2
+        tail -n 60 "target/test-logs/$name.stderr" >&2
+        exit 1
+    fi
+}
+
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets -- -D warnings
 # The kernels' property tests again on AArch64 (NEON path) under qemu, which has NEON
@@ -20,23 +34,22 @@ cargo test --workspace 2>&1 | tee target/test-rust.log
 cargo build -q --release -p m2tok-weights -p m2tok-runtime -p m2tok-client
 .venv/bin/python tools/check_gguf.py target/release/m2tok-model target/check_gguf | tee target/test-python.log
 # The Rust M²Tok against the PyTorch reference on the same weights (tiny and released widths).
-(cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_tiny) | tee -a target/test-python.log
-(cd tools && ../.venv/bin/python -m m2tok.compare_rust ../target/release ../target/compare_released --released --chunks 64) | tee -a target/test-python.log
+pystep m2tok-compare-tiny m2tok.compare_rust ../target/release ../target/compare_tiny
+pystep m2tok-compare-released m2tok.compare_rust ../target/release ../target/compare_released --released --chunks 64
 # The trainer: two DDP processes (gloo) follow the one-process loss curve.
-(cd tools && ../.venv/bin/python -m m2tok.test_ddp ../target/test_ddp) | tee -a target/test-python.log
-(cd tools && ../.venv/bin/python -m m2tok.test_data ../target/test_data) | tee -a target/test-python.log
-(cd tools && ../.venv/bin/python -m m2tok.test_baselines) | tee -a target/test-python.log
-(cd tools && ../.venv/bin/python -m m2tok.test_vq ../target/release ../target/test_vq) | tee -a target/test-python.log
+pystep m2tok-ddp m2tok.test_ddp ../target/test_ddp
+pystep m2tok-data m2tok.test_data ../target/test_data
+pystep m2tok-baselines m2tok.test_baselines
+pystep m2tok-vq m2tok.test_vq ../target/release ../target/test_vq
 # The Rust text tokenizer against transformers' on Qwen's tokenizer.json.
-(cd tools && ../.venv/bin/python -m vla.test_text_tokenizer ../target/release) 2>/dev/null | tee -a target/test-python.log
+pystep text-tokenizer vla.test_text_tokenizer ../target/release
 # The daemon with the Python client: layouts, chunks equal to the policy's, bad input, a dead client.
-(cd tools && ../.venv/bin/python -m client.test_client ../target/release ../target/test_client) 2>/dev/null | tee -a target/test-python.log
+pystep client client.test_client ../target/release ../target/test_client
 # The VLA trainer: bad episodes refused, the loss falls, two DDP processes follow one, and
 # the exported model, converted, gives the Rust policy the reference's tokens.
-(cd tools && ../.venv/bin/python -m vla.test_train ../target/test_vla_train) | tee -a target/test-python.log
+pystep vla-train vla.test_train ../target/test_vla_train
 # The Rust policy against transformers' Qwen2 + SigLIP (tiny random weights), stage by stage.
-(cd tools && ../.venv/bin/python -m vla.compare_rust --bin ../target/release --obs 8 \
-    --out ../target/vla_compare.md) 2>/dev/null | tee -a target/test-python.log
+pystep vla-compare vla.compare_rust --bin ../target/release --obs 8 --out ../target/vla_compare.md
 # Every kernel row against its scalar twin once (fails on an error over its bound).
 cargo run -q --release -p m2tok-benches --bin kernels -- --verify > target/bench-verify.md
 echo "bench verification: $(grep -c '^| ' target/bench-verify.md) table lines, every row within its bound"
