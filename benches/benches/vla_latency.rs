@@ -6,7 +6,7 @@ use m2tok_kernels::DType;
 use m2tok_weights::convert::{self, ConvertOptions, TypeChoice};
 use m2tok_weights::fixtures;
 
-fn main() {
+fn main() -> std::process::ExitCode {
     let dir = std::env::temp_dir().join(format!("m2tok-bench-latency-{}", std::process::id()));
     let p = fixtures::write_tiny_vla(&dir.join("src"), 5).expect("write the fixture VLA");
     let mut models = Vec::new();
@@ -35,6 +35,7 @@ fn main() {
     for m in models {
         args.extend(["--model".to_string(), m]);
     }
-    m2tok_benches::latency::run(args);
+    let code = m2tok_benches::latency::main_with_args(args);
     std::fs::remove_dir_all(&dir).ok();
+    code
 }

@@ -21,6 +21,7 @@ use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{
     DType, Isa, IsaKind, Matrix, WeightData, activation, elementwise, norm, rope, softmax,
 };
+use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -1138,20 +1139,67 @@ fn pointwise_rows(ctx: &mut Ctx) {
     );
 }
 
-/// Runs the table with command-line `args` (`--quick`, `--verify`, `--out FILE`); exits
-/// with 1 when a row is over its bound.
-pub fn run(args: &[String]) {
-    let verify = args.iter().any(|a| a == "--verify");
-    let quick = verify || args.iter().any(|a| a == "--quick");
-    let out = args
-        .iter()
-        .position(|a| a == "--out")
-        .and_then(|i| args.get(i + 1).cloned());
-    // `--only WORD` runs only the sections whose name contains WORD (for quick checks).
-    let only = args
-        .iter()
-        .position(|a| a == "--only")
-        .and_then(|i| args.get(i + 1).cloned());
+/// The usage text (`--help`).
+pub const USAGE: &str = "usage: kernels [--quick | --verify] [--only WORD] [--out FILE.md]
+  --quick    fewer repetitions and smaller ceilings (a minute)
+  --verify   check every row against its scalar twin once; timings meaningless (CI)
+  --only W   only the sections whose name contains W (matvec, matmul, attention, ...)
+  --out F    also write the table to F
+exit code 1 when a row's error is over its bound
+  kernels --help";
+
+/// The kernel table's options.
+pub struct Options {
+    verify: bool,
+    quick: bool,
+    out: Option<String>,
+    only: Option<String>,
+}
+
+fn parse(p: &mut Parser) -> Result<Command<Options>, UsageError> {
+    let mut o = Options {
+        verify: false,
+        quick: false,
+        out: None,
+        only: None,
+    };
+    while let Some(arg) = p.next()? {
+        match arg {
+            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
+            Arg::Long("verify") => o.verify = true,
+            Arg::Long("quick") => o.quick = true,
+            Arg::Long("out") => o.out = Some(cli::string(p, "--out")?),
+            Arg::Long("only") => o.only = Some(cli::string(p, "--only")?),
+            other => return Err(other.unexpected().into()),
+        }
+    }
+    o.quick |= o.verify;
+    Ok(Command::Run(o))
+}
+
+/// The program: parses the process's arguments (see [`USAGE`]) and prints the table.
+pub fn main() -> std::process::ExitCode {
+    main_with_args(std::env::args_os().skip(1))
+}
+
+/// [`main`] on the given arguments (the `cargo bench` targets pass their own).
+pub fn main_with_args(
+    args: impl IntoIterator<Item = impl Into<std::ffi::OsString>>,
+) -> std::process::ExitCode {
+    cli::main_with_args(args, "kernels", USAGE, parse, |o| {
+        run(o);
+        Ok::<(), String>(())
+    })
+}
+
+/// Runs the table; exits with 1 when a row is over its bound.
+fn run(o: Options) {
+    let Options {
+        verify,
+        quick,
+        out,
+        only,
+    } = o;
     let want = |section: &str| only.as_deref().is_none_or(|o| section.contains(o));
     let isas: Vec<Isa> = Isa::all_supported().filter(|&i| i != Isa::SCALAR).collect();
     let best = Isa::best();

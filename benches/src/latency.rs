@@ -4,16 +4,12 @@
 //! in the same session), the loop at the baseline tokenizers' answer lengths, the paper's
 //! RTX 4090 figures, and this machine's floors measured in the same run.
 //!
-//! usage: vla_latency --model NAME=FILE.gguf ... [--torch NAME=FILE.json ...]
-//!        [--steps 5] [--threads 2] [--fast-len 69.2] [--baselines-on NAME] [--out FILE.md] [--title TEXT]
-//!        [--no-amx-row NAME]   (that model also without AMX, and without text-prefix reuse)
-//!        [--int8-row NAME ...] (that model also with int8 activations for decode products)
-//!        [--int8-all-row NAME ...] (that model also with int8 activations for every
-//!                                  quantized product, forced where the default is off)
+//! Usage: [`USAGE`].
 
 use crate::{amx_ceiling, peak_flops, read_bandwidth};
 use m2tok_kernels::Isa;
 use m2tok_runtime::vla::{Observation, Policy, PolicyOptions, StageTimes};
+use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use m2tok_weights::{ModelConfig, ModelFile};
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -66,7 +62,24 @@ impl Run {
     }
 }
 
-fn parse(args: Vec<String>) -> Result<Args, String> {
+/// The usage text (`--help`).
+pub const USAGE: &str = "usage: vla_latency --model NAME=FILE.gguf ... [--torch NAME=FILE.json ...]
+       [--steps 5] [--threads 2] [--fast-len 69.2] [--baselines-on NAME] [--out FILE.md] [--title TEXT]
+       [--no-amx-row NAME]   (that model also without AMX, and without text-prefix reuse)
+       [--int8-row NAME ...] (that model also with int8 activations for decode products)
+       [--int8-all-row NAME ...] (that model also with int8 activations for every
+                                 quantized product, forced where the default is off)
+       vla_latency --help";
+
+fn pair(p: &mut Parser, flag: &str) -> Result<(String, PathBuf), UsageError> {
+    let v = cli::string(p, flag)?;
+    let (n, path) = v
+        .split_once('=')
+        .ok_or_else(|| UsageError(format!("{flag}: {v:?} is not NAME=PATH")))?;
+    Ok((n.to_string(), PathBuf::from(path)))
+}
+
+fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
     let mut a = Args {
         models: Vec::new(),
         torch: Vec::new(),
@@ -81,44 +94,45 @@ fn parse(args: Vec<String>) -> Result<Args, String> {
         title: "full-size shapes (Qwen2.5-0.5B + SigLIP so400m + released M²Tok, random weights)"
             .into(),
     };
-    let mut it = args.into_iter();
-    let pair = |v: Option<String>| -> Result<(String, PathBuf), String> {
-        let v = v.ok_or("missing NAME=PATH")?;
-        let (n, p) = v
-            .split_once('=')
-            .ok_or(format!("{v}: expected NAME=PATH"))?;
-        Ok((n.to_string(), PathBuf::from(p)))
-    };
-    while let Some(s) = it.next() {
-        match s.as_str() {
-            "--model" => a.models.push(pair(it.next())?),
-            "--torch" => a.torch.push(pair(it.next())?),
-            "--steps" => a.steps = it.next().and_then(|v| v.parse().ok()).ok_or("--steps N")?,
-            "--threads" => {
-                a.threads = it
-                    .next()
-                    .and_then(|v| v.parse().ok())
-                    .ok_or("--threads N")?
-            }
-            "--fast-len" => {
-                a.fast_len = it
-                    .next()
-                    .and_then(|v| v.parse().ok())
-                    .ok_or("--fast-len F")?
-            }
-            "--baselines-on" => a.baselines_on = it.next(),
-            "--no-amx-row" => a.no_amx_row = it.next(),
-            "--int8-row" => a.int8_rows.extend(it.next()),
-            "--int8-all-row" => a.int8_all_rows.extend(it.next()),
-            "--out" => a.out = it.next().map(PathBuf::from),
-            "--title" => a.title = it.next().ok_or("--title TEXT")?,
-            other => return Err(format!("unknown argument {other}")),
+    while let Some(arg) = p.next()? {
+        match arg {
+            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
+            Arg::Long("model") => a.models.push(pair(p, "--model")?),
+            Arg::Long("torch") => a.torch.push(pair(p, "--torch")?),
+            Arg::Long("steps") => a.steps = cli::positive(p, "--steps")?,
+            Arg::Long("threads") => a.threads = cli::positive(p, "--threads")?,
+            Arg::Long("fast-len") => a.fast_len = cli::value(p, "--fast-len")?,
+            Arg::Long("baselines-on") => a.baselines_on = Some(cli::string(p, "--baselines-on")?),
+            Arg::Long("no-amx-row") => a.no_amx_row = Some(cli::string(p, "--no-amx-row")?),
+            Arg::Long("int8-row") => a.int8_rows.push(cli::string(p, "--int8-row")?),
+            Arg::Long("int8-all-row") => a.int8_all_rows.push(cli::string(p, "--int8-all-row")?),
+            Arg::Long("out") => a.out = Some(PathBuf::from(cli::string(p, "--out")?)),
+            Arg::Long("title") => a.title = cli::string(p, "--title")?,
+            other => return Err(other.unexpected().into()),
         }
     }
     if a.models.is_empty() {
-        return Err("give at least one --model NAME=FILE.gguf".into());
+        return Err(UsageError(
+            "give at least one --model NAME=FILE.gguf".into(),
+        ));
     }
-    Ok(a)
+    Ok(Command::Run(a))
+}
+
+/// The program: parses the process's arguments (see [`USAGE`]) and prints the table;
+/// a usage error exits 2.
+pub fn main() -> std::process::ExitCode {
+    main_with_args(std::env::args_os().skip(1))
+}
+
+/// [`main`] on the given arguments (the `cargo bench` targets pass their own).
+pub fn main_with_args(
+    args: impl IntoIterator<Item = impl Into<std::ffi::OsString>>,
+) -> std::process::ExitCode {
+    cli::main_with_args(args, "vla_latency", USAGE, parse, |a| {
+        run(a);
+        Ok::<(), String>(())
+    })
 }
 
 /// Median and p99 of a sample, in the sample's unit.
@@ -245,16 +259,8 @@ fn cell(v: &[f64]) -> String {
     }
 }
 
-/// Runs the table with command-line `args` (see the module doc); exits with 2 on a
-/// usage error.
-pub fn run(args: Vec<String>) {
-    let a = match parse(args) {
-        Ok(a) => a,
-        Err(e) => {
-            eprintln!("vla_latency: {e}");
-            std::process::exit(2);
-        }
-    };
+/// Runs the table.
+fn run(a: Args) {
     let isa = Isa::detect();
     let bw = read_bandwidth(1 << 30, 2);
     let bw1 = read_bandwidth(1 << 30, 1);

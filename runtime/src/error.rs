@@ -71,7 +71,27 @@ pub enum RuntimeError {
     /// The model file holds another kind of model than the caller needs.
     #[error("model file: {0}")]
     WrongModel(String),
+    /// An input file a program was given (an `.npy` array) has the wrong type or shape.
+    #[error("{what}: {reason}")]
+    Input {
+        /// The file or array.
+        what: String,
+        /// What is wrong with it.
+        reason: String,
+    },
 }
+
+impl RuntimeError {
+    /// An [`RuntimeError::Input`] error.
+    pub fn input(what: impl Into<String>, reason: impl Into<String>) -> Self {
+        RuntimeError::Input {
+            what: what.into(),
+            reason: reason.into(),
+        }
+    }
+}
+
+impl m2tok_weights::cli::ExitStatus for RuntimeError {}
 
 /// Result alias of this crate.
 pub type Result<T, E = RuntimeError> = std::result::Result<T, E>;

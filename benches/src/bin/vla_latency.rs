@@ -1,5 +1,5 @@
-//! The VLA latency table ([`m2tok_benches::latency`]) as a program.
+//! The latency table ([`m2tok_benches::latency`]) as a program.
 
-fn main() {
-    m2tok_benches::latency::run(std::env::args().skip(1).collect());
+fn main() -> std::process::ExitCode {
+    m2tok_benches::latency::main()
 }

@@ -8,6 +8,7 @@ use m2tok_runtime::npy::{self, NpyArray};
 use m2tok_runtime::vla::{Observation, Policy, PolicyOptions, StepReport};
 use m2tok_runtime::{Result, RuntimeError};
 use m2tok_weights::ModelFile;
+use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use std::path::Path;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -20,50 +21,68 @@ const USAGE: &str = "usage:
   m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
       random observation of the configured frame size, N steps (default 10), per-stage
       median and p99 in ms
-options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)";
-
-fn usage(msg: &str) -> RuntimeError {
-    RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
-}
+options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
+  m2tok-policy --help";
 
 struct Args {
-    pos: Vec<String>,
+    cmd: Cmd,
     opts: PolicyOptions,
     steps: usize,
     repeat: usize,
     text_len: usize,
 }
 
-fn parse(args: &[String]) -> Result<Args> {
-    let mut a = Args {
-        pos: Vec::new(),
-        opts: PolicyOptions::default(),
-        steps: 10,
-        repeat: 1,
-        text_len: 12,
-    };
-    let mut it = args.iter();
-    let num = |v: Option<&String>, name: &str| -> Result<usize> {
-        v.and_then(|s| s.parse().ok())
-            .ok_or_else(|| usage(&format!("{name} needs a number")))
-    };
-    while let Some(s) = it.next() {
-        match s.as_str() {
-            "--threads" => a.opts.threads = num(it.next(), "--threads")?.max(1),
-            "--steps" => a.steps = num(it.next(), "--steps")?.max(1),
-            "--repeat" => a.repeat = num(it.next(), "--repeat")?.max(1),
-            "--text-len" => a.text_len = num(it.next(), "--text-len")?,
-            "--amx" => a.opts.amx = true,
-            "--int8" => a.opts.int8_activations = true,
-            "--no-int8" => a.opts.int8_activations = false,
-            "--no-int8-rows" => a.opts.int8_many_rows = Some(false),
-            "--int8-rows" => a.opts.int8_many_rows = Some(true),
-            "--no-prefix-cache" => a.opts.reuse_text_prefix = false,
-            "--no-pack" => a.opts.pack_amx_weights = false,
-            _ => a.pos.push(s.clone()),
+enum Cmd {
+    Step {
+        model: String,
+        input: String,
+        out: String,
+    },
+    Bench {
+        model: String,
+    },
+}
+
+fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
+    let (mut opts, mut steps, mut repeat, mut text_len) = (PolicyOptions::default(), 10, 1, 12);
+    let mut pos = Vec::new();
+    while let Some(arg) = p.next()? {
+        match arg {
+            Arg::Value(v) => pos.push(cli::positional(v)?),
+            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
+            Arg::Long("threads") => opts.threads = cli::positive(p, "--threads")?,
+            Arg::Long("steps") => steps = cli::positive(p, "--steps")?,
+            Arg::Long("repeat") => repeat = cli::positive(p, "--repeat")?,
+            Arg::Long("text-len") => text_len = cli::value(p, "--text-len")?,
+            Arg::Long("amx") => opts.amx = true,
+            Arg::Long("int8") => opts.int8_activations = true,
+            Arg::Long("no-int8") => opts.int8_activations = false,
+            Arg::Long("no-int8-rows") => opts.int8_many_rows = Some(false),
+            Arg::Long("int8-rows") => opts.int8_many_rows = Some(true),
+            Arg::Long("no-prefix-cache") => opts.reuse_text_prefix = false,
+            Arg::Long("no-pack") => opts.pack_amx_weights = false,
+            other => return Err(other.unexpected().into()),
         }
     }
-    Ok(a)
+    let cmd = match pos.first().map(String::as_str) {
+        Some("step") => {
+            let [_, model, input, out] = cli::exactly::<4>(pos, "step MODEL IN_DIR OUT_DIR")?;
+            Cmd::Step { model, input, out }
+        }
+        Some("bench") => {
+            let [_, model] = cli::exactly::<2>(pos, "bench MODEL")?;
+            Cmd::Bench { model }
+        }
+        Some(other) => return Err(UsageError(format!("unknown command {other:?}"))),
+        None => return Err(UsageError("no command given".into())),
+    };
+    Ok(Command::Run(Args {
+        cmd,
+        opts,
+        steps,
+        repeat,
+        text_len,
+    }))
 }
 
 fn read(dir: &Path, name: &str) -> Result<NpyArray> {
@@ -73,19 +92,19 @@ fn read(dir: &Path, name: &str) -> Result<NpyArray> {
 fn step_cmd(model: &str, input: &Path, out: &Path, mut a: Args) -> Result<()> {
     let frame = read(input, "frame.npy")?;
     if frame.shape.len() != 3 || frame.shape[2] != 3 {
-        return Err(usage("frame.npy must be u8 [H, W, 3]"));
+        return Err(RuntimeError::input("frame.npy", "must be u8 [H, W, 3]"));
     }
     a.opts.frame_height = frame.shape[0];
     a.opts.frame_width = frame.shape[1];
     let frame_bytes = frame
         .as_u8()
-        .ok_or_else(|| usage("frame.npy must be uint8"))?;
+        .ok_or_else(|| RuntimeError::input("frame.npy", "must be uint8"))?;
     let qpos = read(input, "qpos.npy")?
         .to_f32()
-        .ok_or_else(|| usage("qpos.npy must be float32"))?;
+        .ok_or_else(|| RuntimeError::input("qpos.npy", "must be float32"))?;
     let text = read(input, "text.npy")?
         .to_u32()
-        .ok_or_else(|| usage("text.npy must be uint32"))?;
+        .ok_or_else(|| RuntimeError::input("text.npy", "must be uint32"))?;
     let file = ModelFile::open(model)?;
     let t = Instant::now();
     let mut policy = Policy::load(&file, a.opts.clone())?;
@@ -223,24 +242,15 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
     Ok(())
 }
 
-fn run(args: &[String]) -> Result<()> {
-    let a = parse(args)?;
-    match a.pos.clone().as_slice() {
-        [cmd, model, input, out] if cmd == "step" => {
-            step_cmd(model, Path::new(input), Path::new(out), a)
-        }
-        [cmd, model] if cmd == "bench" => bench_cmd(model, a),
-        _ => Err(usage("unknown command or wrong arguments")),
-    }
-}
-
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    match run(&args) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("m2tok-policy: {e}");
-            ExitCode::FAILURE
+    cli::main("m2tok-policy", USAGE, parse, |a: Args| match &a.cmd {
+        Cmd::Step { model, input, out } => {
+            let (model, input, out) = (model.clone(), input.clone(), out.clone());
+            step_cmd(&model, Path::new(&input), Path::new(&out), a)
         }
-    }
+        Cmd::Bench { model } => {
+            let model = model.clone();
+            bench_cmd(&model, a)
+        }
+    })
 }

@@ -6,6 +6,7 @@ use m2tok_runtime::m2tok::{ARMS, M2Tok, Workspace};
 use m2tok_runtime::npy::{self, NpyArray};
 use m2tok_runtime::{Result, RuntimeError};
 use m2tok_weights::ModelFile;
+use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use std::path::Path;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -16,10 +17,53 @@ const USAGE: &str = "usage:
   m2tok-tokenize roundtrip MODEL.gguf CHUNKS.npy          encode + decode, print L1 / max error per arm
   m2tok-tokenize latency MODEL.gguf IDS.npy              decode one chunk at a time on one thread (the
                                                          policy's case); print median / p99 µs per chunk
-Options: --threads N (default 2).";
+Options: --threads N (default 2).
+  m2tok-tokenize --help";
 
-fn usage(msg: &str) -> RuntimeError {
-    RuntimeError::WrongModel(format!("{msg}\n{USAGE}"))
+/// The subcommand and its positional arguments (after MODEL.gguf).
+struct Args {
+    cmd: String,
+    model: String,
+    files: Vec<String>,
+    threads: usize,
+}
+
+fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
+    let mut threads = 2;
+    let mut pos = Vec::new();
+    while let Some(arg) = p.next()? {
+        match arg {
+            Arg::Value(v) => pos.push(cli::positional(v)?),
+            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
+            Arg::Long("threads") => threads = cli::positive(p, "--threads")?,
+            other => return Err(other.unexpected().into()),
+        }
+    }
+    let files_wanted = match pos.first().map(String::as_str) {
+        Some("encode" | "decode") => 2,
+        Some("roundtrip" | "latency") => 1,
+        Some(other) => return Err(UsageError(format!("unknown command {other:?}"))),
+        None => return Err(UsageError("no command given".into())),
+    };
+    if pos.len() != 2 + files_wanted {
+        return Err(UsageError(format!(
+            "{} takes MODEL.gguf and {files_wanted} file(s), got {} argument(s)",
+            pos[0],
+            pos.len() - 1
+        )));
+    }
+    let mut it = pos.into_iter();
+    let (cmd, model) = (it.next().unwrap_or_default(), it.next().unwrap_or_default());
+    Ok(Command::Run(Args {
+        cmd,
+        model,
+        files: it.collect(),
+        threads,
+    }))
+}
+
+fn input_err(path: &Path, reason: impl Into<String>) -> RuntimeError {
+    RuntimeError::input(path.display().to_string(), reason)
 }
 
 /// Bimanual chunks per batch call: the ProcessLayers' weights are read once per batch.
@@ -77,17 +121,17 @@ fn load_chunks(path: &Path, model: &M2Tok<'_>) -> Result<(usize, Vec<f32>)> {
     let arr = NpyArray::read(path)?;
     let want = [c.chunk_len, ARMS * c.action_dim];
     if arr.shape.len() != 3 || arr.shape[1..] != want {
-        return Err(usage(&format!(
-            "{}: shape {:?}, expected [N, {}, {}]",
-            path.display(),
-            arr.shape,
-            want[0],
-            want[1]
-        )));
+        return Err(input_err(
+            path,
+            format!(
+                "shape {:?}, expected [N, {}, {}]",
+                arr.shape, want[0], want[1]
+            ),
+        ));
     }
     let data = arr
         .to_f32()
-        .ok_or_else(|| usage("chunks must be float32"))?;
+        .ok_or_else(|| input_err(path, "chunks must be float32"))?;
     Ok((arr.shape[0], data))
 }
 
@@ -121,25 +165,9 @@ fn decode_all(model: &M2Tok<'_>, n: usize, ids: &[u32], threads: usize) -> Resul
     Ok(out.0.into_inner())
 }
 
-fn run(args: &[String]) -> Result<()> {
-    let mut threads = 2;
-    let mut pos = Vec::new();
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        if a == "--threads" {
-            threads = it
-                .next()
-                .and_then(|v| v.parse().ok())
-                .filter(|&t| t > 0)
-                .ok_or_else(|| usage("--threads needs a positive number"))?;
-        } else {
-            pos.push(a.as_str());
-        }
-    }
-    let (cmd, model_path) = match pos.as_slice() {
-        [cmd, model, ..] => (*cmd, *model),
-        _ => return Err(usage("missing arguments")),
-    };
+fn run(a: Args) -> Result<()> {
+    let (cmd, model_path, threads) = (a.cmd.as_str(), a.model.as_str(), a.threads);
+    let files: Vec<&str> = a.files.iter().map(String::as_str).collect();
     let t0 = Instant::now();
     let file = ModelFile::open(model_path)?;
     let model = M2Tok::load(&file, Isa::detect())?;
@@ -149,7 +177,7 @@ fn run(args: &[String]) -> Result<()> {
         t0.elapsed().as_secs_f64() * 1e3
     );
     let per_ids = ARMS * model.tokens_per_arm();
-    match (cmd, &pos[2..]) {
+    match (cmd, files.as_slice()) {
         ("encode", [input, output]) => {
             let (n, chunks) = load_chunks(Path::new(input), &model)?;
             let t = Instant::now();
@@ -165,12 +193,14 @@ fn run(args: &[String]) -> Result<()> {
         ("decode", [input, output]) => {
             let arr = NpyArray::read(Path::new(input))?;
             if arr.shape.len() != 2 || arr.shape[1] != per_ids {
-                return Err(usage(&format!(
-                    "ids shape {:?}, expected [N, {per_ids}]",
-                    arr.shape
-                )));
+                return Err(input_err(
+                    Path::new(input),
+                    format!("ids shape {:?}, expected [N, {per_ids}]", arr.shape),
+                ));
             }
-            let ids = arr.to_u32().ok_or_else(|| usage("ids must be uint32"))?;
+            let ids = arr
+                .to_u32()
+                .ok_or_else(|| input_err(Path::new(input), "ids must be uint32"))?;
             let n = arr.shape[0];
             let t = Instant::now();
             let out = decode_all(&model, n, &ids, threads)?;
@@ -189,12 +219,14 @@ fn run(args: &[String]) -> Result<()> {
         ("latency", [input]) => {
             let arr = NpyArray::read(Path::new(input))?;
             if arr.shape.len() != 2 || arr.shape[1] != per_ids || arr.shape[0] == 0 {
-                return Err(usage(&format!(
-                    "ids shape {:?}, expected [N > 0, {per_ids}]",
-                    arr.shape
-                )));
+                return Err(input_err(
+                    Path::new(input),
+                    format!("ids shape {:?}, expected [N > 0, {per_ids}]", arr.shape),
+                ));
             }
-            let ids = arr.to_u32().ok_or_else(|| usage("ids must be uint32"))?;
+            let ids = arr
+                .to_u32()
+                .ok_or_else(|| input_err(Path::new(input), "ids must be uint32"))?;
             let mut ws = model.workspace()?;
             let mut out = vec![0.0f32; c.chunk_len * ARMS * c.action_dim];
             // Warm the weights into cache as a running policy would have them.
@@ -242,18 +274,17 @@ fn run(args: &[String]) -> Result<()> {
                 );
             }
         }
-        _ => return Err(usage("unknown command or wrong argument count")),
+        // parse() admits only the commands above with their argument counts.
+        _ => {
+            return Err(RuntimeError::input(
+                "command line",
+                format!("{cmd} {files:?}"),
+            ));
+        }
     }
     Ok(())
 }
 
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    match run(&args) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("m2tok-tokenize: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    cli::main("m2tok-tokenize", USAGE, parse, run)
 }

@@ -4,7 +4,8 @@
 //!                                 is a complete config for a simulated robot)
 //! Stops on SIGINT/SIGTERM, then prints the control-tick lateness percentiles.
 
-use m2tok_runtime::daemon::{self, config::DaemonConfig};
+use m2tok_runtime::daemon::{self, DaemonError, config::DaemonConfig};
+use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -15,32 +16,43 @@ extern "C" fn on_signal(_: libc::c_int) {
     STOP.store(true, Ordering::Relaxed);
 }
 
-fn main() -> ExitCode {
-    let Some(path) = std::env::args().nth(1) else {
-        eprintln!("usage: m2tokd CONFIG.json");
-        return ExitCode::FAILURE;
-    };
-    let cfg = match std::fs::read_to_string(&path)
-        .map_err(|e| format!("{path}: {e}"))
-        .and_then(|t| DaemonConfig::from_json(&t))
-    {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("m2tokd: {e}");
-            return ExitCode::FAILURE;
+const USAGE: &str = "usage: m2tokd CONFIG.json
+  serves the policy in the config's model file to robot processes over shared memory and
+  drives the configured arms (runtime/src/daemon/config.rs documents every key;
+  {\"model\": \"vla.gguf\"} is a complete config for a simulated robot). Stops on SIGINT or SIGTERM.
+exit codes: 0 stopped by a signal, 1 a failure while starting or serving, 2 a usage error,
+  70 the model file's memory failed (SIGBUS), 78 a bad configuration
+  m2tokd --help";
+
+fn parse(p: &mut Parser) -> Result<Command<String>, UsageError> {
+    let mut pos = Vec::new();
+    while let Some(arg) = p.next()? {
+        match arg {
+            Arg::Value(v) => pos.push(cli::positional(v)?),
+            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
+            other => return Err(other.unexpected().into()),
         }
+    }
+    let [path] = cli::exactly::<1>(pos, "CONFIG.json")?;
+    Ok(Command::Run(path))
+}
+
+fn serve(path: String) -> Result<(), DaemonError> {
+    let config_err = |reason: String| DaemonError::Config {
+        path: path.clone(),
+        reason,
     };
+    let text = std::fs::read_to_string(&path).map_err(|e| config_err(e.to_string()))?;
+    let cfg = DaemonConfig::from_json(&text).map_err(config_err)?;
     daemon::install_fatal_signal_handlers();
     // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
     unsafe {
         libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
         libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
     }
-    match daemon::run(&cfg, &STOP) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("m2tokd: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    daemon::run(&cfg, &STOP)
+}
+
+fn main() -> ExitCode {
+    cli::main("m2tokd", USAGE, parse, serve)
 }

@@ -35,12 +35,33 @@ use std::time::{Duration, Instant};
 /// Why the daemon could not start or had to stop.
 #[derive(Debug, thiserror::Error)]
 pub enum DaemonError {
+    /// The configuration file could not be read or is invalid.
+    #[error("config {path}: {reason}")]
+    Config {
+        /// The config file.
+        path: String,
+        /// What is wrong, with the key's path where there is one.
+        reason: String,
+    },
     /// The model file could not be opened or the policy not built from it.
-    #[error("model: {0}")]
-    Model(String),
+    #[error("model {path}: {source}")]
+    Model {
+        /// The config's model file.
+        path: String,
+        /// Why the file or the policy was refused.
+        source: crate::RuntimeError,
+    },
     /// The shared-memory transport failed.
     #[error("iceoryx2: {0}")]
-    Ipc(String),
+    Ipc(#[source] Box<dyn std::error::Error + Send + Sync>),
+    /// A thread of the daemon could not be started.
+    #[error("cannot start the {thread} thread: {source}")]
+    Spawn {
+        /// Which thread.
+        thread: &'static str,
+        /// What the OS said.
+        source: std::io::Error,
+    },
     /// The services under the prefix exist already.
     #[error(
         "services under {prefix:?} exist already: is another m2tokd serving this prefix? ({detail})"
@@ -75,8 +96,24 @@ pub enum DaemonError {
     ControlStopped(String),
 }
 
-fn ipc(e: impl std::fmt::Debug) -> DaemonError {
-    DaemonError::Ipc(format!("{e:?}"))
+fn ipc(e: impl std::error::Error + Send + Sync + 'static) -> DaemonError {
+    DaemonError::Ipc(Box::new(e))
+}
+
+/// A transport failure described in words (an iceoryx2 error rendered with its context).
+fn ipc_msg(msg: String) -> DaemonError {
+    DaemonError::Ipc(msg.into())
+}
+
+/// Exit codes of m2tokd: 78 (EX_CONFIG) for a bad configuration, 1 otherwise; a usage error
+/// is 2 and a fault on the model's memory 70 (EX_SOFTWARE, from the signal handler).
+impl m2tok_weights::cli::ExitStatus for DaemonError {
+    fn exit_code(&self) -> u8 {
+        match self {
+            DaemonError::Config { .. } => 78,
+            _ => 1,
+        }
+    }
 }
 
 /// Error codes in [`m2tok_client::ChunkMsg::error`] (defined beside the messages).
@@ -179,9 +216,12 @@ pub fn load_policy<'f>(
         int8_activations: cfg.int8,
         ..PolicyOptions::default()
     };
-    let policy = Policy::load(file, opts).map_err(|e| DaemonError::Model(e.to_string()))?;
-    let tokenizer =
-        TextTokenizer::from_model_file(file).map_err(|e| DaemonError::Model(e.to_string()))?;
+    let model_err = |source| DaemonError::Model {
+        path: cfg.model.display().to_string(),
+        source,
+    };
+    let policy = Policy::load(file, opts).map_err(model_err)?;
+    let tokenizer = TextTokenizer::from_model_file(file).map_err(model_err)?;
     Ok((policy, tokenizer))
 }
 
@@ -218,7 +258,10 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
     } else {
         m2tok_weights::ModelFile::open(&cfg.model)
     }
-    .map_err(|e| DaemonError::Model(e.to_string()))?;
+    .map_err(|e| DaemonError::Model {
+        path: cfg.model.display().to_string(),
+        source: e.into(),
+    })?;
     if cfg.mlock {
         let r = file.lock_in_memory().map_err(|e| RtError::Refused {
             what: "mlock of the weights",
@@ -273,7 +316,10 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
                     Ok(ctl.lateness())
                 },
             )
-            .map_err(|e| DaemonError::Ipc(format!("spawning the control thread: {e}")))?;
+            .map_err(|source| DaemonError::Spawn {
+                thread: "control",
+                source,
+            })?;
         let join_control = |control: std::thread::ScopedJoinHandle<'_, _>| match control.join() {
             Ok(r) => r,
             Err(_) => Err(DaemonError::Panicked("control")),
@@ -351,7 +397,10 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
                     clean_dead_nodes();
                 }
             })
-            .map_err(|e| DaemonError::Ipc(format!("spawning housekeeping: {e}")))?;
+            .map_err(|source| DaemonError::Spawn {
+                thread: "housekeeping",
+                source,
+            })?;
 
         let mut control_died = false;
         while !stop.load(Ordering::Relaxed) {

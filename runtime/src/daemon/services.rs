@@ -7,7 +7,7 @@
 //! already exist instead of failing on them. Clients that stayed attached keep their
 //! ports and are served by the new daemon.
 
-use super::{DaemonError, ipc};
+use super::{DaemonError, ipc, ipc_msg};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::writer::EntryHandleMutError;
 use iceoryx2::port::writer::{EntryHandleMut, Writer};
@@ -116,7 +116,7 @@ pub fn board<T: Copy + ZeroCopySend + Debug + 'static>(
                     }
                 }
             }
-            Err(e) => return Err(DaemonError::Ipc(format!("creating {name}: {e:?}"))),
+            Err(e) => return Err(ipc_msg(format!("creating {name}: {e:?}"))),
         };
         let writer = board
             .writer_builder()
@@ -143,7 +143,7 @@ pub fn board<T: Copy + ZeroCopySend + Debug + 'static>(
             Err(EntryHandleMutError::HandleAlreadyExists) => {
                 drop((writer, board));
                 if t0.elapsed() > BOARD_RELEASE_WAIT {
-                    return Err(DaemonError::Ipc(format!(
+                    return Err(ipc_msg(format!(
                         "{name}: a dead daemon's board is still held by clients after {BOARD_RELEASE_WAIT:?}"
                     )));
                 }
@@ -157,9 +157,7 @@ pub fn board<T: Copy + ZeroCopySend + Debug + 'static>(
                 std::thread::sleep(Duration::from_millis(20));
             }
             Err(e) => {
-                return Err(DaemonError::Ipc(format!(
-                    "{name}: entry of another type? ({e:?})"
-                )));
+                return Err(ipc_msg(format!("{name}: entry of another type? ({e:?})")));
             }
         }
     }

@@ -1,5 +1,6 @@
 //! `m2tok-model`: convert checkpoints to a model file, list a model file, verify one.
 
+use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use m2tok_weights::config::AnchorMode;
 use m2tok_weights::convert::{self, ConvertOptions};
 use m2tok_weights::{ModelConfig, ModelFile, WeightsError};
@@ -15,55 +16,106 @@ const USAGE: &str = "usage:
   m2tok-model inspect MODEL.gguf
   m2tok-model verify MODEL.gguf
   m2tok-model dump MODEL.gguf TENSOR        (values as f32, one per line)
-  m2tok-model fixtures DIR [SEED]           (tiny random checkpoints in the released layouts)";
+  m2tok-model fixtures DIR [SEED]           (tiny random checkpoints in the released layouts)
+  m2tok-model --help";
 
-fn parse_num<T: std::str::FromStr>(flag: &str, v: &str) -> Result<T, WeightsError> {
-    v.parse()
-        .map_err(|_| WeightsError::Usage(format!("{flag}: {v:?} is not a number")))
+/// One parsed command line.
+enum Cmd {
+    Convert(Box<ConvertOptions>),
+    Inspect(String),
+    Verify(String),
+    Dump(String, String),
+    Fixtures(String, u64),
 }
 
-fn convert_cmd(args: &[String]) -> Result<(), WeightsError> {
-    let mut m2tok = None;
-    let mut out = None;
+fn parse(p: &mut Parser) -> Result<Command<Cmd>, UsageError> {
+    let mut pos = Vec::new();
+    let (mut m2tok, mut out) = (None, None);
     let mut opts = ConvertOptions::new(PathBuf::new(), PathBuf::new());
-    let mut it = args.iter();
-    while let Some(flag) = it.next() {
-        let mut val = || {
-            it.next()
-                .cloned()
-                .ok_or_else(|| WeightsError::Usage(format!("{flag} needs a value")))
-        };
-        match flag.as_str() {
-            "--m2tok" => m2tok = Some(PathBuf::from(val()?)),
-            "--out" => out = Some(PathBuf::from(val()?)),
-            "--lm" => opts.lm = Some(val()?.into()),
-            "--vision" => opts.vision = Some(val()?.into()),
-            "--projectors" => opts.projectors = Some(val()?.into()),
-            "--tokenizer" => opts.tokenizer = Some(val()?.into()),
-            "--type" => opts.types.set(&val()?)?,
-            "--chunk-len" => opts.chunk_len = parse_num(flag, &val()?)?,
-            "--m2tok-heads" => opts.m2tok_attn_heads = parse_num(flag, &val()?)?,
-            "--vision-feature-layer" => opts.vision_feature_layer = parse_num(flag, &val()?)?,
-            "--text-len" => opts.text_len = parse_num(flag, &val()?)?,
-            "--state-bins" => opts.state_bins = parse_num(flag, &val()?)?,
-            "--name" => opts.name = val()?,
-            "--anchor" => {
-                let v = val()?;
-                opts.anchor = AnchorMode::from_name(&v).ok_or_else(|| {
-                    WeightsError::Usage(format!("--anchor: {v:?} (qpos_now, none)"))
-                })?;
+    let mut convert_flags = Vec::new();
+    while let Some(arg) = p.next()? {
+        let Arg::Long(flag) = arg else {
+            match arg {
+                Arg::Value(v) => pos.push(cli::positional(v)?),
+                Arg::Short('h') => return Ok(Command::Help),
+                other => return Err(other.unexpected().into()),
             }
-            other => {
-                return Err(WeightsError::Usage(format!(
-                    "unknown flag {other:?}\n{USAGE}"
+            continue;
+        };
+        let flag = format!("--{flag}");
+        match flag.as_str() {
+            "--help" => return Ok(Command::Help),
+            "--m2tok" => m2tok = Some(PathBuf::from(cli::string(p, &flag)?)),
+            "--out" => out = Some(PathBuf::from(cli::string(p, &flag)?)),
+            "--lm" => opts.lm = Some(cli::string(p, &flag)?.into()),
+            "--vision" => opts.vision = Some(cli::string(p, &flag)?.into()),
+            "--projectors" => opts.projectors = Some(cli::string(p, &flag)?.into()),
+            "--tokenizer" => opts.tokenizer = Some(cli::string(p, &flag)?.into()),
+            "--type" => opts
+                .types
+                .set(&cli::string(p, &flag)?)
+                .map_err(|e| UsageError(e.to_string()))?,
+            "--chunk-len" => opts.chunk_len = cli::value(p, &flag)?,
+            "--m2tok-heads" => opts.m2tok_attn_heads = cli::value(p, &flag)?,
+            "--vision-feature-layer" => opts.vision_feature_layer = cli::value(p, &flag)?,
+            "--text-len" => opts.text_len = cli::value(p, &flag)?,
+            "--state-bins" => opts.state_bins = cli::value(p, &flag)?,
+            "--name" => opts.name = cli::string(p, &flag)?,
+            "--anchor" => {
+                let v = cli::string(p, &flag)?;
+                opts.anchor = AnchorMode::from_name(&v)
+                    .ok_or_else(|| UsageError(format!("--anchor: {v:?} (qpos_now, none)")))?;
+            }
+            _ => return Err(UsageError(format!("invalid option '{flag}'"))),
+        }
+        convert_flags.push(flag);
+    }
+    let Some((cmd, rest)) = pos.split_first() else {
+        return Err(UsageError("no command given".into()));
+    };
+    if cmd != "convert" && !convert_flags.is_empty() {
+        return Err(UsageError(format!(
+            "{} is an option of convert, not of {cmd}",
+            convert_flags[0]
+        )));
+    }
+    let rest = rest.to_vec();
+    Ok(Command::Run(match cmd.as_str() {
+        "convert" => {
+            if !rest.is_empty() {
+                return Err(UsageError(format!(
+                    "convert takes no positional arguments, got {rest:?}"
                 )));
             }
+            opts.m2tok = m2tok.ok_or_else(|| UsageError("convert needs --m2tok".into()))?;
+            opts.out = out.ok_or_else(|| UsageError("convert needs --out".into()))?;
+            Cmd::Convert(Box::new(opts))
         }
-    }
-    opts.m2tok =
-        m2tok.ok_or_else(|| WeightsError::Usage(format!("--m2tok is required\n{USAGE}")))?;
-    opts.out = out.ok_or_else(|| WeightsError::Usage(format!("--out is required\n{USAGE}")))?;
-    let report = convert::convert(&opts)?;
+        "inspect" => Cmd::Inspect(first(cli::exactly::<1>(rest, "MODEL.gguf")?)),
+        "verify" => Cmd::Verify(first(cli::exactly::<1>(rest, "MODEL.gguf")?)),
+        "dump" => {
+            let [model, tensor] = cli::exactly::<2>(rest, "MODEL.gguf TENSOR")?;
+            Cmd::Dump(model, tensor)
+        }
+        "fixtures" => match rest.as_slice() {
+            [dir] => Cmd::Fixtures(dir.clone(), 1),
+            [dir, seed] => Cmd::Fixtures(
+                dir.clone(),
+                seed.parse()
+                    .map_err(|_| UsageError(format!("SEED: {seed:?} is not a number")))?,
+            ),
+            _ => return Err(UsageError("fixtures takes DIR [SEED]".into())),
+        },
+        other => return Err(UsageError(format!("unknown command {other:?}"))),
+    }))
+}
+
+fn first([x]: [String; 1]) -> String {
+    x
+}
+
+fn convert_cmd(opts: &ConvertOptions) -> Result<(), WeightsError> {
+    let report = convert::convert(opts)?;
     let mut by_type = std::collections::BTreeMap::new();
     for (_, t) in &report.written {
         *by_type.entry(t.name()).or_insert(0usize) += 1;
@@ -151,11 +203,7 @@ fn dump_cmd(path: &str, tensor: &str) -> Result<(), WeightsError> {
     }
 }
 
-fn fixtures_cmd(dir: &str, seed: Option<&String>) -> Result<(), WeightsError> {
-    let seed = seed
-        .map(|s| parse_num::<u64>("SEED", s))
-        .transpose()?
-        .unwrap_or(1);
+fn fixtures_cmd(dir: &str, seed: u64) -> Result<(), WeightsError> {
     let p = m2tok_weights::fixtures::write_tiny_vla(std::path::Path::new(dir), seed)?;
     println!(
         "m2tok={} lm={} vision={} projectors={} tokenizer={}",
@@ -169,20 +217,11 @@ fn fixtures_cmd(dir: &str, seed: Option<&String>) -> Result<(), WeightsError> {
 }
 
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let result = match args.first().map(String::as_str) {
-        Some("convert") => convert_cmd(&args[1..]),
-        Some("inspect") if args.len() == 2 => inspect_cmd(&args[1]),
-        Some("verify") if args.len() == 2 => verify_cmd(&args[1]),
-        Some("dump") if args.len() == 3 => dump_cmd(&args[1], &args[2]),
-        Some("fixtures") if (2..=3).contains(&args.len()) => fixtures_cmd(&args[1], args.get(2)),
-        _ => Err(WeightsError::Usage(USAGE.into())),
-    };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("m2tok-model: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    cli::main("m2tok-model", USAGE, parse, |cmd| match cmd {
+        Cmd::Convert(opts) => convert_cmd(&opts),
+        Cmd::Inspect(path) => inspect_cmd(&path),
+        Cmd::Verify(path) => verify_cmd(&path),
+        Cmd::Dump(path, tensor) => dump_cmd(&path, &tensor),
+        Cmd::Fixtures(dir, seed) => fixtures_cmd(&dir, seed),
+    })
 }

@@ -3,8 +3,36 @@
 //! test that the Python client's mirror matches the Rust side exactly.
 
 use m2tok_client::msg::{command, error, fault, hold, state};
+use std::process::ExitCode;
 
-fn main() {
+const USAGE: &str = "usage: m2tok-layout
+  prints every message field (offset, size) and protocol constant as JSON lines
+  m2tok-layout --help";
+
+/// `Some(code)` when the program must stop with that exit code instead of printing the table.
+fn parse_args() -> Option<ExitCode> {
+    let mut p = lexopt::Parser::from_env();
+    match p.next() {
+        Ok(None) => None,
+        Ok(Some(lexopt::Arg::Long("help") | lexopt::Arg::Short('h'))) => {
+            println!("{USAGE}");
+            Some(ExitCode::SUCCESS)
+        }
+        Ok(Some(arg)) => {
+            eprintln!("m2tok-layout: {}\n{USAGE}", arg.unexpected());
+            Some(ExitCode::from(2))
+        }
+        Err(e) => {
+            eprintln!("m2tok-layout: {e}\n{USAGE}");
+            Some(ExitCode::from(2))
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    if let Some(code) = parse_args() {
+        return code;
+    }
     for (name, offset, size) in m2tok_client::msg::layout_table() {
         println!("{{\"field\": \"{name}\", \"offset\": {offset}, \"size\": {size}}}");
     }
@@ -49,4 +77,5 @@ fn main() {
     for (name, value) in consts {
         println!("{{\"const\": \"{name}\", \"value\": {value}}}");
     }
+    ExitCode::SUCCESS
 }
