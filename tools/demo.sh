@@ -7,7 +7,7 @@
 # proves the plumbing (frames in, chunks out, timing, no drops).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-tools/setup.sh --sim
+tools/setup.sh --demo
 
 demo=target/demo
 bin=target/release

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Serves MODEL.gguf with m2tokd (50 Hz, 640×480 frames, 2 threads) and drives the simulated
 # robot against it with tools/sim/closed_loop.py ARGS...; the daemon's log goes to LOG, and
-# the daemon is stopped however the closed loop ends.
+# the daemon is stopped however the closed loop ends. The robot starts once the daemon says
+# it is ready; a daemon that exits before that fails this script at once with its log
+# printed (not after the client's connect timeout).
 #
 # usage: tools/serve_closed_loop.sh MODEL.gguf LOG [closed_loop.py args...]
 set -euo pipefail
@@ -17,5 +19,16 @@ JSON
 target/release/m2tokd "$config" 2> "$log" &
 daemon=$!
 trap 'kill -INT $daemon 2>/dev/null || true; wait $daemon 2>/dev/null || true' EXIT
+# Loading a model takes seconds (minutes for the full-size one on a cold page cache).
+until grep -q "m2tokd: ready in" "$log" 2>/dev/null; do
+    if ! kill -0 $daemon 2>/dev/null; then
+        status=0
+        wait $daemon || status=$?
+        echo "serve_closed_loop: m2tokd exited with code $status before it was ready; its log ($log):" >&2
+        cat "$log" >&2
+        exit 1
+    fi
+    sleep 0.1
+done
 MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" "$@" \
     2> >(grep -v -e GLFW -e warnings.warn -e "config" >&2)

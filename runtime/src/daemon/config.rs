@@ -484,6 +484,37 @@ mod tests {
         }
     }
 
+    /// The shipped example configs: every one parses, and the robot one drives two CAN arms.
+    #[test]
+    fn example_configs_parse() {
+        let piper =
+            DaemonConfig::from_json(include_str!("../../../examples/config/piper-two-arms.json"))
+                .expect("piper-two-arms.json");
+        let outputs: Vec<_> = piper.arms.iter().map(|a| a.output.clone()).collect();
+        assert_eq!(
+            outputs,
+            [ArmOutput::Can("can0".into()), ArmOutput::Can("can1".into())]
+        );
+        assert!(piper.rt_strict && piper.control_priority.is_some());
+        let sim = DaemonConfig::from_json(include_str!("../../../examples/config/simulated.json"))
+            .expect("simulated.json");
+        assert!(sim.arms.iter().all(|a| a.output == ArmOutput::Simulated));
+    }
+
+    /// The README's config table names every key the parser accepts, as `key`.
+    #[test]
+    fn readme_documents_every_key() {
+        let readme = include_str!("../../../README.md");
+        let missing: Vec<_> = KEYS
+            .iter()
+            .chain(ARM_KEYS)
+            .filter(|k| {
+                !readme.contains(&format!("`{k}`")) && !readme.contains(&format!("`\"{k}\""))
+            })
+            .collect();
+        assert!(missing.is_empty(), "README does not name {missing:?}");
+    }
+
     #[test]
     fn keys_list_matches_the_parser() {
         // Each listed key is accepted, and an unlisted one is refused.
