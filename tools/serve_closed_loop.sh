@@ -16,7 +16,8 @@ cat > "$config" <<JSON
 {"model": "$model", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
  "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch"}
 JSON
-target/release/m2tokd "$config" 2> "$log" &
+# The ready line below is an info record: keep at least info for the daemon's target.
+RUST_LOG="${RUST_LOG:-info}" target/release/m2tokd "$config" 2> "$log" &
 daemon=$!
 trap 'kill -INT $daemon 2>/dev/null || true; wait $daemon 2>/dev/null || true' EXIT
 # Loading a model takes seconds (minutes for the full-size one on a cold page cache).

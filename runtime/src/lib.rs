@@ -9,6 +9,7 @@ pub mod blocks;
 pub mod compute;
 pub mod daemon;
 pub mod error;
+pub mod logging;
 pub mod m2tok;
 pub mod npy;
 pub mod robot;

@@ -44,6 +44,7 @@ fn child_daemon() {
     extern "C" fn on_term(_: libc::c_int) {
         STOP.store(true, Ordering::Relaxed);
     }
+    m2tok_runtime::logging::init_with("info");
     daemon::install_fatal_signal_handlers();
     // SAFETY: the handler only stores to an atomic.
     unsafe { libc::signal(libc::SIGTERM, on_term as *const () as libc::sighandler_t) };
@@ -313,11 +314,12 @@ impl Daemon {
         (code, std::fs::read_to_string(&self.log).unwrap_or_default())
     }
 
-    /// [`Daemon::stop`], asserting exit code 0 and no panic in its log.
-    fn stop_clean(self) {
+    /// [`Daemon::stop`], asserting exit code 0 and no panic in its log; returns the log.
+    fn stop_clean(self) -> String {
         let (code, text) = self.stop();
         assert_eq!(code, Some(0), "daemon exit: {text}");
         assert!(no_panic(&text), "{text}");
+        text
     }
 
     fn kill(mut self) -> String {
@@ -666,7 +668,11 @@ fn fault_injection_suite() {
             panics: false,
         });
         drop(driver);
-        d.stop_clean();
+        let text = d.stop_clean();
+        // The operator's log names the stall fault and both e-stop changes.
+        for line in ["FAULTED (stall", "→ ESTOPPED (e-stop)", "state ESTOPPED ("] {
+            assert!(text.contains(line), "the log lacks {line:?}:\n{text}");
+        }
         let all = left.targets_since(0);
         assert!(
             max_speed(&all) <= MAX_SPEED * 1.05,
@@ -892,6 +898,8 @@ fn fault_injection_suite() {
             outcome: "chunks carry MODEL_FAULT, not BAD_INPUT".into(),
             panics: false,
         });
+        // The housekeeping thread logs the model fault within its 20 ms poll.
+        std::thread::sleep(Duration::from_millis(100));
         // Now truncate it under the running daemon.
         std::fs::OpenOptions::new()
             .write(true)
@@ -918,6 +926,11 @@ fn fault_injection_suite() {
         };
         assert_eq!(code, Some(70), "{text}");
         assert!(text.contains("SIGBUS") && no_panic(&text), "{text}");
+        // Before the fault, the operator's log named the model's failure with its error.
+        assert!(
+            text.contains("ERROR m2tokd: model failed on observation"),
+            "{text}"
+        );
         rows.push(Row {
             scenario: "model truncated (model_copy off)",
             measured: (0.0, 0),
@@ -957,7 +970,11 @@ fn fault_injection_suite() {
             panics: false,
         });
         drop(driver);
-        d.stop_clean();
+        let text = d.stop_clean();
+        // The operator's log names the fault and the driver's error on the left arm.
+        for line in ["FAULTED (CAN bus", "ERROR m2tokd: arm 0: CAN bus"] {
+            assert!(text.contains(line), "the log lacks {line:?}:\n{text}");
+        }
     }
 
     // 6. Bad configurations: each refused at start with its key named, nothing started.

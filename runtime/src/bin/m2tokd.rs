@@ -20,6 +20,8 @@ const USAGE: &str = "usage: m2tokd CONFIG.json
   serves the policy in the config's model file to robot processes over shared memory and
   drives the configured arms (runtime/src/daemon/config.rs documents every key;
   {\"model\": \"vla.gguf\"} is a complete config for a simulated robot). Stops on SIGINT or SIGTERM.
+logging: RUST_LOG=LEVEL[,TARGET=LEVEL...] (default info; targets m2tokd, iceoryx2),
+  one timestamped line per record on stderr
 exit codes: 0 stopped by a signal, 1 a failure while starting or serving, 2 a usage error,
   70 the model file's memory failed (SIGBUS), 78 a bad configuration
   m2tokd --help";
@@ -54,5 +56,6 @@ fn serve(path: String) -> Result<(), DaemonError> {
 }
 
 fn main() -> ExitCode {
+    m2tok_runtime::logging::init();
     cli::main("m2tokd", USAGE, parse, serve)
 }

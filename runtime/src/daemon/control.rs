@@ -16,6 +16,7 @@
 use super::config::{ArmOutput, DaemonConfig};
 use super::schedule::{ChunkPlayer, Offer};
 use super::services::{self, BoardWriter, daemon_node};
+use super::watch::Notes;
 use super::{DaemonError, Shared, ipc, realtime};
 use crate::robot::{HoldReason, PiperArm, RobotError, TickOutcome};
 use iceoryx2::port::listener::Listener;
@@ -117,6 +118,25 @@ fn open_arm(
     Ok(Some(arm))
 }
 
+/// Leaves the driver's error for the operator's log. An I/O error is shown by its kind and
+/// OS code, not its `Display`, which allocates the OS's message.
+fn note_bus_error(shared: &Shared, arm: usize, e: &RobotError) {
+    let slot = &shared.notes.bus;
+    match e {
+        RobotError::Bus { iface, source } => Notes::record(
+            slot,
+            arm as u64,
+            0,
+            format_args!(
+                "CAN bus {iface}: {:?} (os error {})",
+                source.kind(),
+                source.raw_os_error().unwrap_or(0)
+            ),
+        ),
+        other => Notes::record(slot, arm as u64, 0, format_args!("{other}")),
+    }
+}
+
 /// Takes ownership of an inherited descriptor after checking that it is a socket.
 fn inherited_socket(fd: i32) -> Result<socketcan::CanSocket, DaemonError> {
     use std::os::fd::{FromRawFd, OwnedFd};
@@ -177,14 +197,16 @@ impl ControlLoop {
         for (i, (arm, a)) in arms.iter().zip(&cfg.arms).enumerate() {
             let side = if i == 0 { "left" } else { "right" };
             match arm {
-                None => eprintln!("m2tokd: arm {i} ({side}): {}", a.output),
-                Some(arm) if arm.feedback().complete() => eprintln!(
-                    "m2tokd: arm {i} ({side}): {}, feedback received (joints {:?} rad); commands start from there",
+                None => log::info!(target: "m2tokd", "arm {i} ({side}): {}", a.output),
+                Some(arm) if arm.feedback().complete() => log::info!(
+                    target: "m2tokd",
+                    "arm {i} ({side}): {}, feedback received (joints {:?} rad); commands start from there",
                     a.output,
                     arm.feedback().joints
                 ),
-                Some(_) => eprintln!(
-                    "m2tokd: warning: arm {i} ({side}): {}: no feedback within {} ms; it is not commanded until its feedback arrives (health: hold reason NO_FEEDBACK)",
+                Some(_) => log::warn!(
+                    target: "m2tokd",
+                    "arm {i} ({side}): {}: no feedback within {} ms; it is not commanded until its feedback arrives (health: hold reason NO_FEEDBACK)",
                     a.output, cfg.feedback_timeout_ms
                 ),
             }
@@ -332,7 +354,8 @@ impl ControlLoop {
         let mut bus_fault = false;
         for (i, arm) in self.arms.iter_mut().enumerate() {
             let Some(arm) = arm else { continue };
-            if let Err(RobotError::Bus { .. }) = arm.poll_feedback(now_ns) {
+            if let Err(e @ RobotError::Bus { .. }) = arm.poll_feedback(now_ns) {
+                note_bus_error(&self.shared, i, &e);
                 bus_fault = true;
             }
             let mut t7 = [0.0f32; 7];
@@ -343,7 +366,10 @@ impl ControlLoop {
                 // A full transmit queue drops this tick's frames; the next tick sends
                 // fresh targets.
                 Err(RobotError::TxFull { .. }) => {}
-                Err(_) => bus_fault = true,
+                Err(e) => {
+                    note_bus_error(&self.shared, i, &e);
+                    bus_fault = true;
+                }
             }
         }
         if bus_fault {
@@ -368,6 +394,7 @@ impl ControlLoop {
             state::RUNNING
         };
         self.ticks += 1;
+        self.shared.status.store(st, holds, faults);
         self.health.write(HealthMsg {
             state: st,
             heartbeat: self.ticks,

@@ -12,6 +12,7 @@
 
 use super::config::DaemonConfig;
 use super::services::{self, BoardWriter, daemon_node};
+use super::watch::Notes;
 use super::{DaemonError, Shared, error_code, ipc};
 use crate::text::TextTokenizer;
 use crate::vla::{Observation, Policy};
@@ -197,12 +198,24 @@ impl<'f> InferenceLoop<'f> {
     /// Checks the observation, tokenizes a changed instruction, runs the policy into
     /// `out.actions`; returns the error code (0: success).
     fn run_policy(&mut self, msg: &ObservationMsg, out: &mut ChunkMsg) -> u32 {
-        let Ok((frame, text)) = msg.validate() else {
-            return error_code::BAD_MESSAGE;
+        let notes = &self.shared.notes;
+        let refuse = |code: u32, why: std::fmt::Arguments<'_>| {
+            Notes::record(&notes.refusal, msg.seq, code, why);
+            code
+        };
+        let (frame, text) = match msg.validate() {
+            Ok(v) => v,
+            Err(e) => return refuse(error_code::BAD_MESSAGE, format_args!("{e}")),
         };
         // The byte count alone would take a transposed or re-cut frame for a good one.
         if (msg.frame_width as usize, msg.frame_height as usize) != self.frame {
-            return error_code::WRONG_FRAME_SIZE;
+            return refuse(
+                error_code::WRONG_FRAME_SIZE,
+                format_args!(
+                    "frame {}×{}, the daemon serves {}×{}",
+                    msg.frame_width, msg.frame_height, self.frame.0, self.frame.1
+                ),
+            );
         }
         let tb = text.as_bytes();
         if tb.len() != self.last_len || tb != &self.last_text[..tb.len()] {
@@ -214,7 +227,7 @@ impl<'f> InferenceLoop<'f> {
                     self.last_text[..tb.len()].copy_from_slice(tb);
                     self.last_len = tb.len();
                 }
-                Err(_) => return error_code::BAD_TEXT,
+                Err(e) => return refuse(error_code::BAD_TEXT, format_args!("instruction: {e}")),
             }
         }
         let obs = Observation {
@@ -222,8 +235,8 @@ impl<'f> InferenceLoop<'f> {
             qpos: &msg.qpos,
             text: &self.text_ids,
         };
-        if self.policy.check(&obs).is_err() {
-            return error_code::BAD_INPUT;
+        if let Err(e) = self.policy.check(&obs) {
+            return refuse(error_code::BAD_INPUT, format_args!("{e}"));
         }
         match self.policy.step(&obs, out.actions.as_flattened_mut()) {
             Ok(rep) => {
@@ -239,7 +252,13 @@ impl<'f> InferenceLoop<'f> {
                 ];
                 0
             }
-            Err(_) => {
+            Err(e) => {
+                Notes::record(
+                    &notes.model,
+                    msg.seq,
+                    error_code::MODEL_FAULT,
+                    format_args!("{e}"),
+                );
                 out.actions = [[0.0; JOINTS]; CHUNK_STEPS];
                 error_code::MODEL_FAULT
             }

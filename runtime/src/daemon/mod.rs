@@ -17,6 +17,7 @@ pub mod inference;
 pub mod realtime;
 pub mod schedule;
 pub mod services;
+pub mod watch;
 
 use crate::robot::RobotError;
 use crate::text::TextTokenizer;
@@ -154,6 +155,10 @@ pub struct Shared {
     /// The model failed on a valid observation (set by the inference loop, shown in
     /// health).
     model_fault: AtomicBool,
+    /// The control loop's state, hold reasons and faults, for the operator's log.
+    status: watch::Status,
+    /// The loops' newest failures, for the operator's log.
+    notes: watch::Notes,
 }
 
 impl Shared {
@@ -171,6 +176,8 @@ impl Shared {
             stats: Stats::default(),
             estop: AtomicBool::new(false),
             model_fault: AtomicBool::new(false),
+            status: watch::Status::default(),
+            notes: watch::Notes::default(),
         })
     }
 
@@ -230,7 +237,7 @@ fn apply_rt(cfg: &DaemonConfig, r: Result<(), RtError>) -> Result<(), DaemonErro
     match r {
         Err(e) if cfg.rt_strict => Err(e.into()),
         Err(e) => {
-            eprintln!("m2tokd: warning: {e}; going on without it (set rt_strict to refuse)");
+            log::warn!(target: "m2tokd", "{e}; going on without it (set rt_strict to refuse)");
             Ok(())
         }
         Ok(()) => Ok(()),
@@ -352,8 +359,9 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
             apply_rt(cfg, realtime::lock_all_memory())?;
         }
         let names = m2tok_client::service_names(&cfg.prefix);
-        eprintln!(
-            "m2tokd: ready in {:.1} ms ({} {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}{}, int8 activations {}",
+        log::info!(
+            target: "m2tokd",
+            "ready in {:.1} ms ({} {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}{}, int8 activations {}",
             t0.elapsed().as_secs_f64() * 1e3,
             if cfg.model_copy {
                 "sealed model copy"
@@ -385,14 +393,21 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         let housekeeping = std::thread::Builder::new()
             .name("m2tokd-housekeeping".into())
             .spawn_scoped(s, || {
-                // Dead clients' shared memory is found and removed here, where the
-                // allocations that listing nodes makes stay off both loops.
+                // The operator's log of what the loops noted (every 20 ms), and dead
+                // clients' shared memory found and removed (every second), here, where
+                // formatting, writing and the allocations that listing nodes makes stay
+                // off both loops.
+                let mut w = watch::Watch::new();
+                let mut log_line = |level: log::Level, args: std::fmt::Arguments<'_>| {
+                    log::log!(target: "m2tokd", level, "{args}");
+                };
                 while !done.load(Ordering::Relaxed) {
-                    for _ in 0..10 {
+                    for _ in 0..50 {
                         if done.load(Ordering::Relaxed) {
                             return;
                         }
-                        std::thread::sleep(Duration::from_millis(100));
+                        std::thread::sleep(Duration::from_millis(20));
+                        w.poll(&shared, Instant::now(), &mut log_line);
                     }
                     clean_dead_nodes();
                 }
@@ -435,15 +450,17 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
                 .map(|(d, &n)| d as f64 * n as f64)
                 .sum::<f64>()
                 / taken.max(1) as f64;
-            eprintln!(
-                "m2tokd: chunk delay in consumed actions: mean {mean:.2}; histogram 0..7 {:?}, too late {}",
+            log::info!(
+                target: "m2tokd",
+                "chunk delay in consumed actions: mean {mean:.2}; histogram 0..7 {:?}, too late {}",
                 &h[..CHUNK_STEPS],
                 h[CHUNK_STEPS]
             );
         }
         if let Some(l) = lateness {
-            eprintln!(
-                "m2tokd: {} control ticks; lateness p50 {} µs, p99 {} µs, max {} µs; {steps} steps, {misses} deadline misses, {bad} bad inputs",
+            log::info!(
+                target: "m2tokd",
+                "{} control ticks; lateness p50 {} µs, p99 {} µs, max {} µs; {steps} steps, {misses} deadline misses, {bad} bad inputs",
                 l.ticks, l.p50_us, l.p99_us, l.max_us
             );
         }

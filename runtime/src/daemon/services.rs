@@ -129,8 +129,9 @@ pub fn board<T: Copy + ZeroCopySend + Debug + 'static>(
             Ok(entry) => {
                 entry.update_with_copy(initial);
                 if said {
-                    eprintln!(
-                        "m2tokd: {name}: released after {:.1} s",
+                    log::info!(
+                        target: "m2tokd",
+                        "{name}: released after {:.1} s",
                         t0.elapsed().as_secs_f64()
                     );
                 }
@@ -148,8 +149,9 @@ pub fn board<T: Copy + ZeroCopySend + Debug + 'static>(
                     )));
                 }
                 if !said {
-                    eprintln!(
-                        "m2tokd: {name}: a dead daemon's board is held by its clients; waiting for them to let go"
+                    log::warn!(
+                        target: "m2tokd",
+                        "{name}: a dead daemon's board is held by its clients; waiting for them to let go"
                     );
                     said = true;
                 }
