@@ -2,7 +2,9 @@
 """The chunks a policy would have to output to replay demonstrations, for
 `sim/replay_chunks.py`: per episode and every k-th step, the commanded chunk as in-chunk
 deltas (`a[t+i] − a[t]`), as deltas to the measured joints (`a[t+i] − qpos[t]`), and the
-latter through a trained M²Tok (encode, then decode) when one is given.
+latter through a trained M²Tok (encode, then decode) when one is given; plus the episode's
+absolute commands and measured joints (keys `action` and `qpos`, not chunk rows), from which
+the replay recomputes each chunk at the joints it measures.
 
 usage: python -m m2tok.replay_targets OUT_DIR EPISODE.hdf5 [...] [--m2tok DIR] [--k 8]
 (DIR holds m2tok.safetensors and the vla.json or model.json naming its config)
@@ -45,7 +47,7 @@ def main():
             q = np.asarray(f["observations/qpos"], np.float32)
             seed = int(f.attrs["seed"])
         starts = range(0, len(act) - a.k + 1, a.k)
-        out = {"in_chunk": np.stack([act[t:t + a.k] - act[t] for t in starts]),
+        out = {"action": act, "qpos": q, "in_chunk": np.stack([act[t:t + a.k] - act[t] for t in starts]),
                "to_qpos": np.stack([act[t:t + a.k] - q[t] for t in starts])}
         if tok is not None:
             x = torch.from_numpy(out["to_qpos"])

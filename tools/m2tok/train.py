@@ -14,8 +14,17 @@ The same loop trains the learned baselines of SPEC §3 (`--model vqbet|vqvla`, s
 `--config '{"shared_codebook": true}'`), so every row of the reconstruction table sees
 the same data, batches and step budget.
 
+Beyond the released recipe, each labelled a deviation where it is used: `--schedule cosine`
+(linear warm-up over 5 % of the steps, then cosine decay to 0; the released recipe keeps
+the learning rate constant), `--codebook-restart` (see `restart_codes`). `--val FILE`
+evaluates the held-out chunks every `--val-every` steps (reconstruction MSE, codes in use
+and codebook perplexity per head over the whole split) and `--patience K` stops once K
+evaluations in a row have not improved the best validation loss (the checkpoint kept is
+the best one).
+
 usage: python -m m2tok.train --data chunks.npy --out runs/x [--model m2tok] [--batch 1024]
        [--epochs 200] [--steps S] [--seed 42] [--tiny] [--config JSON] [--log-every 10]
+       [--schedule constant|cosine] [--val val.npy --val-every 100 --patience 0]
 writes OUT/{log.jsonl, checkpoint.pt, model.json, m2tok.safetensors (or model.safetensors)}
 """
 import argparse
@@ -73,6 +82,39 @@ def load_trained(run_dir):
     return model.eval(), meta
 
 
+def lr_factor(schedule, step, total):
+    """Learning-rate multiplier at `step` (1-based) of `total`: constant (the released
+    recipe), or linear warm-up over 5 % of the steps then cosine decay to 0."""
+    if schedule == "constant":
+        return 1.0
+    warm = max(1, int(0.05 * total))
+    if step <= warm:
+        return step / warm
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+
+
+@torch.no_grad()
+def evaluate(model, x, groups, codes, batch=4096):
+    """Held-out reconstruction MSE, and per head the codes used and the perplexity
+    (exp of the entropy of code frequencies) over all of `x`."""
+    model.eval()
+    se, n = 0.0, 0
+    counts = torch.zeros(groups, codes)
+    for i in range(0, len(x), batch):
+        xb = x[i:i + batch]
+        recon, ids, _ = model(xb)
+        se += F.mse_loss(recon, xb, reduction="sum").item()
+        n += xb.numel()
+        flat = ids.reshape(-1, groups) - torch.arange(groups) * codes
+        for h in range(groups):
+            counts[h] += torch.bincount(flat[:, h], minlength=codes).float()
+    model.train()
+    p = counts / counts.sum(1, keepdim=True).clamp_min(1)
+    ent = -(p * p.clamp_min(1e-12).log()).sum(1)
+    return {"val_recon": se / max(1, n), "val_codes_used": (counts > 0).sum(1).int().tolist(),
+            "val_perplexity": [round(v, 2) for v in ent.exp().tolist()]}
+
+
 def global_batches(n, batch, seed, epoch):
     """The global batches of one epoch: a seeded permutation cut into full batches."""
     g = torch.Generator().manual_seed(seed * 1000 + epoch)
@@ -118,6 +160,12 @@ def main():
                     help="in_chunk: a[t+i] − a[t] (released); to_qpos: chunks from m2tok.data --to-qpos, "
                          "a[t+i] − qpos[t] (what the runtime's qpos_now anchor reproduces on a lagging arm)")
     ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--schedule", choices=["constant", "cosine"], default="constant",
+                    help="learning rate over the steps (cosine: a deviation from the released recipe)")
+    ap.add_argument("--val", type=Path, help="held-out chunks (m2tok.data's val.npy) evaluated every --val-every steps")
+    ap.add_argument("--val-every", type=int, default=100)
+    ap.add_argument("--patience", type=int, default=0,
+                    help="stop after this many evaluations without a better validation loss (0: never)")
     ap.add_argument("--threads", type=int, default=0)
     a = ap.parse_args()
 
@@ -136,13 +184,18 @@ def main():
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01)
 
     samples = arm_samples(np.load(a.data), cfg.action_dim, a.representation == "in_chunk")
+    val = arm_samples(np.load(a.val), cfg.action_dim, a.representation == "in_chunk") if a.val else None
+    if val is not None and not len(val):
+        raise SystemExit(f"{a.val}: no validation chunks")
+    best, stale, stopped = float("inf"), 0, False
     local = a.batch // world
     a.out.mkdir(parents=True, exist_ok=True)
     if rank == 0:
         (a.out / "model.json").write_text(json.dumps({"model": a.model, "config": asdict(cfg), "lr": a.lr,
                                                       "batch": a.batch, "seed": a.seed,
                                                       "codebook_restart": a.codebook_restart,
-                                                      "representation": a.representation}, indent=1))
+                                                      "representation": a.representation,
+                                                      "schedule": a.schedule}, indent=1))
     log = []
     step = 0
     total = a.steps or a.epochs * (len(samples) // a.batch)
@@ -150,6 +203,8 @@ def main():
     t0 = time.time()
     for epoch in range(a.epochs):
         for gb in global_batches(len(samples), a.batch, a.seed, epoch):
+            for g in opt.param_groups:
+                g["lr"] = a.lr * lr_factor(a.schedule, step + 1, total)
             x = samples[gb[rank * local:(rank + 1) * local]]
             recon, ids, vq = net(x)
             rec = F.mse_loss(recon, x)
@@ -175,6 +230,15 @@ def main():
             entry = {"step": step, "epoch": epoch, "loss": stats[0].item(), "recon": stats[1].item(),
                      "vq": stats[2].item(), "usage": usage, "codes_used": codes_used,
                      "restarted": restarted}
+            if val is not None and (step % a.val_every == 0 or step == total):
+                entry.update(evaluate(model, val, groups, cfg.codes))
+                if entry["val_recon"] < best:
+                    best, stale = entry["val_recon"], 0
+                    if rank == 0:
+                        torch.save(model.state_dict(), a.out / "best.pt")
+                else:
+                    stale += 1
+                    stopped = a.patience > 0 and stale >= a.patience
             log.append(entry)
             if rank == 0:
                 bar.update(1)
@@ -183,9 +247,9 @@ def main():
                 if step % a.log_every == 0 or step == total:
                     with open(a.out / "log.jsonl", "w") as f:
                         f.write("".join(json.dumps(e) + "\n" for e in log))
-            if step >= total:
+            if step >= total or stopped:
                 break
-        if step >= total:
+        if step >= total or stopped:
             break
         if rank == 0:
             torch.save(model.state_dict(), a.out / "checkpoint.pt")
@@ -193,6 +257,10 @@ def main():
         bar.close()
         with open(a.out / "log.jsonl", "w") as f:
             f.write("".join(json.dumps(e) + "\n" for e in log))
+        if val is not None:
+            # Keep the best validation checkpoint, not the last one.
+            model.load_state_dict(torch.load(a.out / "best.pt", map_location="cpu", weights_only=True))
+            print(f"best validation reconstruction MSE {best:.6g}" + (f"; stopped early at step {step}" if stopped else ""))
         torch.save(model.state_dict(), a.out / "checkpoint.pt")
         name = "m2tok.safetensors" if a.model == "m2tok" else "model.safetensors"
         export(model.state_dict(), a.out / name,

@@ -1,12 +1,27 @@
 #!/usr/bin/env python3
-"""Replays demonstration chunks (from `m2tok.replay_targets`) in the joint-space
-TransferCube scene, each chunk anchored at the joints measured when it starts — as the
-runtime's `qpos_now` anchor applies a policy's chunks — and counts the episodes solved
-(reward 4 at the last step) per representation. What no policy can beat with that
-representation or tokenizer.
+"""Replays demonstrations chunk by chunk in the joint-space TransferCube scene, each chunk
+anchored at the joints measured when it starts — as the runtime's `qpos_now` anchor applies
+a policy's chunks — and counts the episodes solved (reward 4 at the last step) per row.
 
-usage: MUJOCO_GL=egl python tools/sim/replay_chunks.py DIR   (DIR: replay_targets' output)
+Two kinds of row:
+- **open loop**: the chunks `m2tok.replay_targets` stored (in-chunk deltas, deltas to the
+  demonstration's measured joints, those through the tokenizer). Nothing corrects an error:
+  a chunk that ends 5 mrad off moves every later chunk's start by as much, and the errors
+  add up over the episode's 50 chunks.
+- **re-targeted**: each chunk recomputed from the demonstration's absolute commands at the
+  joints the replay measures (`a[t+i] − qpos_now`), exactly or through the tokenizer
+  (`--m2tok`). That is what a policy that has learnt the demonstrations outputs — it sees
+  the joints in its state tokens — so this row bounds what the tokenizer lets a policy
+  reach; the open-loop rows bound only a policy blind to where the arm is.
+`--noise SIGMA` adds rows with independent Gaussian noise (rad) on every step of every
+chunk, open loop and re-targeted, on all joints, the arm joints only and the grippers only:
+how precise a policy's output must be.
+
+usage: MUJOCO_GL=egl python tools/sim/replay_chunks.py DIR [--m2tok TOKENIZER_DIR]
+       [--noise SIGMA ...] [--k 8]     (DIR: replay_targets' output)
 """
+import argparse
+import subprocess
 import sys
 from pathlib import Path
 
@@ -20,27 +35,91 @@ from gym_aloha import utils
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from closed_loop import HIGH, LOW, FastTask  # noqa: E402
 
+TOOLS = Path(__file__).resolve().parent.parent
+GRIPPERS = np.zeros(14, bool)
+GRIPPERS[[6, 13]] = True
+MASKS = {"all joints": np.ones(14), "arm joints": (~GRIPPERS).astype(float),
+         "grippers": GRIPPERS.astype(float)}
 
-def replay(seed, chunks):
+
+class PipeTokenizer:
+    """`m2tok.roundtrip_pipe` in the main venv: chunks in, reconstructed chunks out."""
+
+    def __init__(self, d, k):
+        self.k = k
+        self.p = subprocess.Popen([str(TOOLS.parent / ".venv/bin/python"), "-m", "m2tok.roundtrip_pipe",
+                                   str(Path(d).resolve()), "--k", str(k)], cwd=TOOLS,
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+    def __call__(self, chunk):
+        self.p.stdin.write(np.ascontiguousarray(chunk, "<f4").tobytes())
+        self.p.stdin.flush()
+        buf = self.p.stdout.read(self.k * 14 * 4)
+        if len(buf) != self.k * 14 * 4:
+            raise RuntimeError(f"m2tok.roundtrip_pipe stopped (exit {self.p.poll()})")
+        return np.frombuffer(buf, "<f4").reshape(self.k, 14)
+
+    def close(self):
+        self.p.stdin.close()
+        self.p.wait()
+
+
+def make_env(seed):
     joint_sim.BOX_POSE[0] = utils.sample_box_pose(seed)
     physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / "bimanual_viperx_transfer_cube.xml"))
     env = control.Environment(physics, FastTask(random=seed), time_limit=float("inf"), control_timestep=DT,
                               n_sub_steps=None, flat_observation=False)
-    ts = env.reset()
-    for chunk in chunks:
+    return env, env.reset()
+
+
+def replay(seed, next_chunk, n_chunks):
+    """Plays `n_chunks` chunks, `next_chunk(i, qpos_now)` giving chunk i's deltas to the joints
+    measured at its start; True if the task is solved at the last step."""
+    env, ts = make_env(seed)
+    for i in range(n_chunks):
         q0 = np.asarray(ts.observation["qpos"], np.float32)
-        for d in chunk:
+        for d in next_chunk(i, q0):
             ts = env.step(np.clip(q0 + d, LOW, HIGH))
     return ts.reward == 4
 
 
 def main():
-    files = sorted(Path(sys.argv[1]).glob("*.npz"))
+    ap = argparse.ArgumentParser()
+    ap.add_argument("dir", type=Path)
+    ap.add_argument("--m2tok", type=Path, help="a trained tokenizer: adds the re-targeted row through it")
+    ap.add_argument("--noise", type=float, nargs="*", default=[])
+    ap.add_argument("--k", type=int, default=8)
+    a = ap.parse_args()
+    files = sorted(a.dir.glob("*.npz"))
+    if not files:
+        sys.exit(f"replay_chunks: no .npz in {a.dir} (run m2tok.replay_targets first)")
+    tok = PipeTokenizer(a.m2tok, a.k) if a.m2tok else None
     solved = {}
+
+    def count(name, ok):
+        solved[name] = solved.get(name, 0) + int(ok)
+
     for f in files:
         z = np.load(f)
-        for name in z.files:
-            solved[name] = solved.get(name, 0) + int(replay(int(f.stem), z[name]))
+        seed, act, qd = int(f.stem), z["action"], z["qpos"]
+        starts = range(0, len(act) - a.k + 1, a.k)
+        rows = [x for x in z.files if x not in ("action", "qpos")]
+        for name in rows:
+            count(f"open loop: {name}", replay(seed, lambda i, q0, c=z[name]: c[i], len(starts)))
+        retarget = lambda i, q0: act[starts[i]:starts[i] + a.k] - q0  # noqa: E731
+        count("re-targeted: exact", replay(seed, retarget, len(starts)))
+        if tok is not None:
+            count("re-targeted: through the tokenizer", replay(seed, lambda i, q0: tok(retarget(i, q0)), len(starts)))
+        for sigma in a.noise:
+            for mname, mask in MASKS.items():
+                rng = np.random.default_rng(seed)
+                noisy = lambda c: c + rng.normal(0, sigma, c.shape) * mask  # noqa: E731
+                count(f"open loop: to_qpos + noise {sigma} rad on {mname}",
+                      replay(seed, lambda i, q0: noisy(act[starts[i]:starts[i] + a.k] - qd[starts[i]]), len(starts)))
+                count(f"re-targeted: exact + noise {sigma} rad on {mname}",
+                      replay(seed, lambda i, q0: noisy(retarget(i, q0)), len(starts)))
+    if tok is not None:
+        tok.close()
     for name, n in solved.items():
         print(f"{name}: {n}/{len(files)} solved")
 
