@@ -36,13 +36,15 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # at 2 steps × 16 codes the reconstruction (0.025 rad RMS) fails every replay.
     (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
         --config "$M2TOK" --steps "${TOK_STEPS:-1500}" --batch 1024 --lr 1e-3 --threads 2 --codebook-restart 20 \
-        --representation to_qpos) | tail -1
+        --representation to_qpos --val "$dir/chunks/val.npy") | tail -2
 fi
 
 echo "== replay bound: demonstrations replayed through each representation and the tokenizer"
 (cd tools && ../.venv/bin/python -m m2tok.replay_targets "$dir/replay" $(ls "$dir"/demos/*.hdf5 | head -10) \
     --m2tok "$dir/tokenizer" >/dev/null)
-MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" 2> >(grep -v GLFW >&2)
+# Open loop and re-targeted at the measured joints, exactly and through the tokenizer.
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" --m2tok "$dir/tokenizer" \
+    2> >(grep -v GLFW >&2)
 
 echo "== VLA"
 if [ ! -f "$dir/vla/model/vla.json" ]; then
