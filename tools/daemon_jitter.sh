@@ -79,4 +79,7 @@ done
     echo "the tick that took it); too late: all 8 were. Allocations in the loops: 0"
     echo "(\`tests/tests/daemon_no_alloc.rs\`)."
 } >> "$out"
+# The README's histograms of tick lateness and chunk delay, both modes.
+.venv/bin/python tools/plots.py jitter benches/results/daemon_jitter.png \
+    "normal=$work/normal.log" "SCHED_FIFO + nice -10=$work/rt.log"
 cat "$out"

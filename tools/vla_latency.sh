@@ -32,3 +32,5 @@ target/release/vla_latency --steps "$steps" \
     --no-amx-row bf16 --int8-row q8_0 --int8-row q4_0 --baselines-on q4_0 --fast-len "$fast" \
     --torch f32="$dir/torch_f32.json" --torch bf16="$dir/torch_bf16.json" \
     --out benches/results/vla_latency.md
+# The README's bar chart of the table, beside the paper's GPU figures.
+.venv/bin/python tools/plots.py latency benches/results/vla_latency.md benches/results/vla_latency.png

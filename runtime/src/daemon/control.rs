@@ -45,6 +45,12 @@ pub struct TickReport {
     pub hold_reasons: u32,
 }
 
+/// Upper bounds (µs, exclusive) of the lateness histogram's buckets; a last bucket holds
+/// the rest. Roughly 1-2-5 steps from 10 µs to 50 ms.
+pub const LATENESS_BUCKETS_US: [u32; 13] = [
+    10, 20, 50, 100, 200, 500, 1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000,
+];
+
 /// Lateness of the control ticks, µs after their deadline.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Lateness {
@@ -56,6 +62,8 @@ pub struct Lateness {
     pub p99_us: u32,
     /// Worst, µs.
     pub max_us: u32,
+    /// Ticks per bucket of [`LATENESS_BUCKETS_US`] (below each bound, and the rest last).
+    pub histogram: [u64; LATENESS_BUCKETS_US.len() + 1],
 }
 
 /// Counters of the control loop itself, for health.
@@ -458,11 +466,16 @@ impl ControlLoop {
         }
         let j = &mut self.lateness_us[..n];
         j.sort_unstable();
+        let mut histogram = [0u64; LATENESS_BUCKETS_US.len() + 1];
+        for &us in j.iter() {
+            histogram[LATENESS_BUCKETS_US.partition_point(|&b| b <= us)] += 1;
+        }
         Some(Lateness {
             ticks: self.ticks,
             p50_us: j[n / 2],
             p99_us: j[(n * 99) / 100],
             max_us: j[n - 1],
+            histogram,
         })
     }
 

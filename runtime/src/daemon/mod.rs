@@ -463,6 +463,12 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
                 "{} control ticks; lateness p50 {} µs, p99 {} µs, max {} µs; {steps} steps, {misses} deadline misses, {bad} bad inputs",
                 l.ticks, l.p50_us, l.p99_us, l.max_us
             );
+            log::info!(
+                target: "m2tokd",
+                "lateness histogram: ticks below {:?} µs, and above: {:?}",
+                control::LATENESS_BUCKETS_US,
+                l.histogram
+            );
         }
         Ok(())
     })
