@@ -9,6 +9,7 @@
 #![warn(missing_docs)]
 
 pub mod client;
+pub mod codes;
 pub mod msg;
 
 pub use client::{

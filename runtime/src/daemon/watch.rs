@@ -12,7 +12,8 @@
 use super::Shared;
 use crate::logging::Note;
 use log::Level;
-use m2tok_client::msg::{error, fault, hold, state};
+use m2tok_client::codes::{ChunkError, State, fault_text, hold_text};
+use m2tok_client::msg::{fault, hold, state};
 use std::fmt;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -82,48 +83,9 @@ impl Notes {
     }
 }
 
-const STATE_NAMES: [&str; 4] = ["RUNNING", "HOLDING", "ESTOPPED", "FAULTED"];
-const HOLD_NAMES: [&str; 8] = [
-    "no chunk",
-    "non-finite target",
-    "late chunk",
-    "stale chunk",
-    "no feedback",
-    "stall",
-    "CAN bus",
-    "e-stop",
-];
-const FAULT_NAMES: [&str; 3] = ["stall", "model", "CAN bus"];
-
-/// The name of an [`error`] code.
+/// The protocol name of a chunk error code.
 pub fn error_name(code: u32) -> &'static str {
-    match code {
-        error::NONE => "none",
-        error::BAD_MESSAGE => "BAD_MESSAGE",
-        error::BAD_INPUT => "BAD_INPUT",
-        error::BAD_TEXT => "BAD_TEXT",
-        error::WRONG_FRAME_SIZE => "WRONG_FRAME_SIZE",
-        error::MODEL_FAULT => "MODEL_FAULT",
-        error::ESTOPPED => "ESTOPPED",
-        _ => "unknown",
-    }
-}
-
-/// A bit set shown as names joined by ", ".
-struct Bits(u32, &'static [&'static str]);
-
-impl fmt::Display for Bits {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let mut first = true;
-        for (i, name) in self.1.iter().enumerate() {
-            if self.0 & (1 << i) != 0 {
-                f.write_str(if first { "" } else { ", " })?;
-                f.write_str(name)?;
-                first = false;
-            }
-        }
-        Ok(())
-    }
+    ChunkError::from_value(code).map_or("unknown", ChunkError::name)
 }
 
 /// The state with its reasons: `HOLDING (late chunk)`, `FAULTED (stall; holding: stall)`.
@@ -135,17 +97,12 @@ struct StateText {
 
 impl fmt::Display for StateText {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(STATE_NAMES.get(self.state as usize).copied().unwrap_or("?"))?;
+        f.write_str(State::from_value(self.state).map_or("?", State::text))?;
         match (self.faults, self.holds) {
             (0, 0) => Ok(()),
-            (0, h) => write!(f, " ({})", Bits(h, &HOLD_NAMES)),
-            (x, 0) => write!(f, " ({})", Bits(x, &FAULT_NAMES)),
-            (x, h) => write!(
-                f,
-                " ({}; holding: {})",
-                Bits(x, &FAULT_NAMES),
-                Bits(h, &HOLD_NAMES)
-            ),
+            (0, h) => write!(f, " ({})", hold_text(h)),
+            (x, 0) => write!(f, " ({})", fault_text(x)),
+            (x, h) => write!(f, " ({}; holding: {})", fault_text(x), hold_text(h)),
         }
     }
 }
@@ -364,6 +321,7 @@ impl Watch {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use m2tok_client::msg::error;
 
     fn lines(w: &mut Watch, shared: &Shared, at: Instant) -> Vec<String> {
         let mut v = Vec::new();

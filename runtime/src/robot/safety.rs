@@ -53,46 +53,8 @@ impl ArmLimits {
     }
 }
 
-/// Why a tick streamed nothing new. Each reason has one bit in
-/// [`m2tok_client::HealthMsg::hold_reasons`] ([`HoldReason::bit`]).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum HoldReason {
-    /// No chunk to play: none arrived yet, or the playing one ran out.
-    NoChunk,
-    /// A target value was NaN or infinite.
-    NonFinite,
-    /// The chunk's observation is older than the deadline.
-    Late,
-    /// The observation behind the newest chunk was already stale when it arrived.
-    Stale,
-    /// The arm's measured position is unknown (no feedback yet, or it stopped): it is
-    /// never commanded blind.
-    NoFeedback,
-    /// The control loop stalled past its bound; it holds until a chunk observed after
-    /// the stall arrives.
-    Stall,
-    /// The CAN bus failed.
-    Bus,
-    /// The e-stop is latched.
-    EStop,
-}
-
-impl HoldReason {
-    /// This reason's bit in the health message's `hold_reasons`.
-    pub const fn bit(self) -> u32 {
-        use m2tok_client::msg::hold;
-        match self {
-            HoldReason::NoChunk => hold::NO_CHUNK,
-            HoldReason::NonFinite => hold::NON_FINITE,
-            HoldReason::Late => hold::LATE,
-            HoldReason::Stale => hold::STALE,
-            HoldReason::NoFeedback => hold::NO_FEEDBACK,
-            HoldReason::Stall => hold::STALL,
-            HoldReason::Bus => hold::BUS,
-            HoldReason::EStop => hold::ESTOP,
-        }
-    }
-}
+/// Why a tick streamed nothing new; defined beside the health message that carries it.
+pub use m2tok_client::codes::HoldReason;
 
 /// What one tick decided.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -2,7 +2,8 @@
 //! constant (error codes, states, hold and fault bits, command ids), as JSON lines, for the
 //! test that the Python client's mirror matches the Rust side exactly.
 
-use m2tok_client::msg::{command, error, fault, hold, state};
+use m2tok_client::codes::{ChunkError, Fault, HoldReason, State};
+use m2tok_client::msg::command;
 use std::process::ExitCode;
 
 const USAGE: &str = "usage: m2tok-layout
@@ -40,40 +41,32 @@ fn main() -> ExitCode {
         "{{\"field\": \"version\", \"offset\": {}, \"size\": 0}}",
         m2tok_client::msg::LAYOUT_VERSION
     );
-    let consts: &[(&str, u64)] = &[
-        ("ERROR.NONE", error::NONE as u64),
-        ("ERROR.BAD_MESSAGE", error::BAD_MESSAGE as u64),
-        ("ERROR.BAD_INPUT", error::BAD_INPUT as u64),
-        ("ERROR.BAD_TEXT", error::BAD_TEXT as u64),
-        ("ERROR.WRONG_FRAME_SIZE", error::WRONG_FRAME_SIZE as u64),
-        ("ERROR.MODEL_FAULT", error::MODEL_FAULT as u64),
-        ("ERROR.ESTOPPED", error::ESTOPPED as u64),
-        ("STATE.RUNNING", state::RUNNING as u64),
-        ("STATE.HOLDING", state::HOLDING as u64),
-        ("STATE.ESTOPPED", state::ESTOPPED as u64),
-        ("STATE.FAULTED", state::FAULTED as u64),
-        ("HOLD.NO_CHUNK", hold::NO_CHUNK as u64),
-        ("HOLD.NON_FINITE", hold::NON_FINITE as u64),
-        ("HOLD.LATE", hold::LATE as u64),
-        ("HOLD.STALE", hold::STALE as u64),
-        ("HOLD.NO_FEEDBACK", hold::NO_FEEDBACK as u64),
-        ("HOLD.STALL", hold::STALL as u64),
-        ("HOLD.BUS", hold::BUS as u64),
-        ("HOLD.ESTOP", hold::ESTOP as u64),
-        ("FAULT.STALL", fault::STALL as u64),
-        ("FAULT.MODEL", fault::MODEL as u64),
-        ("FAULT.BUS", fault::BUS as u64),
-        ("COMMAND.ESTOP", command::ESTOP as u64),
-        ("COMMAND.RESET_ESTOP", command::RESET_ESTOP as u64),
-        (
-            "DAEMON_TIMEOUT_NS.20000000",
-            m2tok_client::msg::daemon_timeout_ns(20_000_000),
-        ),
-        (
-            "DAEMON_TIMEOUT_NS.100000000",
-            m2tok_client::msg::daemon_timeout_ns(100_000_000),
-        ),
-    ];
+    // The codes come from their enums (`m2tok_client::codes`), so the Python mirror is
+    // checked against the enums themselves.
+    let mut consts: Vec<(String, u64)> = Vec::new();
+    let mut add =
+        |group: &str, name: &str, value: u64| consts.push((format!("{group}.{name}"), value));
+    for e in ChunkError::ALL {
+        add("ERROR", e.name(), e.value() as u64);
+    }
+    for s in State::ALL {
+        add("STATE", s.name(), s.value() as u64);
+    }
+    for h in HoldReason::ALL {
+        add("HOLD", h.name(), h.bit() as u64);
+    }
+    for f in Fault::ALL {
+        add("FAULT", f.name(), f.bit() as u64);
+    }
+    add("COMMAND", "ESTOP", command::ESTOP as u64);
+    add("COMMAND", "RESET_ESTOP", command::RESET_ESTOP as u64);
+    for period in [20_000_000, 100_000_000] {
+        add(
+            "DAEMON_TIMEOUT_NS",
+            &period.to_string(),
+            m2tok_client::msg::daemon_timeout_ns(period),
+        );
+    }
     for (name, value) in consts {
         println!("{{\"const\": \"{name}\", \"value\": {value}}}");
     }
