@@ -16,7 +16,9 @@ the same data, batches and step budget.
 
 Beyond the released recipe, each labelled a deviation where it is used: `--schedule cosine`
 (linear warm-up over 5 % of the steps, then cosine decay to 0; the released recipe keeps
-the learning rate constant), `--codebook-restart` (see `restart_codes`). `--val FILE`
+the learning rate constant), `--codebook-restart` (see `restart_codes`), `--anchor-noise`
+(chunks relative to a perturbed anchor: the correcting chunks a closed-loop policy asks
+for once the arm is off the demonstrated path). `--val FILE`
 evaluates the held-out chunks every `--val-every` steps (reconstruction MSE, codes in use
 and codebook perplexity per head over the whole split) and `--patience K` stops once K
 evaluations in a row have not improved the best validation loss (the checkpoint kept is
@@ -164,6 +166,10 @@ def main():
                     help="learning rate over the steps (cosine: a deviation from the released recipe)")
     ap.add_argument("--val", type=Path, help="held-out chunks (m2tok.data's val.npy) evaluated every --val-every steps")
     ap.add_argument("--val-every", type=int, default=100)
+    ap.add_argument("--anchor-noise", type=float, default=0.0, metavar="RAD",
+                    help="deviation (to_qpos only): add one N(0, RAD²) offset per joint to every step of each "
+                         "training sample, as if the arm stood off its demonstrated pose, so the tokenizer "
+                         "learns the correcting chunks a policy asks for")
     ap.add_argument("--patience", type=int, default=0,
                     help="stop after this many evaluations without a better validation loss (0: never)")
     ap.add_argument("--threads", type=int, default=0)
@@ -177,6 +183,8 @@ def main():
     overrides.update(json.loads(a.config) if a.config else {})
     model, cfg = build_model(a.model, overrides)
     groups = id_groups(a.model, cfg)
+    if a.anchor_noise and a.representation != "to_qpos":
+        raise SystemExit("--anchor-noise applies to --representation to_qpos")
     if a.codebook_restart and (a.model != "m2tok" or world > 1):
         raise SystemExit("--codebook-restart applies to M²Tok on one process")
     idle = torch.zeros(len(model.quantizer.codebooks), cfg.codes) if a.codebook_restart else None
@@ -195,7 +203,8 @@ def main():
                                                       "batch": a.batch, "seed": a.seed,
                                                       "codebook_restart": a.codebook_restart,
                                                       "representation": a.representation,
-                                                      "schedule": a.schedule}, indent=1))
+                                                      "schedule": a.schedule,
+                                                      "anchor_noise": a.anchor_noise}, indent=1))
     log = []
     step = 0
     total = a.steps or a.epochs * (len(samples) // a.batch)
@@ -206,6 +215,9 @@ def main():
             for g in opt.param_groups:
                 g["lr"] = a.lr * lr_factor(a.schedule, step + 1, total)
             x = samples[gb[rank * local:(rank + 1) * local]]
+            if a.anchor_noise:
+                # Same offset on every step of a sample: a chunk whose anchor is off.
+                x = x + a.anchor_noise * torch.randn(x.shape[0], 1, x.shape[2])
             recon, ids, vq = net(x)
             rec = F.mse_loss(recon, x)
             loss = rec + vq
