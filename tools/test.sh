@@ -50,6 +50,8 @@ pystep client client.test_client ../target/release ../target/test_client
 pystep vla-train vla.test_train ../target/test_vla_train
 # The Rust policy against transformers' Qwen2 + SigLIP (tiny random weights), stage by stage.
 pystep vla-compare vla.compare_rust --bin ../target/release --obs 8 --out ../target/vla_compare.md
+# The README's charts render from the bench results and the daemon's exit lines.
+pystep plots test_plots ../target/test_plots
 # Every kernel row against its scalar twin once (fails on an error over its bound).
 cargo run -q --release -p m2tok-benches --bin kernels -- --verify > target/bench-verify.md
 echo "bench verification: $(grep -c '^| ' target/bench-verify.md) table lines, every row within its bound"
