@@ -33,10 +33,13 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # trains in this budget) and dead-code restarts every 20 steps (without them 2–4 of
     # 16 codes per head stay in use and the reconstructed demonstrations fail).
     # Four latent steps of 8 heads × 32 codes per arm-chunk (the tiny widths otherwise):
-    # at 2 steps × 16 codes the reconstruction (0.025 rad RMS) fails every replay.
+    # at 2 steps × 16 codes the reconstruction (0.025 rad RMS) fails every replay. Two more
+    # deviations: a cosine schedule, and chunks relative to a perturbed anchor (one N(0, 0.1²)
+    # rad offset per joint and sample), without which a policy's correcting chunks fall
+    # outside what the tokenizer reconstructs (re-targeted replays 0/10 → 10/10 with it).
     (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
         --config "$M2TOK" --steps "${TOK_STEPS:-1500}" --batch 1024 --lr 1e-3 --threads 2 --codebook-restart 20 \
-        --representation to_qpos --val "$dir/chunks/val.npy") | tail -2
+        --representation to_qpos --val "$dir/chunks/val.npy" --schedule cosine --anchor-noise 0.1) | tail -2
 fi
 
 echo "== replay bound: demonstrations replayed through each representation and the tokenizer"
