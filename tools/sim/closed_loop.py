@@ -5,7 +5,9 @@ through the Python client, and applies the chunks it gets back, asynchronously: 
 chunk plays out at the control rate the next observation is already being served; a
 chunk that arrives `d` ticks after its observation is entered at its step `d`.
 
-Reports per episode: success (reward 4 at the final step), chunks received, deadline
+Reports per episode: success (reward 4 at the final step), the best reward reached (the
+task's stages: 1 the right gripper touches the cube, 2 lifts it, 3 both grippers hold it,
+4 the left holds it alone), chunks received, deadline
 misses (a chunk whose steps were all in the past on arrival, or no chunk at all when the
 playing one ran out), observation-to-chunk latency, the daemon's per-stage times, and
 IPC time. With the demo model this proves the plumbing; success needs a trained policy.
@@ -89,7 +91,7 @@ def main():
         chunks = misses = 0
         pending = None
         t0 = time.monotonic()
-        reward = 0
+        reward = best = 0
         render_s = []
         for tick in range(a.steps):
             if a.sync:
@@ -107,6 +109,7 @@ def main():
                 ts = env.step(action)
                 qpos = np.asarray(ts.observation["qpos"], np.float32)
                 reward = ts.reward or 0
+                best = max(best, reward)
                 continue
             due = t0 + tick * period
             now = time.monotonic()
@@ -144,12 +147,14 @@ def main():
             ts = env.step(action)
             qpos = np.asarray(ts.observation["qpos"], np.float32)
             reward = ts.reward or 0
+            best = max(best, reward)
         wall = time.monotonic() - t0
-        res = {"episode": ep, "success": bool(reward == 4), "final_reward": float(reward), "ticks": a.steps,
+        res = {"episode": ep, "success": bool(reward == 4), "final_reward": float(reward),
+               "max_reward": float(best), "ticks": a.steps,
                "chunks": chunks, "misses": misses, "wall_s": round(wall, 2),
                "render_ms_p50": round(1e3 * pct(render_s, 50), 1)}
         results.append(res)
-        print(f"episode {ep}: {'success' if res['success'] else 'no success'} (final reward {reward}), "
+        print(f"episode {ep}: {'success' if res['success'] else 'no success'} (final reward {reward}, best {best}), "
               f"{a.steps} ticks in {wall:.1f} s, {chunks} chunks, {misses} deadline misses, "
               f"render {res['render_ms_p50']} ms", flush=True)
     summary = {
