@@ -104,6 +104,17 @@ def main():
     check("exports the converter's inputs", layout)
     check("validates on held-out episodes", "val_loss" in one[-1])
 
+    # Trained with another M²Tok (--m2tok): the export carries that tokenizer, not the
+    # init's (an export that copied the init's made every trained policy decode its codes
+    # with a tokenizer it never saw).
+    other = make(work / "other", seed=7, byte_tokenizer=True)
+    r = subprocess.run([py, "-m", "vla.train", "--out", str(work / "with_m2tok"), "--steps", "2",
+                        "--m2tok", str(other / "m2tok.safetensors"), *common], capture_output=True, text=True)
+    exported = work / "with_m2tok" / "model" / "m2tok.safetensors"
+    same = r.returncode == 0 and exported.read_bytes() == (other / "m2tok.safetensors").read_bytes()
+    check("exports the M²Tok it was trained with", same,
+          "" if same else f"(exit {r.returncode}; {r.stderr[-500:]})")
+
     # The exported model, converted, in the Rust policy against the PyTorch reference on
     # observations from the episodes: the same tokens (F32 weights).
     release = Path(__file__).resolve().parents[2] / "target" / "release"

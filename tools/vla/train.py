@@ -184,15 +184,18 @@ def lr_at(step, total, warmup, base):
     return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def export(model, ref_dir, out):
-    """`out/` in `vla.make_tiny`'s layout, the trained weights in place of the initial ones."""
+def export(model, ref_dir, out, m2tok=None):
+    """`out/` in `vla.make_tiny`'s layout, the trained weights in place of the initial ones;
+    the M²Tok is the one trained with (`m2tok`, the `--m2tok` file) — never the init's,
+    whose codebooks the model did not see."""
     out.mkdir(parents=True, exist_ok=True)
     model.lm.save_pretrained(out / "lm")
     model.vision.save_pretrained(out / "vision")
     proj = {f"image_projector.{k}": v for k, v in model.image_projector.state_dict().items()}
     proj.update({f"action_projector.{k}": v for k, v in model.action_projector.state_dict().items()})
     save_file({k: v.detach().contiguous().cpu() for k, v in proj.items()}, str(out / "projectors.safetensors"))
-    for name in ("m2tok.safetensors", "tokenizer.json", "vla.json"):
+    shutil.copy(m2tok or ref_dir / "m2tok.safetensors", out / "m2tok.safetensors")
+    for name in ("tokenizer.json", "vla.json"):
         shutil.copy(ref_dir / name, out / name)
 
 
@@ -316,7 +319,7 @@ def main():
         bar.close()
         with open(a.out / "log.jsonl", "w") as f:
             f.write("".join(json.dumps(e) + "\n" for e in log))
-        export(model, a.init, a.out / "model")
+        export(model, a.init, a.out / "model", a.m2tok)
         last = log[-1]
         val_txt = f", val loss {last['val_loss']:.4f} acc {last['val_acc']:.3f}" if "val_loss" in last else ""
         print(f"trained {step} steps ({n_params / 1e6:.2f} M parameters, {len(train['frames'])} samples) in "
