@@ -149,6 +149,20 @@ pub fn exactly<const N: usize>(pos: Vec<String>, what: &str) -> Result<[String; 
         .map_err(|_| UsageError(format!("expected {N} arguments ({what}), got {got}")))
 }
 
+/// A program that takes only `--help` and one positional argument (`what` names it).
+pub fn one_positional(p: &mut Parser, what: &str) -> Result<Command<String>, UsageError> {
+    let mut pos = Vec::new();
+    while let Some(arg) = p.next()? {
+        match arg {
+            Arg::Value(v) => pos.push(positional(v)?),
+            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
+            other => return Err(other.unexpected().into()),
+        }
+    }
+    let [x] = exactly::<1>(pos, what)?;
+    Ok(Command::Run(x))
+}
+
 /// Runs `exe` with `args` and returns (exit code, stdout, stderr); `None` for the code if a
 /// signal ended it.
 fn run_exe(exe: &Path, args: &[&str]) -> std::io::Result<(Option<i32>, String, String)> {

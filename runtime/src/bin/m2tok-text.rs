@@ -5,7 +5,7 @@
 
 use m2tok_runtime::RuntimeError;
 use m2tok_runtime::text::TextTokenizer;
-use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
+use m2tok_weights::cli::{self, Command, Parser, UsageError};
 use std::io::{BufRead, Write};
 use std::process::ExitCode;
 
@@ -14,16 +14,7 @@ const USAGE: &str = "usage: m2tok-text (TOKENIZER.json | MODEL.gguf) < LINES
   m2tok-text --help";
 
 fn parse(p: &mut Parser) -> Result<Command<String>, UsageError> {
-    let mut pos = Vec::new();
-    while let Some(arg) = p.next()? {
-        match arg {
-            Arg::Value(v) => pos.push(cli::positional(v)?),
-            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
-            other => return Err(other.unexpected().into()),
-        }
-    }
-    let [path] = cli::exactly::<1>(pos, "TOKENIZER.json or MODEL.gguf")?;
-    Ok(Command::Run(path))
+    cli::one_positional(p, "TOKENIZER.json or MODEL.gguf")
 }
 
 fn main() -> ExitCode {

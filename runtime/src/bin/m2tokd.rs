@@ -5,7 +5,7 @@
 //! Stops on SIGINT/SIGTERM, then prints the control-tick lateness percentiles.
 
 use m2tok_runtime::daemon::{self, DaemonError, config::DaemonConfig};
-use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
+use m2tok_weights::cli::{self, Command, Parser, UsageError};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -27,16 +27,7 @@ exit codes: 0 stopped by a signal, 1 a failure while starting or serving, 2 a us
   m2tokd --help";
 
 fn parse(p: &mut Parser) -> Result<Command<String>, UsageError> {
-    let mut pos = Vec::new();
-    while let Some(arg) = p.next()? {
-        match arg {
-            Arg::Value(v) => pos.push(cli::positional(v)?),
-            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
-            other => return Err(other.unexpected().into()),
-        }
-    }
-    let [path] = cli::exactly::<1>(pos, "CONFIG.json")?;
-    Ok(Command::Run(path))
+    cli::one_positional(p, "CONFIG.json")
 }
 
 fn serve(path: String) -> Result<(), DaemonError> {
