@@ -48,6 +48,8 @@ pystep client client.test_client ../target/release ../target/test_client
 # The VLA trainer: bad episodes refused, the loss falls, two DDP processes follow one, and
 # the exported model, converted, gives the Rust policy the reference's tokens.
 pystep vla-train vla.test_train ../target/test_vla_train
+# The PyTorch policy worker the simulator drives, and Rust/PyTorch agreement on recorded observations.
+pystep vla-policy-pipe vla.test_policy_pipe ../target/release ../target/test_policy_pipe
 # The Rust policy against transformers' Qwen2 + SigLIP (tiny random weights), stage by stage.
 pystep vla-compare vla.compare_rust --bin ../target/release --obs 8 --out ../target/vla_compare.md
 # The README's charts render from the bench results and the daemon's exit lines.

@@ -14,8 +14,14 @@ renders it, shadows off), the instruction and the success flag. Frames are rende
 every `--frames-every` steps (the steps the VLA trainer samples); `--frames-every 0` skips
 rendering (the tokenizer needs actions only).
 
+`--noise SIGMA` perturbs the executed joint commands (DART, Laskey et al. 2017: a smooth
+random offset of standard deviation SIGMA rad on the arm joints) while the recorded
+actions stay the clean script's: the episodes then show states off the demonstrated path
+and the commands that lead back to it, which a policy trained on clean episodes alone
+never sees. An episode is kept only if it still succeeds.
+
 usage: MUJOCO_GL=egl aloha_demos.py OUT_DIR [--task transfer_cube|insertion] [--episodes N]
-       [--seed S] [--frames-every 10]
+       [--seed S] [--frames-every 10] [--noise SIGMA]
 """
 import argparse
 import collections
@@ -180,7 +186,24 @@ def stiffen_welds(physics):
     physics.model.eq_solimp[:, :3] = [0.95, 0.99, 0.001]
 
 
-def record(task, seed, frames_every=0):
+def execution_noise(seed, steps, sigma, tau=10.0):
+    """DART-style perturbations (rad) of the 12 arm joints, one row per step: an
+    Ornstein-Uhlenbeck process with stationary standard deviation `sigma` and correlation
+    time `tau` steps (0.2 s at 50 Hz), the grippers untouched. Smooth, so that the arm
+    really leaves the demonstrated path (independent per-step noise averages out in the
+    position loop) and the recording shows the way back."""
+    rng = np.random.default_rng(10_000 + seed)
+    a = np.exp(-1.0 / tau)
+    n, x = np.zeros((steps, 14)), np.zeros(14)
+    arm = np.ones(14, bool)
+    arm[[6, 13]] = False
+    for t in range(steps):
+        x = a * x + np.sqrt(1 - a * a) * sigma * rng.standard_normal(14)
+        n[t, arm] = x[arm]
+    return n
+
+
+def record(task, seed, frames_every=0, noise=0.0):
     ee_xml, ee_task, joint_xml, joint_task, script = TASKS[task]
     # The end-effector tasks sample object poses from an unseeded RNG: make them the seeded
     # samplers' poses so that an episode is reproducible from its seed.
@@ -213,8 +236,11 @@ def record(task, seed, frames_every=0):
     jenv = control.Environment(jphys, no_image_joint_task(joint_task), float("inf"), control_timestep=DT,
                                n_sub_steps=None, flat_observation=False)
     ts = jenv.reset()
+    # The recorded action stays the clean command: at a perturbed state it is the way
+    # back to the demonstrated path, which is what the policy must learn to do.
+    executed = commands + execution_noise(seed, len(commands), noise) if noise else commands
     measured, rewards, frames, frame_steps, render_s = [], [], [], [], 0.0
-    for t, cmd in enumerate(commands):
+    for t, cmd in enumerate(executed):
         measured.append(ts.observation["qpos"])
         if frames_every and t % frames_every == 0:
             t0 = time.perf_counter()
@@ -237,6 +263,8 @@ def main():
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames-every", type=int, default=10, help="render the top camera every N steps (0: never)")
+    ap.add_argument("--noise", type=float, default=0.0,
+                    help="DART perturbation of the executed arm joints (rad, standard deviation)")
     a = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     from vla.episodes import write_episode
@@ -244,7 +272,7 @@ def main():
     summary = []
     for e in range(a.episodes):
         t0 = time.perf_counter()
-        ep = record(a.task, a.seed + e, a.frames_every)
+        ep = record(a.task, a.seed + e, a.frames_every, a.noise)
         wall = time.perf_counter() - t0
         ok = ep["final_reward"] == 4
         n_frames = len(ep["frames"])

@@ -16,12 +16,22 @@ IPC time. With the demo model this proves the plumbing; success needs a trained 
 daemon answers: each chunk is played whole from its first step, then the next
 observation is sent. The difference in success is what asynchronous execution costs.
 
+`--torch MODEL_DIR` drives the same episodes synchronously with the PyTorch reference
+policy (`vla.policy_pipe`, a worker in the main venv) instead of the daemon: the row that
+tells a policy's failures from the runtime's. `--record FILE.npz` keeps every
+`--record-every`-th observation sent (frame, joints, episode, tick), for offline token
+agreement between Rust and PyTorch (`vla.agree_recorded`). `--video FILE.mp4` writes the
+first episode as the robot saw it: each observation's frame held until the next one, at
+the control rate (no extra renders, so real-time runs keep their timing).
+
 usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--prefix m2tok] [--episodes 2]
        [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
+       [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--video FILE.mp4]
 """
 import argparse
 import collections
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -42,6 +52,65 @@ from client.m2tok_client import connect  # noqa: E402
 LOW = np.array([-3.14, -1.85, -1.76, -3.14, -1.87, -3.14, 0.0] * 2)
 HIGH = np.array([3.14, 1.26, 1.61, 3.14, 2.23, 3.14, 1.0] * 2)
 STAGES = ["preprocess", "vision", "projector", "prefill", "decode", "m2tok", "total"]
+TOOLS = Path(__file__).resolve().parent.parent
+CHUNK = 8  # actions per chunk (the M²Tok chunk length)
+
+
+class TorchChunk:
+    """What `vla.policy_pipe` answers, shaped as the client's chunk (the fields the loop reads)."""
+
+    def __init__(self, actions, ids, t_ns, dt_ns):
+        self.actions, self.ids, self.error = actions, ids, 0
+        self.obs_capture_ns, self.published_ns = t_ns, t_ns + dt_ns
+
+
+class TorchPolicy:
+    """The PyTorch reference policy behind `send_observation`/`wait_chunk`, synchronously."""
+
+    def __init__(self, model_dir, instruction, n_ids):
+        self.n_ids = n_ids
+        self.p = subprocess.Popen([str(TOOLS.parent / ".venv/bin/python"), "-m", "vla.policy_pipe",
+                                   str(Path(model_dir).resolve()), "--instruction", instruction,
+                                   "--text-bin", str(TOOLS.parent / "target/release/m2tok-text")],
+                                  cwd=TOOLS, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self.seq, self.answer = 0, None
+
+    def send_observation(self, frame, qpos, _instruction):
+        t0 = time.monotonic_ns()
+        self.p.stdin.write(np.ascontiguousarray(frame, np.uint8).tobytes())
+        self.p.stdin.write(np.ascontiguousarray(qpos, "<f4").tobytes())
+        self.p.stdin.flush()
+        want = CHUNK * 14 * 4 + self.n_ids * 4
+        buf = self.p.stdout.read(want)
+        if len(buf) != want:
+            raise RuntimeError(f"vla.policy_pipe stopped (exit {self.p.poll()})")
+        actions = np.frombuffer(buf[:CHUNK * 56], "<f4").reshape(CHUNK, 14)
+        ids = np.frombuffer(buf[CHUNK * 56:], "<i4")
+        self.seq += 1
+        self.answer = TorchChunk(actions, ids, t0, time.monotonic_ns() - t0)
+        return self.seq
+
+    def wait_chunk(self, _seq, timeout=None):
+        return self.answer
+
+    def close(self):
+        self.p.stdin.close()
+        self.p.wait()
+
+
+def as_array(actions):
+    return np.array(actions) if isinstance(actions, np.ndarray) else np.ctypeslib.as_array(actions).copy()
+
+
+def write_video(path, ticks, frames, steps, fps=50):
+    """Frames shown at `ticks` (each held until the next), as an mp4 at the control rate."""
+    import imageio.v2 as imageio
+    with imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=8) as w:
+        j = 0
+        for t in range(steps):
+            while j + 1 < len(ticks) and ticks[j + 1] <= t:
+                j += 1
+            w.append_data(frames[j])
 
 
 class FastTask(TransferCubeTask):
@@ -78,8 +147,31 @@ def main():
     ap.add_argument("--connect-timeout", type=float, default=60)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--sync", action="store_true", help="pause the simulation while the daemon answers")
+    ap.add_argument("--torch", type=Path, default=None, help="drive with the PyTorch reference policy (synchronous)")
+    ap.add_argument("--record", type=Path, default=None, help="keep observations for offline token agreement")
+    ap.add_argument("--record-every", type=int, default=10)
+    ap.add_argument("--video", type=Path, default=None, help="the first episode as an mp4")
     a = ap.parse_args()
-    client = connect(a.prefix, a.connect_timeout)
+    if a.torch is not None:
+        meta = json.loads((a.torch / "vla.json").read_text())["m2tok"]
+        steps = meta["chunk_len"] // 2 ** meta["down_blocks"]
+        client = TorchPolicy(a.torch, a.instruction, 2 * steps * meta["quant_heads"])
+        a.sync = True
+    else:
+        client = connect(a.prefix, a.connect_timeout)
+    recorded = {"frame": [], "qpos": [], "episode": [], "tick": []}
+    sent = 0
+    video = ([], [])
+
+    def observed(ep, tick, frame, qpos):
+        nonlocal sent
+        if a.record is not None and sent % a.record_every == 0:
+            for k, v in (("frame", frame), ("qpos", qpos), ("episode", a.seed + ep), ("tick", tick)):
+                recorded[k].append(np.array(v))
+        sent += 1
+        if a.video is not None and ep == 0:
+            video[0].append(tick)
+            video[1].append(frame[::2, ::2].copy())  # 320×240 keeps the file small
     period = DT  # 50 Hz
     results = []
     latency_ms, ipc_in_us, ipc_out_us, stage = [], [], [], {s: [] for s in STAGES}
@@ -95,14 +187,15 @@ def main():
         render_s = []
         for tick in range(a.steps):
             if a.sync:
-                if playing is None or tick - play_from >= 8:
+                if playing is None or tick - play_from >= CHUNK:
                     frame = physics.render(height=480, width=640, camera_id="top")
+                    observed(ep, tick, frame, qpos)
                     seq = client.send_observation(frame, qpos, a.instruction)
                     c = client.wait_chunk(seq, timeout=30)
                     chunks += 1
                     latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
                     if c.error == 0:
-                        playing, play_from = np.ctypeslib.as_array(c.actions).copy(), tick
+                        playing, play_from = as_array(c.actions), tick
                     else:
                         playing, misses = None, misses + 1
                 action = np.clip(playing[tick - play_from] if playing is not None else qpos, LOW, HIGH)
@@ -119,6 +212,7 @@ def main():
                 tr = time.perf_counter()
                 frame = physics.render(height=480, width=640, camera_id="top")
                 render_s.append(time.perf_counter() - tr)
+                observed(ep, tick, frame, qpos)
                 pending = client.send_observation(frame, qpos, a.instruction)
                 sent_tick[pending] = tick
             c = client.latest_chunk()
@@ -133,15 +227,15 @@ def main():
                     ipc_out_us.append((recv - c.published_ns) / 1e3)
                     for i, s in enumerate(STAGES):
                         stage[s].append(c.stage_us[i] / 1e3)
-                    if delay < 8:
-                        playing, play_from = np.ctypeslib.as_array(c.actions).copy(), tick - delay
+                    if delay < CHUNK:
+                        playing, play_from = as_array(c.actions), tick - delay
                     else:
                         misses += 1
             k = tick - play_from
-            if playing is not None and k < 8:
+            if playing is not None and k < CHUNK:
                 action = np.clip(playing[k], LOW, HIGH)
             else:
-                if playing is not None and k == 8:
+                if playing is not None and k == CHUNK:
                     misses += 1  # ran out before the next chunk arrived
                 action = np.clip(qpos, LOW, HIGH)  # hold
             ts = env.step(action)
@@ -174,6 +268,14 @@ def main():
           f"deadline misses {sum(r['misses'] for r in results)}")
     if a.json:
         a.json.write_text(json.dumps(summary, indent=1))
+    if a.record is not None:
+        np.savez_compressed(a.record, **{k: np.stack(v) for k, v in recorded.items()})
+        print(f"recorded {len(recorded['tick'])} observations in {a.record}")
+    if a.video is not None and video[0]:
+        write_video(a.video, *video, a.steps)
+        print(f"first episode written to {a.video}")
+    if isinstance(client, TorchPolicy):
+        client.close()
 
 
 if __name__ == "__main__":
