@@ -4,8 +4,10 @@
 # VLA (tools/vla/train.py) → conversion → m2tokd serving it to the simulated robot in
 # real time at 50 Hz over shared memory, on seeds never used for training.
 #
-# Sizes and lengths come from the environment (defaults in brackets): EPISODES [50]
-# demonstrations from seed 0, FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
+# Sizes and lengths come from the environment (defaults in brackets): EPISODES [150]
+# demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
+# perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
+# back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
 # tokenizer steps, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3], EVAL_EPISODES [10] closed-loop
 # episodes from seed EVAL_SEED [1000]. Everything lands in POLICY_DIR [target/policy]; a
 # stage whose output exists is skipped (delete it to redo).
@@ -13,7 +15,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --sim
 dir=$(realpath -m "${POLICY_DIR:-target/policy}")
-episodes=${EPISODES:-50}
+episodes=${EPISODES:-150}
+dart_episodes=${DART_EPISODES:-120}
 bin=target/release
 mkdir -p "$dir"
 M2TOK='{"down_blocks": 1, "codes": 32}'
@@ -23,12 +26,20 @@ if [ ! -f "$dir/demos/transfer_cube_summary.json" ]; then
     MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/demos" --episodes "$episodes" --seed 0 \
         --frames-every "${FRAMES_EVERY:-5}" | tail -1
 fi
+if [ "$dart_episodes" -gt 0 ] && [ ! -f "$dir/demos-dart/transfer_cube_summary.json" ]; then
+    MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/demos-dart" --episodes "$dart_episodes" \
+        --seed 100 --frames-every "${FRAMES_EVERY:-5}" --noise "${DART_NOISE:-0.02}" | tail -1
+fi
+demos=("$dir"/demos/*.hdf5)
+if [ "$dart_episodes" -gt 0 ]; then demos+=("$dir"/demos-dart/*.hdf5); fi
 
 echo "== M²Tok tokenizer"
 if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # Chunks relative to the joints measured at their first step (what the runtime's
     # qpos_now anchor reproduces), not the released in-chunk deltas (vla/train.py says why).
-    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/*.hdf5 --k 8 --val 0.1 --to-qpos)
+    # The demonstrations of seeds 0–49 (the tokenizer measured in the README saw those).
+    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/transfer_cube_00[0-4]?.hdf5 --k 8 \
+        --val 0.1 --to-qpos)
     # Deviations from the released recipe, both needed here: lr 1e-3 (at 5e-5 nothing
     # trains in this budget) and dead-code restarts every 20 steps (without them 2–4 of
     # 16 codes per head stay in use and the reconstructed demonstrations fail).
@@ -54,7 +65,7 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
         --m2tok "$M2TOK")
     (cd tools && ../.venv/bin/python -m vla.train --init "$dir/init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
-        --data "$dir"/demos/*.hdf5 --out "$dir/vla" --steps "${VLA_STEPS:-2000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
+        --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-2000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
         --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text") 2> >(tail -c 2000 >&2)
 fi
 m="$dir/vla/model"

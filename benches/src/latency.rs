@@ -71,7 +71,7 @@ pub const USAGE: &str = "usage: vla_latency --model NAME=FILE.gguf ... [--torch 
                                  quantized product, forced where the default is off)
        vla_latency --help";
 
-fn pair(p: &mut Parser, flag: &str) -> Result<(String, PathBuf), UsageError> {
+pub(crate) fn pair(p: &mut Parser, flag: &str) -> Result<(String, PathBuf), UsageError> {
     let v = cli::string(p, flag)?;
     let (n, path) = v
         .split_once('=')

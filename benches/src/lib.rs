@@ -3,6 +3,7 @@
 
 pub mod kernel_table;
 pub mod latency;
+pub mod spec_cost;
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};

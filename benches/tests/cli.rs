@@ -17,4 +17,10 @@ fn bench_programs_follow_the_conventions() {
         &["--model", "--steps", "--out"],
     )
     .unwrap_or_else(|e| panic!("{e}"));
+    check_conventions(
+        Path::new(env!("CARGO_BIN_EXE_spec_cost")),
+        &[],
+        &["--model", "--max-k", "--reps", "--out"],
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
 }

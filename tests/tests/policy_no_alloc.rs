@@ -2,7 +2,7 @@
 //! counting global allocator watches many steps and ticks (one test in this binary, so no
 //! other test's allocations are counted).
 
-use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
+use m2tok_runtime::vla::{Drafter, Observation, Policy, PolicyOptions};
 use m2tok_tests::temp_dir;
 use m2tok_tests::vla::{FRAME, observation, tiny_vla};
 use m2tok_weights::ModelFile;
@@ -23,11 +23,14 @@ fn policy_steps_do_not_allocate() {
         let file = ModelFile::open(&path).unwrap();
         // int8 activations only matter for the quantized files (on every vector
         // instruction set); the last case forces them for many-row products too.
-        for (amx, int8, many_rows) in [
-            (false, false, None),
-            (true, false, None),
-            (false, true, None),
-            (false, true, Some(true)),
+        // The last case decodes speculatively (the previous answer as the draft, and a
+        // caller's draft through `step_with_draft`): verify passes allocate nothing either.
+        for (amx, int8, many_rows, drafter) in [
+            (false, false, None, Drafter::Off),
+            (true, false, None, Drafter::Off),
+            (false, true, None, Drafter::Off),
+            (false, true, Some(true), Drafter::Off),
+            (false, true, None, Drafter::PreviousAnswer),
         ] {
             let opts = PolicyOptions {
                 frame_width: FRAME.0,
@@ -36,6 +39,7 @@ fn policy_steps_do_not_allocate() {
                 amx,
                 int8_activations: int8,
                 int8_many_rows: many_rows,
+                drafter,
                 ..PolicyOptions::default()
             };
             let mut p = Policy::load(&file, opts).unwrap();
@@ -74,9 +78,19 @@ fn policy_steps_do_not_allocate() {
                 .unwrap();
             };
             step(&mut p, 0, &mut chunk); // warm-up
+            let draft = p.stages().unwrap().action_ids.to_vec();
             let before = m2tok_tests::allocations();
             for i in 0..40 {
                 step(&mut p, i, &mut chunk);
+                if drafter != Drafter::Off {
+                    let o = &obs[i % obs.len()];
+                    let ob = Observation {
+                        frame: &o.0,
+                        qpos: &o.1,
+                        text: &o.2,
+                    };
+                    p.step_with_draft(&ob, &mut chunk, &draft, 8).unwrap();
+                }
                 // Refused input allocates nothing either.
                 let o = &obs[0];
                 let r = p.step(
@@ -93,7 +107,7 @@ fn policy_steps_do_not_allocate() {
             assert_eq!(
                 after - before,
                 0,
-                "{name} (AMX {amx}, int8 {int8}, many rows {many_rows:?}): allocations in 40 steps"
+                "{name} (AMX {amx}, int8 {int8}, many rows {many_rows:?}, {drafter:?}): allocations in 40 steps"
             );
         }
     }

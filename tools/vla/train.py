@@ -268,7 +268,7 @@ def main():
     n_params = sum(p.numel() for p in params)
     if rank == 0:
         (a.out / "run.json").write_text(json.dumps({
-            "init": str(a.init), "train_episodes": [str(p) for p in train_paths],
+            "init": str(a.init), "m2tok": str(a.m2tok) if a.m2tok else None, "train_episodes": [str(p) for p in train_paths],
             "val_episodes": [str(p) for p in val_paths], "train_samples": len(train["frames"]),
             "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,

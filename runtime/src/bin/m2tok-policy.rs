@@ -2,10 +2,11 @@
 //!
 //! `step` runs one observation and writes every stage's output as `.npy` (for the
 //! comparison with the PyTorch reference); `bench` times repeated steps and prints each
-//! stage's median and p99.
+//! stage's median and p99; `replay` runs recorded observations in order, plainly and with
+//! the speculative drafter, checks the answers are identical and reports the acceptance.
 
 use m2tok_runtime::npy::{self, NpyArray};
-use m2tok_runtime::vla::{Observation, Policy, PolicyOptions, StepReport};
+use m2tok_runtime::vla::{Drafter, Observation, Policy, PolicyOptions, StepReport};
 use m2tok_runtime::{Result, RuntimeError};
 use m2tok_weights::ModelFile;
 use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
@@ -21,6 +22,11 @@ const USAGE: &str = "usage:
   m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
       random observation of the configured frame size, N steps (default 10), per-stage
       median and p99 in ms
+  m2tok-policy replay MODEL.gguf IN_DIR [--max-draft N] [options]
+      IN_DIR: frames.npy (u8 [N, H, W, 3]), qpos.npy (f32 [N, 14]), text.npy (u32 [n]):
+      the N observations in order, decoded plainly and with the previous-answer draft
+      (exact speculative decoding); fails if any answer differs, else prints the
+      acceptance (drafted, accepted, LM passes per step) and the decode times
 options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
   m2tok-policy --help";
 
@@ -40,6 +46,10 @@ enum Cmd {
     },
     Bench {
         model: String,
+    },
+    Replay {
+        model: String,
+        input: String,
     },
 }
 
@@ -61,6 +71,7 @@ fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
             Arg::Long("int8-rows") => opts.int8_many_rows = Some(true),
             Arg::Long("no-prefix-cache") => opts.reuse_text_prefix = false,
             Arg::Long("no-pack") => opts.pack_amx_weights = false,
+            Arg::Long("max-draft") => opts.max_draft = cli::positive(p, "--max-draft")?,
             other => return Err(other.unexpected().into()),
         }
     }
@@ -72,6 +83,10 @@ fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
         Some("bench") => {
             let [_, model] = cli::exactly::<2>(pos, "bench MODEL")?;
             Cmd::Bench { model }
+        }
+        Some("replay") => {
+            let [_, model, input] = cli::exactly::<3>(pos, "replay MODEL IN_DIR")?;
+            Cmd::Replay { model, input }
         }
         Some(other) => return Err(UsageError(format!("unknown command {other:?}"))),
         None => return Err(UsageError("no command given".into())),
@@ -242,6 +257,101 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
     Ok(())
 }
 
+fn replay_cmd(model: &str, input: &Path, mut a: Args) -> Result<()> {
+    let frames = read(input, "frames.npy")?;
+    if frames.shape.len() != 4 || frames.shape[3] != 3 || frames.shape[0] == 0 {
+        return Err(RuntimeError::input(
+            "frames.npy",
+            "must be u8 [N, H, W, 3], N > 0",
+        ));
+    }
+    let (n, h, w) = (frames.shape[0], frames.shape[1], frames.shape[2]);
+    let bytes = frames
+        .as_u8()
+        .ok_or_else(|| RuntimeError::input("frames.npy", "must be uint8"))?;
+    let qpos = read(input, "qpos.npy")?
+        .to_f32()
+        .ok_or_else(|| RuntimeError::input("qpos.npy", "must be float32"))?;
+    if qpos.len() != n * 14 {
+        return Err(RuntimeError::input(
+            "qpos.npy",
+            "must be f32 [N, 14], N as frames.npy",
+        ));
+    }
+    let text = read(input, "text.npy")?
+        .to_u32()
+        .ok_or_else(|| RuntimeError::input("text.npy", "must be uint32"))?;
+    a.opts.frame_height = h;
+    a.opts.frame_width = w;
+    let file = ModelFile::open(model)?;
+    let mut plain = Policy::load(
+        &file,
+        PolicyOptions {
+            drafter: Drafter::Off,
+            ..a.opts.clone()
+        },
+    )?;
+    let mut spec = Policy::load(
+        &file,
+        PolicyOptions {
+            drafter: Drafter::PreviousAnswer,
+            ..a.opts.clone()
+        },
+    )?;
+    let mut chunk = vec![0.0f32; plain.chunk_len()];
+    let mut chunk2 = chunk.clone();
+    let (mut drafted, mut accepted, mut plain_steps) = (0, 0, 0);
+    let (mut passes_plain, mut passes_spec) = (0, 0);
+    let (mut dec_plain, mut dec_spec) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for i in 0..n {
+        let obs = Observation {
+            frame: &bytes[i * h * w * 3..(i + 1) * h * w * 3],
+            qpos: &qpos[i * 14..(i + 1) * 14],
+            text: &text,
+        };
+        let rp = plain.step(&obs, &mut chunk)?;
+        let rs = spec.step(&obs, &mut chunk2)?;
+        let same_ids = plain.stages()?.action_ids == spec.stages()?.action_ids;
+        let same_chunk = chunk
+            .iter()
+            .zip(&chunk2)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
+        if !(same_ids && same_chunk) {
+            return Err(RuntimeError::input(
+                "replay",
+                "the speculative answer differs from plain decoding (a defect: please report it)",
+            ));
+        }
+        passes_plain += rp.times.decode_passes;
+        passes_spec += rs.times.decode_passes;
+        drafted += rs.spec.drafted;
+        accepted += rs.spec.accepted;
+        plain_steps += usize::from(rs.spec.plain);
+        dec_plain.push(rp.times.decode_total_us / 1e3);
+        dec_spec.push(rs.times.decode_total_us / 1e3);
+    }
+    let (mp, _) = med_p99(&mut dec_plain);
+    let (ms, _) = med_p99(&mut dec_spec);
+    println!(
+        "{n} observations from {}: answers identical to plain decoding in all {n}",
+        input.display()
+    );
+    println!(
+        "| decoding | LM passes per step | drafted / accepted tokens | decode ms (median) |\n|---|---|---|---|"
+    );
+    println!(
+        "| plain | {:.2} | — | {mp:.2} |",
+        passes_plain as f64 / n as f64
+    );
+    println!(
+        "| previous-answer draft (max {} slots per pass; {plain_steps} steps fell back to plain) | {:.2} | {drafted} / {accepted} ({:.1} %) | {ms:.2} |",
+        a.opts.max_draft,
+        passes_spec as f64 / n as f64,
+        100.0 * accepted as f64 / drafted.max(1) as f64
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     cli::main("m2tok-policy", USAGE, parse, |a: Args| match &a.cmd {
         Cmd::Step { model, input, out } => {
@@ -251,6 +361,10 @@ fn main() -> ExitCode {
         Cmd::Bench { model } => {
             let model = model.clone();
             bench_cmd(&model, a)
+        }
+        Cmd::Replay { model, input } => {
+            let (model, input) = (model.clone(), input.clone());
+            replay_cmd(&model, Path::new(&input), a)
         }
     })
 }

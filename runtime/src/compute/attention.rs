@@ -14,7 +14,7 @@ impl Compute {
     /// threads: per thread, the per-head buffers and the output columns of its share of
     /// the KV heads (zero for the per-query path).
     pub fn attention_scratch_len(shape: &AttnShape, threads: usize) -> usize {
-        match paths::attention_path(shape.n_q) {
+        match paths::attention_path(shape.n_q, false) {
             AttentionPath::Gemm => {
                 let t = threads.max(1);
                 t * part_len(shape, t)
@@ -38,7 +38,7 @@ impl Compute {
     ) -> Result<()> {
         const K: &str = "attention (matrix products)";
         let isa = self.isa;
-        if paths::attention_path(shape.n_q) == AttentionPath::PerQuery {
+        if paths::attention_path(shape.n_q, self.rows_exact) == AttentionPath::PerQuery {
             return Ok(attention::attention(self.par(), isa, shape, inp, out)?);
         }
         let t = self.threads().min(shape.kv_heads).max(1);
@@ -189,7 +189,7 @@ mod tests {
                 scale: 1.0 / (d as f32).sqrt(),
             };
             let mut want = vec![0.0; n_q * heads * d];
-            if paths::attention_path(n_q) == AttentionPath::Gemm {
+            if paths::attention_path(n_q, false) == AttentionPath::Gemm {
                 let mut s1 = vec![0.0; attention::gemm_scratch_len(&shape)];
                 attention::attention_gemm(isa, &shape, &inp, &mut want, &mut s1).unwrap();
             } else {
@@ -213,7 +213,7 @@ mod tests {
                     .zip(&want)
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0f32, f32::max);
-                if amx_on && paths::attention_path(n_q) == AttentionPath::Gemm {
+                if amx_on && paths::attention_path(n_q, false) == AttentionPath::Gemm {
                     assert!(worst < 3e-2, "{shape:?} AMX: max abs error {worst}");
                 } else {
                     assert_eq!(worst, 0.0, "{shape:?}: threaded result differs");
@@ -221,7 +221,7 @@ mod tests {
                 }
             }
             // Too little scratch is an error, not a panic or a silent fallback.
-            if paths::attention_path(n_q) == AttentionPath::Gemm {
+            if paths::attention_path(n_q, false) == AttentionPath::Gemm {
                 let mut c = Compute::new(isa, 2).unwrap();
                 let mut got = vec![0.0; n_q * heads * d];
                 let mut short = vec![0.0; Compute::attention_scratch_len(&shape, 2) - 1];

@@ -42,6 +42,9 @@ pub struct Compute {
     amx: Option<Vec<u16>>,
     /// Activation buffers of the int8 path when it is on.
     int8: Option<Int8Scratch>,
+    /// Every row of a product and every query of an attention on the decode paths
+    /// ([`Compute::set_rows_exact`]).
+    rows_exact: bool,
 }
 
 impl Compute {
@@ -54,7 +57,23 @@ impl Compute {
             pool,
             amx: None,
             int8: None,
+            rows_exact: false,
         })
+    }
+
+    /// With `on`, a product of more than [`paths::DECODE_ROWS`] rows runs as groups of
+    /// that many rows on the path a decode pass of that size takes, and attention runs
+    /// query by query: each row then gets exactly the arithmetic of a one-token pass (the
+    /// decode kernels are row-deterministic for 1 ..= `DECODE_ROWS` rows). What a
+    /// speculative verify pass needs to be bit-identical to plain decoding; costs one
+    /// weight read per group instead of one per pass.
+    pub fn set_rows_exact(&mut self, on: bool) {
+        self.rows_exact = on;
+    }
+
+    /// Whether [`Compute::set_rows_exact`] is on.
+    pub fn rows_exact(&self) -> bool {
+        self.rows_exact
     }
 
     /// Switches the AMX BF16 path on for products of at least

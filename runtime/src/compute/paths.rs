@@ -7,8 +7,9 @@
 //! | | `m ≤ int8::MAX_ROWS`, int8 on, Q8_0/Q4_0 weights | [`ProductPath::Int8`] |
 //! | | int8 on for many rows (by default where `int8::gemm_pays`: every vector kernel but plain NEON's), Q8_0/Q4_0 weights | [`ProductPath::Int8Rows`] |
 //! | | otherwise | [`ProductPath::F32`] (streaming for ≤ 4 rows, packed-panel above) |
+//! | product, rows exact (speculative verify) | `m > DECODE_ROWS` | groups of `DECODE_ROWS` rows, each on the row above that a pass of its size takes |
 //! | attention, `n_q` queries | `n_q ≥ GEMM_ATTENTION_MIN_QUERIES` | [`AttentionPath::Gemm`] (KV heads split over threads; its products through AMX when on) |
-//! | | otherwise | [`AttentionPath::PerQuery`] (KV heads split over threads) |
+//! | | otherwise, or rows exact | [`AttentionPath::PerQuery`] (KV heads split over threads) |
 //!
 //! "AMX on" and "int8 on" are load-time choices ([`super::Compute::enable_amx`],
 //! [`super::Compute::enable_int8`]) that need the capability in the [`m2tok_kernels::Isa`]
@@ -18,6 +19,12 @@
 
 use m2tok_kernels::Matrix;
 use m2tok_kernels::matmul::int8::{self, ActLayout};
+
+/// Rows of the largest product on the decode kernels (the int8 one and the f32
+/// streaming one), which give every row the same arithmetic whatever the row count.
+pub const DECODE_ROWS: usize = int8::MAX_ROWS;
+const _: () = assert!(int8::MAX_ROWS == m2tok_kernels::matmul::STREAM_MAX_ROWS);
+const _: () = assert!(DECODE_ROWS < AMX_MIN_ROWS);
 
 /// Input rows from which a product goes through AMX when it is on.
 pub const AMX_MIN_ROWS: usize = 32;
@@ -82,9 +89,9 @@ pub enum AttentionPath {
     PerQuery,
 }
 
-/// The attention path for `n_q` queries.
-pub fn attention_path(n_q: usize) -> AttentionPath {
-    if n_q >= GEMM_ATTENTION_MIN_QUERIES {
+/// The attention path for `n_q` queries (`rows_exact`: query by query whatever `n_q`).
+pub fn attention_path(n_q: usize, rows_exact: bool) -> AttentionPath {
+    if n_q >= GEMM_ATTENTION_MIN_QUERIES && !rows_exact {
         AttentionPath::Gemm
     } else {
         AttentionPath::PerQuery
@@ -152,7 +159,8 @@ mod tests {
         assert_eq!(product_path(1, &f32m, false, all), ProductPath::F32);
         assert_eq!(product_path(1, &q8, false, none), ProductPath::F32);
         assert_eq!(product_path(64, &q8, true, none), ProductPath::F32);
-        assert_eq!(attention_path(8), AttentionPath::Gemm);
-        assert_eq!(attention_path(3), AttentionPath::PerQuery);
+        assert_eq!(attention_path(8, false), AttentionPath::Gemm);
+        assert_eq!(attention_path(8, true), AttentionPath::PerQuery);
+        assert_eq!(attention_path(3, false), AttentionPath::PerQuery);
     }
 }

@@ -86,6 +86,14 @@ impl Compute {
             }
             .into());
         }
+        if self.rows_exact && m > paths::DECODE_ROWS {
+            for r0 in (0..m).step_by(paths::DECODE_ROWS) {
+                let g = (m - r0).min(paths::DECODE_ROWS);
+                let (xg, yg) = (&x[r0 * k..(r0 + g) * k], &mut y[r0 * n..(r0 + g) * n]);
+                self.product(w, packed, xg, g, b, yg)?;
+            }
+            return Ok(());
+        }
         let path = self.product_path(w, packed.is_some(), m);
         let isa = self.isa;
         let par = m2tok_kernels::Par::Pool(&mut self.pool);
@@ -127,5 +135,108 @@ impl Compute {
         y: &mut [f32],
     ) -> Result<()> {
         self.product(w, None, x, m, b, y)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::compute::ComputeNeeds;
+    use crate::compute::tests::values;
+    use m2tok_kernels::dtype::{
+        BlockQ4_0, BlockQ8_0, f32_to_bf16, quantize_row_q4_0, quantize_row_q8_0,
+    };
+    use m2tok_kernels::{Isa, WeightData};
+
+    /// Rows exact: a product of `m` rows gives every row the bits of the same row alone
+    /// (`m = 1`), for every weight type, int8 activations on and off, AMX on where it
+    /// exists, one and two threads, ragged widths — and without it a many-row product is
+    /// free to differ (so the test would catch a mode that does nothing).
+    #[test]
+    fn rows_exact_products_equal_one_row_products() {
+        let isa = Isa::detect();
+        let mut differ_without = 0;
+        for (n, k, seed) in [(37, 64, 1u64), (70, 96, 2), (9, 160, 3)] {
+            let wf = values(n * k, seed);
+            let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; 32] }; n * k / 32];
+            let mut q4 = vec![BlockQ4_0 { d: 0, qs: [0; 16] }; n * k / 32];
+            for r in 0..n {
+                quantize_row_q8_0(
+                    &wf[r * k..(r + 1) * k],
+                    &mut q8[r * k / 32..(r + 1) * k / 32],
+                );
+                quantize_row_q4_0(
+                    &wf[r * k..(r + 1) * k],
+                    &mut q4[r * k / 32..(r + 1) * k / 32],
+                );
+            }
+            let bf: Vec<u16> = wf.iter().map(|&v| f32_to_bf16(v)).collect();
+            let bias = values(n, seed + 10);
+            let mats = [
+                Matrix::new(WeightData::F32(&wf), n, k).unwrap(),
+                Matrix::new(WeightData::Bf16(&bf), n, k).unwrap(),
+                Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap(),
+                Matrix::new(WeightData::Q4_0(&q4), n, k).unwrap(),
+            ];
+            for m in [1, 3, 5, 8, 13, 33] {
+                let x = values(m * k, seed + 100 + m as u64);
+                for (threads, int8_on, amx_on) in [
+                    (1, false, false),
+                    (2, false, false),
+                    (1, true, false),
+                    (2, true, false),
+                    (2, true, true),
+                ] {
+                    let mut c = Compute::new(isa, threads).unwrap();
+                    let needs = ComputeNeeds {
+                        rows: 64,
+                        depth: k,
+                        attention_amx: 0,
+                    };
+                    if int8_on && !m2tok_kernels::cpu::require("int8", c.enable_int8(&needs, None))
+                    {
+                        continue;
+                    }
+                    if amx_on && !m2tok_kernels::cpu::require("amx", c.enable_amx(&needs)) {
+                        continue;
+                    }
+                    for w in &mats {
+                        let mut alone = vec![0.0; m * n];
+                        for i in 0..m {
+                            c.product(
+                                w,
+                                None,
+                                &x[i * k..(i + 1) * k],
+                                1,
+                                Some(&bias),
+                                &mut alone[i * n..(i + 1) * n],
+                            )
+                            .unwrap();
+                        }
+                        c.set_rows_exact(true);
+                        let mut all = vec![f32::NAN; m * n];
+                        c.product(w, None, &x, m, Some(&bias), &mut all).unwrap();
+                        c.set_rows_exact(false);
+                        let mut free = vec![f32::NAN; m * n];
+                        c.product(w, None, &x, m, Some(&bias), &mut free).unwrap();
+                        differ_without += usize::from(free != alone);
+                        let same = all
+                            .iter()
+                            .zip(&alone)
+                            .all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(
+                            same,
+                            "{:?} {n}×{k}, {m} rows, {threads} threads, int8 {int8_on}, amx {amx_on}: \
+                             a row of the exact product differs from the row alone",
+                            w.dtype()
+                        );
+                    }
+                }
+            }
+        }
+        assert!(
+            differ_without > 0,
+            "no many-row product differed from its rows alone without the mode: the test shows nothing"
+        );
     }
 }

@@ -6,6 +6,7 @@
 //! but `model` has a default; [`KEYS`] lists them all (the README documents each).
 
 use crate::robot::{ARM_DOF, ArmLimits};
+use crate::vla::Drafter;
 use serde::Deserialize;
 use std::path::PathBuf;
 
@@ -75,6 +76,11 @@ pub struct DaemonConfig {
     /// int8 activations for decode products with Q8_0/Q4_0 weights (every vector
     /// instruction set; on by default, not exact, see `PolicyOptions::int8_activations`).
     pub int8: bool,
+    /// Exact speculative decoding from the previous step's answer (`"drafter":
+    /// "previous"`); `Off` by default. The chunks are bit-identical either way.
+    pub drafter: Drafter,
+    /// Most action slots one verify pass decides (2..=64; see `PolicyOptions::max_draft`).
+    pub max_draft: usize,
     /// Lock the weights, then every mapped page (`mlockall`), in memory.
     pub mlock: bool,
     /// Pin the control loop's thread to this CPU.
@@ -116,6 +122,8 @@ pub const KEYS: &[&str] = &[
     "amx",
     "amx_pack",
     "int8",
+    "drafter",
+    "max_draft",
     "mlock",
     "control_cpu",
     "control_priority",
@@ -158,6 +166,8 @@ struct Raw {
     amx: Option<bool>,
     amx_pack: Option<bool>,
     int8: Option<bool>,
+    drafter: Option<String>,
+    max_draft: Option<usize>,
     mlock: Option<bool>,
     control_cpu: Option<usize>,
     control_priority: Option<i32>,
@@ -258,6 +268,11 @@ impl DaemonConfig {
             ("blend", None) => return Err(bad("overlap", "\"blend\" needs blend_weights")),
             (o, _) => return Err(bad("overlap", format!("{o:?} is not switch or blend"))),
         };
+        let drafter = match r.drafter.as_deref().unwrap_or("off") {
+            "off" => Drafter::Off,
+            "previous" => Drafter::PreviousAnswer,
+            d => return Err(bad("drafter", format!("{d:?} is not off or previous"))),
+        };
         let arms: Vec<ArmConfig> = match r.arms {
             None => (0..2)
                 .map(|_| ArmConfig {
@@ -340,6 +355,8 @@ impl DaemonConfig {
             amx: r.amx.unwrap_or(true),
             amx_pack: r.amx_pack.unwrap_or(true),
             int8: r.int8.unwrap_or(true),
+            drafter,
+            max_draft: ranged("max_draft", r.max_draft, 16, 2, 64)?,
             mlock: r.mlock.unwrap_or(false),
             control_cpu: opt("control_cpu", r.control_cpu.map(|v| v as i64), 0, 4095)?
                 .map(|v| v as usize),
@@ -418,6 +435,18 @@ mod tests {
             (Some(1), Some(80), true, Some(-5))
         );
         assert_eq!(rt.compute_cpus, Some(vec![0, 1]));
+        assert_eq!((c.drafter, c.max_draft), (Drafter::Off, 16));
+        let sp =
+            DaemonConfig::from_json(r#"{"model": "m", "drafter": "previous", "max_draft": 8}"#)
+                .unwrap();
+        assert_eq!((sp.drafter, sp.max_draft), (Drafter::PreviousAnswer, 8));
+        for bad in [
+            r#"{"model": "m", "drafter": "motion"}"#,
+            r#"{"model": "m", "max_draft": 1}"#,
+            r#"{"model": "m", "max_draft": 65}"#,
+        ] {
+            DaemonConfig::from_json(bad).expect_err(bad);
+        }
     }
 
     #[test]

@@ -221,6 +221,8 @@ pub fn load_policy<'f>(
         amx: cfg.amx,
         pack_amx_weights: cfg.amx_pack,
         int8_activations: cfg.int8,
+        drafter: cfg.drafter,
+        max_draft: cfg.max_draft,
         ..PolicyOptions::default()
     };
     let model_err = |source| DaemonError::Model {

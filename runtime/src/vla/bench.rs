@@ -61,3 +61,59 @@ impl Policy<'_> {
         Ok(rep)
     }
 }
+
+impl Policy<'_> {
+    /// The cost curve of verify passes: runs the step's front for `obs` once, then for
+    /// each `k` of `ks` times `reps` LM passes over `k` positions right after the prompt
+    /// (action-token embeddings), with every row on the decode arithmetic as a
+    /// speculative verify pass runs (`rows_exact`) or on the many-row paths (prefill's).
+    /// Writes the median microseconds per pass of each `k` into `out`. The policy needs
+    /// `extra_positions ≥ max(ks)` if that exceeds the answer's positions.
+    pub fn bench_pass(
+        &mut self,
+        obs: &Observation<'_>,
+        ks: &[usize],
+        reps: usize,
+        rows_exact: bool,
+        out: &mut [f64],
+    ) -> Result<()> {
+        self.check(obs)?;
+        let _flush = self.opts.flush_denormals.then(FlushDenormals::enable);
+        let n = self.layout.prefill_len();
+        let mut rep = StepReport::default();
+        self.front(obs, &mut rep)?;
+        let hd = self.lm.cfg.hidden;
+        let ids = self.heads * self.codes;
+        let mut samples = Vec::with_capacity(reps.max(1));
+        for (&k, o) in ks.iter().zip(out.iter_mut()) {
+            if k == 0 || n + k > self.positions {
+                return Err(RuntimeError::WrongSize {
+                    what: "benchmark pass positions",
+                    got: k,
+                    expected: self.positions - n,
+                });
+            }
+            samples.clear();
+            for _ in 0..reps.max(1) {
+                {
+                    let d = self.h.decode.borrow(&mut self.arena)?;
+                    for i in 0..k {
+                        let id = (i * 7919) % ids;
+                        d.embeddings[i * hd..(i + 1) * hd]
+                            .copy_from_slice(&d.actions[id * hd..(id + 1) * hd]);
+                    }
+                }
+                self.visible[n..n + k].fill(true);
+                let t = Instant::now();
+                self.compute.set_rows_exact(rows_exact);
+                let ran = self.lm_pass(n, k);
+                self.compute.set_rows_exact(false);
+                ran?;
+                samples.push(us(t));
+            }
+            samples.sort_by(f64::total_cmp);
+            *o = samples[samples.len() / 2];
+        }
+        Ok(())
+    }
+}

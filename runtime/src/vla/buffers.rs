@@ -73,6 +73,9 @@ arena_buffers! {
         embeddings: f32,
         /// `[heads · codes, hidden]` the conversion module's table.
         actions: f32,
+        /// `[passes]` a speculative step's draft ids (`head · codes + code`; anything
+        /// outside the slot's head ends the draft there).
+        draft: u32,
     }
 }
 
@@ -230,6 +233,7 @@ impl PolicyHandles {
                 ids,
                 embeddings: lm_x,
                 actions,
+                draft: l.add("draft_ids", d.passes),
             },
             chunk: ChunkHandles {
                 ids,

@@ -6,63 +6,197 @@ use super::{ARMS, Policy, StepReport, us};
 use crate::error::{Result, RuntimeError};
 use std::time::Instant;
 
+/// Slots decided per pass below which a step's drafts are judged not to pay.
+const PAYING_SLOTS_PER_PASS: f64 = 1.5;
+/// Steps decoded plainly after drafts stopped paying, before they are tried again.
+const PLAIN_STEPS_AFTER_FALLBACK: u32 = 16;
+/// Shortest draft a verify pass takes after a mismatch: with one group end it is
+/// 2 codes + 2 specials, one decode-sized product group (`compute::paths::DECODE_ROWS`).
+const MIN_DRAFT: usize = 2;
+
+/// What speculative decoding did in one step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SpecCounts {
+    /// Draft tokens fed to verify passes.
+    pub drafted: usize,
+    /// Of those, the ones equal to greedy's choice.
+    pub accepted: usize,
+    /// The step decoded plainly because drafts had stopped paying (or there was none).
+    pub plain: bool,
+}
+
+/// Adaptive state across steps: how well drafts have paid.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct SpecState {
+    /// Exponential average of slots decided per LM pass in speculative steps.
+    slots_per_pass: f64,
+    /// Plain steps left before drafts are tried again.
+    plain_left: u32,
+}
+
+impl Default for SpecState {
+    fn default() -> Self {
+        SpecState {
+            slots_per_pass: 2.0 * PAYING_SLOTS_PER_PASS,
+            plain_left: 0,
+        }
+    }
+}
+
+impl SpecState {
+    /// Whether this step should verify drafts, counting down a fallback.
+    pub(super) fn try_drafts(&mut self) -> bool {
+        if self.plain_left > 0 {
+            self.plain_left -= 1;
+            return false;
+        }
+        true
+    }
+
+    /// Records a speculative step that decided `slots` in `passes` LM passes.
+    pub(super) fn record(&mut self, slots: usize, passes: usize) {
+        let rate = slots as f64 / passes.max(1) as f64;
+        self.slots_per_pass = 0.5 * self.slots_per_pass + 0.5 * rate;
+        if self.slots_per_pass < PAYING_SLOTS_PER_PASS {
+            self.plain_left = PLAIN_STEPS_AFTER_FALLBACK;
+            self.slots_per_pass = 2.0 * PAYING_SLOTS_PER_PASS;
+        }
+    }
+}
+
 impl Policy<'_> {
-    /// Greedy decoding of every action token after the prefill, ids into the decode `ids`.
-    pub(super) fn decode_actions(&mut self, rep: &mut StepReport) -> Result<()> {
+    /// Greedy decoding of every action token after the prefill, ids into the decode
+    /// `ids`. With `max_draft > 1`, the draft in the decode `draft` buffer is verified
+    /// up to `max_draft` slots per LM pass (speculative decoding): one pass runs the
+    /// decided token and the next drafted ones (forced specials at their places), the
+    /// drafts equal to greedy's choice are accepted with the model's own token at the
+    /// first mismatch, and the cache positions after it are simply rewritten by the next
+    /// pass (no query attends past itself). The ids, logits and chunk are bit-identical
+    /// to plain decoding (`max_draft` 1): verify passes run with
+    /// [`Compute::set_rows_exact`], so each row gets a one-token pass's arithmetic.
+    pub(super) fn decode_answer(
+        &mut self,
+        rep: &mut StepReport,
+        max_draft: usize,
+    ) -> Result<SpecCounts> {
         let tk = self.vla.tokens.clone();
         let (heads, codes, groups) = (self.heads, self.codes, self.groups);
+        let slots = groups * heads;
         let hd = self.lm.cfg.hidden;
         let r = groups / ARMS;
-        let mut pos = self.layout.prefill_len();
-        let mut pass = 0;
-        for g in 0..groups {
-            for head in 0..heads {
-                let t = Instant::now();
-                let slot = g * heads + head;
-                let first = tk.act_base as usize + head * codes;
-                let d = self.h.decode.borrow(&mut self.arena)?;
-                let row = &mut d.logits[slot * codes..(slot + 1) * codes];
-                self.lm.logits(&mut self.compute, d.hidden, first, row)?;
-                let code = argmax(row).ok_or(RuntimeError::NonFinite {
-                    what: "action logits",
-                    index: slot,
-                })?;
-                let id = head * codes + code;
-                d.ids[slot] = id as u32;
-                if g == groups - 1 && head == heads - 1 {
-                    rep.times.decode_us[pass] = us(t);
-                    pass += 1;
-                    break;
-                }
-                // The chosen code's embedding; after a group's last head the forced
-                // <eoa> of this arm and <soa> of the next group's arm run in the same pass.
-                d.embeddings[..hd].copy_from_slice(&d.actions[id * hd..(id + 1) * hd]);
-                let mut count = 1;
-                if head == heads - 1 {
-                    let eoa = if g / r == 0 {
-                        tk.left_eoa
-                    } else {
-                        tk.right_eoa
-                    };
-                    let soa = if (g + 1) / r == 0 {
-                        tk.left_soa
-                    } else {
-                        tk.right_soa
-                    };
-                    self.lm.embed_token(eoa, &mut d.embeddings[hd..2 * hd])?;
-                    self.lm
-                        .embed_token(soa, &mut d.embeddings[2 * hd..3 * hd])?;
-                    count = 3;
-                }
-                self.visible[pos..pos + count].fill(true);
-                self.lm_pass(pos, count)?;
-                pos += count;
-                rep.times.decode_us[pass] = us(t);
-                pass += 1;
+        let p0 = self.layout.prefill_len();
+        // Slot s's token sits here; the state that chooses it, one position before.
+        let tok_pos = |s: usize| p0 + (s / heads) * (heads + 2) + s % heads;
+        let arm_tokens = |g: usize| {
+            if g / r == 0 {
+                (tk.left_soa, tk.left_eoa)
+            } else {
+                (tk.right_soa, tk.right_eoa)
             }
+        };
+        let mut counts = SpecCounts {
+            plain: max_draft <= 1,
+            ..SpecCounts::default()
+        };
+        let mut len = max_draft.max(1);
+        let mut pass = 0;
+        let mut t = Instant::now();
+        self.choose(0)?;
+        let mut s = 0;
+        while s + 1 < slots {
+            let l = len.min(slots - 1 - s);
+            // Feed slots s .. s + fed: s decided, the rest drafted (a draft id outside its
+            // slot's head ends the draft), each group's last code followed by <eoa><soa>.
+            let (mut rows, mut fed) = (0, 0);
+            {
+                let d = self.h.decode.borrow(&mut self.arena)?;
+                for j in s..s + l {
+                    let head = j % heads;
+                    let id = if j == s { d.ids[s] } else { d.draft[j] } as usize;
+                    if j > s && !(head * codes..(head + 1) * codes).contains(&id) {
+                        break;
+                    }
+                    let need = (rows + 3) * hd;
+                    if need > d.embeddings.len() {
+                        return Err(RuntimeError::WrongSize {
+                            what: "verify pass embeddings",
+                            got: d.embeddings.len(),
+                            expected: need,
+                        });
+                    }
+                    d.embeddings[rows * hd..(rows + 1) * hd]
+                        .copy_from_slice(&d.actions[id * hd..(id + 1) * hd]);
+                    rows += 1;
+                    if head == heads - 1 {
+                        let g = j / heads;
+                        self.lm.embed_token(
+                            arm_tokens(g).1,
+                            &mut d.embeddings[rows * hd..(rows + 1) * hd],
+                        )?;
+                        self.lm.embed_token(
+                            arm_tokens(g + 1).0,
+                            &mut d.embeddings[(rows + 1) * hd..(rows + 2) * hd],
+                        )?;
+                        rows += 2;
+                    }
+                    fed += 1;
+                }
+            }
+            let start = tok_pos(s);
+            self.visible[start..start + rows].fill(true);
+            self.compute.set_rows_exact(fed > 1);
+            let ran = self.lm_pass(start, rows);
+            self.compute.set_rows_exact(false);
+            ran?;
+            // The pass gives the states of slots s + 1 ..= s + fed; check the drafts fed.
+            let mut next = s + fed;
+            for j in s + 1..=s + fed {
+                {
+                    let mut b = self.h.lm.borrow(&mut self.arena)?;
+                    self.lm
+                        .final_norm_row(&self.compute, &mut b, tok_pos(j) - 1 - start)?;
+                }
+                self.choose(j)?;
+                if j < s + fed {
+                    counts.drafted += 1;
+                    let d = self.h.decode.borrow(&mut self.arena)?;
+                    if d.ids[j] != d.draft[j] {
+                        next = j;
+                        break;
+                    }
+                    counts.accepted += 1;
+                }
+            }
+            // Longer drafts while they are all accepted, back to the shortest on a miss.
+            len = if next == s + l && fed == l {
+                (2 * len).min(max_draft.max(1))
+            } else {
+                MIN_DRAFT.min(max_draft.max(1))
+            };
+            s = next;
+            rep.times.decode_us[pass] = us(t);
+            pass += 1;
+            t = Instant::now();
         }
         rep.times.decode_passes = pass;
         rep.times.decode_total_us = rep.times.decode_us[..pass].iter().sum();
+        Ok(counts)
+    }
+
+    /// Chooses slot `s`'s code from the final-norm state in the decode `hidden`: the
+    /// logits of its head's rows only, their first largest value.
+    fn choose(&mut self, s: usize) -> Result<()> {
+        let codes = self.codes;
+        let head = s % self.heads;
+        let first = self.vla.tokens.act_base as usize + head * codes;
+        let d = self.h.decode.borrow(&mut self.arena)?;
+        let row = &mut d.logits[s * codes..(s + 1) * codes];
+        self.lm.logits(&mut self.compute, d.hidden, first, row)?;
+        let code = argmax(row).ok_or(RuntimeError::NonFinite {
+            what: "action logits",
+            index: s,
+        })?;
+        d.ids[s] = (head * codes + code) as u32;
         Ok(())
     }
 

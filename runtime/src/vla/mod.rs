@@ -23,10 +23,11 @@ pub use crate::compute::{Compute, ComputeNeeds};
 use crate::error::{Result, RuntimeError};
 use crate::m2tok::{ARMS, M2Tok, Workspace};
 use buffers::{PolicyDims, PolicyHandles};
+pub use decode::SpecCounts;
 use m2tok_kernels::fpenv::FlushDenormals;
 use m2tok_kernels::rope;
 use m2tok_weights::{AnchorMode, ModelConfig, ModelFile, ModelKind, VlaConfig};
-pub use options::{MAX_PASSES, Observation, PolicyOptions, StageTimes, StepReport};
+pub use options::{Drafter, MAX_PASSES, Observation, PolicyOptions, StageTimes, StepReport};
 use preprocess::Preprocess;
 use projector::Projector;
 use prompt::PromptLayout;
@@ -55,6 +56,9 @@ pub struct Policy<'a> {
     text_len_cached: Option<usize>,
     packed_bytes: usize,
     opts: PolicyOptions,
+    /// The decode `ids` hold the last step's whole answer (a [`Drafter::PreviousAnswer`] draft).
+    have_answer: bool,
+    spec: decode::SpecState,
 }
 
 fn wrong(msg: String) -> RuntimeError {
@@ -217,6 +221,8 @@ impl<'a> Policy<'a> {
             text_len_cached: None,
             packed_bytes,
             opts,
+            have_answer: false,
+            spec: decode::SpecState::default(),
         })
     }
 
@@ -317,8 +323,50 @@ impl<'a> Policy<'a> {
     }
 
     /// One policy step: writes the `chunk_len × 14` absolute joint targets into `chunk`.
-    /// Bad input is refused before any state changes; the policy stays usable.
+    /// Bad input is refused before any state changes; the policy stays usable. With
+    /// [`PolicyOptions::drafter`] set, the answer is decoded speculatively from that draft
+    /// (same ids and chunk, bit for bit, in fewer LM passes when the draft is good).
     pub fn step(&mut self, obs: &Observation<'_>, chunk: &mut [f32]) -> Result<StepReport> {
+        let draft = match self.opts.drafter {
+            Drafter::PreviousAnswer if self.have_answer && self.spec.try_drafts() => {
+                let d = self.h.decode.borrow(&mut self.arena)?;
+                d.draft.copy_from_slice(d.ids);
+                self.opts.max_draft
+            }
+            _ => 1,
+        };
+        self.run_step(obs, chunk, draft)
+    }
+
+    /// [`Policy::step`] verifying the caller's `draft` of the answer (one id per action
+    /// slot, `head · codes + code`, left arm first, as [`Stages::action_ids`]; an id
+    /// outside its slot's head ends the draft there), up to `max_draft` slots per pass.
+    /// Whatever the draft, the ids and chunk equal plain greedy decoding's bit for bit.
+    pub fn step_with_draft(
+        &mut self,
+        obs: &Observation<'_>,
+        chunk: &mut [f32],
+        draft: &[u32],
+        max_draft: usize,
+    ) -> Result<StepReport> {
+        let d = self.h.decode.borrow(&mut self.arena)?;
+        if draft.len() != d.draft.len() {
+            return Err(RuntimeError::WrongSize {
+                what: "draft ids",
+                got: draft.len(),
+                expected: d.draft.len(),
+            });
+        }
+        d.draft.copy_from_slice(draft);
+        self.run_step(obs, chunk, max_draft.max(1))
+    }
+
+    fn run_step(
+        &mut self,
+        obs: &Observation<'_>,
+        chunk: &mut [f32],
+        max_draft: usize,
+    ) -> Result<StepReport> {
         let t_start = Instant::now();
         self.check(obs)?;
         if chunk.len() != self.chunk_len() {
@@ -330,8 +378,14 @@ impl<'a> Policy<'a> {
         }
         let _flush = self.opts.flush_denormals.then(FlushDenormals::enable);
         let mut rep = StepReport::default();
+        self.have_answer = false;
         self.front(obs, &mut rep)?;
-        self.decode_actions(&mut rep)?;
+        rep.spec = self.decode_answer(&mut rep, max_draft)?;
+        if !rep.spec.plain {
+            self.spec
+                .record(self.groups * self.heads, rep.times.decode_passes);
+        }
+        self.have_answer = true;
 
         // M²Tok decoder for both arms, then the anchor.
         let t = Instant::now();

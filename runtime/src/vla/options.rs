@@ -51,8 +51,23 @@ pub struct PolicyOptions {
     pub extra_positions: usize,
     /// Largest |joint value| accepted, radians; larger values are refused as bad input.
     pub joint_abs_max: f32,
+    /// Where a step's draft of the answer comes from for exact speculative decoding
+    /// ([`Drafter`]); the ids and chunk are bit-identical to plain decoding either way.
+    pub drafter: Drafter,
+    /// Most action slots one verify pass decides (a draft of `max_draft − 1` tokens and
+    /// the decided one); 1 is plain decoding.
+    pub max_draft: usize,
     /// Kernel instruction set.
     pub isa: Isa,
+}
+
+/// The source of a step's draft answer for speculative decoding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Drafter {
+    /// Plain greedy decoding, one pass per action token.
+    Off,
+    /// The previous step's own ids (a robot's next chunk is usually close to the last).
+    PreviousAnswer,
 }
 
 impl Default for PolicyOptions {
@@ -69,6 +84,8 @@ impl Default for PolicyOptions {
             reuse_text_prefix: true,
             extra_positions: 0,
             joint_abs_max: 2.0 * std::f32::consts::PI,
+            drafter: Drafter::Off,
+            max_draft: 16,
             isa: Isa::detect(),
         }
     }
@@ -137,4 +154,6 @@ pub struct StepReport {
     pub reused_text_prefix: bool,
     /// Positions the prefill ran.
     pub prefill_positions: usize,
+    /// What speculative decoding did (drafted and accepted tokens; zeros when plain).
+    pub spec: super::decode::SpecCounts,
 }

@@ -229,6 +229,19 @@ impl<'a> Qwen2<'a> {
         Ok(())
     }
 
+    /// The final norm of row `i` of the last [`Qwen2::forward`]'s positions (still in
+    /// `b.x`) into `b.hidden`: the same arithmetic `forward` applies to its last row.
+    pub fn final_norm_row(&self, c: &Compute, b: &mut LmBuffers<'_>, i: usize) -> Result<()> {
+        let h = self.cfg.hidden;
+        let row = b.x.get(i * h..(i + 1) * h).ok_or(RuntimeError::WrongSize {
+            what: "LM rows",
+            got: i + 1,
+            expected: b.x.len() / h.max(1),
+        })?;
+        norm::rmsnorm(c.isa(), row, self.final_norm, self.cfg.rms_eps, b.hidden)?;
+        Ok(())
+    }
+
     /// Logits of the output rows `first .. first + out.len()` for one normalised hidden
     /// state (only the rows a position may produce are computed).
     pub fn logits(

@@ -1,0 +1,177 @@
+//! The cost curve of speculative verify passes: one LM pass over `k = 1 … max_k`
+//! positions after the prompt, per model file, with every row on the decode arithmetic
+//! (what an exact verify pass runs: groups of `DECODE_ROWS` rows per product, attention
+//! query by query) and on the many-row paths (what prefill runs, not row-exact), beside
+//! the bandwidth floor of the exact pass (the LM's weights read once per row group, at
+//! the read bandwidth measured in the same run) and the plain-decoding cost of the same
+//! tokens (`k` one-token passes). What a draft of `k` must save to pay.
+//!
+//! Usage: [`USAGE`].
+
+use crate::latency::pair;
+use crate::read_bandwidth;
+use m2tok_kernels::Isa;
+use m2tok_runtime::compute::paths::DECODE_ROWS;
+use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
+use m2tok_weights::ModelFile;
+use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+/// The usage text (`--help`).
+pub const USAGE: &str =
+    "usage: spec_cost --model NAME=FILE.gguf ... [--max-k 35] [--reps 5] [--threads 2]
+       [--no-int8] [--no-amx] [--out FILE.md]
+       spec_cost --help";
+
+struct Args {
+    models: Vec<(String, PathBuf)>,
+    max_k: usize,
+    reps: usize,
+    threads: usize,
+    int8: bool,
+    amx: bool,
+    out: Option<PathBuf>,
+}
+
+fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
+    let mut a = Args {
+        models: Vec::new(),
+        max_k: 35,
+        reps: 5,
+        threads: 2,
+        int8: true,
+        amx: true,
+        out: None,
+    };
+    while let Some(arg) = p.next()? {
+        match arg {
+            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
+            Arg::Long("model") => a.models.push(pair(p, "--model")?),
+            Arg::Long("max-k") => a.max_k = cli::positive(p, "--max-k")?,
+            Arg::Long("reps") => a.reps = cli::positive(p, "--reps")?,
+            Arg::Long("threads") => a.threads = cli::positive(p, "--threads")?,
+            Arg::Long("no-int8") => a.int8 = false,
+            Arg::Long("no-amx") => a.amx = false,
+            Arg::Long("out") => a.out = Some(PathBuf::from(cli::string(p, "--out")?)),
+            other => return Err(other.unexpected().into()),
+        }
+    }
+    if a.models.is_empty() {
+        return Err(UsageError(
+            "give at least one --model NAME=FILE.gguf".into(),
+        ));
+    }
+    Ok(Command::Run(a))
+}
+
+/// The program: parses the process's arguments (see [`USAGE`]) and prints the table.
+pub fn main() -> std::process::ExitCode {
+    main_with_args(std::env::args_os().skip(1))
+}
+
+/// [`main`] on the given arguments.
+pub fn main_with_args(
+    args: impl IntoIterator<Item = impl Into<std::ffi::OsString>>,
+) -> std::process::ExitCode {
+    cli::main_with_args(args, "spec_cost", USAGE, parse, run)
+}
+
+/// One model's curve: (exact µs, many-row µs) per k, and its LM bytes per row group.
+struct Curve {
+    name: String,
+    exact: Vec<f64>,
+    many: Vec<f64>,
+    bytes: usize,
+}
+
+fn run(a: Args) -> Result<(), String> {
+    let isa = Isa::detect();
+    let bw = read_bandwidth(1 << 30, a.threads);
+    let ks: Vec<usize> = (1..=a.max_k).collect();
+    let frame: Vec<u8> = (0..640 * 480 * 3)
+        .map(|i| ((i * 2654435761usize) >> 13) as u8)
+        .collect();
+    let qpos: Vec<f32> = (0..14).map(|i| (i as f32 * 0.37).sin()).collect();
+    let text: Vec<u32> = (0..12).map(|i| (7 * i) % 200).collect();
+    let obs = Observation {
+        frame: &frame,
+        qpos: &qpos,
+        text: &text,
+    };
+    let mut curves = Vec::new();
+    for (name, path) in &a.models {
+        let file = ModelFile::open(path).map_err(|e| format!("{name}: {e}"))?;
+        let opts = PolicyOptions {
+            threads: a.threads,
+            amx: a.amx,
+            int8_activations: a.int8,
+            extra_positions: a.max_k,
+            ..PolicyOptions::default()
+        };
+        let mut p = Policy::load(&file, opts).map_err(|e| format!("{name}: {e}"))?;
+        let mut exact = vec![0.0; ks.len()];
+        let mut many = vec![0.0; ks.len()];
+        p.bench_pass(&obs, &ks, a.reps, true, &mut exact)
+            .map_err(|e| format!("{name}: {e}"))?;
+        p.bench_pass(&obs, &ks, a.reps, false, &mut many)
+            .map_err(|e| format!("{name}: {e}"))?;
+        curves.push(Curve {
+            name: name.clone(),
+            exact,
+            many,
+            bytes: p.lm().decode_bytes(0),
+        });
+    }
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "# Cost of one LM pass over k positions (speculative verify)\n\n\
+         {} threads, {} (int8 activations {}, AMX {}); read bandwidth {:.1} GB/s measured in this run. \
+         Cells: median ms over {} passes. *exact*: every row on the decode arithmetic (groups of {} rows, \
+         attention per query) — what a verify pass runs; *many-row*: prefill's paths (not row-exact); \
+         *floor*: the LM's weights read once per group of {} rows; *plain*: k one-token passes (k × the k = 1 \
+         exact pass), what decoding the same tokens costs without a draft.\n",
+        a.threads,
+        isa.name(),
+        a.int8,
+        a.amx,
+        bw / 1e9,
+        a.reps,
+        DECODE_ROWS,
+        DECODE_ROWS
+    );
+    let _ = write!(out, "| k |");
+    for c in &curves {
+        let _ = write!(
+            out,
+            " {0} exact | {0} many-row | {0} floor | {0} plain |",
+            c.name
+        );
+    }
+    let _ = write!(out, "\n|---|");
+    for _ in &curves {
+        let _ = write!(out, "---|---|---|---|");
+    }
+    out.push('\n');
+    for (i, &k) in ks.iter().enumerate() {
+        let _ = write!(out, "| {k} |");
+        for c in &curves {
+            let floor = c.bytes as f64 * k.div_ceil(DECODE_ROWS) as f64 / bw * 1e3;
+            let _ = write!(
+                out,
+                " {:.2} | {:.2} | {:.2} | {:.2} |",
+                c.exact[i] / 1e3,
+                c.many[i] / 1e3,
+                floor,
+                k as f64 * c.exact[0] / 1e3
+            );
+        }
+        out.push('\n');
+    }
+    print!("{out}");
+    if let Some(path) = &a.out {
+        std::fs::write(path, &out).map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    Ok(())
+}
