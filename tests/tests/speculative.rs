@@ -116,9 +116,25 @@ fn speculative_decoding_is_bit_identical_to_plain_decoding() {
             }
             let spec_opts = PolicyOptions {
                 drafter: Drafter::PreviousAnswer,
-                ..opts
+                ..opts.clone()
             };
             let mut spec = Policy::load(&file, spec_opts).unwrap();
+            // The built-in drafters through `step`: the previous answer, and the previous
+            // chunk's motion (held, constant velocity) from a varying executed count.
+            let mut built_in: Vec<(Drafter, Policy<'_>)> = [
+                Drafter::PreviousAnswer,
+                Drafter::MotionHold,
+                Drafter::MotionVelocity,
+            ]
+            .into_iter()
+            .map(|drafter| {
+                let o = PolicyOptions {
+                    drafter,
+                    ..opts.clone()
+                };
+                (drafter, Policy::load(&file, o).unwrap())
+            })
+            .collect();
             let mut chunk = vec![0.0; plain.chunk_len()];
             let mut prev_ids: Option<Vec<u32>> = None;
             for i in 0..8u64 {

@@ -22,17 +22,20 @@ const USAGE: &str = "usage:
   m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
       random observation of the configured frame size, N steps (default 10), per-stage
       median and p99 in ms
-  m2tok-policy replay MODEL.gguf IN_DIR [--max-draft N] [options]
+  m2tok-policy replay MODEL.gguf IN_DIR [--drafter D] [--max-draft N] [--executed N] [options]
       IN_DIR: frames.npy (u8 [N, H, W, 3]), qpos.npy (f32 [N, 14]), text.npy (u32 [n]):
-      the N observations in order, decoded plainly and with the previous-answer draft
-      (exact speculative decoding); fails if any answer differs, else prints the
-      acceptance (drafted, accepted, LM passes per step) and the decode times
+      the N observations in order, decoded plainly and with drafter D (previous: the
+      last answer, default; motion / motion-hold: the last chunk from action N (--executed,
+      default the whole chunk) continued at constant velocity / held, encoded by M²Tok);
+      fails if any answer differs, else prints the acceptance (drafted, accepted, LM
+      passes per step) and the decode times
 options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
   m2tok-policy --help";
 
 struct Args {
     cmd: Cmd,
     opts: PolicyOptions,
+    executed: Option<usize>,
     steps: usize,
     repeat: usize,
     text_len: usize,
@@ -55,6 +58,7 @@ enum Cmd {
 
 fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
     let (mut opts, mut steps, mut repeat, mut text_len) = (PolicyOptions::default(), 10, 1, 12);
+    let mut executed = None;
     let mut pos = Vec::new();
     while let Some(arg) = p.next()? {
         match arg {
@@ -72,6 +76,19 @@ fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
             Arg::Long("no-prefix-cache") => opts.reuse_text_prefix = false,
             Arg::Long("no-pack") => opts.pack_amx_weights = false,
             Arg::Long("max-draft") => opts.max_draft = cli::positive(p, "--max-draft")?,
+            Arg::Long("executed") => executed = Some(cli::value(p, "--executed")?),
+            Arg::Long("drafter") => {
+                opts.drafter = match cli::string(p, "--drafter")?.as_str() {
+                    "previous" => Drafter::PreviousAnswer,
+                    "motion" => Drafter::MotionVelocity,
+                    "motion-hold" => Drafter::MotionHold,
+                    d => {
+                        return Err(UsageError(format!(
+                            "--drafter: {d:?} is not previous, motion or motion-hold"
+                        )));
+                    }
+                }
+            }
             other => return Err(other.unexpected().into()),
         }
     }
@@ -94,6 +111,7 @@ fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
     Ok(Command::Run(Args {
         cmd,
         opts,
+        executed,
         steps,
         repeat,
         text_len,
@@ -291,13 +309,20 @@ fn replay_cmd(model: &str, input: &Path, mut a: Args) -> Result<()> {
             ..a.opts.clone()
         },
     )?;
+    let drafter = match a.opts.drafter {
+        Drafter::Off => Drafter::PreviousAnswer,
+        d => d,
+    };
     let mut spec = Policy::load(
         &file,
         PolicyOptions {
-            drafter: Drafter::PreviousAnswer,
+            drafter,
             ..a.opts.clone()
         },
     )?;
+    if let Some(e) = a.executed {
+        spec.set_executed(e);
+    }
     let mut chunk = vec![0.0f32; plain.chunk_len()];
     let mut chunk2 = chunk.clone();
     let (mut drafted, mut accepted, mut plain_steps) = (0, 0, 0);
@@ -344,7 +369,7 @@ fn replay_cmd(model: &str, input: &Path, mut a: Args) -> Result<()> {
         passes_plain as f64 / n as f64
     );
     println!(
-        "| previous-answer draft (max {} slots per pass; {plain_steps} steps fell back to plain) | {:.2} | {drafted} / {accepted} ({:.1} %) | {ms:.2} |",
+        "| {drafter:?} draft (max {} slots per pass; {plain_steps} steps fell back to plain) | {:.2} | {drafted} / {accepted} ({:.1} %) | {ms:.2} |",
         a.opts.max_draft,
         passes_spec as f64 / n as f64,
         100.0 * accepted as f64 / drafted.max(1) as f64

@@ -271,7 +271,14 @@ impl DaemonConfig {
         let drafter = match r.drafter.as_deref().unwrap_or("off") {
             "off" => Drafter::Off,
             "previous" => Drafter::PreviousAnswer,
-            d => return Err(bad("drafter", format!("{d:?} is not off or previous"))),
+            "motion" => Drafter::MotionVelocity,
+            "motion-hold" => Drafter::MotionHold,
+            d => {
+                return Err(bad(
+                    "drafter",
+                    format!("{d:?} is not off, previous, motion or motion-hold"),
+                ));
+            }
         };
         let arms: Vec<ArmConfig> = match r.arms {
             None => (0..2)
@@ -441,7 +448,7 @@ mod tests {
                 .unwrap();
         assert_eq!((sp.drafter, sp.max_draft), (Drafter::PreviousAnswer, 8));
         for bad in [
-            r#"{"model": "m", "drafter": "motion"}"#,
+            r#"{"model": "m", "drafter": "motion-velocity"}"#,
             r#"{"model": "m", "max_draft": 1}"#,
             r#"{"model": "m", "max_draft": 65}"#,
         ] {

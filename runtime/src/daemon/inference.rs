@@ -62,6 +62,12 @@ pub struct InferenceLoop<'f> {
     text_ids: Vec<u32>,
     last_text: [u8; MAX_INSTRUCTION_BYTES],
     last_len: usize,
+    /// Control period, ns, and the capture time of the observation the last chunk
+    /// answered: how much of that chunk the robot had played when the next observation
+    /// was captured (the control loop enters a chunk at its capture tick), which a motion
+    /// draft continues from.
+    period_ns: u64,
+    last_capture_ns: Option<u64>,
     // Kept so the services live as long as the loop; declared last, dropped last.
     _services: Services,
     _node: Node<ipc::Service>,
@@ -113,6 +119,8 @@ impl<'f> InferenceLoop<'f> {
             text_ids: Vec::with_capacity(1024),
             last_text: [0; MAX_INSTRUCTION_BYTES],
             last_len: usize::MAX,
+            period_ns: cfg.period_ns().max(1),
+            last_capture_ns: None,
             _services: (obs_svc, ready_svc, obs_ready_svc),
             _node: node,
         })
@@ -238,8 +246,17 @@ impl<'f> InferenceLoop<'f> {
         if let Err(e) = self.policy.check(&obs) {
             return refuse(error_code::BAD_INPUT, format_args!("{e}"));
         }
+        let played = self.last_capture_ns.map_or(CHUNK_STEPS as u64, |prev| {
+            msg.capture_ns
+                .saturating_sub(prev)
+                .saturating_add(self.period_ns / 2)
+                / self.period_ns
+        });
+        self.policy
+            .set_executed(usize::try_from(played).unwrap_or(usize::MAX));
         match self.policy.step(&obs, out.actions.as_flattened_mut()) {
             Ok(rep) => {
+                self.last_capture_ns = Some(msg.capture_ns);
                 let t = &rep.times;
                 out.stage_us = [
                     t.preprocess_us as f32,

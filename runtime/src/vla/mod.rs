@@ -59,6 +59,12 @@ pub struct Policy<'a> {
     /// The decode `ids` hold the last step's whole answer (a [`Drafter::PreviousAnswer`] draft).
     have_answer: bool,
     spec: decode::SpecState,
+    /// The last step's chunk (absolute targets, `chunk_len × 14`), for motion drafts.
+    prev_chunk: Vec<f32>,
+    /// Per-arm deltas of a motion draft (`2 × chunk_len × action_dim`), encoded in place.
+    motion: Vec<f32>,
+    /// Actions of the last chunk executed when the next observation was captured.
+    executed: usize,
 }
 
 fn wrong(msg: String) -> RuntimeError {
@@ -223,7 +229,49 @@ impl<'a> Policy<'a> {
             opts,
             have_answer: false,
             spec: decode::SpecState::default(),
+            prev_chunk: vec![0.0; m2.chunk_len * ARMS * m2.action_dim],
+            motion: vec![0.0; m2.chunk_len * ARMS * m2.action_dim],
+            executed: m2.chunk_len,
         })
+    }
+
+    /// How many actions of the last chunk the robot had executed when the next
+    /// observation was captured (a motion draft continues from there; the default, a
+    /// whole chunk, is what synchronous execution does). Clamped to the chunk length.
+    pub fn set_executed(&mut self, actions: usize) {
+        self.executed = actions.min(self.m2tok.config().chunk_len);
+    }
+
+    /// A motion draft for `qpos` into the decode `draft`: the last chunk from action
+    /// `executed` on, continued by holding or at constant velocity, as deltas to `qpos`
+    /// (the anchor), encoded per arm.
+    fn motion_draft(&mut self, qpos: &[f32], velocity: bool) -> Result<()> {
+        let c = self.m2tok.config();
+        let (t, a) = (c.chunk_len, c.action_dim);
+        let per = ARMS * a;
+        let s = self.vla.action_scale;
+        for step in 0..t {
+            let src = step + self.executed;
+            for j in 0..per {
+                let at = |i: usize| self.prev_chunk[i * per + j];
+                let v = if src < t {
+                    at(src)
+                } else if velocity && t >= 2 {
+                    at(t - 1) + (src - (t - 1)) as f32 * (at(t - 1) - at(t - 2))
+                } else {
+                    at(t - 1)
+                };
+                let anchor = match self.vla.anchor {
+                    AnchorMode::QposNow => qpos[j],
+                    AnchorMode::None => 0.0,
+                };
+                let (arm, k) = (j / a, j % a);
+                self.motion[(arm * t + step) * a + k] = (v - anchor) / s;
+            }
+        }
+        let d = self.h.decode.borrow(&mut self.arena)?;
+        self.m2tok
+            .encode_batch(&mut self.m2ws, &self.motion, d.draft)
     }
 
     /// The prompt layout (positions of each part).
@@ -327,13 +375,23 @@ impl<'a> Policy<'a> {
     /// [`PolicyOptions::drafter`] set, the answer is decoded speculatively from that draft
     /// (same ids and chunk, bit for bit, in fewer LM passes when the draft is good).
     pub fn step(&mut self, obs: &Observation<'_>, chunk: &mut [f32]) -> Result<StepReport> {
-        let draft = match self.opts.drafter {
-            Drafter::PreviousAnswer if self.have_answer && self.spec.try_drafts() => {
-                let d = self.h.decode.borrow(&mut self.arena)?;
-                d.draft.copy_from_slice(d.ids);
-                self.opts.max_draft
+        let drafting =
+            self.opts.drafter != Drafter::Off && self.have_answer && self.spec.try_drafts();
+        let draft = if !drafting {
+            1
+        } else {
+            match self.opts.drafter {
+                Drafter::PreviousAnswer => {
+                    let d = self.h.decode.borrow(&mut self.arena)?;
+                    d.draft.copy_from_slice(d.ids);
+                }
+                Drafter::MotionHold | Drafter::MotionVelocity => {
+                    self.check(obs)?;
+                    self.motion_draft(obs.qpos, self.opts.drafter == Drafter::MotionVelocity)?;
+                }
+                Drafter::Off => {}
             }
-            _ => 1,
+            self.opts.max_draft
         };
         self.run_step(obs, chunk, draft)
     }
@@ -385,7 +443,6 @@ impl<'a> Policy<'a> {
             self.spec
                 .record(self.groups * self.heads, rep.times.decode_passes);
         }
-        self.have_answer = true;
 
         // M²Tok decoder for both arms, then the anchor.
         let t = Instant::now();
@@ -404,6 +461,11 @@ impl<'a> Policy<'a> {
                 }
             }
         }
+        if chunk.len() == self.prev_chunk.len() {
+            self.prev_chunk.copy_from_slice(chunk);
+        }
+        // Only a whole step leaves an answer and a chunk a later draft may start from.
+        self.have_answer = true;
         rep.times.m2tok_us = us(t);
         rep.times.total_us = us(t_start);
         Ok(rep)

@@ -68,6 +68,12 @@ pub enum Drafter {
     Off,
     /// The previous step's own ids (a robot's next chunk is usually close to the last).
     PreviousAnswer,
+    /// The previous chunk's actions not executed yet when the observation was captured
+    /// ([`super::Policy::set_executed`]), continued to a whole chunk by holding its last
+    /// action, re-anchored at the new joints and encoded by the M²Tok encoder.
+    MotionHold,
+    /// The same, continued at the previous chunk's last velocity (constant velocity).
+    MotionVelocity,
 }
 
 impl Default for PolicyOptions {
