@@ -172,14 +172,20 @@ fn speculative_decoding_is_bit_identical_to_plain_decoding() {
                         steps += 1;
                     }
                 }
-                // The built-in drafter (the previous step's answer), through `step`.
-                spec.step(&obs_of(&o), &mut chunk).unwrap();
-                assert_eq!(
-                    answer(&spec, &chunk),
-                    want,
-                    "{name}: previous-answer drafter differs"
-                );
-                steps += 1;
+                for (drafter, p) in &mut built_in {
+                    p.set_executed(i as usize % 10);
+                    let r = p.step(&obs_of(&o), &mut chunk).unwrap();
+                    assert_eq!(
+                        answer(p, &chunk),
+                        want,
+                        "{name}: {drafter:?} drafter differs"
+                    );
+                    assert!(
+                        i == 0 || r.spec.plain || r.spec.drafted > 0,
+                        "{drafter:?}: no draft used"
+                    );
+                    steps += 1;
+                }
                 prev_ids = Some(want.ids);
             }
         }

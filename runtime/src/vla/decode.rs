@@ -222,3 +222,41 @@ pub(super) fn argmax(x: &[f32]) -> Option<usize> {
     }
     Some(best)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Drafts that stop paying switch speculative steps off for a while, then they are
+    /// tried again; paying drafts never switch them off.
+    #[test]
+    fn the_fallback_switches_drafts_off_and_back_on() {
+        let mut s = SpecState::default();
+        for _ in 0..100 {
+            assert!(s.try_drafts());
+            s.record(64, 8); // 8 slots per pass: pays
+        }
+        // About one slot per pass does not pay: off within a few such steps.
+        let mut recorded = 0;
+        while s.try_drafts() {
+            s.record(64, 63);
+            recorded += 1;
+            assert!(
+                recorded <= 3,
+                "drafts still on after {recorded} steps that did not pay"
+            );
+        }
+        // That call was the first plain step; the rest follow, then drafts again.
+        let off = 1
+            + (0..PLAIN_STEPS_AFTER_FALLBACK)
+                .take_while(|_| !s.try_drafts())
+                .count();
+        assert_eq!(off as u32, PLAIN_STEPS_AFTER_FALLBACK);
+    }
+
+    #[test]
+    fn argmax_takes_the_first_largest_and_refuses_nan() {
+        assert_eq!(argmax(&[1.0, 3.0, 3.0, -1.0]), Some(1));
+        assert_eq!(argmax(&[1.0, f32::NAN]), None);
+    }
+}

@@ -252,7 +252,7 @@ impl<'a> Policy<'a> {
         let s = self.vla.action_scale;
         for step in 0..t {
             let src = step + self.executed;
-            for j in 0..per {
+            for (j, &q) in qpos.iter().enumerate().take(per) {
                 let at = |i: usize| self.prev_chunk[i * per + j];
                 let v = if src < t {
                     at(src)
@@ -262,7 +262,7 @@ impl<'a> Policy<'a> {
                     at(t - 1)
                 };
                 let anchor = match self.vla.anchor {
-                    AnchorMode::QposNow => qpos[j],
+                    AnchorMode::QposNow => q,
                     AnchorMode::None => 0.0,
                 };
                 let (arm, k) = (j / a, j % a);
