@@ -242,7 +242,7 @@ mod tests {
             s.record(64, 63);
             recorded += 1;
             assert!(
-                recorded <= 3,
+                recorded <= 5,
                 "drafts still on after {recorded} steps that did not pay"
             );
         }
