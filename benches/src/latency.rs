@@ -8,7 +8,7 @@
 
 use crate::{amx_ceiling, peak_flops, read_bandwidth};
 use m2tok_kernels::Isa;
-use m2tok_runtime::vla::{Observation, Policy, PolicyOptions, StageTimes};
+use m2tok_runtime::vla::{Policy, PolicyOptions, StageTimes};
 use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use m2tok_weights::{ModelConfig, ModelFile};
 use std::fmt::Write as _;
@@ -111,11 +111,7 @@ fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
             other => return Err(other.unexpected().into()),
         }
     }
-    if a.models.is_empty() {
-        return Err(UsageError(
-            "give at least one --model NAME=FILE.gguf".into(),
-        ));
-    }
+    crate::require_models(&a.models)?;
     Ok(Command::Run(a))
 }
 
@@ -283,16 +279,8 @@ fn run(a: Args) {
         a.threads,
         a.steps
     );
-    let frame: Vec<u8> = (0..640 * 480 * 3)
-        .map(|i| ((i * 2654435761usize) >> 13) as u8)
-        .collect();
-    let qpos: Vec<f32> = (0..14).map(|i| (i as f32 * 0.37).sin()).collect();
-    let text: Vec<u32> = (0..12).map(|i| (7 * i) % 200).collect();
-    let obs = Observation {
-        frame: &frame,
-        qpos: &qpos,
-        text: &text,
-    };
+    let bench_obs = crate::BenchObservation::new();
+    let obs = bench_obs.get();
     let mut columns: Vec<(String, Samples)> = Vec::new();
     let mut floors = String::new();
     let mut baselines = String::new();

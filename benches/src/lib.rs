@@ -5,6 +5,52 @@ pub mod kernel_table;
 pub mod latency;
 pub mod spec_cost;
 
+/// The fixed observation the VLA bench programs time (a 640×480 frame of hashed bytes,
+/// smooth joints, 12 text ids), so their tables describe the same input.
+pub struct BenchObservation {
+    frame: Vec<u8>,
+    qpos: Vec<f32>,
+    text: Vec<u32>,
+}
+
+impl BenchObservation {
+    /// Builds it.
+    pub fn new() -> Self {
+        BenchObservation {
+            frame: (0..640 * 480 * 3)
+                .map(|i| ((i * 2654435761usize) >> 13) as u8)
+                .collect(),
+            qpos: (0..14).map(|i| (i as f32 * 0.37).sin()).collect(),
+            text: (0..12).map(|i| (7 * i) % 200).collect(),
+        }
+    }
+
+    /// The policy's view of it.
+    pub fn get(&self) -> m2tok_runtime::vla::Observation<'_> {
+        m2tok_runtime::vla::Observation {
+            frame: &self.frame,
+            qpos: &self.qpos,
+            text: &self.text,
+        }
+    }
+}
+
+impl Default for BenchObservation {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// The usage error of a bench program given no `--model`.
+pub fn require_models<T>(models: &[T]) -> Result<(), m2tok_weights::cli::UsageError> {
+    if models.is_empty() {
+        return Err(m2tok_weights::cli::UsageError(
+            "give at least one --model NAME=FILE.gguf".into(),
+        ));
+    }
+    Ok(())
+}
+
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 

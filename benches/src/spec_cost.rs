@@ -12,7 +12,7 @@ use crate::latency::pair;
 use crate::read_bandwidth;
 use m2tok_kernels::Isa;
 use m2tok_runtime::compute::paths::DECODE_ROWS;
-use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
+use m2tok_runtime::vla::{Policy, PolicyOptions};
 use m2tok_weights::ModelFile;
 use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use std::fmt::Write as _;
@@ -57,11 +57,7 @@ fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
             other => return Err(other.unexpected().into()),
         }
     }
-    if a.models.is_empty() {
-        return Err(UsageError(
-            "give at least one --model NAME=FILE.gguf".into(),
-        ));
-    }
+    crate::require_models(&a.models)?;
     Ok(Command::Run(a))
 }
 
@@ -89,16 +85,8 @@ fn run(a: Args) -> Result<(), String> {
     let isa = Isa::detect();
     let bw = read_bandwidth(1 << 30, a.threads);
     let ks: Vec<usize> = (1..=a.max_k).collect();
-    let frame: Vec<u8> = (0..640 * 480 * 3)
-        .map(|i| ((i * 2654435761usize) >> 13) as u8)
-        .collect();
-    let qpos: Vec<f32> = (0..14).map(|i| (i as f32 * 0.37).sin()).collect();
-    let text: Vec<u32> = (0..12).map(|i| (7 * i) % 200).collect();
-    let obs = Observation {
-        frame: &frame,
-        qpos: &qpos,
-        text: &text,
-    };
+    let bench_obs = crate::BenchObservation::new();
+    let obs = bench_obs.get();
     let mut curves = Vec::new();
     for (name, path) in &a.models {
         let file = ModelFile::open(path).map_err(|e| format!("{name}: {e}"))?;

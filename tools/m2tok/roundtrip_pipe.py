@@ -15,6 +15,18 @@ import torch
 from m2tok.replay_targets import load_tokenizer
 
 
+def requests(inp, size, partial):
+    """Fixed-size requests from `inp` until its end; a truncated last one exits with
+    `partial` and the byte counts (a pipe worker's protocol: no framing but the size)."""
+    while True:
+        buf = inp.read(size)
+        if len(buf) < size:
+            if buf:
+                sys.exit(f"{partial} of {len(buf)} of {size} bytes at end of input")
+            return
+        yield buf
+
+
 def roundtrip(tok, chunk):
     """One [k, 14] chunk through the tokenizer, each arm as its own sequence."""
     x = torch.from_numpy(chunk)[None]
@@ -30,14 +42,8 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(1)
     tok = load_tokenizer(a.m2tok)
-    size = a.k * 14 * 4
-    inp, out = sys.stdin.buffer, sys.stdout.buffer
-    while True:
-        buf = inp.read(size)
-        if len(buf) < size:
-            if buf:
-                sys.exit(f"roundtrip_pipe: a partial chunk of {len(buf)} of {size} bytes at end of input")
-            return
+    out = sys.stdout.buffer
+    for buf in requests(sys.stdin.buffer, a.k * 14 * 4, "roundtrip_pipe: a partial chunk"):
         chunk = np.frombuffer(buf, "<f4").reshape(a.k, 14).copy()
         out.write(roundtrip(tok, chunk).tobytes())
         out.flush()

@@ -18,6 +18,7 @@ import sys
 import numpy as np
 import torch
 
+from m2tok.roundtrip_pipe import requests
 from vla.reference import load_dir
 from vla.train import text_ids
 
@@ -36,14 +37,8 @@ def main():
     from pathlib import Path
     words = text_ids(Path(a.model) / "tokenizer.json", a.text_bin)(a.instruction)
     frame_bytes = FRAME_HW[0] * FRAME_HW[1] * 3
-    size = frame_bytes + 14 * 4
-    inp, out = sys.stdin.buffer, sys.stdout.buffer
-    while True:
-        buf = inp.read(size)
-        if len(buf) < size:
-            if buf:
-                sys.exit(f"policy_pipe: a partial request of {len(buf)} of {size} bytes at end of input")
-            return
+    out = sys.stdout.buffer
+    for buf in requests(sys.stdin.buffer, frame_bytes + 14 * 4, "policy_pipe: a partial request"):
         frame = np.frombuffer(buf[:frame_bytes], np.uint8).reshape(*FRAME_HW, 3)
         qpos = np.frombuffer(buf[frame_bytes:], "<f4").copy()
         if not np.isfinite(qpos).all():
