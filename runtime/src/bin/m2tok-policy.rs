@@ -122,6 +122,20 @@ fn read(dir: &Path, name: &str) -> Result<NpyArray> {
     NpyArray::read(&dir.join(name))
 }
 
+/// `dir/name` as f32 values, or an input error naming the file.
+fn read_f32(dir: &Path, name: &'static str) -> Result<Vec<f32>> {
+    read(dir, name)?
+        .to_f32()
+        .ok_or_else(|| RuntimeError::input(name, "must be float32"))
+}
+
+/// `dir/name` as u32 values, or an input error naming the file.
+fn read_u32(dir: &Path, name: &'static str) -> Result<Vec<u32>> {
+    read(dir, name)?
+        .to_u32()
+        .ok_or_else(|| RuntimeError::input(name, "must be uint32"))
+}
+
 fn step_cmd(model: &str, input: &Path, out: &Path, mut a: Args) -> Result<()> {
     let frame = read(input, "frame.npy")?;
     if frame.shape.len() != 3 || frame.shape[2] != 3 {
@@ -132,12 +146,8 @@ fn step_cmd(model: &str, input: &Path, out: &Path, mut a: Args) -> Result<()> {
     let frame_bytes = frame
         .as_u8()
         .ok_or_else(|| RuntimeError::input("frame.npy", "must be uint8"))?;
-    let qpos = read(input, "qpos.npy")?
-        .to_f32()
-        .ok_or_else(|| RuntimeError::input("qpos.npy", "must be float32"))?;
-    let text = read(input, "text.npy")?
-        .to_u32()
-        .ok_or_else(|| RuntimeError::input("text.npy", "must be uint32"))?;
+    let qpos = read_f32(input, "qpos.npy")?;
+    let text = read_u32(input, "text.npy")?;
     let file = ModelFile::open(model)?;
     let t = Instant::now();
     let mut policy = Policy::load(&file, a.opts.clone())?;
@@ -287,18 +297,14 @@ fn replay_cmd(model: &str, input: &Path, mut a: Args) -> Result<()> {
     let bytes = frames
         .as_u8()
         .ok_or_else(|| RuntimeError::input("frames.npy", "must be uint8"))?;
-    let qpos = read(input, "qpos.npy")?
-        .to_f32()
-        .ok_or_else(|| RuntimeError::input("qpos.npy", "must be float32"))?;
+    let qpos = read_f32(input, "qpos.npy")?;
     if qpos.len() != n * 14 {
         return Err(RuntimeError::input(
             "qpos.npy",
             "must be f32 [N, 14], N as frames.npy",
         ));
     }
-    let text = read(input, "text.npy")?
-        .to_u32()
-        .ok_or_else(|| RuntimeError::input("text.npy", "must be uint32"))?;
+    let text = read_u32(input, "text.npy")?;
     a.opts.frame_height = h;
     a.opts.frame_width = w;
     let file = ModelFile::open(model)?;

@@ -151,7 +151,9 @@ impl Policy<'_> {
             // The pass gives the states of slots s + 1 ..= s + fed; check the drafts fed.
             let mut next = s + fed;
             for j in s + 1..=s + fed {
-                {
+                // The pass left its last row's norm in `hidden`; with one slot fed (plain
+                // decoding) that is the only state, so only verify passes norm each row.
+                if fed > 1 {
                     let mut b = self.h.lm.borrow(&mut self.arena)?;
                     self.lm
                         .final_norm_row(&self.compute, &mut b, tok_pos(j) - 1 - start)?;
