@@ -56,6 +56,12 @@ INSERT_END = 0.0
 PEG_Z = 0.01
 PEG_GRASP_Z = 0.015
 SOCKET_Z = 0.022
+# Steps over which the joint commands blend from the home pose into the scripted run. The
+# end-effector scene's mocap starts at a fixed pose that is not the home pose's, so its
+# measured joints jump by up to 0.74 rad in the first step; replayed as commands, that jump
+# is a step no chunk tokenizer reproduces (reconstructed, the first chunk overshoots and
+# the arm starts 0.27 rad off the demonstrated path, where a policy never recovers).
+START_BLEND = 25
 
 
 def quat_mul(a, b):
@@ -203,6 +209,20 @@ def execution_noise(seed, steps, sigma, tau=10.0):
     return n
 
 
+def blend_start(commands, steps):
+    """Joint commands whose first `steps` rows move from row 0 (the home pose) into the
+    trajectory along a smoothstep (zero velocity at the home pose, the trajectory's own at
+    the end); the grippers are left as commanded."""
+    out = commands.copy()
+    n = min(steps, len(commands))
+    x = np.arange(n) / steps
+    w = (x * x * (3 - 2 * x))[:, None]
+    arm = np.ones(commands.shape[1], bool)
+    arm[[6, 13]] = False
+    out[:n, arm] = commands[0, arm] + w * (commands[:n, arm] - commands[0, arm])
+    return out
+
+
 def record(task, seed, frames_every=0, noise=0.0):
     ee_xml, ee_task, joint_xml, joint_task, script = TASKS[task]
     # The end-effector tasks sample object poses from an unseeded RNG: make them the seeded
@@ -229,6 +249,7 @@ def record(task, seed, frames_every=0, noise=0.0):
     # Joint commands: measured arm joints, commanded normalised gripper openings.
     commands = qpos.copy()
     commands[:, 6], commands[:, 13] = grip[:, 0], grip[:, 1]
+    commands = blend_start(commands, START_BLEND)
 
     joint_sim.BOX_POSE[0] = objects
     jphys = mujoco.Physics.from_xml_path(str(ASSETS_DIR / joint_xml))
