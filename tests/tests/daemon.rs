@@ -36,7 +36,7 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
     let prefix = format!("m2tok-daemon-test-{}", std::process::id());
     let cfg = DaemonConfig::from_json(&format!(
         r#"{{"model": "{}", "prefix": "{prefix}", "control_hz": 100, "frame_width": {}, "frame_height": {},
-            "threads": 1, "amx": false, "deadline_ms": 5000, "stale_ms": 5000}}"#,
+            "threads": 1, "amx": false, "deadline_ms": 5000, "stale_ms": 5000, "drafter": "previous"}}"#,
         model.display(),
         FRAME.0,
         FRAME.1
@@ -56,7 +56,8 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         let _stop = StopOnDrop(&stop);
         let mut client = connect(&prefix);
 
-        // The reference: the same policy in this process.
+        // The reference: the same policy in this process, decoding plainly (the daemon
+        // drafts from its previous answer: exact, so the chunks must still be equal).
         let file = ModelFile::open(&model).unwrap();
         let opts = PolicyOptions {
             frame_width: FRAME.0,
@@ -70,7 +71,7 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         let ids = tok.encode(text).unwrap();
         let (frame, qpos, _) = observation(21, 0);
         let mut want = vec![0.0; policy.chunk_len()];
-        policy
+        let plain = policy
             .step(
                 &Observation {
                     frame: &frame,
@@ -80,6 +81,8 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
                 &mut want,
             )
             .unwrap();
+        let plain_passes = plain.times.decode_passes as u64;
+        assert!(plain_passes > 1 && plain.spec.drafted == 0);
 
         let fill = |m: &mut ObservationMsg, q: &[f32]| {
             m.frame_width = FRAME.0 as u32;
@@ -204,6 +207,19 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         assert!(beats.len() >= 2 && beats[1].heartbeat > beats[0].heartbeat);
         let last = beats.last().unwrap();
         assert!(last.steps >= 3 && last.bad_inputs >= 5, "{last:?}");
+        // The same observation again and again: from the second step on, the previous
+        // answer is the exact draft, so drafts are accepted and steps take fewer passes
+        // than plain decoding's.
+        assert!(
+            last.accepted_tokens > 0 && last.accepted_tokens <= last.drafted_tokens,
+            "{last:?}"
+        );
+        assert!(
+            last.decode_passes > 0 && last.decode_passes < last.steps * plain_passes,
+            "{} passes in {} steps; plain decoding takes {plain_passes} per step",
+            last.decode_passes,
+            last.steps
+        );
 
         // A second daemon on the same prefix is refused with a clear error.
         match daemon::run(&cfg, &AtomicBool::new(true)) {

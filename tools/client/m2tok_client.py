@@ -18,7 +18,7 @@ import time
 import iceoryx2 as iox2
 
 MAGIC = int.from_bytes(b"M2TK", "little")
-LAYOUT_VERSION = 2
+LAYOUT_VERSION = 3
 JOINTS, CHUNK_STEPS, STAGES = 14, 8, 7
 MAX_FRAME_WIDTH, MAX_FRAME_HEIGHT = 640, 480
 MAX_FRAME_BYTES = MAX_FRAME_WIDTH * MAX_FRAME_HEIGHT * 3
@@ -84,7 +84,8 @@ class HealthMsg(ctypes.Structure):
                 ("hold_reasons", ctypes.c_uint32), ("faults", ctypes.c_uint32),
                 ("dropped_observations", ctypes.c_uint64), ("dropped_chunks", ctypes.c_uint64),
                 ("stalls", ctypes.c_uint64), ("skipped_ticks", ctypes.c_uint64), ("session", ctypes.c_uint64),
-                ("period_ns", ctypes.c_uint64)]
+                ("period_ns", ctypes.c_uint64), ("decode_passes", ctypes.c_uint64),
+                ("drafted_tokens", ctypes.c_uint64), ("accepted_tokens", ctypes.c_uint64)]
 
     @staticmethod
     def type_name():

@@ -20,13 +20,17 @@ observation is sent. The difference in success is what asynchronous execution co
 policy (`vla.policy_pipe`, a worker in the main venv) instead of the daemon: the row that
 tells a policy's failures from the runtime's. `--record FILE.npz` keeps every
 `--record-every`-th observation sent (frame, joints, episode, tick), for offline token
-agreement between Rust and PyTorch (`vla.agree_recorded`). `--video FILE.mp4` writes the
+agreement between Rust and PyTorch (`vla.agree_recorded`); with `--sync`, `--record-ticks`
+records the observation of every control tick instead (also the ticks that send none),
+for offline speculative-decoding acceptance at any chunk delay (`vla.replay_dir`).
+`--video FILE.mp4` writes the
 first episode as the robot saw it: each observation's frame held until the next one, at
 the control rate (no extra renders, so real-time runs keep their timing).
 
 usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--prefix m2tok] [--episodes 2]
        [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
-       [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--video FILE.mp4]
+       [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--record-ticks]
+       [--video FILE.mp4]
 """
 import argparse
 import collections
@@ -150,6 +154,8 @@ def main():
     ap.add_argument("--torch", type=Path, default=None, help="drive with the PyTorch reference policy (synchronous)")
     ap.add_argument("--record", type=Path, default=None, help="keep observations for offline token agreement")
     ap.add_argument("--record-every", type=int, default=10)
+    ap.add_argument("--record-ticks", action="store_true",
+                    help="with --sync and --record: every control tick's observation, not only those sent")
     ap.add_argument("--video", type=Path, default=None, help="the first episode as an mp4")
     a = ap.parse_args()
     if a.torch is not None:
@@ -163,11 +169,17 @@ def main():
     sent = 0
     video = ([], [])
 
+    if a.record_ticks and not (a.sync and a.record is not None):
+        sys.exit("closed_loop: --record-ticks needs --sync and --record")
+
+    def keep(ep, tick, frame, qpos):
+        for k, v in (("frame", frame), ("qpos", qpos), ("episode", a.seed + ep), ("tick", tick)):
+            recorded[k].append(np.array(v))
+
     def observed(ep, tick, frame, qpos):
         nonlocal sent
-        if a.record is not None and sent % a.record_every == 0:
-            for k, v in (("frame", frame), ("qpos", qpos), ("episode", a.seed + ep), ("tick", tick)):
-                recorded[k].append(np.array(v))
+        if a.record is not None and not a.record_ticks and sent % a.record_every == 0:
+            keep(ep, tick, frame, qpos)
         sent += 1
         if a.video is not None and ep == 0:
             video[0].append(tick)
@@ -175,6 +187,7 @@ def main():
     period = DT  # 50 Hz
     results = []
     latency_ms, ipc_in_us, ipc_out_us, stage = [], [], [], {s: [] for s in STAGES}
+    delays = []  # ticks from an observation's send to its chunk's arrival (real time)
     for ep in range(a.episodes):
         env, physics = make_env(a.seed + ep)
         ts = env.reset()
@@ -187,13 +200,20 @@ def main():
         render_s = []
         for tick in range(a.steps):
             if a.sync:
-                if playing is None or tick - play_from >= CHUNK:
+                replan = playing is None or tick - play_from >= CHUNK
+                if a.record_ticks:
                     frame = physics.render(height=480, width=640, camera_id="top")
+                    keep(ep, tick, frame, qpos)
+                if replan:
+                    if not a.record_ticks:
+                        frame = physics.render(height=480, width=640, camera_id="top")
                     observed(ep, tick, frame, qpos)
                     seq = client.send_observation(frame, qpos, a.instruction)
                     c = client.wait_chunk(seq, timeout=30)
                     chunks += 1
                     latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
+                    for i, s in enumerate(STAGES):
+                        stage[s].append(c.stage_us[i] / 1e3)
                     if c.error == 0:
                         playing, play_from = as_array(c.actions), tick
                     else:
@@ -221,6 +241,7 @@ def main():
                 if c.error == 0:
                     recv = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
                     delay = tick - sent_tick[c.obs_seq]
+                    delays.append(delay)
                     chunks += 1
                     latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
                     ipc_in_us.append((c.received_ns - c.obs_capture_ns) / 1e3)
@@ -257,7 +278,13 @@ def main():
         "ipc_in_us": {"p50": pct(ipc_in_us, 50), "p99": pct(ipc_in_us, 99)},
         "ipc_out_us": {"p50": pct(ipc_out_us, 50), "p99": pct(ipc_out_us, 99)},
         "stages_ms": {s: {"p50": pct(v, 50), "p99": pct(v, 99)} for s, v in stage.items()},
+        # Real time only: chunks by how many ticks after their observation they arrived.
+        "chunk_delay_ticks": {str(d): delays.count(d) for d in sorted(set(delays))},
     }
+    health = client.health() if a.torch is None else None
+    if health is not None and health.steps:
+        summary["decode"] = {"steps": health.steps, "passes_per_step": health.decode_passes / health.steps,
+                             "drafted_tokens": health.drafted_tokens, "accepted_tokens": health.accepted_tokens}
     print("| stage | median ms | p99 ms |\n|---|---|---|")
     for s in STAGES:
         print(f"| {s} | {summary['stages_ms'][s]['p50']:.2f} | {summary['stages_ms'][s]['p99']:.2f} |")
@@ -266,6 +293,12 @@ def main():
           f"{summary['ipc_in_us']['p50']:.0f} µs / p99 {summary['ipc_in_us']['p99']:.0f} µs, chunk out p50 "
           f"{summary['ipc_out_us']['p50']:.0f} µs / p99 {summary['ipc_out_us']['p99']:.0f} µs; "
           f"deadline misses {sum(r['misses'] for r in results)}")
+    if delays:
+        print(f"chunk delay (ticks from observation to chunk): {summary['chunk_delay_ticks']}")
+    if "decode" in summary:
+        d = summary["decode"]
+        print(f"decoding: {d['passes_per_step']:.2f} LM passes per step over {d['steps']} steps; "
+              f"{d['accepted_tokens']} of {d['drafted_tokens']} draft tokens accepted")
     if a.json:
         a.json.write_text(json.dumps(summary, indent=1))
     if a.record is not None:

@@ -35,7 +35,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// `"M2TK"` little-endian: every message's first four bytes.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"M2TK");
 /// Bumped whenever a layout below changes.
-pub const LAYOUT_VERSION: u16 = 2;
+pub const LAYOUT_VERSION: u16 = 3;
 /// Joint values per observation and per action step (2 arms × (6 joints + gripper)).
 pub const JOINTS: usize = 14;
 /// Action steps per chunk.
@@ -308,6 +308,13 @@ pub struct HealthMsg {
     pub session: u64,
     /// The control period, ns.
     pub period_ns: u64,
+    /// LM decode passes over all policy steps (a plain step makes one per answer token
+    /// after the first; speculative verify passes decide several).
+    pub decode_passes: u64,
+    /// Draft tokens fed to speculative verify passes, over all steps.
+    pub drafted_tokens: u64,
+    /// Of those, the ones equal to greedy decoding's choice (accepted).
+    pub accepted_tokens: u64,
 }
 
 impl core::fmt::Debug for ObservationMsg {
@@ -396,6 +403,9 @@ impl HealthMsg {
             skipped_ticks: 0,
             session: 0,
             period_ns: 0,
+            decode_passes: 0,
+            drafted_tokens: 0,
+            accepted_tokens: 0,
         }
     }
 }
@@ -457,6 +467,9 @@ pub fn layout_table() -> Vec<(&'static str, usize, usize)> {
         f!(HealthMsg, "skipped_ticks", skipped_ticks, u64),
         f!(HealthMsg, "session", session, u64),
         f!(HealthMsg, "period_ns", period_ns, u64),
+        f!(HealthMsg, "decode_passes", decode_passes, u64),
+        f!(HealthMsg, "drafted_tokens", drafted_tokens, u64),
+        f!(HealthMsg, "accepted_tokens", accepted_tokens, u64),
     ]
 }
 

@@ -419,6 +419,9 @@ impl ControlLoop {
             skipped_ticks: self.counters.skipped_ticks,
             session: self.playing_session,
             period_ns: self.period_ns,
+            decode_passes: stats.decode_passes.load(Ordering::Relaxed),
+            drafted_tokens: stats.drafted_tokens.load(Ordering::Relaxed),
+            accepted_tokens: stats.accepted_tokens.load(Ordering::Relaxed),
             ..HealthMsg::empty()
         });
         TickReport {

@@ -257,6 +257,13 @@ impl<'f> InferenceLoop<'f> {
         match self.policy.step(&obs, out.actions.as_flattened_mut()) {
             Ok(rep) => {
                 self.last_capture_ns = Some(msg.capture_ns);
+                let stats = &self.shared.stats;
+                let add = |c: &std::sync::atomic::AtomicU64, n: usize| {
+                    c.fetch_add(n as u64, Ordering::Relaxed);
+                };
+                add(&stats.decode_passes, rep.times.decode_passes);
+                add(&stats.drafted_tokens, rep.spec.drafted);
+                add(&stats.accepted_tokens, rep.spec.accepted);
                 let t = &rep.times;
                 out.stage_us = [
                     t.preprocess_us as f32,

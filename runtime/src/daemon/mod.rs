@@ -142,6 +142,10 @@ struct Stats {
     /// Chunks taken by the control loop with `d` of their actions already in the past
     /// (`d < 8`), at index `d`; index 8 counts the chunks that came too late to play.
     delays: [AtomicU64; CHUNK_STEPS + 1],
+    /// LM decode passes, speculative draft tokens and accepted ones, over all steps.
+    decode_passes: AtomicU64,
+    drafted_tokens: AtomicU64,
+    accepted_tokens: AtomicU64,
 }
 
 /// What the two loops share: the newest chunk, the counters and two flags. Made once at
@@ -185,6 +189,16 @@ impl Shared {
     /// their 8 actions in the past; index 8: too late to play at all).
     pub fn delay_histogram(&self) -> [u64; CHUNK_STEPS + 1] {
         std::array::from_fn(|i| self.stats.delays[i].load(Ordering::Relaxed))
+    }
+
+    /// Decode passes, draft tokens and accepted draft tokens over all policy steps.
+    pub fn decode_counters(&self) -> (u64, u64, u64) {
+        let s = &self.stats;
+        (
+            s.decode_passes.load(Ordering::Relaxed),
+            s.drafted_tokens.load(Ordering::Relaxed),
+            s.accepted_tokens.load(Ordering::Relaxed),
+        )
     }
 
     /// Policy steps run, observations refused, chunks that came too late to play.
@@ -457,6 +471,15 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
                 "chunk delay in consumed actions: mean {mean:.2}; histogram 0..7 {:?}, too late {}",
                 &h[..CHUNK_STEPS],
                 h[CHUNK_STEPS]
+            );
+        }
+        let (passes, drafted, accepted) = shared.decode_counters();
+        if steps > 0 {
+            log::info!(
+                target: "m2tokd",
+                "decoding: {:.2} LM passes per step; {drafted} draft tokens, {accepted} accepted ({:.1} %)",
+                passes as f64 / steps as f64,
+                100.0 * accepted as f64 / drafted.max(1) as f64
             );
         }
         if let Some(l) = lateness {
