@@ -31,6 +31,7 @@ fn policy_steps_do_not_allocate() {
             (false, true, None, Drafter::Off),
             (false, true, Some(true), Drafter::Off),
             (false, true, None, Drafter::PreviousAnswer),
+            (false, true, None, Drafter::Jacobi),
         ] {
             let opts = PolicyOptions {
                 frame_width: FRAME.0,

@@ -125,6 +125,7 @@ fn speculative_decoding_is_bit_identical_to_plain_decoding() {
                 Drafter::PreviousAnswer,
                 Drafter::MotionHold,
                 Drafter::MotionVelocity,
+                Drafter::Jacobi,
             ]
             .into_iter()
             .map(|drafter| {

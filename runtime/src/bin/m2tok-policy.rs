@@ -26,7 +26,8 @@ const USAGE: &str = "usage:
       IN_DIR: frames.npy (u8 [N, H, W, 3]), qpos.npy (f32 [N, 14]), text.npy (u32 [n]):
       the N observations in order, decoded plainly and with drafter D (previous: the
       last answer, default; motion / motion-hold: the last chunk from action N (--executed,
-      default the whole chunk) continued at constant velocity / held, encoded by M²Tok);
+      default the whole chunk) continued at constant velocity / held, encoded by M²Tok;
+      jacobi: the last answer refined by each verify pass, Jacobi iteration);
       fails if any answer differs, else prints the acceptance (drafted, accepted, LM
       passes per step) and the decode times
 options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
@@ -82,9 +83,10 @@ fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
                     "previous" => Drafter::PreviousAnswer,
                     "motion" => Drafter::MotionVelocity,
                     "motion-hold" => Drafter::MotionHold,
+                    "jacobi" => Drafter::Jacobi,
                     d => {
                         return Err(UsageError(format!(
-                            "--drafter: {d:?} is not previous, motion or motion-hold"
+                            "--drafter: {d:?} is not previous, motion, motion-hold or jacobi"
                         )));
                     }
                 }

@@ -273,10 +273,11 @@ impl DaemonConfig {
             "previous" => Drafter::PreviousAnswer,
             "motion" => Drafter::MotionVelocity,
             "motion-hold" => Drafter::MotionHold,
+            "jacobi" => Drafter::Jacobi,
             d => {
                 return Err(bad(
                     "drafter",
-                    format!("{d:?} is not off, previous, motion or motion-hold"),
+                    format!("{d:?} is not off, previous, motion, motion-hold or jacobi"),
                 ));
             }
         };

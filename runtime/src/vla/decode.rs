@@ -74,10 +74,15 @@ impl Policy<'_> {
     /// pass (no query attends past itself). The ids, logits and chunk are bit-identical
     /// to plain decoding (`max_draft` 1): verify passes run with
     /// [`Compute::set_rows_exact`], so each row gets a one-token pass's arithmetic.
+    ///
+    /// With `refine` (Jacobi iteration) the window stays at `max_draft` slots and the
+    /// slots behind a pass's first mismatch are re-drafted with that pass's choices
+    /// there (computed on a partly wrong prefix: a guess, verified like any draft).
     pub(super) fn decode_answer(
         &mut self,
         rep: &mut StepReport,
         max_draft: usize,
+        refine: bool,
     ) -> Result<SpecCounts> {
         let tk = self.vla.tokens.clone();
         let (heads, codes, groups) = (self.heads, self.codes, self.groups);
@@ -169,8 +174,21 @@ impl Policy<'_> {
                     counts.accepted += 1;
                 }
             }
+            if refine && next < s + fed {
+                for j in next + 1..=s + fed {
+                    let mut b = self.h.lm.borrow(&mut self.arena)?;
+                    self.lm
+                        .final_norm_row(&self.compute, &mut b, tok_pos(j) - 1 - start)?;
+                    // `choose` leaves the guess in `ids`, overwritten when slot j is decided.
+                    self.choose(j)?;
+                    let d = self.h.decode.borrow(&mut self.arena)?;
+                    d.draft[j] = d.ids[j];
+                }
+            }
             // Longer drafts while they are all accepted, back to the shortest on a miss.
-            len = if next == s + l && fed == l {
+            len = if refine {
+                max_draft.max(1)
+            } else if next == s + l && fed == l {
                 (2 * len).min(max_draft.max(1))
             } else {
                 MIN_DRAFT.min(max_draft.max(1))

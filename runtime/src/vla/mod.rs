@@ -381,7 +381,7 @@ impl<'a> Policy<'a> {
             1
         } else {
             match self.opts.drafter {
-                Drafter::PreviousAnswer => {
+                Drafter::PreviousAnswer | Drafter::Jacobi => {
                     let d = self.h.decode.borrow(&mut self.arena)?;
                     d.draft.copy_from_slice(d.ids);
                 }
@@ -393,7 +393,8 @@ impl<'a> Policy<'a> {
             }
             self.opts.max_draft
         };
-        self.run_step(obs, chunk, draft)
+        let refine = drafting && self.opts.drafter == Drafter::Jacobi;
+        self.run_step(obs, chunk, draft, refine)
     }
 
     /// [`Policy::step`] verifying the caller's `draft` of the answer (one id per action
@@ -416,7 +417,7 @@ impl<'a> Policy<'a> {
             });
         }
         d.draft.copy_from_slice(draft);
-        self.run_step(obs, chunk, max_draft.max(1))
+        self.run_step(obs, chunk, max_draft.max(1), false)
     }
 
     fn run_step(
@@ -424,6 +425,7 @@ impl<'a> Policy<'a> {
         obs: &Observation<'_>,
         chunk: &mut [f32],
         max_draft: usize,
+        refine: bool,
     ) -> Result<StepReport> {
         let t_start = Instant::now();
         self.check(obs)?;
@@ -438,7 +440,7 @@ impl<'a> Policy<'a> {
         let mut rep = StepReport::default();
         self.have_answer = false;
         self.front(obs, &mut rep)?;
-        rep.spec = self.decode_answer(&mut rep, max_draft)?;
+        rep.spec = self.decode_answer(&mut rep, max_draft, refine)?;
         if !rep.spec.plain {
             self.spec
                 .record(self.groups * self.heads, rep.times.decode_passes);

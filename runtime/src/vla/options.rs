@@ -74,6 +74,10 @@ pub enum Drafter {
     MotionHold,
     /// The same, continued at the previous chunk's last velocity (constant velocity).
     MotionVelocity,
+    /// Jacobi (fixed-point) iteration, as PD-VLA decodes: the previous answer to start,
+    /// then after each verify pass the slots behind its first mismatch are re-drafted
+    /// with that pass's own choices there, at a fixed window of `max_draft` slots.
+    Jacobi,
 }
 
 impl Default for PolicyOptions {
