@@ -5,7 +5,9 @@
 # it is ready; a daemon that exits before that fails this script at once with its log
 # printed (not after the client's connect timeout).
 #
-# usage: tools/serve_closed_loop.sh MODEL.gguf LOG [closed_loop.py args...]
+# DRAFTER (default off) sets the daemon's speculative drafter (README's config table).
+#
+# usage: [DRAFTER=previous] tools/serve_closed_loop.sh MODEL.gguf LOG [closed_loop.py args...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model=$1 log=$2
@@ -14,7 +16,8 @@ prefix="m2tok-sim-$$"
 config="${log%.log}.json"
 cat > "$config" <<JSON
 {"model": "$model", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
- "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch"}
+ "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch",
+ "drafter": "${DRAFTER:-off}"}
 JSON
 # The ready line below is an info record: keep at least info for the daemon's target.
 RUST_LOG="${RUST_LOG:-info}" target/release/m2tokd "$config" 2> "$log" &
