@@ -103,6 +103,15 @@ def main():
                                                  "tokenizer.json", "vla.json"))
     check("exports the converter's inputs", layout)
     check("validates on held-out episodes", "val_loss" in one[-1])
+    # vla.chunk_error's teacher-forced choices on the held-out episodes are the ones the
+    # trainer's validation scored: the same accuracy.
+    r = subprocess.run([py, "-m", "vla.chunk_error", str(model), str(work / "one" / "run.json"), "--threads", "1",
+                        "--text-bin", str(Path(__file__).resolve().parents[2] / "target/release/m2tok-text")],
+                       capture_output=True, text=True)
+    rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| all |")]
+    acc = float(rows[0][3]) if rows else float("nan")
+    check("chunk_error scores what validation scored", r.returncode == 0 and abs(acc - one[-1]["val_acc"]) < 2e-3,
+          f"(accuracy {acc} against validation's {one[-1].get('val_acc')}; {r.stderr[-300:]})")
 
     # Trained with another M²Tok (--m2tok): the export carries that tokenizer, not the
     # init's (an export that copied the init's made every trained policy decode its codes

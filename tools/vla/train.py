@@ -73,9 +73,10 @@ class TrainableVLA(nn.Module):
         self.register_buffer("codebooks", ref.codebooks.clone(), persistent=False)  # [h, N, d]
         self.heads, self.codes, self.steps = ref.heads, ref.codes, ref.latent_steps
 
-    def forward(self, pix, prompt, mask, img_at, ids):
+    def forward(self, pix, prompt, mask, img_at, ids, choices=False):
         """pix [B, 3, S, S], prompt/mask [B, P], ids [B, 2, R·h] (offset by head·codes) →
-        (mean loss, correct slots, slots)."""
+        (mean loss, correct slots, slots); with `choices`, also the teacher-forced greedy
+        ids [B, 2, R·h] (offset by head·codes, as `ids`)."""
         t, h, n = self.ref.t, self.heads, self.codes
         b = pix.shape[0]
         embed = self.lm.get_input_embeddings()
@@ -107,6 +108,9 @@ class TrainableVLA(nn.Module):
         target = local.reshape(b, 2 * self.steps, h)
         loss = F.cross_entropy(logits.reshape(-1, n).float(), target.reshape(-1))
         correct = (logits.argmax(-1) == target).sum()
+        if choices:
+            chosen = logits.argmax(-1) + torch.arange(h, device=ids.device) * n  # [B, groups, h]
+            return loss, correct, target.numel(), chosen.reshape(ids.shape)
         return loss, correct, target.numel()
 
 
@@ -272,7 +276,7 @@ def main():
             "val_episodes": [str(p) for p in val_paths], "train_samples": len(train["frames"]),
             "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
-            "augment": not a.no_augment}, indent=1))
+            "augment": not a.no_augment, "frame": a.frame}, indent=1))
     local = a.batch // world
     warmup = max(1, int(a.warmup * a.steps))
     bar = tqdm(total=a.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
