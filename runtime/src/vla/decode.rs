@@ -10,6 +10,9 @@ use std::time::Instant;
 const PAYING_SLOTS_PER_PASS: f64 = 1.5;
 /// Steps decoded plainly after drafts stopped paying, before they are tried again.
 const PLAIN_STEPS_AFTER_FALLBACK: u32 = 16;
+/// Speculative steps between two plain ones that keep the plain decode time current (the
+/// time the switch compares against).
+const PLAIN_PROBE_EVERY: u32 = 32;
 /// Shortest draft a verify pass takes after a mismatch: with one group end it is
 /// 2 codes + 2 specials, one decode-sized product group (`compute::paths::DECODE_ROWS`).
 const MIN_DRAFT: usize = 2;
@@ -25,41 +28,68 @@ pub struct SpecCounts {
     pub plain: bool,
 }
 
-/// Adaptive state across steps: how well drafts have paid.
+/// Adaptive state across steps: how well drafts have paid, in passes and in time.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct SpecState {
     /// Exponential average of slots decided per LM pass in speculative steps.
     slots_per_pass: f64,
+    /// Exponential averages of decode time per slot, µs: plain and speculative steps
+    /// (0: none measured yet). A verify pass over k rows costs more than one row —
+    /// nearly k times on a compute-bound model — so fewer passes need not be faster.
+    plain_us_per_slot: f64,
+    spec_us_per_slot: f64,
     /// Plain steps left before drafts are tried again.
     plain_left: u32,
+    /// Speculative steps since the last plain one.
+    since_plain: u32,
 }
 
 impl Default for SpecState {
     fn default() -> Self {
         SpecState {
             slots_per_pass: 2.0 * PAYING_SLOTS_PER_PASS,
+            plain_us_per_slot: 0.0,
+            spec_us_per_slot: 0.0,
             plain_left: 0,
+            since_plain: 0,
         }
     }
 }
 
 impl SpecState {
-    /// Whether this step should verify drafts, counting down a fallback.
+    /// Whether this step should verify drafts, counting down a fallback; every
+    /// [`PLAIN_PROBE_EVERY`]-th step is plain so that the plain time stays measured.
     pub(super) fn try_drafts(&mut self) -> bool {
         if self.plain_left > 0 {
             self.plain_left -= 1;
             return false;
         }
+        if self.since_plain >= PLAIN_PROBE_EVERY {
+            return false;
+        }
         true
     }
 
-    /// Records a speculative step that decided `slots` in `passes` LM passes.
-    pub(super) fn record(&mut self, slots: usize, passes: usize) {
+    /// Records a plain step that decoded `slots` in `decode_us` µs.
+    pub(super) fn record_plain(&mut self, slots: usize, decode_us: f64) {
+        self.since_plain = 0;
+        self.plain_us_per_slot = ema(self.plain_us_per_slot, decode_us / slots.max(1) as f64);
+    }
+
+    /// Records a speculative step that decided `slots` in `passes` LM passes and
+    /// `decode_us` µs. Drafts are switched off for a while when they decide too few
+    /// slots per pass, or when they take longer per slot than plain decoding.
+    pub(super) fn record(&mut self, slots: usize, passes: usize, decode_us: f64) {
+        self.since_plain += 1;
         let rate = slots as f64 / passes.max(1) as f64;
         self.slots_per_pass = 0.5 * self.slots_per_pass + 0.5 * rate;
-        if self.slots_per_pass < PAYING_SLOTS_PER_PASS {
+        self.spec_us_per_slot = ema(self.spec_us_per_slot, decode_us / slots.max(1) as f64);
+        let slower = self.plain_us_per_slot > 0.0 && self.spec_us_per_slot > self.plain_us_per_slot;
+        if self.slots_per_pass < PAYING_SLOTS_PER_PASS || slower {
             self.plain_left = PLAIN_STEPS_AFTER_FALLBACK;
             self.slots_per_pass = 2.0 * PAYING_SLOTS_PER_PASS;
+            // Drafts get a fresh chance after the fallback: judged on new times.
+            self.spec_us_per_slot = 0.0;
         }
     }
 }
@@ -229,6 +259,11 @@ impl Policy<'_> {
     }
 }
 
+/// Exponential average with weight ½ on the new value; the first value as it is.
+fn ema(avg: f64, x: f64) -> f64 {
+    if avg > 0.0 { 0.5 * avg + 0.5 * x } else { x }
+}
+
 /// Index of the first largest value; `None` if any value is NaN.
 pub(super) fn argmax(x: &[f32]) -> Option<usize> {
     let mut best = 0;
@@ -252,14 +287,23 @@ mod tests {
     #[test]
     fn the_fallback_switches_drafts_off_and_back_on() {
         let mut s = SpecState::default();
-        for _ in 0..100 {
-            assert!(s.try_drafts());
-            s.record(64, 8); // 8 slots per pass: pays
+        s.record_plain(64, 6400.0); // 100 µs per slot plainly
+        for i in 0..100 {
+            if !s.try_drafts() {
+                // The periodic plain step, not a fallback.
+                assert_eq!(
+                    i % (PLAIN_PROBE_EVERY as usize + 1),
+                    PLAIN_PROBE_EVERY as usize
+                );
+                s.record_plain(64, 6400.0);
+                continue;
+            }
+            s.record(64, 8, 3200.0); // 8 slots per pass, half plain's time: pays
         }
         // About one slot per pass does not pay: off within a few such steps.
         let mut recorded = 0;
         while s.try_drafts() {
-            s.record(64, 63);
+            s.record(64, 63, 3200.0);
             recorded += 1;
             assert!(
                 recorded <= 5,
@@ -272,6 +316,21 @@ mod tests {
                 .take_while(|_| !s.try_drafts())
                 .count();
         assert_eq!(off as u32, PLAIN_STEPS_AFTER_FALLBACK);
+    }
+
+    /// Drafts that decide many slots per pass but take longer than plain decoding (a
+    /// compute-bound model) are switched off too: the worst case is bounded in time.
+    #[test]
+    fn drafts_slower_than_plain_decoding_are_switched_off() {
+        let mut s = SpecState::default();
+        s.record_plain(64, 6400.0);
+        assert!(s.try_drafts());
+        s.record(64, 8, 9600.0); // 8 slots per pass, 1.5× plain's time per slot
+        assert!(!s.try_drafts(), "drafts 1.5× slower than plain still on");
+        // Before any plain step is measured, time cannot judge: drafts stay on.
+        let mut fresh = SpecState::default();
+        fresh.record(64, 8, 9600.0);
+        assert!(fresh.try_drafts());
     }
 
     #[test]

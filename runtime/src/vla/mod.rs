@@ -441,9 +441,12 @@ impl<'a> Policy<'a> {
         self.have_answer = false;
         self.front(obs, &mut rep)?;
         rep.spec = self.decode_answer(&mut rep, max_draft, refine)?;
-        if !rep.spec.plain {
+        let slots = self.groups * self.heads;
+        if rep.spec.plain {
+            self.spec.record_plain(slots, rep.times.decode_total_us);
+        } else {
             self.spec
-                .record(self.groups * self.heads, rep.times.decode_passes);
+                .record(slots, rep.times.decode_passes, rep.times.decode_total_us);
         }
 
         // M²Tok decoder for both arms, then the anchor.
