@@ -53,6 +53,10 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
         --representation to_qpos --val "$dir/chunks/val.npy" --schedule cosine --anchor-noise 0.1) | tail -2
 fi
 
+echo "== tokenizer error per episode phase on its held-out demonstrations (fast motion first)"
+(cd tools && ../.venv/bin/python -m m2tok.phase_error "$dir/tokenizer" --episodes $(../.venv/bin/python -c \
+    "import json,sys; print(' '.join(json.load(open(sys.argv[1]))['val']))" "$dir/chunks/split.json"))
+
 echo "== replay bound: demonstrations replayed through each representation and the tokenizer"
 (cd tools && ../.venv/bin/python -m m2tok.replay_targets "$dir/replay" $(ls "$dir"/demos/*.hdf5 | head -10) \
     --m2tok "$dir/tokenizer" >/dev/null)
