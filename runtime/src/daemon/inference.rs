@@ -258,12 +258,13 @@ impl<'f> InferenceLoop<'f> {
             Ok(rep) => {
                 self.last_capture_ns = Some(msg.capture_ns);
                 let stats = &self.shared.stats;
-                let add = |c: &std::sync::atomic::AtomicU64, n: usize| {
+                for (c, n) in [
+                    (&stats.decode_passes, rep.times.decode_passes),
+                    (&stats.drafted_tokens, rep.spec.drafted),
+                    (&stats.accepted_tokens, rep.spec.accepted),
+                ] {
                     c.fetch_add(n as u64, Ordering::Relaxed);
-                };
-                add(&stats.decode_passes, rep.times.decode_passes);
-                add(&stats.drafted_tokens, rep.spec.drafted);
-                add(&stats.accepted_tokens, rep.spec.accepted);
+                }
                 let t = &rep.times;
                 out.stage_us = [
                     t.preprocess_us as f32,

@@ -82,7 +82,7 @@ impl SpecState {
     pub(super) fn record(&mut self, slots: usize, passes: usize, decode_us: f64) {
         self.since_plain += 1;
         let rate = slots as f64 / passes.max(1) as f64;
-        self.slots_per_pass = 0.5 * self.slots_per_pass + 0.5 * rate;
+        self.slots_per_pass = ema(self.slots_per_pass, rate);
         self.spec_us_per_slot = ema(self.spec_us_per_slot, decode_us / slots.max(1) as f64);
         let slower = self.plain_us_per_slot > 0.0 && self.spec_us_per_slot > self.plain_us_per_slot;
         if self.slots_per_pass < PAYING_SLOTS_PER_PASS || slower {
@@ -188,12 +188,7 @@ impl Policy<'_> {
             for j in s + 1..=s + fed {
                 // The pass left its last row's norm in `hidden`; with one slot fed (plain
                 // decoding) that is the only state, so only verify passes norm each row.
-                if fed > 1 {
-                    let mut b = self.h.lm.borrow(&mut self.arena)?;
-                    self.lm
-                        .final_norm_row(&self.compute, &mut b, tok_pos(j) - 1 - start)?;
-                }
-                self.choose(j)?;
+                self.choose_from_row(j, (fed > 1).then(|| tok_pos(j) - 1 - start))?;
                 if j < s + fed {
                     counts.drafted += 1;
                     let d = self.h.decode.borrow(&mut self.arena)?;
@@ -206,11 +201,8 @@ impl Policy<'_> {
             }
             if refine && next < s + fed {
                 for j in next + 1..=s + fed {
-                    let mut b = self.h.lm.borrow(&mut self.arena)?;
-                    self.lm
-                        .final_norm_row(&self.compute, &mut b, tok_pos(j) - 1 - start)?;
-                    // `choose` leaves the guess in `ids`, overwritten when slot j is decided.
-                    self.choose(j)?;
+                    // The guess lands in `ids`, overwritten when slot j is decided.
+                    self.choose_from_row(j, Some(tok_pos(j) - 1 - start))?;
                     let d = self.h.decode.borrow(&mut self.arena)?;
                     d.draft[j] = d.ids[j];
                 }
@@ -231,6 +223,16 @@ impl Policy<'_> {
         rep.times.decode_passes = pass;
         rep.times.decode_total_us = rep.times.decode_us[..pass].iter().sum();
         Ok(counts)
+    }
+
+    /// Chooses slot `s`'s code from row `row` of the last pass, final-normed into the
+    /// decode `hidden` first; `None`: the pass's last row, whose norm is already there.
+    fn choose_from_row(&mut self, s: usize, row: Option<usize>) -> Result<()> {
+        if let Some(row) = row {
+            let mut b = self.h.lm.borrow(&mut self.arena)?;
+            self.lm.final_norm_row(&self.compute, &mut b, row)?;
+        }
+        self.choose(s)
     }
 
     /// Chooses slot `s`'s code from the final-norm state in the decode `hidden`: the
