@@ -45,6 +45,7 @@ pystep m2tok-vq m2tok.test_vq ../target/release ../target/test_vq
 pystep text-tokenizer vla.test_text_tokenizer ../target/release
 # The daemon with the Python client: layouts, chunks equal to the policy's, bad input, a dead client.
 pystep client client.test_client ../target/release ../target/test_client
+pystep sim-commands sim.test_commands
 # The VLA trainer: bad episodes refused, the loss falls, two DDP processes follow one, and
 # the exported model, converted, gives the Rust policy the reference's tokens.
 pystep vla-train vla.test_train ../target/test_vla_train

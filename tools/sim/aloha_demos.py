@@ -32,6 +32,7 @@ import sys
 import time
 
 import numpy as np
+from commands import blend_start  # noqa: E402 (tools/sim is on the path when run as a script)
 from dm_control import mujoco
 from dm_control.rl import control
 from gym_aloha.constants import ASSETS_DIR, DT
@@ -207,20 +208,6 @@ def execution_noise(seed, steps, sigma, tau=10.0):
         x = a * x + np.sqrt(1 - a * a) * sigma * rng.standard_normal(14)
         n[t, arm] = x[arm]
     return n
-
-
-def blend_start(commands, steps):
-    """Joint commands whose first `steps` rows move from row 0 (the home pose) into the
-    trajectory along a smoothstep (zero velocity at the home pose, the trajectory's own at
-    the end); the grippers are left as commanded."""
-    out = commands.copy()
-    n = min(steps, len(commands))
-    x = np.arange(n) / steps
-    w = (x * x * (3 - 2 * x))[:, None]
-    arm = np.ones(commands.shape[1], bool)
-    arm[[6, 13]] = False
-    out[:n, arm] = commands[0, arm] + w * (commands[:n, arm] - commands[0, arm])
-    return out
 
 
 def record(task, seed, frames_every=0, noise=0.0):
