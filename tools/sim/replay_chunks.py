@@ -13,6 +13,13 @@ Two kinds of row:
   (`--m2tok`). That is what a policy that has learnt the demonstrations outputs — it sees
   the joints in its state tokens — so this row bounds what the tokenizer lets a policy
   reach; the open-loop rows bound only a policy blind to where the arm is.
+- **re-planned**: each chunk taken from the demonstration at the tick whose measured joints
+  are nearest the joints the replay measures (searched from the last chunk's tick up to 2k
+  ticks ahead; the latest tick within 5 mrad of the nearest wins, so waits do not stall),
+  re-targeted there, exactly or through the tokenizer. This is a policy that re-plans from
+  the state it reached: a chunk that fell short is not caught up by the clock, as the
+  re-targeted row does, but continued from where the arm is — the way a trained policy's
+  errors compound, without its errors of choice.
 `--noise SIGMA` adds rows with independent Gaussian noise (rad) on every step of every
 chunk, open loop and re-targeted, on all joints, the arm joints only and the grippers only:
 how precise a policy's output must be.
@@ -83,6 +90,21 @@ def replay(seed, next_chunk, n_chunks):
     return ts.reward == 4
 
 
+def replan(act, qd, k, slack=0.005):
+    """`next_chunk` for the re-planned row: the demonstration's chunk from the tick whose
+    measured joints are nearest `q0` (within 2k ticks of the previous chunk's tick)."""
+    last = [0]
+
+    def next_chunk(i, q0):
+        lo = last[0] if i else 0
+        hi = max(lo + 1, min(len(act) - k + 1, lo + 2 * k + 1))
+        dist = np.linalg.norm(qd[lo:hi] - q0, axis=1)
+        t = lo + int(np.nonzero(dist <= dist.min() + slack)[0][-1])
+        last[0] = t
+        return act[t:t + k] - q0
+    return next_chunk
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("dir", type=Path)
@@ -108,8 +130,11 @@ def main():
             count(f"open loop: {name}", replay(seed, lambda i, q0, c=z[name]: c[i], len(starts)))
         retarget = lambda i, q0: act[starts[i]:starts[i] + a.k] - q0  # noqa: E731
         count("re-targeted: exact", replay(seed, retarget, len(starts)))
+        count("re-planned: exact", replay(seed, replan(act, qd, a.k), len(starts)))
         if tok is not None:
             count("re-targeted: through the tokenizer", replay(seed, lambda i, q0: tok(retarget(i, q0)), len(starts)))
+            plan = replan(act, qd, a.k)
+            count("re-planned: through the tokenizer", replay(seed, lambda i, q0: tok(plan(i, q0)), len(starts)))
         for sigma in a.noise:
             for mname, mask in MASKS.items():
                 rng = np.random.default_rng(seed)

@@ -7,7 +7,11 @@ demonstration's ids decoded). RMS over the arm joints (rad), token accuracy, per
 phase of the episode. Where the policy's error equals the tokenizer's, the tokens are
 right and the limit is the tokenizer; where it is larger, the policy.
 
-usage: python -m vla.chunk_error MODEL_DIR RUN_JSON [--text-bin BIN] [--phase 40]
+`--free N` adds, for every N-th sample, the policy decoding freely (greedy, each choice fed
+back as the runtime decodes: `VLAReference.step`): teacher forcing hides an early wrong
+choice that conditions every later one of the chunk, a closed loop does not.
+
+usage: python -m vla.chunk_error MODEL_DIR RUN_JSON [--text-bin BIN] [--phase 40] [--free N]
        (MODEL_DIR: vla.train's model/ export; RUN_JSON: its run.json, for the held-out episodes)
 """
 import argparse
@@ -31,6 +35,8 @@ def main():
     ap.add_argument("--text-bin", type=Path, default=Path(__file__).resolve().parents[2] / "target/release/m2tok-text")
     ap.add_argument("--phase", type=int, default=40, help="ticks per reported phase")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--free", type=int, default=0, metavar="N",
+                    help="also decode every N-th sample freely (greedy, choices fed back)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     run = json.loads(a.run.read_text())
@@ -41,7 +47,8 @@ def main():
         raise SystemExit("chunk_error: the run held out no episodes")
     ref = load_dir(a.model)
     frame_hw = tuple(int(v) for v in run.get("frame", "480x640").split("x"))
-    data = build_samples(ref, paths, frame_hw, text_ids(a.model / "tokenizer.json", a.text_bin))
+    text_of = text_ids(a.model / "tokenizer.json", a.text_bin)
+    data = build_samples(ref, paths, frame_hw, text_of)
     model = TrainableVLA(ref).eval()
     chosen = []
     with torch.no_grad():
@@ -62,16 +69,35 @@ def main():
     demo = np.stack([episodes[p].action[t:t + k] - episodes[p].qpos[t] for p, t in data["where"]])
     ticks = np.array([t for _, t in data["where"]])
     rms = lambda x, s: float(np.sqrt(((x[s][..., ARM] - demo[s][..., ARM]) ** 2).mean()))
-    print(f"{len(ticks)} held-out samples from {len(paths)} episodes")
-    print("| ticks | samples | token accuracy | policy RMS (rad) | tokenizer RMS (rad) |\n|---|---|---|---|---|")
+    free = np.zeros(len(ticks), bool)
+    free_chunks, free_ids = np.zeros_like(demo), torch.zeros_like(true)
+    if a.free:
+        free[::a.free] = True
+        for i in np.nonzero(free)[0]:
+            p, t = data["where"][i]
+            ep = episodes[p]
+            out = ref.step(data["frames"][i].numpy(), ep.qpos[t], text_of(ep.instruction))
+            free_chunks[i], free_ids[i] = out["deltas"], torch.from_numpy(out["action_ids"]).view(true.shape[1:])
+    print(f"{len(ticks)} held-out samples from {len(paths)} episodes" + (f", {free.sum()} decoded freely" if a.free else ""))
+    head = "| ticks | samples | token accuracy | policy RMS (rad) | tokenizer RMS (rad) |"
+    head += " free-running accuracy | free-running RMS (rad) |" if a.free else ""
+    print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
+
+    def row(name, s):
+        acc = (chosen[s] == true[s]).float().mean().item()
+        line = f"| {name} | {s.sum()} | {acc:.3f} | {rms(policy, s):.4f} | {rms(tokenizer, s):.4f} |"
+        f = s & free
+        if a.free and f.any():
+            line += f" {(free_ids[f] == true[f]).float().mean().item():.3f} | {rms(free_chunks, f):.4f} |"
+        elif a.free:
+            line += " – | – |"
+        print(line)
+
     for lo in range(0, int(ticks.max()) + 1, a.phase):
         s = (ticks >= lo) & (ticks < lo + a.phase)
         if s.any():
-            acc = (chosen[s] == true[s]).float().mean().item()
-            print(f"| {lo}–{lo + a.phase - 1} | {s.sum()} | {acc:.3f} | {rms(policy, s):.4f} | {rms(tokenizer, s):.4f} |")
-    s = np.ones(len(ticks), bool)
-    print(f"| all | {s.sum()} | {(chosen == true).float().mean().item():.3f} | {rms(policy, s):.4f} | "
-          f"{rms(tokenizer, s):.4f} |")
+            row(f"{lo}–{lo + a.phase - 1}", s)
+    row("all", np.ones(len(ticks), bool))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,10 @@
    than a chunk) are refused with a message naming the episode and the key;
 2. the loss falls on a fixed dataset, and the exported model has the converter's layout;
 3. two DistributedDataParallel processes (torchrun, gloo) follow the one-process loss
-   curve on the same global batches.
+   curve on the same global batches, with the answer's codes corrupted (`--code-noise`);
+4. the trainer's answer is the context the runtime decodes in: teacher-forced on the
+   reference's own free-running choices, the trainer chooses them again, slot for slot;
+   `corrupt_codes` keeps every code in its head and draws per sample.
 
 usage: python -m vla.test_train WORKDIR
 """
@@ -151,6 +154,40 @@ def main():
         check("Rust and PyTorch choose the same tokens on the trained model", min(agree) == 1.0,
               f"(agreement per observation {agree})")
 
+    if conv.returncode == 0:
+        import torch
+        from vla.train import TrainableVLA, corrupt_codes, pixels
+        from vla.reference import pil_bicubic
+        # Free decoding feeds each choice back; teacher forcing on those same choices must
+        # see the same context at every slot, so it must choose them again. A trainer whose
+        # answer differed from the decode loop's (a special out of place, a code embedded
+        # otherwise) scores well teacher-forced and drives the robot with another model.
+        tv = TrainableVLA(ref).eval()
+        same_slots = []
+        for p in paths[:3]:
+            with h5py.File(p) as f:
+                frame, qpos = f["observations/images/top"][2], f["observations/qpos"][8]
+            free = torch.from_numpy(ref.step(frame, qpos, words)["action_ids"]).view(1, 2, -1)
+            ids, img_at, mask = ref.prompt_ids(words, qpos)
+            pix = pixels(torch.from_numpy(pil_bicubic(frame, ref.vision.config.image_size))[None], ref.mean, ref.std)
+            with torch.no_grad():
+                forced = tv(pix, torch.tensor([ids]), torch.tensor([mask]), img_at, free, choices=True)[3]
+            same_slots.append(float((forced == free).float().mean()))
+        check("teacher forcing on the free-running choices chooses them again", min(same_slots) == 1.0,
+              f"(per observation {same_slots})")
+        slot_head = torch.arange(ref.latent_steps * ref.heads) % ref.heads
+        ids = (slot_head * ref.codes).expand(2, 2, -1).clone()  # code 0 of each slot's head
+        noisy = corrupt_codes(ids, ref.heads, ref.codes, 0.5, [11, 12])
+        check("corrupt_codes keeps each code in its head", bool((noisy // ref.codes == slot_head).all()))
+        rate = float((noisy != ids).float().mean())
+        check("corrupt_codes replaces about the fraction asked", 0.25 < rate < 0.6, f"({rate:.2f} at p 0.5)")
+        alone = corrupt_codes(ids[1:], ref.heads, ref.codes, 0.5, [12])
+        check("corrupt_codes draws per sample", bool((alone == noisy[1:]).all())
+              and bool((corrupt_codes(ids, ref.heads, ref.codes, 0.0, [1, 2]) == ids).all()))
+
+    # The answer's codes corrupted in both runs (the draws follow each sample's seed, so
+    # the split over processes must not change them).
+    common += ["--code-noise", "0.3"]
     ddp = [py, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "vla.train",
            "--out", str(work / "two"), "--steps", "6", *common]
     for attempt in range(2):

@@ -73,10 +73,12 @@ class TrainableVLA(nn.Module):
         self.register_buffer("codebooks", ref.codebooks.clone(), persistent=False)  # [h, N, d]
         self.heads, self.codes, self.steps = ref.heads, ref.codes, ref.latent_steps
 
-    def forward(self, pix, prompt, mask, img_at, ids, choices=False):
+    def forward(self, pix, prompt, mask, img_at, ids, choices=False, inputs=None):
         """pix [B, 3, S, S], prompt/mask [B, P], ids [B, 2, R·h] (offset by head·codes) →
         (mean loss, correct slots, slots); with `choices`, also the teacher-forced greedy
-        ids [B, 2, R·h] (offset by head·codes, as `ids`)."""
+        ids [B, 2, R·h] (offset by head·codes, as `ids`). `inputs` (as `ids`; default `ids`)
+        are the codes fed back in the answer, `ids` the targets: `corrupt_codes` makes them
+        differ in training."""
         t, h, n = self.ref.t, self.heads, self.codes
         b = pix.shape[0]
         embed = self.lm.get_input_embeddings()
@@ -85,7 +87,8 @@ class TrainableVLA(nn.Module):
         x = torch.cat([x[:, :img_at], img, x[:, img_at + img.shape[1]:]], 1)
         # Answer: per arm and latent step, <soa> then the step's h codes then <eoa>.
         local = ids.view(b, 2, self.steps, h) - torch.arange(h, device=ids.device) * n
-        codes = self.codebooks[torch.arange(h, device=ids.device), local]  # [B, 2, R, h, d]
+        fed = local if inputs is None else inputs.view(b, 2, self.steps, h) - torch.arange(h, device=ids.device) * n
+        codes = self.codebooks[torch.arange(h, device=ids.device), fed]  # [B, 2, R, h, d]
         acts = self.action_projector(codes)  # [B, 2, R, h, H]
         soa = embed(torch.tensor([t.left_soa, t.right_soa], device=ids.device))  # [2, H]
         eoa = embed(torch.tensor([t.left_eoa, t.right_eoa], device=ids.device))
@@ -112,6 +115,28 @@ class TrainableVLA(nn.Module):
             chosen = logits.argmax(-1) + torch.arange(h, device=ids.device) * n  # [B, groups, h]
             return loss, correct, target.numel(), chosen.reshape(ids.shape)
         return loss, correct, target.numel()
+
+
+def corrupt_codes(ids, heads, codes, p, seeds):
+    """ids [B, 2, R·h] (offset by head·codes, latent step first) → a copy in which each code
+    is replaced, with probability `p`, by a code of the same head drawn uniformly; the draws
+    of sample i come from `seeds[i]` alone (so any split of a batch draws the same).
+
+    Fed back as the answer's inputs while the targets stay the true codes, this teaches the
+    policy to choose from the observation rather than from the chunk's earlier codes: under
+    pure teacher forcing it learns to continue them, and decoding freely one wrong early
+    choice then carries into the rest of the chunk (`vla.chunk_error --free`)."""
+    if p <= 0:
+        return ids
+    shape = ids.shape[1:]
+    head = torch.arange(shape[-1]) % heads
+    out = ids.clone()
+    for i, seed in enumerate(seeds):
+        g = torch.Generator().manual_seed(int(seed))
+        hit = torch.rand(shape, generator=g) < p
+        draw = head * codes + torch.randint(0, codes, shape, generator=g)
+        out[i] = torch.where(hit, draw.to(ids.dtype), ids[i].cpu()).to(ids.device)
+    return out
 
 
 def text_ids(tokenizer_path, text_bin):
@@ -237,6 +262,9 @@ def main():
     ap.add_argument("--val-every", type=int, default=200)
     ap.add_argument("--ckpt-every", type=int, default=500)
     ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--code-noise", type=float, default=0.0, metavar="P",
+                    help="replace each fed-back answer code by a random code of its head with probability P "
+                         "(targets unchanged): robustness to the policy's own earlier choices")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
@@ -276,7 +304,7 @@ def main():
             "val_episodes": [str(p) for p in val_paths], "train_samples": len(train["frames"]),
             "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
-            "augment": not a.no_augment, "frame": a.frame}, indent=1))
+            "augment": not a.no_augment, "frame": a.frame, "code_noise": a.code_noise}, indent=1))
     local = a.batch // world
     warmup = max(1, int(a.warmup * a.steps))
     bar = tqdm(total=a.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
@@ -293,8 +321,11 @@ def main():
             pix = pixels(train["frames"][mine], mean, std, seeds).to(device)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, a.steps, warmup, a.lr)
+            target = train["ids"][mine]
+            fed = corrupt_codes(target, model.heads, model.codes, a.code_noise,
+                                [a.seed * 1_000_003 + step * 7919 + int(i) + 0x5EED for i in mine])
             loss, correct, slots = net(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
-                                       train["img_at"], train["ids"][mine].to(device))
+                                       train["img_at"], target.to(device), inputs=fed.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(params, 1.0)
