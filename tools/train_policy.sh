@@ -8,7 +8,8 @@
 # demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
 # back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
-# tokenizer steps, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3], EVAL_EPISODES [10] closed-loop
+# tokenizer steps, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
+# fed-back answer codes replaced by random ones (vla.train --code-noise), EVAL_EPISODES [10] closed-loop
 # episodes from seed EVAL_SEED [1000]. Everything lands in POLICY_DIR [target/policy]; a
 # stage whose output exists is skipped (delete it to redo).
 set -euo pipefail
@@ -70,8 +71,12 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
         --m2tok "$M2TOK")
     (cd tools && ../.venv/bin/python -m vla.train --init "$dir/init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
         --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-2000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
-        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text") 2> >(tail -c 2000 >&2)
+        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --code-noise "${CODE_NOISE:-0.25}") \
+        2> >(tail -c 2000 >&2)
 fi
+echo "== the policy's chunk error on held-out episodes, teacher-forced and decoding freely (every 10th sample)"
+(cd tools && ../.venv/bin/python -m vla.chunk_error "$dir/vla/model" "$dir/vla/run.json" --free 10 \
+    --text-bin "../$bin/m2tok-text") 2>/dev/null
 m="$dir/vla/model"
 for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embed=q8_0"; do
     name=${spec%%:*}

@@ -4,7 +4,8 @@
    than a chunk) are refused with a message naming the episode and the key;
 2. the loss falls on a fixed dataset, and the exported model has the converter's layout;
 3. two DistributedDataParallel processes (torchrun, gloo) follow the one-process loss
-   curve on the same global batches, with the answer's codes corrupted (`--code-noise`);
+   curve on the same global batches, with the answer's codes corrupted (`--code-noise`)
+   and mixed with the policy's own choices (`--self-feed`);
 4. the trainer's answer is the context the runtime decodes in: teacher-forced on the
    reference's own free-running choices, the trainer chooses them again, slot for slot;
    `corrupt_codes` keeps every code in its head and draws per sample.
@@ -156,7 +157,7 @@ def main():
 
     if conv.returncode == 0:
         import torch
-        from vla.train import TrainableVLA, corrupt_codes, pixels
+        from vla.train import TrainableVLA, corrupt_codes, mix_codes, pixels
         from vla.reference import pil_bicubic
         # Free decoding feeds each choice back; teacher forcing on those same choices must
         # see the same context at every slot, so it must choose them again. A trainer whose
@@ -185,9 +186,16 @@ def main():
         check("corrupt_codes draws per sample", bool((alone == noisy[1:]).all())
               and bool((corrupt_codes(ids, ref.heads, ref.codes, 0.0, [1, 2]) == ids).all()))
 
-    # The answer's codes corrupted in both runs (the draws follow each sample's seed, so
-    # the split over processes must not change them).
-    common += ["--code-noise", "0.3"]
+        other_ids = noisy.flip(0)
+        mixed = mix_codes(ids, other_ids, 0.5, [3, 4])
+        from_either = bool(((mixed == ids) | (mixed == other_ids)).all())
+        check("mix_codes takes each slot from one of its two inputs, per sample",
+              from_either and bool((mix_codes(ids, other_ids, 1.0, [3, 4]) == other_ids).all())
+              and bool((mix_codes(ids[1:], other_ids[1:], 0.5, [4]) == mixed[1:]).all()))
+
+    # The answer's codes corrupted and mixed with the policy's own choices in both runs
+    # (the draws follow each sample's seed, so the split over processes must not change them).
+    common += ["--code-noise", "0.3", "--self-feed", "0.5"]
     ddp = [py, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "vla.train",
            "--out", str(work / "two"), "--steps", "6", *common]
     for attempt in range(2):

@@ -139,6 +139,22 @@ def corrupt_codes(ids, heads, codes, p, seeds):
     return out
 
 
+def mix_codes(ids, chosen, p, seeds):
+    """ids, chosen [B, 2, R·h] → per slot `chosen` with probability `p`, else `ids`; the draws
+    of sample i from `seeds[i]` alone. With `chosen` the policy's own teacher-forced choices
+    (a no-grad pass first), this is parallel scheduled sampling (Duckworth et al. 2019): the
+    answer it learns from holds the kind of wrong codes it makes itself, which random codes
+    (`corrupt_codes`) do not."""
+    if p <= 0:
+        return ids
+    out = ids.clone()
+    for i, seed in enumerate(seeds):
+        g = torch.Generator().manual_seed(int(seed))
+        hit = (torch.rand(ids.shape[1:], generator=g) < p).to(ids.device)
+        out[i] = torch.where(hit, chosen[i], ids[i])
+    return out
+
+
 def text_ids(tokenizer_path, text_bin):
     """Instruction text → ids exactly as the daemon tokenizes it: the runtime's own
     tokenizer (`m2tok-text`), called once per distinct instruction."""
@@ -265,6 +281,9 @@ def main():
     ap.add_argument("--code-noise", type=float, default=0.0, metavar="P",
                     help="replace each fed-back answer code by a random code of its head with probability P "
                          "(targets unchanged): robustness to the policy's own earlier choices")
+    ap.add_argument("--self-feed", type=float, default=0.0, metavar="P",
+                    help="feed back, at a fraction P of the answer's slots, the policy's own teacher-forced "
+                         "choices from a no-grad pass (parallel scheduled sampling), before --code-noise")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
@@ -304,7 +323,8 @@ def main():
             "val_episodes": [str(p) for p in val_paths], "train_samples": len(train["frames"]),
             "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
-            "augment": not a.no_augment, "frame": a.frame, "code_noise": a.code_noise}, indent=1))
+            "augment": not a.no_augment, "frame": a.frame, "code_noise": a.code_noise,
+            "self_feed": a.self_feed}, indent=1))
     local = a.batch // world
     warmup = max(1, int(a.warmup * a.steps))
     bar = tqdm(total=a.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
@@ -322,7 +342,16 @@ def main():
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, a.steps, warmup, a.lr)
             target = train["ids"][mine]
-            fed = corrupt_codes(target, model.heads, model.codes, a.code_noise,
+            fed = target
+            if a.self_feed > 0:
+                with torch.no_grad():
+                    model.eval()
+                    own = model(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
+                                train["img_at"], target.to(device), choices=True)[3].cpu()
+                    model.train()
+                fed = mix_codes(target, own, a.self_feed,
+                                [a.seed * 1_000_003 + step * 7919 + int(i) + 0xFEED for i in mine])
+            fed = corrupt_codes(fed, model.heads, model.codes, a.code_noise,
                                 [a.seed * 1_000_003 + step * 7919 + int(i) + 0x5EED for i in mine])
             loss, correct, slots = net(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
                                        train["img_at"], target.to(device), inputs=fed.to(device))
