@@ -1143,7 +1143,7 @@ fn pointwise_rows(ctx: &mut Ctx) {
 pub const USAGE: &str = "usage: kernels [--quick | --verify] [--only WORD] [--out FILE.md]
   --quick    fewer repetitions and smaller ceilings (a minute)
   --verify   check every row against its scalar twin once; timings meaningless (CI)
-  --only W   only the sections whose name contains W (matvec, matmul, attention, ...)
+  --only W   only the sections whose name contains W (matvec, matmul, attention, crossover, ...)
   --out F    also write the table to F
 exit code 1 when a row's error is over its bound
   kernels --help";
@@ -1288,6 +1288,17 @@ fn run(o: Options) {
         eprintln!("pointwise ...");
         pointwise_rows(&mut ctx);
     }
+    let mut crossover = String::new();
+    if want("crossover") {
+        eprintln!("int8 many-row crossover ...");
+        let run = crate::int8_crossover::CrossoverRun {
+            samples: ctx.samples(),
+            sample_time: ctx.sample_time(),
+        };
+        let (text, failures) = crate::int8_crossover::crossover_table(best, 4864, 896, &run);
+        crossover = text;
+        ctx.failures.extend(failures);
+    }
     let amx_line = if amx::is_available() {
         "available (probe passed in a child process)"
     } else {
@@ -1308,6 +1319,10 @@ fn run(o: Options) {
     );
     report += "Times are medians. `× ceiling` = best SIMD time ÷ max(bytes ÷ read bandwidth, flops ÷ FMA peak): 1.00 is the floor.\n\n";
     report += &ctx.table.render();
+    if !crossover.is_empty() {
+        report += "\n";
+        report += &crossover;
+    }
     println!("{report}");
     if let Some(path) = out
         && let Err(e) = std::fs::write(&path, &report)

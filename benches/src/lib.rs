@@ -1,6 +1,7 @@
 //! Shared pieces of the bench programs: robust timing (median of samples), this
 //! machine's ceilings measured in the same run, deterministic data, and a table printer.
 
+pub mod int8_crossover;
 pub mod kernel_table;
 pub mod latency;
 pub mod spec_cost;
