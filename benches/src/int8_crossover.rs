@@ -1,8 +1,8 @@
 //! Where the many-row int8 kernel starts to beat the decode kernel run in row groups: for
 //! a product of `m` rows (Q8_0 and Q4_0 weights, Qwen's up projection), the register-tiled
 //! `int8::gemm` (weights repacked per panel on every call) against `int8::matmul` on
-//! groups of `int8::MAX_ROWS` rows (weights streamed as stored), one thread, same run.
-//! The compute layer's `paths::int8_rows_min_rows` thresholds come from this table.
+//! groups of `int8::MAX_ROWS` rows (weights streamed as stored), one thread, same run:
+//! where a row-count threshold in the compute layer's paths table would have to sit.
 //!
 //! Both sides are verified against each other before they are timed (they quantize the
 //! activations in different layouts but with the same per-block arithmetic).
