@@ -45,6 +45,9 @@ pub struct Compute {
     /// Every row of a product and every query of an attention on the decode paths
     /// ([`Compute::set_rows_exact`]).
     rows_exact: bool,
+    /// Rows of the pass whose kernel choice the products follow
+    /// ([`Compute::set_pass_rows`]); `None`: each product's own row count.
+    pass_rows: Option<usize>,
 }
 
 impl Compute {
@@ -58,7 +61,19 @@ impl Compute {
             amx: None,
             int8: None,
             rows_exact: false,
+            pass_rows: None,
         })
+    }
+
+    /// Products choose between the int8 row-group and many-row kernels
+    /// ([`paths::int8_rows_min_rows`]) by `rows` instead of their own row count, until
+    /// set back to `None`. The two kernels sum blocks in different orders, so a choice by
+    /// the call's rows would give a position other bits when fewer positions run (the
+    /// prefill after a reused instruction prefix): the prefill sets its full length here,
+    /// so a partial prefill takes the kernel the full one takes, and the text-prefix
+    /// cache stays exact.
+    pub fn set_pass_rows(&mut self, rows: Option<usize>) {
+        self.pass_rows = rows;
     }
 
     /// With `on`, a product of more than [`paths::DECODE_ROWS`] rows runs as groups of

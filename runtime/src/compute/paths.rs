@@ -5,6 +5,7 @@
 //! | product, `m` rows | `m ≥ AMX_MIN_ROWS`, AMX on, weights packed at load | [`ProductPath::AmxPacked`] |
 //! | | `m ≥ AMX_MIN_ROWS`, AMX on | [`ProductPath::AmxBf16`] (weights expanded per call) |
 //! | | `m ≤ int8::MAX_ROWS`, int8 on, Q8_0/Q4_0 weights | [`ProductPath::Int8`] |
+//! | | int8 on for many rows, `m` (or the pass's rows, [`super::Compute::set_pass_rows`]) below the kernel's [`int8_rows_min_rows`], Q8_0/Q4_0 weights | [`ProductPath::Int8Groups`] |
 //! | | int8 on for many rows (by default where `int8::gemm_pays`: every vector kernel but plain NEON's), Q8_0/Q4_0 weights | [`ProductPath::Int8Rows`] |
 //! | | otherwise | [`ProductPath::F32`] (streaming for ≤ 4 rows, packed-panel above) |
 //! | product, rows exact (speculative verify) | `m > DECODE_ROWS` | groups of `DECODE_ROWS` rows, each on the row above that a pass of its size takes |
@@ -18,7 +19,7 @@
 //! the next row, never to an error.
 
 use m2tok_kernels::Matrix;
-use m2tok_kernels::matmul::int8::{self, ActLayout};
+use m2tok_kernels::matmul::int8::{self, ActLayout, Int8Kernel};
 
 /// Rows of the largest product on the decode kernels (the int8 one and the f32
 /// streaming one), which give every row the same arithmetic whatever the row count.
@@ -32,6 +33,26 @@ pub const AMX_MIN_ROWS: usize = 32;
 /// Queries from which attention runs as matrix products.
 pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
 
+/// Rows from which a product of `layout` weights takes the many-row int8 kernel rather
+/// than the decode kernel in groups of [`DECODE_ROWS`] rows, per int8 kernel. The
+/// many-row kernel repacks each weight panel on every call, which few rows do not
+/// amortise. Measured with `kernels --only crossover` (Qwen up 896→4864, one thread,
+/// benches/results/int8_crossover.md): on AVX2 without VNNI groups win 3.1× (Q8_0) and
+/// 5.1× (Q4_0) at 5 rows, and the many-row kernel wins from 64 rows (Q8_0) and between
+/// 128 and 192 rows (Q4_0, whose panels also unpack nibbles). The other kernels are not
+/// measured on a CPU that has them and keep the many-row kernel from 5 rows.
+pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
+    match (kernel, layout) {
+        (Int8Kernel::Avx2, ActLayout::Q8_0) => AVX2_Q8_0_ROWS_MIN,
+        (Int8Kernel::Avx2, ActLayout::Q4_0) => AVX2_Q4_0_ROWS_MIN,
+        _ => DECODE_ROWS + 1,
+    }
+}
+
+const AVX2_Q8_0_ROWS_MIN: usize = 64;
+const AVX2_Q4_0_ROWS_MIN: usize = 160;
+const _: () = assert!(AVX2_Q8_0_ROWS_MIN > DECODE_ROWS && AVX2_Q4_0_ROWS_MIN > DECODE_ROWS);
+
 /// The kernel a matrix product runs on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ProductPath {
@@ -41,6 +62,9 @@ pub enum ProductPath {
     AmxBf16,
     /// Activations quantized to int8 per 32-value block, integer dot products.
     Int8(ActLayout),
+    /// Groups of [`DECODE_ROWS`] rows, each on [`ProductPath::Int8`]: fewer rows than
+    /// the many-row kernel needs to pay for its packing.
+    Int8Groups(ActLayout),
     /// The same for many rows: a register-tiled int8 kernel on weight panels.
     Int8Rows,
     /// f32 activations, f32 accumulation, weights of any type widened on the fly.
@@ -58,6 +82,12 @@ pub struct Available {
     pub int8_fits: bool,
     /// int8 is on for many rows and its scratch holds this many rows of this depth.
     pub int8_rows_fit: bool,
+    /// Rows from which the many-row int8 kernel is taken for these weights
+    /// ([`int8_rows_min_rows`]).
+    pub int8_rows_min: usize,
+    /// Rows of the pass the product belongs to, which the int8 kernel choice follows
+    /// instead of `m` when given ([`super::Compute::set_pass_rows`]).
+    pub pass_rows: Option<usize>,
 }
 
 /// The product path for `m` rows times `w` (`packed`: `w` was laid out as AMX tiles).
@@ -74,7 +104,13 @@ pub fn product_path(m: usize, w: &Matrix<'_>, packed: bool, a: Available) -> Pro
     {
         return ProductPath::Int8(layout);
     }
-    if m > int8::MAX_ROWS && a.int8_rows_fit && ActLayout::for_weights(w).is_some() {
+    if m > int8::MAX_ROWS
+        && a.int8_rows_fit
+        && let Some(layout) = ActLayout::for_weights(w)
+    {
+        if a.pass_rows.unwrap_or(m) < a.int8_rows_min && a.int8_fits {
+            return ProductPath::Int8Groups(layout);
+        }
         return ProductPath::Int8Rows;
     }
     ProductPath::F32
@@ -114,12 +150,16 @@ mod tests {
             amx_packed_fits: true,
             int8_fits: true,
             int8_rows_fit: false,
+            int8_rows_min: DECODE_ROWS + 1,
+            pass_rows: None,
         };
         let none = Available {
             amx_fits: false,
             amx_packed_fits: false,
             int8_fits: false,
             int8_rows_fit: false,
+            int8_rows_min: DECODE_ROWS + 1,
+            pass_rows: None,
         };
         assert_eq!(product_path(32, &q8, true, all), ProductPath::AmxPacked);
         assert_eq!(product_path(32, &q8, false, all), ProductPath::AmxBf16);
@@ -155,6 +195,49 @@ mod tests {
         assert_eq!(
             product_path(64, &f32m, false, rows_no_amx),
             ProductPath::F32
+        );
+        // Below the kernel's crossover, many rows go in decode-kernel groups.
+        let avx2_rows = Available {
+            int8_rows_min: int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q8_0),
+            ..rows_no_amx
+        };
+        assert_eq!(
+            product_path(5, &q8, false, avx2_rows),
+            ProductPath::Int8Groups(ActLayout::Q8_0)
+        );
+        assert_eq!(
+            product_path(AVX2_Q8_0_ROWS_MIN - 1, &q8, false, avx2_rows),
+            ProductPath::Int8Groups(ActLayout::Q8_0)
+        );
+        assert_eq!(
+            product_path(AVX2_Q8_0_ROWS_MIN, &q8, false, avx2_rows),
+            ProductPath::Int8Rows
+        );
+        assert_eq!(product_path(5, &f32m, false, avx2_rows), ProductPath::F32);
+        // A partial pass follows its whole pass's choice, either way.
+        let in_long_pass = Available {
+            pass_rows: Some(AVX2_Q8_0_ROWS_MIN),
+            ..avx2_rows
+        };
+        assert_eq!(
+            product_path(5, &q8, false, in_long_pass),
+            ProductPath::Int8Rows
+        );
+        let in_short_pass = Available {
+            pass_rows: Some(AVX2_Q8_0_ROWS_MIN - 1),
+            ..avx2_rows
+        };
+        assert_eq!(
+            product_path(AVX2_Q8_0_ROWS_MIN, &q8, false, in_short_pass),
+            ProductPath::Int8Groups(ActLayout::Q8_0)
+        );
+        assert!(
+            int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q4_0)
+                > int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q8_0)
+        );
+        assert_eq!(
+            int8_rows_min_rows(Int8Kernel::Avx512Vnni, ActLayout::Q4_0),
+            DECODE_ROWS + 1
         );
         assert_eq!(product_path(1, &f32m, false, all), ProductPath::F32);
         assert_eq!(product_path(1, &q8, false, none), ProductPath::F32);

@@ -51,6 +51,10 @@ impl Compute {
                 .int8
                 .as_ref()
                 .is_some_and(|s| k <= s.depth && m <= s.gemm_rows),
+            int8_rows_min: int8::ActLayout::for_weights(w).map_or(paths::DECODE_ROWS + 1, |l| {
+                paths::int8_rows_min_rows(int8::Int8Kernel::for_isa(self.isa), l)
+            }),
+            pass_rows: self.pass_rows,
         };
         paths::product_path(m, w, packed, a)
     }
@@ -86,7 +90,9 @@ impl Compute {
             }
             .into());
         }
-        if self.rows_exact && m > paths::DECODE_ROWS {
+        let path = self.product_path(w, packed.is_some(), m);
+        if (self.rows_exact || matches!(path, ProductPath::Int8Groups(_))) && m > paths::DECODE_ROWS
+        {
             for r0 in (0..m).step_by(paths::DECODE_ROWS) {
                 let g = (m - r0).min(paths::DECODE_ROWS);
                 let (xg, yg) = (&x[r0 * k..(r0 + g) * k], &mut y[r0 * n..(r0 + g) * n]);
@@ -94,7 +100,6 @@ impl Compute {
             }
             return Ok(());
         }
-        let path = self.product_path(w, packed.is_some(), m);
         let isa = self.isa;
         let par = m2tok_kernels::Par::Pool(&mut self.pool);
         match (path, packed, self.amx.as_mut(), self.int8.as_mut()) {
@@ -238,5 +243,89 @@ mod tests {
             differ_without > 0,
             "no many-row product differed from its rows alone without the mode: the test shows nothing"
         );
+    }
+
+    /// Below the int8 kernel's crossover (`paths::int8_rows_min_rows`) a many-row product
+    /// runs as groups of `DECODE_ROWS` rows on the decode kernel — the same bits as those
+    /// groups computed one by one — and from it on the many-row kernel, for every ISA this
+    /// CPU has (so AVX2's thresholds are checked on an AVX-512 machine too), Q8_0 and Q4_0,
+    /// one and two threads. Before the table had the row, 5 rows on AVX2 took the
+    /// many-row kernel at 3–5× the time.
+    #[test]
+    fn few_int8_rows_take_decode_groups_below_the_crossover() {
+        let (n, k) = (40, 96);
+        let wf = values(n * k, 7);
+        let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; 32] }; n * k / 32];
+        let mut q4 = vec![BlockQ4_0 { d: 0, qs: [0; 16] }; n * k / 32];
+        for r in 0..n {
+            quantize_row_q8_0(
+                &wf[r * k..(r + 1) * k],
+                &mut q8[r * k / 32..(r + 1) * k / 32],
+            );
+            quantize_row_q4_0(
+                &wf[r * k..(r + 1) * k],
+                &mut q4[r * k / 32..(r + 1) * k / 32],
+            );
+        }
+        let mats = [
+            Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap(),
+            Matrix::new(WeightData::Q4_0(&q4), n, k).unwrap(),
+        ];
+        let mut checked = 0;
+        for isa in Isa::all_supported().filter(|i| int8::has_vector_kernel(*i)) {
+            for threads in [1, 2] {
+                let mut c = Compute::new(isa, threads).unwrap();
+                let needs = ComputeNeeds {
+                    rows: 200,
+                    depth: k,
+                    attention_amx: 0,
+                };
+                if !m2tok_kernels::cpu::require("int8", c.enable_int8(&needs, Some(true))) {
+                    continue;
+                }
+                for w in &mats {
+                    let layout = int8::ActLayout::for_weights(w).unwrap();
+                    let min = paths::int8_rows_min_rows(int8::Int8Kernel::for_isa(isa), layout);
+                    for m in [5, 13, min - 1, min] {
+                        if m <= paths::DECODE_ROWS {
+                            continue;
+                        }
+                        let want_path = if m < min {
+                            ProductPath::Int8Groups(layout)
+                        } else {
+                            ProductPath::Int8Rows
+                        };
+                        assert_eq!(c.product_path(w, false, m), want_path, "{isa:?} {m} rows");
+                        let x = values(m * k, 100 + m as u64);
+                        let mut all = vec![f32::NAN; m * n];
+                        c.product(w, None, &x, m, None, &mut all).unwrap();
+                        let mut groups = vec![f32::NAN; m * n];
+                        for r0 in (0..m).step_by(paths::DECODE_ROWS) {
+                            let g = (m - r0).min(paths::DECODE_ROWS);
+                            let (xg, yg) =
+                                (&x[r0 * k..(r0 + g) * k], &mut groups[r0 * n..(r0 + g) * n]);
+                            c.product(w, None, xg, g, None, yg).unwrap();
+                        }
+                        if m < min {
+                            let same = all
+                                .iter()
+                                .zip(&groups)
+                                .all(|(a, b)| a.to_bits() == b.to_bits());
+                            assert!(
+                                same,
+                                "{isa:?} {:?} {m} rows: not the decode groups' bits",
+                                w.dtype()
+                            );
+                            checked += 1;
+                        }
+                    }
+                }
+            }
+        }
+        if int8::has_vector_kernel(Isa::detect())
+            && Isa::all_supported().any(|i| i.kind() == m2tok_kernels::IsaKind::Avx2)
+        {
+            assert!(checked > 0, "no product below a crossover was checked");
+        }
     }
 }

@@ -40,7 +40,12 @@ impl Policy<'_> {
         let t = Instant::now();
         let start = self.fill_prompt(obs, rep)?;
         let n = self.layout.prefill_len();
-        self.lm_pass(start, n - start)?;
+        // A prefill after a reused text prefix runs fewer rows: the kernels of the full
+        // prefill keep it exact (`Compute::set_pass_rows`).
+        self.compute.set_pass_rows(Some(n));
+        let pass = self.lm_pass(start, n - start);
+        self.compute.set_pass_rows(None);
+        pass?;
         let [hidden, kept] = self
             .arena
             .get_many_mut([h.decode.hidden, h.prefill_hidden])?;
