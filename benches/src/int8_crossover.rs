@@ -7,11 +7,10 @@
 //! Both sides are verified against each other before they are timed (they quantize the
 //! activations in different layouts but with the same per-block arithmetic).
 
+use crate::kernel_table::{Store, max_rel_err};
 use crate::{Table, fmt_time, time, values};
-use m2tok_kernels::Isa;
-use m2tok_kernels::dtype::{BlockQ4_0, BlockQ8_0, QK, quantize_row_q4_0, quantize_row_q8_0};
 use m2tok_kernels::matmul::int8::{self, ActLayout, QuantizedActs};
-use m2tok_kernels::{Matrix, Par, WeightData};
+use m2tok_kernels::{DType, Isa, Par};
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -31,18 +30,11 @@ pub struct CrossoverRun {
 /// than 1e-4 relative (empty when all agree).
 pub fn crossover_table(isa: Isa, n: usize, k: usize, run: &CrossoverRun) -> (String, Vec<String>) {
     let vals = values(n * k, 41);
-    let q8 = quantize_q8(&vals, k);
-    let q4 = quantize_q4(&vals, k);
-    let mats = [
-        (
-            "Q8_0",
-            Matrix::new(WeightData::Q8_0(&q8), n, k).expect("shape"),
-        ),
-        (
-            "Q4_0",
-            Matrix::new(WeightData::Q4_0(&q4), n, k).expect("shape"),
-        ),
-    ];
+    let (q8, q4) = (
+        Store::new(DType::Q8_0, &vals, k),
+        Store::new(DType::Q4_0, &vals, k),
+    );
+    let mats = [("Q8_0", q8.matrix(n, k)), ("Q4_0", q4.matrix(n, k))];
     let mut table = Table::new(&[
         "weights",
         "rows",
@@ -85,7 +77,7 @@ pub fn crossover_table(isa: Isa, n: usize, k: usize, run: &CrossoverRun) -> (Str
             };
             gemm(&mut y_gemm[..m * n]);
             groups(&mut y_groups[..m * n]);
-            let err = rel_err(&y_gemm[..m * n], &y_groups[..m * n]);
+            let err = max_rel_err(&y_gemm[..m * n], &y_groups[..m * n]);
             if err > 1e-4 {
                 failures.push(format!(
                     "{name} {m} rows: gemm and groups differ by {err:.1e}"
@@ -112,35 +104,4 @@ pub fn crossover_table(isa: Isa, n: usize, k: usize, run: &CrossoverRun) -> (Str
         table.render()
     );
     (text, failures)
-}
-
-fn quantize_q8(vals: &[f32], k: usize) -> Vec<BlockQ8_0> {
-    let mut b = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; vals.len() / QK];
-    for (r, row) in vals.chunks_exact(k).enumerate() {
-        quantize_row_q8_0(row, &mut b[r * k / QK..(r + 1) * k / QK]);
-    }
-    b
-}
-
-fn quantize_q4(vals: &[f32], k: usize) -> Vec<BlockQ4_0> {
-    let mut b = vec![
-        BlockQ4_0 {
-            d: 0,
-            qs: [0; QK / 2]
-        };
-        vals.len() / QK
-    ];
-    for (r, row) in vals.chunks_exact(k).enumerate() {
-        quantize_row_q4_0(row, &mut b[r * k / QK..(r + 1) * k / QK]);
-    }
-    b
-}
-
-fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    let scale = want.iter().fold(1e-30f64, |m, &v| m.max(v.abs() as f64));
-    got.iter()
-        .zip(want)
-        .map(|(&a, &b)| (a as f64 - b as f64).abs())
-        .fold(0.0, f64::max)
-        / scale
 }

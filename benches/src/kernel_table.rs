@@ -98,7 +98,7 @@ impl Ctx {
 }
 
 /// Owned storage of a weight matrix in one type.
-enum Store {
+pub(crate) enum Store {
     F32(Vec<f32>),
     U16(Vec<u16>, DType),
     Q8(Vec<BlockQ8_0>),
@@ -106,7 +106,8 @@ enum Store {
 }
 
 impl Store {
-    fn new(dtype: DType, vals: &[f32], cols: usize) -> Store {
+    /// `vals` (rows of `cols` values) stored as `dtype`.
+    pub(crate) fn new(dtype: DType, vals: &[f32], cols: usize) -> Store {
         match dtype {
             DType::F32 => Store::F32(vals.to_vec()),
             DType::BF16 => Store::U16(vals.iter().map(|&v| f32_to_bf16(v)).collect(), dtype),
@@ -138,7 +139,8 @@ impl Store {
             }
         }
     }
-    fn matrix(&self, rows: usize, cols: usize) -> Matrix<'_> {
+    /// The stored matrix as `rows × cols`.
+    pub(crate) fn matrix(&self, rows: usize, cols: usize) -> Matrix<'_> {
         let d = match self {
             Store::F32(v) => WeightData::F32(v),
             Store::U16(v, DType::BF16) => WeightData::Bf16(v),
@@ -150,7 +152,8 @@ impl Store {
     }
 }
 
-fn max_rel_err(got: &[f32], want: &[f32]) -> f64 {
+/// Largest absolute difference over the largest magnitude of `want`.
+pub(crate) fn max_rel_err(got: &[f32], want: &[f32]) -> f64 {
     let scale = want
         .iter()
         .fold(0.0f64, |m, &v| m.max(v.abs() as f64))

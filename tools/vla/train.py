@@ -337,7 +337,9 @@ def main():
             if step >= a.steps:
                 break
             mine = gb[rank * local:(rank + 1) * local]
-            seeds = None if a.no_augment else [a.seed * 1_000_003 + step * 7919 + int(i) for i in mine]
+            # One seed per sample and step, whichever process takes it; a salt per use.
+            seeds_of = lambda salt: [a.seed * 1_000_003 + step * 7919 + int(i) + salt for i in mine]  # noqa: E731
+            seeds = None if a.no_augment else seeds_of(0)
             pix = pixels(train["frames"][mine], mean, std, seeds).to(device)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, a.steps, warmup, a.lr)
@@ -349,10 +351,8 @@ def main():
                     own = model(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
                                 train["img_at"], target.to(device), choices=True)[3].cpu()
                     model.train()
-                fed = mix_codes(target, own, a.self_feed,
-                                [a.seed * 1_000_003 + step * 7919 + int(i) + 0xFEED for i in mine])
-            fed = corrupt_codes(fed, model.heads, model.codes, a.code_noise,
-                                [a.seed * 1_000_003 + step * 7919 + int(i) + 0x5EED for i in mine])
+                fed = mix_codes(target, own, a.self_feed, seeds_of(0xFEED))
+            fed = corrupt_codes(fed, model.heads, model.codes, a.code_noise, seeds_of(0x5EED))
             loss, correct, slots = net(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
                                        train["img_at"], target.to(device), inputs=fed.to(device))
             opt.zero_grad(set_to_none=True)

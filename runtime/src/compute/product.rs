@@ -153,6 +153,17 @@ mod tests {
     };
     use m2tok_kernels::{Isa, WeightData};
 
+    /// `wf` (rows of `k` values) quantized to Q8_0 and to Q4_0.
+    fn int8_weights(wf: &[f32], k: usize) -> (Vec<BlockQ8_0>, Vec<BlockQ4_0>) {
+        let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; 32] }; wf.len() / 32];
+        let mut q4 = vec![BlockQ4_0 { d: 0, qs: [0; 16] }; wf.len() / 32];
+        for (r, row) in wf.chunks_exact(k).enumerate() {
+            quantize_row_q8_0(row, &mut q8[r * k / 32..(r + 1) * k / 32]);
+            quantize_row_q4_0(row, &mut q4[r * k / 32..(r + 1) * k / 32]);
+        }
+        (q8, q4)
+    }
+
     /// Rows exact: a product of `m` rows gives every row the bits of the same row alone
     /// (`m = 1`), for every weight type, int8 activations on and off, AMX on where it
     /// exists, one and two threads, ragged widths — and without it a many-row product is
@@ -163,18 +174,7 @@ mod tests {
         let mut differ_without = 0;
         for (n, k, seed) in [(37, 64, 1u64), (70, 96, 2), (9, 160, 3)] {
             let wf = values(n * k, seed);
-            let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; 32] }; n * k / 32];
-            let mut q4 = vec![BlockQ4_0 { d: 0, qs: [0; 16] }; n * k / 32];
-            for r in 0..n {
-                quantize_row_q8_0(
-                    &wf[r * k..(r + 1) * k],
-                    &mut q8[r * k / 32..(r + 1) * k / 32],
-                );
-                quantize_row_q4_0(
-                    &wf[r * k..(r + 1) * k],
-                    &mut q4[r * k / 32..(r + 1) * k / 32],
-                );
-            }
+            let (q8, q4) = int8_weights(&wf, k);
             let bf: Vec<u16> = wf.iter().map(|&v| f32_to_bf16(v)).collect();
             let bias = values(n, seed + 10);
             let mats = [
@@ -255,18 +255,7 @@ mod tests {
     fn few_int8_rows_take_decode_groups_below_the_crossover() {
         let (n, k) = (40, 96);
         let wf = values(n * k, 7);
-        let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; 32] }; n * k / 32];
-        let mut q4 = vec![BlockQ4_0 { d: 0, qs: [0; 16] }; n * k / 32];
-        for r in 0..n {
-            quantize_row_q8_0(
-                &wf[r * k..(r + 1) * k],
-                &mut q8[r * k / 32..(r + 1) * k / 32],
-            );
-            quantize_row_q4_0(
-                &wf[r * k..(r + 1) * k],
-                &mut q4[r * k / 32..(r + 1) * k / 32],
-            );
-        }
+        let (q8, q4) = int8_weights(&wf, k);
         let mats = [
             Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap(),
             Matrix::new(WeightData::Q4_0(&q4), n, k).unwrap(),
