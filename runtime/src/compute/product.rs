@@ -239,10 +239,14 @@ mod tests {
                 }
             }
         }
-        assert!(
-            differ_without > 0,
-            "no many-row product differed from its rows alone without the mode: the test shows nothing"
-        );
+        // The scalar twins compute every row alone whatever the row count, so only a
+        // vector ISA's many-row kernels can differ (and must, or the mode goes untested).
+        if isa.kind() != m2tok_kernels::IsaKind::Scalar {
+            assert!(
+                differ_without > 0,
+                "no many-row product differed from its rows alone without the mode: the test shows nothing"
+            );
+        }
     }
 
     /// Below the int8 kernel's crossover (`paths::int8_rows_min_rows`) a many-row product
