@@ -23,6 +23,18 @@ tells a policy's failures from the runtime's. `--record FILE.npz` keeps every
 agreement between Rust and PyTorch (`vla.agree_recorded`); with `--sync`, `--record-ticks`
 records the observation of every control tick instead (also the ticks that send none),
 for offline speculative-decoding acceptance at any chunk delay (`vla.replay_dir`).
+`--dagger DIR` (with `--sync`) collects DAgger data: every seed's scripted demonstration is
+recorded first (no frames), and each observation the policy is sent is kept with the
+demonstration's answer for that state (`sim.commands.NearestTickExpert`: the motion from the
+demonstrated tick nearest the measured joints, replayed from where the arm is and coming
+back to the path over `--return-ticks` ticks, at most `--max-return` rad a chunk) as its label, one episode file per seed in
+`vla.episodes`' layout (frames at the chunk starts; `/action` holds each chunk's label in
+the rows the chunk covers). With `--expert-mix BETA` a chunk is the expert's own with
+probability BETA (seeded per episode) instead of the policy's, as DAgger's first rounds mix.
+`--render-samples 0` renders the camera without antialiasing: 30 against 70 ms a frame
+here, which in real time is 2 ticks less of every chunk's delay; the policy's answers on
+the same states rendered both ways agree to 98.9 % of tokens (`sim/render_pairs.py`,
+`vla.agree_renders`).
 `--video FILE.mp4` writes the
 first episode as the robot saw it: each observation's frame held until the next one, at
 the control rate (no extra renders, so real-time runs keep their timing).
@@ -30,7 +42,7 @@ the control rate (no extra renders, so real-time runs keep their timing).
 usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--prefix m2tok] [--episodes 2]
        [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
        [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--record-ticks]
-       [--video FILE.mp4]
+       [--video FILE.mp4] [--render-samples N] [--dagger DIR [--expert-mix BETA]]
 """
 import argparse
 import collections
@@ -50,6 +62,9 @@ from gym_aloha.tasks.sim import TransferCubeTask
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from client.m2tok_client import connect  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from commands import NearestTickExpert  # noqa: E402
 
 # Joint ranges of the ViperX arms in the scene (rad; grippers normalised 0..1): the robot
 # side clips what it is sent, as a driver would.
@@ -128,13 +143,72 @@ class FastTask(TransferCubeTask):
         return o
 
 
-def make_env(seed):
+def make_env(seed, render_samples=None):
+    """The joint-space scene for `seed`; `render_samples` sets the top camera's offscreen
+    multisamples (None: the scene's 4, as the demonstrations were rendered)."""
     joint_sim.BOX_POSE[0] = utils.sample_box_pose(seed)  # the cube's pose for this episode
     physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / "bimanual_viperx_transfer_cube.xml"))
     physics.model.vis.quality.shadowsize = 0  # rendering is the slow part: no shadows
+    if render_samples is not None:
+        physics.model.vis.quality.offsamples = render_samples
     task = FastTask(random=seed)
     return control.Environment(physics, task, time_limit=float("inf"), control_timestep=DT,
                                n_sub_steps=None, flat_observation=False), physics
+
+
+class ScriptFails(Exception):
+    """A seed whose scripted demonstration does not solve the task: no expert for it."""
+
+
+class DaggerEpisode:
+    """One seed's DAgger data: the scripted demonstration of the seed as the expert, the
+    observations the policy was sent and the expert's chunk for each as its label."""
+
+    def __init__(self, seed, steps, expert_mix, return_ticks, max_return):
+        from aloha_demos import record  # the end-effector script: only this mode needs it
+        demo = record("transfer_cube", seed)
+        if demo["final_reward"] != 4:
+            raise ScriptFails(f"the scripted demonstration of seed {seed} fails (its labels would teach the failure)")
+        self.seed, self.expert = seed, NearestTickExpert(demo["action"], demo["qpos"], CHUNK,
+                                                          return_ticks=return_ticks, max_return=max_return)
+        self.action = np.zeros((steps, 14), np.float32)
+        self.qpos = np.zeros((steps, 14), np.float32)
+        self.frames, self.ticks = [], []
+        self.rng, self.mix = np.random.default_rng(20_000 + seed), expert_mix
+
+    def label(self, tick, frame, qpos):
+        """The expert's absolute chunk for this observation, kept with it."""
+        _, chunk = self.expert(qpos)
+        # A re-plan inside the previous chunk's rows (a failed answer) overwrites them:
+        # that observation's label is gone, so it is dropped rather than mislabelled.
+        while self.ticks and self.ticks[-1] + CHUNK > tick:
+            self.ticks.pop()
+            self.frames.pop()
+        n = min(CHUNK, len(self.action) - tick)
+        self.action[tick:tick + n] = chunk[:n]
+        if n == CHUNK:
+            self.ticks.append(tick)
+            self.frames.append(np.asarray(frame, np.uint8).copy())
+        return np.asarray(chunk, np.float32)
+
+    def expert_plays(self):
+        return self.mix > 0 and self.rng.random() < self.mix
+
+    def measured(self, tick, qpos):
+        self.qpos[tick] = qpos
+
+    def write(self, out, instruction, success):
+        """Writes the episode file; returns its number of labelled observations."""
+        from vla.episodes import write_episode
+        out.mkdir(parents=True, exist_ok=True)
+        # Rows no chunk covered (none in a whole sync episode) hold the measured joints.
+        covered = np.zeros(len(self.action), bool)
+        for t in self.ticks:
+            covered[t:t + CHUNK] = True
+        self.action[~covered] = self.qpos[~covered]
+        write_episode(out / f"dagger_{self.seed:04d}.hdf5", self.action, self.qpos, np.stack(self.frames),
+                      self.ticks, instruction, success=success, task="transfer_cube", seed=self.seed)
+        return len(self.ticks)
 
 
 def pct(v, q):
@@ -157,6 +231,17 @@ def main():
     ap.add_argument("--record-ticks", action="store_true",
                     help="with --sync and --record: every control tick's observation, not only those sent")
     ap.add_argument("--video", type=Path, default=None, help="the first episode as an mp4")
+    ap.add_argument("--render-samples", type=int, default=None, metavar="N",
+                    help="offscreen multisamples of the camera (default the scene's 4; 0 renders in "
+                         "less than half the time, sim/render_pairs.py + vla.agree_renders measure the change)")
+    ap.add_argument("--dagger", type=Path, default=None,
+                    help="with --sync: keep each observation sent, labelled by the scripted expert")
+    ap.add_argument("--expert-mix", type=float, default=0.0, metavar="BETA",
+                    help="with --dagger: the fraction of chunks the expert plays instead of the policy")
+    ap.add_argument("--return-ticks", type=int, default=16,
+                    help="with --dagger: the expert's way back to the path takes this many ticks")
+    ap.add_argument("--max-return", type=float, default=0.15,
+                    help="with --dagger: ... and at most this many rad per joint over a chunk")
     a = ap.parse_args()
     if a.torch is not None:
         meta = json.loads((a.torch / "vla.json").read_text())["m2tok"]
@@ -171,6 +256,8 @@ def main():
 
     if a.record_ticks and not (a.sync and a.record is not None):
         sys.exit("closed_loop: --record-ticks needs --sync and --record")
+    if a.dagger is not None and not a.sync:
+        sys.exit("closed_loop: --dagger needs --sync (labels are for the states the chunks start at)")
 
     def keep(ep, tick, frame, qpos):
         for k, v in (("frame", frame), ("qpos", qpos), ("episode", a.seed + ep), ("tick", tick)):
@@ -189,7 +276,13 @@ def main():
     latency_ms, ipc_in_us, ipc_out_us, stage = [], [], [], {s: [] for s in STAGES}
     delays = []  # ticks from an observation's send to its chunk's arrival (real time)
     for ep in range(a.episodes):
-        env, physics = make_env(a.seed + ep)
+        try:
+            dagger = DaggerEpisode(a.seed + ep, a.steps, a.expert_mix, a.return_ticks, a.max_return) \
+                if a.dagger is not None else None
+        except ScriptFails as e:
+            print(f"episode {ep}: skipped, {e}", flush=True)
+            continue
+        env, physics = make_env(a.seed + ep, a.render_samples)
         ts = env.reset()
         qpos = np.asarray(ts.observation["qpos"], np.float32)
         playing, play_from, sent_tick = None, 0, {}
@@ -208,16 +301,22 @@ def main():
                     if not a.record_ticks:
                         frame = physics.render(height=480, width=640, camera_id="top")
                     observed(ep, tick, frame, qpos)
-                    seq = client.send_observation(frame, qpos, a.instruction)
-                    c = client.wait_chunk(seq, timeout=30)
-                    chunks += 1
-                    latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
-                    for i, s in enumerate(STAGES):
-                        stage[s].append(c.stage_us[i] / 1e3)
-                    if c.error == 0:
-                        playing, play_from = as_array(c.actions), tick
+                    expert_chunk = dagger.label(tick, frame, qpos) if dagger is not None else None
+                    if dagger is not None and dagger.expert_plays():
+                        playing, play_from = expert_chunk, tick
                     else:
-                        playing, misses = None, misses + 1
+                        seq = client.send_observation(frame, qpos, a.instruction)
+                        c = client.wait_chunk(seq, timeout=30)
+                        chunks += 1
+                        latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
+                        for i, s in enumerate(STAGES):
+                            stage[s].append(c.stage_us[i] / 1e3)
+                        if c.error == 0:
+                            playing, play_from = as_array(c.actions), tick
+                        else:
+                            playing, misses = None, misses + 1
+                if dagger is not None:
+                    dagger.measured(tick, qpos)
                 action = np.clip(playing[tick - play_from] if playing is not None else qpos, LOW, HIGH)
                 ts = env.step(action)
                 qpos = np.asarray(ts.observation["qpos"], np.float32)
@@ -269,6 +368,8 @@ def main():
                "chunks": chunks, "misses": misses, "wall_s": round(wall, 2),
                "render_ms_p50": round(1e3 * pct(render_s, 50), 1)}
         results.append(res)
+        if dagger is not None:
+            res["dagger_samples"] = dagger.write(a.dagger, a.instruction, res["success"])
         print(f"episode {ep}: {'success' if res['success'] else 'no success'} (final reward {reward}, best {best}), "
               f"{a.steps} ticks in {wall:.1f} s, {chunks} chunks, {misses} deadline misses, "
               f"render {res['render_ms_p50']} ms", flush=True)

@@ -41,6 +41,7 @@ from gym_aloha import utils
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from closed_loop import HIGH, LOW, FastTask  # noqa: E402
+from commands import NearestTickExpert  # noqa: E402
 
 TOOLS = Path(__file__).resolve().parent.parent
 GRIPPERS = np.zeros(14, bool)
@@ -90,19 +91,11 @@ def replay(seed, next_chunk, n_chunks):
     return ts.reward == 4
 
 
-def replan(act, qd, k, slack=0.005):
-    """`next_chunk` for the re-planned row: the demonstration's chunk from the tick whose
-    measured joints are nearest `q0` (within 2k ticks of the previous chunk's tick)."""
-    last = [0]
-
-    def next_chunk(i, q0):
-        lo = last[0] if i else 0
-        hi = max(lo + 1, min(len(act) - k + 1, lo + 2 * k + 1))
-        dist = np.linalg.norm(qd[lo:hi] - q0, axis=1)
-        t = lo + int(np.nonzero(dist <= dist.min() + slack)[0][-1])
-        last[0] = t
-        return act[t:t + k] - q0
-    return next_chunk
+def replan(act, qd, k):
+    """`next_chunk` for the re-planned row: the demonstration as a `NearestTickExpert`,
+    its chunk re-targeted at the joints measured."""
+    expert = NearestTickExpert(act, qd, k)
+    return lambda i, q0: expert(q0)[1] - q0
 
 
 def main():
