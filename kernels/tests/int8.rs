@@ -487,7 +487,7 @@ fn prefill_sized_int8_products_match() {
 /// [`extreme_bytes_do_not_saturate`] for decode): exact integers on every kernel.
 #[test]
 fn many_row_products_do_not_saturate() {
-    use m2tok_kernels::dtype::{BlockQ8_0, f32_to_f16};
+    use m2tok_kernels::dtype::{BlockQ4_0, BlockQ8_0, f32_to_f16};
     let (m, n, k) = (5, 40, 96);
     let q8: Vec<BlockQ8_0> = (0..n * k / QK)
         .map(|b| BlockQ8_0 {
@@ -508,5 +508,48 @@ fn many_row_products_do_not_saturate() {
         let mut got = vec![f32::NAN; m * n];
         int8::gemm(m2tok_kernels::Par::Seq, isa, &w, &qs, &d, m, None, &mut got).unwrap();
         assert_eq!(got, want, "{}", int8::gemm_kernel(isa).name());
+    }
+    // Q4_0 at its extremes (nibbles 0 and 15: −8 and 7) against activations at ±127: the
+    // AVX2 Q4_0 tile adds a whole block's pair sums in 16 bits (at most 32 640).
+    let q4: Vec<BlockQ4_0> = (0..n * k / QK)
+        .map(|b| BlockQ4_0 {
+            d: f32_to_f16(1.0),
+            qs: std::array::from_fn(|i| {
+                if b % 4 == 0 && i % 7 == 3 {
+                    0xF0
+                } else if b % 2 == 0 {
+                    0x00
+                } else {
+                    0xFF
+                }
+            }),
+        })
+        .collect();
+    let w4 = Matrix::new(m2tok_kernels::WeightData::Q4_0(&q4), n, k).unwrap();
+    let x4: Vec<f32> = (0..m * k)
+        .map(|i| {
+            if (i / k) % 2 == 0 || i % 11 == 0 {
+                -1.0
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    int8::quantize_blocks(Isa::SCALAR, &x4, m, k, &mut qs, &mut d).unwrap();
+    int8::scalar_gemm(&w4, &qs, &d, m, None, &mut want).unwrap();
+    for isa in tokens() {
+        let mut got = vec![f32::NAN; m * n];
+        int8::gemm(
+            m2tok_kernels::Par::Seq,
+            isa,
+            &w4,
+            &qs,
+            &d,
+            m,
+            None,
+            &mut got,
+        )
+        .unwrap();
+        assert_eq!(got, want, "{} on Q4_0", int8::gemm_kernel(isa).name());
     }
 }
