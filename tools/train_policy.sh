@@ -9,7 +9,8 @@
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
 # back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
 # tokenizer steps, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
-# fed-back answer codes replaced by random ones (vla.train --code-noise), EVAL_EPISODES [10] closed-loop
+# fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
+# of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [10] closed-loop
 # episodes from seed EVAL_SEED [1000]. Everything lands in POLICY_DIR [target/policy]; a
 # stage whose output exists is skipped (delete it to redo).
 set -euo pipefail
@@ -78,6 +79,32 @@ echo "== the policy's chunk error on held-out episodes, teacher-forced and decod
 (cd tools && ../.venv/bin/python -m vla.chunk_error "$dir/vla/model" "$dir/vla/run.json" --free 10 \
     --text-bin "../$bin/m2tok-text") 2>/dev/null
 m="$dir/vla/model"
+# DAgger (Ross et al. 2011), one round: the policy drives the simulated robot on new seeds
+# (synchronously; half the episodes with the scripted expert playing half the chunks, so
+# later phases are reached too), every state it is sent is labelled with the seed's scripted
+# demonstration (sim.commands.NearestTickExpert: the demonstrated motion from the nearest
+# demonstrated tick, coming back to the path over 16 ticks, at most 0.15 rad a chunk), and
+# the policy is fine-tuned on demonstrations and labelled states together.
+dagger_episodes=${DAGGER_EPISODES:-0}
+if [ "$dagger_episodes" -gt 0 ]; then
+    echo "== DAgger: $dagger_episodes episodes of the policy's own states (seeds from 300), labelled by the script"
+    if [ ! -f "$dir/vla-dagger/model/vla.json" ]; then
+        [ -f "$dir/policy-round0-f32.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
+            --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
+            --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
+        half=$((dagger_episodes / 2))
+        for part in "a:300:0" "b:$((300 + half)):0.5"; do
+            IFS=: read -r name seed mix <<< "$part"
+            tools/serve_closed_loop.sh "$dir/policy-round0-f32.gguf" "$dir/dagger-$name.log" --episodes "$half" \
+                --seed "$seed" --steps 400 --sync --dagger "$dir/dagger-$name" --expert-mix "$mix" | grep -c '^episode'
+        done
+        (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
+            --data "${demos[@]}" "$dir"/dagger-[ab]/*.hdf5 --out "$dir/vla-dagger" --steps "${DAGGER_STEPS:-1200}" \
+            --batch "${BATCH:-16}" --lr 3e-4 --val 0.1 --val-every 300 --threads 2 --text-bin "../$bin/m2tok-text" \
+            --code-noise "${CODE_NOISE:-0.25}") 2> >(tail -c 2000 >&2)
+    fi
+    m="$dir/vla-dagger/model"
+fi
 for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embed=q8_0"; do
     name=${spec%%:*}
     [ -f "$dir/policy-$name.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \

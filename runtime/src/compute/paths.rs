@@ -38,9 +38,11 @@ pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
 /// many-row kernel repacks each weight panel on every call, which few rows do not
 /// amortise. Measured with `kernels --only crossover` (Qwen up 896→4864, one thread,
 /// benches/results/int8_crossover.md): on AVX2 without VNNI groups win 3.1× (Q8_0) and
-/// 5.1× (Q4_0) at 5 rows, and the many-row kernel wins from 64 rows (Q8_0) and between
-/// 128 and 192 rows (Q4_0, whose panels also unpack nibbles). The other kernels are not
-/// measured on a CPU that has them and keep the many-row kernel from 5 rows.
+/// 5.1× (Q4_0) at 5 rows, and the many-row kernel wins from 64 rows (Q8_0) and, since
+/// its Q4_0 tile adds a block in 16 bits (one multiply per row and quad), from about 96
+/// rows (Q4_0; fastest of three alternating runs on a noisy host: 31.0 against 36.6 ms at
+/// 96 rows, 24.0 against 24.5 at 64; between 128 and 192 before that tile). The other
+/// kernels are not measured on a CPU that has them and keep the many-row kernel from 5 rows.
 pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
     match (kernel, layout) {
         (Int8Kernel::Avx2, ActLayout::Q8_0) => AVX2_Q8_0_ROWS_MIN,
@@ -50,7 +52,7 @@ pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
 }
 
 const AVX2_Q8_0_ROWS_MIN: usize = 64;
-const AVX2_Q4_0_ROWS_MIN: usize = 160;
+const AVX2_Q4_0_ROWS_MIN: usize = 96;
 const _: () = assert!(AVX2_Q8_0_ROWS_MIN > DECODE_ROWS && AVX2_Q4_0_ROWS_MIN > DECODE_ROWS);
 
 /// The kernel a matrix product runs on.
