@@ -300,10 +300,20 @@ unsafe fn rows_m<const M: usize, D: HalfDot>(w: &[D::Block], job: &RowsJob<'_>) 
 }
 
 /// The many-row kernel's tile (`gemm.rs`): 4 rows × 8 columns, per quad one broadcast of
-/// each row's 4 bytes against the column vector.
-struct Tile<const VNNI: bool>;
+/// each row's 4 bytes against the column vector. Three forms:
+/// - `VNNI`: `vpdpbusd` on unsigned activations (`x + 128`), `128 · Σ w` out per block;
+/// - plain AVX2 (`Q4` false): `vpmaddubsw(|w|, x · sign w)` + `vpmaddwd` per quad;
+/// - plain AVX2 for Q4_0 weights (`Q4`): unsigned activations against the signed nibbles
+///   (`q − 8`), no sign instruction, and `vpmaddubsw`'s 16-bit pair sums added in 16 bits
+///   over the block's 8 quads before one `vpmaddwd` widens them — one multiply per row and
+///   quad instead of two. No lane overflows: a pair is at most `2 · 255 · 8 = 4080` in
+///   magnitude, a block `32 640 < 32 767` (asserted below). Q8_0 weights reach ±127, so
+///   they keep the sign form.
+///
+/// Every form computes the twin's integers.
+struct Tile<const VNNI: bool, const Q4: bool>;
 
-impl<const VNNI: bool> gemm::GemmTile for Tile<VNNI> {
+impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     const NC: usize = 8;
     const MR: usize = 4;
     #[inline(always)]
@@ -317,84 +327,13 @@ impl<const VNNI: bool> gemm::GemmTile for Tile<VNNI> {
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
     ) {
-        unsafe { for_rows!(rows, tile_r::<_, VNNI>(panel, nblk, x, kx, d, nd, out)) }
+        unsafe { for_rows!(rows, tile_r::<_, VNNI, Q4>(panel, nblk, x, kx, d, nd, out)) }
     }
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn tile_r<const R: usize, const VNNI: bool>(
-    panel: &gemm::Panel,
-    nblk: usize,
-    x: *const i8,
-    kx: usize,
-    d: *const f32,
-    nd: usize,
-    out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
-) {
-    const NC: usize = 8;
-    unsafe {
-        let flip = _mm256_set1_epi8(-128);
-        let mut facc = [_mm256_setzero_ps(); R];
-        for b in 0..nblk {
-            let mut iacc = [_mm256_setzero_si256(); R];
-            let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
-            for q in 0..QK / 4 {
-                let w = _mm256_load_si256(qb.add(q * NC * 4) as *const __m256i);
-                let a = _mm256_abs_epi8(w);
-                for (r, acc) in iacc.iter_mut().enumerate() {
-                    let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
-                    let xv = _mm256_set1_epi32(quad);
-                    *acc = if VNNI {
-                        _mm256_dpbusd_avx_epi32(*acc, _mm256_xor_si256(xv, flip), w)
-                    } else {
-                        _mm256_add_epi32(*acc, maddubs4(a, _mm256_sign_epi8(xv, w)))
-                    };
-                }
-            }
-            let dw = _mm256_load_ps(panel.dw.as_ptr().add(b * NC));
-            let sw = _mm256_load_si256(panel.sw.as_ptr().add(b * NC) as *const __m256i);
-            for (r, (f, &i)) in facc.iter_mut().zip(&iacc).enumerate() {
-                let dx = _mm256_set1_ps(*d.add(r * nd + b));
-                let v = if VNNI { _mm256_sub_epi32(i, sw) } else { i };
-                *f = _mm256_fmadd_ps(_mm256_cvtepi32_ps(v), _mm256_mul_ps(dw, dx), *f);
-            }
-        }
-        for (r, f) in facc.iter().enumerate() {
-            _mm256_storeu_ps(out.as_mut_ptr().add(r * NC), *f);
-        }
-    }
-}
-
-/// The many-row tile for Q4_0 weights on plain AVX2: 4 rows × 8 columns as [`Tile`], but
-/// with the activations made unsigned (`x + 128`, one `vpxor`) against the signed nibbles
-/// (`q − 8`), so `vpmaddubsw` needs no sign trick, and its 16-bit pair sums are added in
-/// 16 bits over the block's 8 quads before one `vpmaddwd` widens them: one multiply per
-/// row and quad where [`Tile`] needs two. No lane can overflow: a pair is at most
-/// `2 · 255 · 8 = 4080` in magnitude, a block's 8 quads `32 640 < 32 767`; the block's
-/// `128 · Σ w` comes back out as on VNNI, so the integers are the twin's.
-struct TileQ4;
-
-impl gemm::GemmTile for TileQ4 {
-    const NC: usize = 8;
-    const MR: usize = 4;
-    #[inline(always)]
-    unsafe fn tile(
-        panel: &gemm::Panel,
-        nblk: usize,
-        x: *const i8,
-        kx: usize,
-        d: *const f32,
-        nd: usize,
-        rows: usize,
-        out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
-    ) {
-        unsafe { for_rows!(rows, tile_q4_r::<_>(panel, nblk, x, kx, d, nd, out)) }
-    }
-}
-
-#[inline(always)]
-unsafe fn tile_q4_r<const R: usize>(
+unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
     panel: &gemm::Panel,
     nblk: usize,
     x: *const i8,
@@ -410,21 +349,34 @@ unsafe fn tile_q4_r<const R: usize>(
         let ones = _mm256_set1_epi16(1);
         let mut facc = [_mm256_setzero_ps(); R];
         for b in 0..nblk {
-            let mut acc16 = [_mm256_setzero_si256(); R];
+            let mut iacc = [_mm256_setzero_si256(); R];
             let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
             for q in 0..QK / 4 {
                 let w = _mm256_load_si256(qb.add(q * NC * 4) as *const __m256i);
-                for (r, acc) in acc16.iter_mut().enumerate() {
+                let a = _mm256_abs_epi8(w);
+                for (r, acc) in iacc.iter_mut().enumerate() {
                     let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
-                    let xu = _mm256_xor_si256(_mm256_set1_epi32(quad), flip);
-                    *acc = _mm256_add_epi16(*acc, _mm256_maddubs_epi16(xu, w));
+                    let xv = _mm256_set1_epi32(quad);
+                    *acc = if VNNI {
+                        _mm256_dpbusd_avx_epi32(*acc, _mm256_xor_si256(xv, flip), w)
+                    } else if Q4 {
+                        _mm256_add_epi16(*acc, _mm256_maddubs_epi16(_mm256_xor_si256(xv, flip), w))
+                    } else {
+                        _mm256_add_epi32(*acc, maddubs4(a, _mm256_sign_epi8(xv, w)))
+                    };
                 }
             }
             let dw = _mm256_load_ps(panel.dw.as_ptr().add(b * NC));
             let sw = _mm256_load_si256(panel.sw.as_ptr().add(b * NC) as *const __m256i);
-            for (r, (f, &a)) in facc.iter_mut().zip(&acc16).enumerate() {
+            for (r, (f, &i)) in facc.iter_mut().zip(&iacc).enumerate() {
                 let dx = _mm256_set1_ps(*d.add(r * nd + b));
-                let v = _mm256_sub_epi32(_mm256_madd_epi16(a, ones), sw);
+                let v = if VNNI {
+                    _mm256_sub_epi32(i, sw)
+                } else if Q4 {
+                    _mm256_sub_epi32(_mm256_madd_epi16(i, ones), sw)
+                } else {
+                    i
+                };
                 *f = _mm256_fmadd_ps(_mm256_cvtepi32_ps(v), _mm256_mul_ps(dw, dx), *f);
             }
         }
@@ -440,10 +392,10 @@ unsafe fn tile_q4_r<const R: usize>(
 /// As `gemm::drive`, and the CPU has AVX2 and AVX-VNNI.
 #[target_feature(enable = "avx2,fma,f16c,avxvnni")]
 pub(super) unsafe fn gemm_vnni(job: &gemm::GemmJob<'_>) {
-    unsafe { gemm::drive::<Tile<true>>(job) }
+    unsafe { gemm::drive::<Tile<true, false>>(job) }
 }
 
-/// Columns `cols` of [`gemm::gemm`] with AVX2 only ([`TileQ4`] for Q4_0 weights).
+/// Columns `cols` of [`gemm::gemm`] with AVX2 only (the 16-bit form for Q4_0 weights).
 ///
 /// # Safety
 /// As `gemm::drive`, and the CPU has AVX2.
@@ -451,8 +403,8 @@ pub(super) unsafe fn gemm_vnni(job: &gemm::GemmJob<'_>) {
 pub(super) unsafe fn gemm_avx2(job: &gemm::GemmJob<'_>) {
     unsafe {
         match job.w.data() {
-            WeightData::Q4_0(_) => gemm::drive::<TileQ4>(job),
-            _ => gemm::drive::<Tile<false>>(job),
+            WeightData::Q4_0(_) => gemm::drive::<Tile<false, true>>(job),
+            _ => gemm::drive::<Tile<false, false>>(job),
         }
     }
 }
