@@ -281,10 +281,16 @@ unsafe fn rows_m<const M: usize, D: PairDot>(w: &[D::Block], job: &RowsJob<'_>) 
 }
 
 /// The many-row kernel's tile (`gemm.rs`): 4 rows × 32 columns (two vectors), per quad
-/// one broadcast of each row's 4 bytes against both column vectors.
-struct Tile<const VNNI: bool>;
+/// one broadcast of each row's 4 bytes against both column vectors. Three forms, as in
+/// `avx2.rs`:
+/// - `VNNI`: `vpdpbusd` on unsigned activations (`x + 128`), `128 · Σ w` out per block;
+/// - BW (`Q4` false): `vpmaddubsw(|w|, x · sign w)` + `vpmaddwd` per quad;
+/// - BW for Q4_0 weights (`Q4`): unsigned activations against the signed nibbles, the
+///   16-bit pair sums added in 16 bits over the block before one `vpmaddwd` (the bound is
+///   asserted in `avx2.rs`'s tile: `2 · 255 · 8 · 8 ≤ 32 767`).
+struct Tile<const VNNI: bool, const Q4: bool>;
 
-impl<const VNNI: bool> gemm::GemmTile for Tile<VNNI> {
+impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     const NC: usize = 32;
     const MR: usize = 4;
     #[inline(always)]
@@ -298,13 +304,13 @@ impl<const VNNI: bool> gemm::GemmTile for Tile<VNNI> {
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
     ) {
-        unsafe { for_rows!(rows, tile_r::<_, VNNI>(panel, nblk, x, kx, d, nd, out)) }
+        unsafe { for_rows!(rows, tile_r::<_, VNNI, Q4>(panel, nblk, x, kx, d, nd, out)) }
     }
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn tile_r<const R: usize, const VNNI: bool>(
+unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
     panel: &gemm::Panel,
     nblk: usize,
     x: *const i8,
@@ -314,8 +320,10 @@ unsafe fn tile_r<const R: usize, const VNNI: bool>(
     out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
 ) {
     const NC: usize = 32;
+    const _: () = assert!(2 * 255 * 8 * (QK / 4) <= i16::MAX as usize);
     unsafe {
         let flip = _mm512_set1_epi8(-128);
+        let ones = _mm512_set1_epi16(1);
         let zero = _mm512_setzero_si512();
         let mut facc = [[_mm512_setzero_ps(); 2]; R];
         for b in 0..nblk {
@@ -333,6 +341,10 @@ unsafe fn tile_r<const R: usize, const VNNI: bool>(
                         let xu = _mm512_xor_si512(xv, flip);
                         acc[0] = _mm512_dpbusd_epi32(acc[0], xu, w0);
                         acc[1] = _mm512_dpbusd_epi32(acc[1], xu, w1);
+                    } else if Q4 {
+                        let xu = _mm512_xor_si512(xv, flip);
+                        acc[0] = _mm512_add_epi16(acc[0], _mm512_maddubs_epi16(xu, w0));
+                        acc[1] = _mm512_add_epi16(acc[1], _mm512_maddubs_epi16(xu, w1));
                     } else {
                         let s0 = _mm512_mask_sub_epi8(xv, n0, zero, xv);
                         let s1 = _mm512_mask_sub_epi8(xv, n1, zero, xv);
@@ -349,6 +361,8 @@ unsafe fn tile_r<const R: usize, const VNNI: bool>(
                 for c in 0..2 {
                     let v = if VNNI {
                         _mm512_sub_epi32(i[c], sw[c])
+                    } else if Q4 {
+                        _mm512_sub_epi32(_mm512_madd_epi16(i[c], ones), sw[c])
                     } else {
                         i[c]
                     };
@@ -369,16 +383,21 @@ unsafe fn tile_r<const R: usize, const VNNI: bool>(
 /// As `gemm::drive`, and the CPU has AVX-512 VNNI.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
 pub(super) unsafe fn gemm_vnni(job: &gemm::GemmJob<'_>) {
-    unsafe { gemm::drive::<Tile<true>>(job) }
+    unsafe { gemm::drive::<Tile<true, false>>(job) }
 }
 
-/// Columns `cols` of [`gemm::gemm`] with AVX-512 BW.
+/// Columns `cols` of [`gemm::gemm`] with AVX-512 BW (the 16-bit form for Q4_0 weights).
 ///
 /// # Safety
 /// As `gemm::drive`, and the CPU has AVX-512 F/BW/VL.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
 pub(super) unsafe fn gemm_bw(job: &gemm::GemmJob<'_>) {
-    unsafe { gemm::drive::<Tile<false>>(job) }
+    unsafe {
+        match job.w.data() {
+            WeightData::Q4_0(_) => gemm::drive::<Tile<false, true>>(job),
+            _ => gemm::drive::<Tile<false, false>>(job),
+        }
+    }
 }
 
 /// [`gemm::quantize_blocks`] on AVX-512: `x.len() / 32` blocks into `qs` and `d`.
