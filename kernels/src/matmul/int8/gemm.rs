@@ -159,44 +159,82 @@ fn check_gemm(
 fn weight_block(w: &Matrix<'_>, j: usize, b: usize, out: &mut [i8; QK]) -> f32 {
     let nb = w.cols() / QK;
     match w.data() {
-        WeightData::Q8_0(d) => {
-            let blk = &d[j * nb + b];
-            *out = blk.qs;
-            f16_to_f32(blk.d)
-        }
-        WeightData::Q4_0(d) => {
-            let blk = &d[j * nb + b];
-            for (v, o) in out.iter_mut().enumerate() {
-                let q = if v < 16 {
-                    blk.qs[v] & 15
-                } else {
-                    blk.qs[v - 16] >> 4
-                };
-                *o = q as i8 - 8;
-            }
-            f16_to_f32(blk.d)
-        }
+        WeightData::Q8_0(d) => d[j * nb + b].values(out),
+        WeightData::Q4_0(d) => d[j * nb + b].values(out),
         _ => 0.0,
     }
 }
 
+/// A weight block as the many-row kernels take it.
+trait PanelBlock {
+    /// The block's signed values into `out` (Q4_0: `q − 8`, low nibbles first); returns
+    /// its scale.
+    fn values(&self, out: &mut [i8; QK]) -> f32;
+}
+
+impl PanelBlock for BlockQ8_0 {
+    #[inline(always)]
+    fn values(&self, out: &mut [i8; QK]) -> f32 {
+        *out = self.qs;
+        f16_to_f32(self.d)
+    }
+}
+
+impl PanelBlock for BlockQ4_0 {
+    #[inline(always)]
+    fn values(&self, out: &mut [i8; QK]) -> f32 {
+        let (lo, hi) = out.split_at_mut(QK / 2);
+        for ((l, h), &q) in lo.iter_mut().zip(hi.iter_mut()).zip(&self.qs) {
+            *l = (q & 15) as i8 - 8;
+            *h = (q >> 4) as i8 - 8;
+        }
+        f16_to_f32(self.d)
+    }
+}
+
 /// Lays out columns `j0 .. j0 + nc` (missing ones zero) and blocks `b0 .. b0 + nblk` of
-/// `w` as a panel of `nc` columns.
+/// `w` as a panel of `nc` columns. Packing runs once per call for every panel, which for
+/// a few rows costs more than the products: it dispatches on the weight type once per
+/// panel and is inlined into each kernel's `#[target_feature]` entry so that its loops
+/// vectorise with that kernel's instructions (profiled on AVX-512: the per-block match
+/// and scalar byte loops took 85 % of a 5-row product).
+#[inline(always)]
 fn pack(w: &Matrix<'_>, j0: usize, nc: usize, b0: usize, nblk: usize, panel: &mut Panel) {
-    let mut vals = [0i8; QK];
+    match w.data() {
+        WeightData::Q8_0(d) => pack_blocks(d, w, j0, nc, b0, nblk, panel),
+        WeightData::Q4_0(d) => pack_blocks(d, w, j0, nc, b0, nblk, panel),
+        _ => {}
+    }
+}
+
+/// [`pack`] for one block type.
+#[inline(always)]
+fn pack_blocks<B: PanelBlock>(
+    blocks: &[B],
+    w: &Matrix<'_>,
+    j0: usize,
+    nc: usize,
+    b0: usize,
+    nblk: usize,
+    panel: &mut Panel,
+) {
+    let nb = w.cols() / QK;
+    let stride = nc * 4;
+    let live = w.rows().saturating_sub(j0).min(nc);
     for c in 0..nc {
-        let j = j0 + c;
+        let col = if c < live {
+            let j = j0 + c;
+            &blocks[j * nb + b0..j * nb + b0 + nblk]
+        } else {
+            &[]
+        };
         for b in 0..nblk {
-            let (d, sum) = if j < w.rows() {
-                let d = weight_block(w, j, b0 + b, &mut vals);
-                (d, vals.iter().map(|&v| v as i32).sum::<i32>())
-            } else {
-                vals = [0; QK];
-                (0.0, 0)
-            };
-            for q in 0..QUADS {
-                let o = ((b * QUADS + q) * nc + c) * 4;
-                panel.qs[o..o + 4].copy_from_slice(&vals[4 * q..4 * q + 4]);
+            let mut vals = [0i8; QK];
+            let d = col.get(b).map_or(0.0, |blk| blk.values(&mut vals));
+            let sum: i32 = vals.iter().map(|&v| v as i32).sum();
+            let quads = &mut panel.qs[b * QUADS * stride..(b + 1) * QUADS * stride];
+            for (q, v) in vals.chunks_exact(4).enumerate() {
+                quads[q * stride + c * 4..q * stride + c * 4 + 4].copy_from_slice(v);
             }
             panel.dw[b * nc + c] = d;
             panel.sw[b * nc + c] = 128 * sum;
