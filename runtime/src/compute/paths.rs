@@ -41,19 +41,32 @@ pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
 /// 5.1× (Q4_0) at 5 rows, and the many-row kernel wins from 64 rows (Q8_0) and, since
 /// its Q4_0 tile adds a block in 16 bits (one multiply per row and quad), from about 96
 /// rows (Q4_0; fastest of three alternating runs on a noisy host: 31.0 against 36.6 ms at
-/// 96 rows, 24.0 against 24.5 at 64; between 128 and 192 before that tile). The other
-/// kernels are not measured on a CPU that has them and keep the many-row kernel from 5 rows.
+/// 96 rows, 24.0 against 24.5 at 64; between 128 and 192 before that tile; measured with
+/// the slower packing since replaced, so these may now sit high). On AVX-512 BW without
+/// VNNI (a Xeon at 2.0 GHz, fastest of four runs, after the packing was inlined into the
+/// kernels): Q8_0 from 48 rows (11.1 against 12.7 ms; 8.7 against 7.8 at 32), Q4_0 from
+/// 24 (5.1 against 6.3 ms; 4.5 against 4.0 at 16). The other kernels are not measured on
+/// a CPU that has them and keep the many-row kernel from 5 rows.
 pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
     match (kernel, layout) {
         (Int8Kernel::Avx2, ActLayout::Q8_0) => AVX2_Q8_0_ROWS_MIN,
         (Int8Kernel::Avx2, ActLayout::Q4_0) => AVX2_Q4_0_ROWS_MIN,
+        (Int8Kernel::Avx512Bw, ActLayout::Q8_0) => AVX512BW_Q8_0_ROWS_MIN,
+        (Int8Kernel::Avx512Bw, ActLayout::Q4_0) => AVX512BW_Q4_0_ROWS_MIN,
         _ => DECODE_ROWS + 1,
     }
 }
 
 const AVX2_Q8_0_ROWS_MIN: usize = 64;
 const AVX2_Q4_0_ROWS_MIN: usize = 96;
-const _: () = assert!(AVX2_Q8_0_ROWS_MIN > DECODE_ROWS && AVX2_Q4_0_ROWS_MIN > DECODE_ROWS);
+const AVX512BW_Q8_0_ROWS_MIN: usize = 48;
+const AVX512BW_Q4_0_ROWS_MIN: usize = 24;
+const _: () = assert!(
+    AVX2_Q8_0_ROWS_MIN > DECODE_ROWS
+        && AVX2_Q4_0_ROWS_MIN > DECODE_ROWS
+        && AVX512BW_Q8_0_ROWS_MIN > DECODE_ROWS
+        && AVX512BW_Q4_0_ROWS_MIN > DECODE_ROWS
+);
 
 /// The kernel a matrix product runs on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -240,6 +253,23 @@ mod tests {
         assert_eq!(
             int8_rows_min_rows(Int8Kernel::Avx512Vnni, ActLayout::Q4_0),
             DECODE_ROWS + 1
+        );
+        // AVX-512 BW without VNNI: measured, and its faster Q4_0 tile crosses earlier.
+        let bw_rows = Available {
+            int8_rows_min: int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q8_0),
+            ..rows_no_amx
+        };
+        assert_eq!(
+            product_path(AVX512BW_Q8_0_ROWS_MIN - 1, &q8, false, bw_rows),
+            ProductPath::Int8Groups(ActLayout::Q8_0)
+        );
+        assert_eq!(
+            product_path(AVX512BW_Q8_0_ROWS_MIN, &q8, false, bw_rows),
+            ProductPath::Int8Rows
+        );
+        assert!(
+            int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q4_0)
+                < int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q8_0)
         );
         assert_eq!(product_path(1, &f32m, false, all), ProductPath::F32);
         assert_eq!(product_path(1, &q8, false, none), ProductPath::F32);

@@ -14,6 +14,7 @@
 //! |---|---|
 //! | AVX-512 VNNI, AVX-VNNI | `vpdpbusd` on `x + 128` (unsigned), minus `128 · Σ w` per block |
 //! | AVX-512 BW, AVX2 | `vpmaddubsw(|w|, x · sign w)` + `vpmaddwd` (no saturation: `2 · 128 · 127`) |
+//! | AVX-512 BW, AVX2, Q4_0 weights | `vpmaddubsw(x + 128, w)` summed in 16 bits over a block, one `vpmaddwd` per block |
 //! | NEON dot product | `sdot` by element (signed × signed) |
 //!
 //! The integers are the twin's ([`scalar_gemm`]); each block's sum is scaled by
