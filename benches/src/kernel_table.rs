@@ -1298,7 +1298,10 @@ fn run(o: Options) {
             samples: ctx.samples(),
             sample_time: ctx.sample_time(),
         };
-        let (text, failures) = crate::int8_crossover::crossover_table(best, 4864, 896, &run);
+        // The crossover is a property of one profile's kernel, so it follows `M2TOK_ISA`
+        // (the rows above compare every instruction set side by side instead).
+        let (text, failures) =
+            crate::int8_crossover::crossover_table(Isa::detect(), 4864, 896, &run);
         crossover = text;
         ctx.failures.extend(failures);
     }

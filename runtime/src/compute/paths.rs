@@ -37,16 +37,17 @@ pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
 /// than the decode kernel in groups of [`DECODE_ROWS`] rows, per int8 kernel. The
 /// many-row kernel repacks each weight panel on every call, which few rows do not
 /// amortise. Measured with `kernels --only crossover` (Qwen up 896→4864, one thread,
-/// benches/results/int8_crossover.md): on AVX2 without VNNI groups win 3.1× (Q8_0) and
-/// 5.1× (Q4_0) at 5 rows, and the many-row kernel wins from 64 rows (Q8_0) and, since
-/// its Q4_0 tile adds a block in 16 bits (one multiply per row and quad), from about 96
-/// rows (Q4_0; fastest of three alternating runs on a noisy host: 31.0 against 36.6 ms at
-/// 96 rows, 24.0 against 24.5 at 64; between 128 and 192 before that tile; measured with
-/// the slower packing since replaced, so these may now sit high). On AVX-512 BW without
-/// VNNI (a Xeon at 2.0 GHz, fastest of four runs, after the packing was inlined into the
-/// kernels): Q8_0 from 48 rows (11.1 against 12.7 ms; 8.7 against 7.8 at 32), Q4_0 from
-/// 24 (5.1 against 6.3 ms; 4.5 against 4.0 at 16). The other kernels are not measured on
-/// a CPU that has them and keep the many-row kernel from 5 rows.
+/// benches/results/int8_crossover.md; the many-row time against the groups' at the row
+/// count chosen and the one below), after the packing was inlined into the kernels, on a
+/// Xeon at 2.0 GHz without VNNI:
+/// - AVX-512 BW (fastest of four runs): Q8_0 from 48 rows (10.6 against 11.2 ms; 8.4
+///   against 7.8 at 32), Q4_0 from 24 (5.1 against 6.2; 4.5 against 4.0 at 16);
+/// - AVX2 (`M2TOK_ISA=avx2`, fastest of two): Q8_0 kept at 64 (18.3 against 19.8; 14.5
+///   against 14.7 at 48, and 64 on an AMD EPYC before the packing change), Q4_0 from 32
+///   (8.2 against 11.6; 8.1 against 8.4 at 24; 96 on the EPYC before the packing change).
+///
+/// The other kernels are not measured on a CPU that has them and keep the many-row
+/// kernel from 5 rows.
 pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
     match (kernel, layout) {
         (Int8Kernel::Avx2, ActLayout::Q8_0) => AVX2_Q8_0_ROWS_MIN,
@@ -58,7 +59,7 @@ pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
 }
 
 const AVX2_Q8_0_ROWS_MIN: usize = 64;
-const AVX2_Q4_0_ROWS_MIN: usize = 96;
+const AVX2_Q4_0_ROWS_MIN: usize = 32;
 const AVX512BW_Q8_0_ROWS_MIN: usize = 48;
 const AVX512BW_Q4_0_ROWS_MIN: usize = 24;
 const _: () = assert!(
@@ -246,9 +247,10 @@ mod tests {
             product_path(AVX2_Q8_0_ROWS_MIN, &q8, false, in_short_pass),
             ProductPath::Int8Groups(ActLayout::Q8_0)
         );
+        // The Q4_0 tiles (one multiply per row and quad) cross earlier than Q8_0's.
         assert!(
             int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q4_0)
-                > int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q8_0)
+                < int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q8_0)
         );
         assert_eq!(
             int8_rows_min_rows(Int8Kernel::Avx512Vnni, ActLayout::Q4_0),
