@@ -483,6 +483,21 @@ fn prefill_sized_int8_products_match() {
     }
 }
 
+/// Every many-row kernel's product of `w` with `x` (`m` rows) equals the twin's exactly.
+fn many_row_products_equal_the_twin(w: &Matrix<'_>, x: &[f32], m: usize, what: &str) {
+    let (n, k) = (w.rows(), w.cols());
+    let (nq, nd) = int8::gemm_acts_len(m, k);
+    let (mut qs, mut d) = (vec![0i8; nq], vec![0f32; nd]);
+    int8::quantize_blocks(Isa::SCALAR, x, m, k, &mut qs, &mut d).unwrap();
+    let mut want = vec![0.0; m * n];
+    int8::scalar_gemm(w, &qs, &d, m, None, &mut want).unwrap();
+    for isa in tokens() {
+        let mut got = vec![f32::NAN; m * n];
+        int8::gemm(m2tok_kernels::Par::Seq, isa, w, &qs, &d, m, None, &mut got).unwrap();
+        assert_eq!(got, want, "{} on {what}", int8::gemm_kernel(isa).name());
+    }
+}
+
 /// The many-row kernels on the bytes that would saturate a naive `vpmaddubsw` (as
 /// [`extreme_bytes_do_not_saturate`] for decode): exact integers on every kernel.
 #[test]
@@ -499,18 +514,9 @@ fn many_row_products_do_not_saturate() {
     let x: Vec<f32> = (0..m * k)
         .map(|i| if i % 5 == 0 { 1.0 } else { -1.0 })
         .collect();
-    let (nq, nd) = int8::gemm_acts_len(m, k);
-    let (mut qs, mut d) = (vec![0i8; nq], vec![0f32; nd]);
-    int8::quantize_blocks(Isa::SCALAR, &x, m, k, &mut qs, &mut d).unwrap();
-    let mut want = vec![0.0; m * n];
-    int8::scalar_gemm(&w, &qs, &d, m, None, &mut want).unwrap();
-    for isa in tokens() {
-        let mut got = vec![f32::NAN; m * n];
-        int8::gemm(m2tok_kernels::Par::Seq, isa, &w, &qs, &d, m, None, &mut got).unwrap();
-        assert_eq!(got, want, "{}", int8::gemm_kernel(isa).name());
-    }
+    many_row_products_equal_the_twin(&w, &x, m, "Q8_0");
     // Q4_0 at its extremes (nibbles 0 and 15: −8 and 7) against activations at ±127: the
-    // AVX2 Q4_0 tile adds a whole block's pair sums in 16 bits (at most 32 640).
+    // Q4_0 tiles add a whole block's pair sums in 16 bits (at most 32 640).
     let q4: Vec<BlockQ4_0> = (0..n * k / QK)
         .map(|b| BlockQ4_0 {
             d: f32_to_f16(1.0),
@@ -535,21 +541,5 @@ fn many_row_products_do_not_saturate() {
             }
         })
         .collect();
-    int8::quantize_blocks(Isa::SCALAR, &x4, m, k, &mut qs, &mut d).unwrap();
-    int8::scalar_gemm(&w4, &qs, &d, m, None, &mut want).unwrap();
-    for isa in tokens() {
-        let mut got = vec![f32::NAN; m * n];
-        int8::gemm(
-            m2tok_kernels::Par::Seq,
-            isa,
-            &w4,
-            &qs,
-            &d,
-            m,
-            None,
-            &mut got,
-        )
-        .unwrap();
-        assert_eq!(got, want, "{} on Q4_0", int8::gemm_kernel(isa).name());
-    }
+    many_row_products_equal_the_twin(&w4, &x4, m, "Q4_0");
 }

@@ -307,7 +307,7 @@ unsafe fn rows_m<const M: usize, D: HalfDot>(w: &[D::Block], job: &RowsJob<'_>) 
 ///   (`q − 8`), no sign instruction, and `vpmaddubsw`'s 16-bit pair sums added in 16 bits
 ///   over the block's 8 quads before one `vpmaddwd` widens them — one multiply per row and
 ///   quad instead of two. No lane overflows: a pair is at most `2 · 255 · 8 = 4080` in
-///   magnitude, a block `32 640 < 32 767` (asserted below). Q8_0 weights reach ±127, so
+///   magnitude, a block `32 640 < 32 767` (asserted in `gemm.rs`). Q8_0 weights reach ±127, so
 ///   they keep the sign form.
 ///
 /// Every form computes the twin's integers.
@@ -343,7 +343,6 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
     out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
 ) {
     const NC: usize = 8;
-    const _: () = assert!(2 * 255 * 8 * (QK / 4) <= i16::MAX as usize);
     unsafe {
         let flip = _mm256_set1_epi8(-128);
         let ones = _mm256_set1_epi16(1);

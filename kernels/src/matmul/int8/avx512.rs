@@ -286,8 +286,8 @@ unsafe fn rows_m<const M: usize, D: PairDot>(w: &[D::Block], job: &RowsJob<'_>) 
 /// - `VNNI`: `vpdpbusd` on unsigned activations (`x + 128`), `128 · Σ w` out per block;
 /// - BW (`Q4` false): `vpmaddubsw(|w|, x · sign w)` + `vpmaddwd` per quad;
 /// - BW for Q4_0 weights (`Q4`): unsigned activations against the signed nibbles, the
-///   16-bit pair sums added in 16 bits over the block before one `vpmaddwd` (the bound is
-///   asserted in `avx2.rs`'s tile: `2 · 255 · 8 · 8 ≤ 32 767`).
+///   16-bit pair sums added in 16 bits over the block before one `vpmaddwd` (the bound,
+///   `2 · 255 · 8 · 8 ≤ 32 767`, is asserted in `gemm.rs`).
 struct Tile<const VNNI: bool, const Q4: bool>;
 
 impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
@@ -320,7 +320,6 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
     out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
 ) {
     const NC: usize = 32;
-    const _: () = assert!(2 * 255 * 8 * (QK / 4) <= i16::MAX as usize);
     unsafe {
         let flip = _mm512_set1_epi8(-128);
         let ones = _mm512_set1_epi16(1);

@@ -32,6 +32,11 @@ const QUADS: usize = QK / 4;
 pub(super) const MAX_NC: usize = 32;
 /// The most rows a tile has.
 pub(super) const MAX_MR: usize = 6;
+/// The largest magnitude a 16-bit lane reaches in the Q4_0 tiles (`avx2.rs`,
+/// `avx512.rs`), which add `vpmaddubsw`'s pair sums over a block: per quad one pair of
+/// unsigned activations (≤ 255) times nibbles `q − 8` (|·| ≤ 8), `QUADS` quads a block.
+const Q4_BLOCK_SUM_MAX: usize = 2 * 255 * 8 * QUADS;
+const _: () = assert!(Q4_BLOCK_SUM_MAX <= i16::MAX as usize);
 
 /// One panel of weights in the broadcast layout (module doc), cache-line aligned.
 #[repr(C, align(64))]
