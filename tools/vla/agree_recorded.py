@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vla.compare_rust import run_rust
+from vla.compare_rust import Agreement, run_rust
 from vla.reference import load_dir
 from vla.train import text_ids
 
@@ -41,22 +41,17 @@ def main():
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for g in a.gguf:
-            same, whole, dchunk = [], 0, 0.0
+            agree = Agreement(g.name)
             for i, (f, q) in enumerate(zip(rec["frame"], rec["qpos"])):
                 work = Path(tmp) / f"{g.stem}-{i}"
                 work.mkdir()
                 r = run_rust(a.bin, g, (f, q.astype(np.float32), words), work, shlex.split(a.flags))
-                eq = r["action_ids"].astype(np.int64) == refs[i]["action_ids"]
-                same.append(eq.mean())
-                whole += int(eq.all())
-                dchunk = max(dchunk, float(np.abs(r["chunk"].reshape(refs[i]["chunk"].shape) - refs[i]["chunk"]).max()))
-            rows.append({"file": g.name, "observations": len(same), "token_agreement": float(np.mean(same)),
-                         "answers_identical": whole, "max_chunk_diff_rad": dchunk})
+                agree.add(r["action_ids"], refs[i]["action_ids"], r["chunk"], refs[i]["chunk"])
+            rows.append(agree.row())
     print(f"Rust vs PyTorch on {len(refs)} observations recorded in closed loop ({a.record.name})")
-    print("| model file | token agreement | identical answers | max chunk difference (rad) |\n|---|---|---|---|")
+    print(Agreement.HEADER)
     for r in rows:
-        print(f"| {r['file']} | {100 * r['token_agreement']:.1f} % | {r['answers_identical']}/{r['observations']} "
-              f"| {r['max_chunk_diff_rad']:.4f} |")
+        print(Agreement.line(r))
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1))
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vla.compare_rust import run_rust
+from vla.compare_rust import Agreement, run_rust
 from vla.train import text_ids
 
 
@@ -31,21 +31,18 @@ def main():
         raise SystemExit("agree_renders: the two records are not of the same states")
     words = np.array(text_ids(a.model / "tokenizer.json", a.bin.resolve() / "m2tok-text")(a.instruction), np.uint32)
     print(f"the same {len(ra['qpos'])} states, {a.a.name} against {a.b.name}")
-    print("| model file | token agreement | identical answers | max chunk difference (rad) |\n|---|---|---|---|")
+    print(Agreement.HEADER)
     with tempfile.TemporaryDirectory() as tmp:
         for g in a.gguf:
-            same, whole, dchunk = [], 0, 0.0
+            agree = Agreement(g.name)
             for i, q in enumerate(ra["qpos"]):
                 out = []
                 for tag, rec in (("a", ra), ("b", rb)):
                     work = Path(tmp) / f"{g.stem}-{i}-{tag}"
                     work.mkdir()
                     out.append(run_rust(a.bin, g, (rec["frame"][i], q.astype(np.float32), words), work))
-                eq = out[0]["action_ids"] == out[1]["action_ids"]
-                same.append(eq.mean())
-                whole += int(eq.all())
-                dchunk = max(dchunk, float(np.abs(out[0]["chunk"] - out[1]["chunk"]).max()))
-            print(f"| {g.name} | {100 * np.mean(same):.1f} % | {whole}/{len(same)} | {dchunk:.4f} |")
+                agree.add(out[0]["action_ids"], out[1]["action_ids"], out[0]["chunk"], out[1]["chunk"])
+            print(Agreement.line(agree.row()))
 
 
 if __name__ == "__main__":

@@ -97,6 +97,32 @@ def observation(rng, text_len):
     return frame, qpos, text
 
 
+class Agreement:
+    """Greedy answers of one model file against another source's on the same observations:
+    the fraction of action ids equal, the answers wholly equal, the largest chunk
+    difference (rad)."""
+
+    HEADER = "| model file | token agreement | identical answers | max chunk difference (rad) |\n|---|---|---|---|"
+
+    def __init__(self, name):
+        self.name, self.same, self.whole, self.dchunk = name, [], 0, 0.0
+
+    def add(self, ids, ref_ids, chunk, ref_chunk):
+        eq = np.asarray(ids).astype(np.int64) == np.asarray(ref_ids).astype(np.int64)
+        self.same.append(eq.mean())
+        self.whole += int(eq.all())
+        self.dchunk = max(self.dchunk, float(np.abs(np.reshape(chunk, np.shape(ref_chunk)) - ref_chunk).max()))
+
+    def row(self):
+        return {"file": self.name, "observations": len(self.same), "token_agreement": float(np.mean(self.same)),
+                "answers_identical": self.whole, "max_chunk_diff_rad": self.dchunk}
+
+    @staticmethod
+    def line(r):
+        return (f"| {r['file']} | {100 * r['token_agreement']:.1f} % | {r['answers_identical']}/{r['observations']} "
+                f"| {r['max_chunk_diff_rad']:.4f} |")
+
+
 def run_rust(bin_dir, gguf, obs, work, flags=()):
     frame, qpos, text = obs
     inp, out = work / "in", work / "out"
