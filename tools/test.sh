@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The project's test command (README, .ci/run). Set M2TOK_EXPECT (e.g. avx2,avx512,vnni,amx)
+# The project's test command (README, .ci/run). Set M2TOK_EXPECT (e.g. avx2,avx512,vnni,bf16,amx)
 # to make every fast path that is not usable a failure instead of a skip; .ci/run sets it
 # from the CPU's own flags. Formatting, lints, the kernel tests on
 # AArch64 under qemu (NEON path), every Rust test, GGUF conformance against gguf-py, and a quick run of

@@ -16,7 +16,7 @@ use m2tok_kernels::conv::{self, Conv1dShape};
 use m2tok_kernels::dtype::{
     BlockQ4_0, BlockQ8_0, QK, f32_to_bf16, quantize_row_q4_0, quantize_row_q8_0,
 };
-use m2tok_kernels::matmul::{self, amx};
+use m2tok_kernels::matmul::{self, amx, bf16dot};
 use m2tok_kernels::pool::ThreadPool;
 use m2tok_kernels::{
     DType, Isa, IsaKind, Matrix, WeightData, activation, elementwise, norm, rope, softmax,
@@ -660,6 +660,47 @@ fn matmul_prefill(ctx: &mut Ctx, dtype: DType, m: usize, n: usize, k: usize, lab
             fmt_time(tp.median),
             gfs(flops, tp.median)
         );
+    }
+    let isa = Isa::detect();
+    if dtype == DType::BF16 && bf16dot::is_available(isa) {
+        let mut scratch = vec![0u16; bf16dot::scratch_len(m, k)];
+        let mut twin = vec![0.0; m * n];
+        bf16dot::scalar_matmul(&w, &x, m, None, &mut twin).expect("shapes");
+        let seq = || m2tok_kernels::Par::Seq;
+        bf16dot::matmul(seq(), isa, &w, &x, m, None, &mut y, &mut scratch).expect("shapes");
+        ctx.verify(
+            &format!("{label} {m}×{k}→{n} vdpbf16ps against its twin"),
+            max_rel_err(&y, &twin),
+            1e-5,
+        );
+        let err = max_rel_err(&y, &want);
+        ctx.verify(&format!("{label} {m}×{k}→{n} vdpbf16ps"), err, AMX_BOUND);
+        let t = ctx.t(|| {
+            bf16dot::matmul(seq(), isa, &w, black_box(&x), m, None, &mut y, &mut scratch)
+                .expect("shapes");
+            black_box(&y);
+        });
+        let mut pool = ThreadPool::new(2).expect("threads");
+        let t2 = ctx.t(|| {
+            bf16dot::matmul(
+                (&mut pool).into(),
+                isa,
+                &w,
+                &x,
+                m,
+                None,
+                &mut y,
+                &mut scratch,
+            )
+            .expect("shapes")
+        });
+        note.push_str(&format!(
+            "; vdpbf16ps: {} = {} GFLOP/s (2 threads {} = {}), err {err:.1e} (bf16 activations)",
+            fmt_time(t.median),
+            gfs(flops, t.median),
+            fmt_time(t2.median),
+            gfs(flops, t2.median),
+        ));
     }
     row(
         ctx,

@@ -83,9 +83,12 @@ fn every_weight_type_combination_runs() {
         let path = tiny_vla(&d, name, &types);
         let file = ModelFile::open(&path).unwrap();
         for (int8, many_rows) in [(false, None), (true, None), (true, Some(true))] {
+            // Every fast path this CPU has, so that each one's agreement is checked.
             let opts = PolicyOptions {
                 int8_activations: int8,
                 int8_many_rows: many_rows,
+                amx: true,
+                bf16_dot: true,
                 ..options(true)
             };
             let mut p = Policy::load(&file, opts).unwrap();
@@ -104,6 +107,11 @@ fn every_weight_type_combination_runs() {
                 p.uses_amx(),
                 require("amx", m2tok_kernels::matmul::amx::is_available()),
                 "{name}: AMX in use"
+            );
+            assert_eq!(
+                p.uses_bf16_dot(),
+                require("bf16", m2tok_kernels::matmul::bf16dot::is_available(isa)),
+                "{name}: AVX-512 BF16 in use"
             );
             let ids = action_ids(&mut p, 16);
             if name == "f32" {
@@ -151,10 +159,21 @@ fn every_weight_type_combination_runs() {
 #[test]
 fn steps_are_deterministic_and_the_prefix_cache_is_exact() {
     let d = temp_dir("policy-prefix");
-    let path = tiny_vla(&d, "f32", &[]);
-    let file = ModelFile::open(&path).unwrap();
-    let mut cached = Policy::load(&file, options(true)).unwrap();
-    let mut plain = Policy::load(&file, options(false)).unwrap();
+    for (name, types) in [("f32", vec![]), ("bf16", vec!["all=bf16", "m2tok=f32"])] {
+        prefix_cache_is_exact(&tiny_vla(&d, name, &types));
+    }
+}
+
+/// The prefix-cache check on one model file, with AVX-512 BF16 on where the CPU has it
+/// (its partial prefill must take the whole prefill's kernels).
+fn prefix_cache_is_exact(path: &std::path::Path) {
+    let file = ModelFile::open(path).unwrap();
+    let opts = |reuse| PolicyOptions {
+        bf16_dot: true,
+        ..options(reuse)
+    };
+    let mut cached = Policy::load(&file, opts(true)).unwrap();
+    let mut plain = Policy::load(&file, opts(false)).unwrap();
     let a = observation(2, 9);
     // Same instruction, new frame and joints: the cached policy reuses the text prefix.
     let mut b = observation(3, 9);

@@ -25,19 +25,22 @@ fn policy_steps_do_not_allocate() {
         // instruction set); the last case forces them for many-row products too.
         // The last case decodes speculatively (the previous answer as the draft, and a
         // caller's draft through `step_with_draft`): verify passes allocate nothing either.
-        for (amx, int8, many_rows, drafter) in [
-            (false, false, None, Drafter::Off),
-            (true, false, None, Drafter::Off),
-            (false, true, None, Drafter::Off),
-            (false, true, Some(true), Drafter::Off),
-            (false, true, None, Drafter::PreviousAnswer),
-            (false, true, None, Drafter::Jacobi),
+        // One case runs the BF16 products (the vision tower of "q8") on AVX-512 BF16.
+        for (amx, bf16_dot, int8, many_rows, drafter) in [
+            (false, false, false, None, Drafter::Off),
+            (true, false, false, None, Drafter::Off),
+            (false, true, true, None, Drafter::Off),
+            (false, false, true, None, Drafter::Off),
+            (false, false, true, Some(true), Drafter::Off),
+            (false, false, true, None, Drafter::PreviousAnswer),
+            (false, false, true, None, Drafter::Jacobi),
         ] {
             let opts = PolicyOptions {
                 frame_width: FRAME.0,
                 frame_height: FRAME.1,
                 threads: 2,
                 amx,
+                bf16_dot,
                 int8_activations: int8,
                 int8_many_rows: many_rows,
                 drafter,
@@ -49,6 +52,15 @@ fn policy_steps_do_not_allocate() {
                 assert_eq!(
                     p.uses_amx(),
                     m2tok_kernels::cpu::require("amx", m2tok_kernels::matmul::amx::is_available())
+                );
+            }
+            if bf16_dot {
+                assert_eq!(
+                    p.uses_bf16_dot(),
+                    m2tok_kernels::cpu::require(
+                        "bf16",
+                        m2tok_kernels::matmul::bf16dot::is_available(m2tok_kernels::Isa::detect())
+                    )
                 );
             }
             if int8 {

@@ -7,6 +7,7 @@
 //! BF16 path for prefill-sized products.
 
 pub mod amx;
+pub mod bf16dot;
 mod huge_buffer;
 pub mod int8;
 mod matrix;

@@ -30,7 +30,7 @@ const USAGE: &str = "usage:
       jacobi: the last answer refined by each verify pass, Jacobi iteration);
       fails if any answer differs, else prints the acceptance (drafted, accepted, LM
       passes per step) and the decode times
-options: --threads N (2)  --amx  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
+options: --threads N (2)  --amx  --bf16-dot (AVX-512 BF16 for many-row BF16 products)  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
   m2tok-policy --help";
 
 struct Args {
@@ -70,6 +70,7 @@ fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
             Arg::Long("repeat") => repeat = cli::positive(p, "--repeat")?,
             Arg::Long("text-len") => text_len = cli::value(p, "--text-len")?,
             Arg::Long("amx") => opts.amx = true,
+            Arg::Long("bf16-dot") => opts.bf16_dot = true,
             Arg::Long("int8") => opts.int8_activations = true,
             Arg::Long("no-int8") => opts.int8_activations = false,
             Arg::Long("no-int8-rows") => opts.int8_many_rows = Some(false),
@@ -263,10 +264,11 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
         }
     }
     println!(
-        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {} ({:.1} MB of weights packed as tiles); int8 activations {}; {n} steps after one warm-up",
+        "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {} ({:.1} MB of weights packed as tiles); AVX-512 BF16 {}; int8 activations {}; {n} steps after one warm-up",
         policy.threads(),
         if policy.uses_amx() { "on" } else { "off" },
         policy.packed_weight_bytes() as f64 / 1e6,
+        if policy.uses_bf16_dot() { "on" } else { "off" },
         if policy.uses_int8() { "on" } else { "off" }
     );
     println!("| stage | median ms | p99 ms |\n|---|---|---|");

@@ -40,6 +40,8 @@ pub struct Compute {
     pool: ThreadPool,
     /// AMX BF16 scratch when the AMX path is on.
     amx: Option<Vec<u16>>,
+    /// Rounded activations of the AVX-512 BF16 path when it is on.
+    bf16_dot: Option<Vec<u16>>,
     /// Activation buffers of the int8 path when it is on.
     int8: Option<Int8Scratch>,
     /// Every row of a product and every query of an attention on the decode paths
@@ -59,6 +61,7 @@ impl Compute {
             isa,
             pool,
             amx: None,
+            bf16_dot: None,
             int8: None,
             rows_exact: false,
             pass_rows: None,
@@ -102,6 +105,24 @@ impl Compute {
         let len = amx::scratch_len(needs.rows, needs.depth, t).max(t * needs.attention_amx);
         self.amx = Some(vec![0u16; len]);
         true
+    }
+
+    /// Switches the AVX-512 BF16 path on for products of BF16 weights with more than
+    /// [`paths::DECODE_ROWS`] rows (vision, projector, M²Tok), if `isa` carries
+    /// [`Cap::Bf16`]; returns whether it is on. Those products then round their inputs
+    /// to bfloat16, as AMX does (AMX, where on, still takes products of its size).
+    pub fn enable_bf16_dot(&mut self, needs: &ComputeNeeds) -> bool {
+        use m2tok_kernels::matmul::bf16dot;
+        if !bf16dot::is_available(self.isa) {
+            return false;
+        }
+        self.bf16_dot = Some(vec![0u16; bf16dot::scratch_len(needs.rows, needs.depth)]);
+        true
+    }
+
+    /// Whether many-row BF16 products run on AVX-512 BF16.
+    pub fn bf16_dot_on(&self) -> bool {
+        self.bf16_dot.is_some()
     }
 
     /// Switches the int8-activation path on for decode-sized products (at most

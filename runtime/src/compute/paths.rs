@@ -4,6 +4,7 @@
 //! |---|---|---|
 //! | product, `m` rows | `m ≥ AMX_MIN_ROWS`, AMX on, weights packed at load | [`ProductPath::AmxPacked`] |
 //! | | `m ≥ AMX_MIN_ROWS`, AMX on | [`ProductPath::AmxBf16`] (weights expanded per call) |
+//! | | `m` (or the pass's rows) `> DECODE_ROWS`, BF16 weights, AVX-512 BF16 on | [`ProductPath::Bf16Dot`] |
 //! | | `m ≤ int8::MAX_ROWS`, int8 on, Q8_0/Q4_0 weights | [`ProductPath::Int8`] |
 //! | | int8 on for many rows, `m` (or the pass's rows, [`super::Compute::set_pass_rows`]) below the kernel's [`int8_rows_min_rows`], Q8_0/Q4_0 weights | [`ProductPath::Int8Groups`] |
 //! | | int8 on for many rows (by default where `int8::gemm_pays`: every vector kernel but plain NEON's), Q8_0/Q4_0 weights | [`ProductPath::Int8Rows`] |
@@ -12,7 +13,8 @@
 //! | attention, `n_q` queries | `n_q ≥ GEMM_ATTENTION_MIN_QUERIES` | [`AttentionPath::Gemm`] (KV heads split over threads; its products through AMX when on) |
 //! | | otherwise, or rows exact | [`AttentionPath::PerQuery`] (KV heads split over threads) |
 //!
-//! "AMX on" and "int8 on" are load-time choices ([`super::Compute::enable_amx`],
+//! "AMX on", "AVX-512 BF16 on" and "int8 on" are load-time choices
+//! ([`super::Compute::enable_amx`], [`super::Compute::enable_bf16_dot`],
 //! [`super::Compute::enable_int8`]) that need the capability in the [`m2tok_kernels::Isa`]
 //! token, so `M2TOK_ISA` and `M2TOK_AMX` reach every path. A fast path whose scratch is
 //! too small for a call (a shape the load-time sizing did not foresee) falls through to
@@ -76,6 +78,9 @@ pub enum ProductPath {
     AmxPacked,
     /// AMX BF16 tiles, weights expanded to bfloat16 per call.
     AmxBf16,
+    /// AVX-512 BF16 `vdpbf16ps` on BF16 weights as stored, activations rounded to
+    /// bfloat16 per call (`m2tok_kernels::matmul::bf16dot`).
+    Bf16Dot,
     /// Activations quantized to int8 per 32-value block, integer dot products.
     Int8(ActLayout),
     /// Groups of [`DECODE_ROWS`] rows, each on [`ProductPath::Int8`]: fewer rows than
@@ -94,6 +99,8 @@ pub struct Available {
     pub amx_fits: bool,
     /// AMX is on and its scratch holds this product's packed activations.
     pub amx_packed_fits: bool,
+    /// AVX-512 BF16 is on and its scratch holds this product's rounded activations.
+    pub bf16_dot_fits: bool,
     /// int8 is on and its scratch holds rows of this depth.
     pub int8_fits: bool,
     /// int8 is on for many rows and its scratch holds this many rows of this depth.
@@ -113,6 +120,14 @@ pub fn product_path(m: usize, w: &Matrix<'_>, packed: bool, a: Available) -> Pro
     }
     if m >= AMX_MIN_ROWS && a.amx_fits {
         return ProductPath::AmxBf16;
+    }
+    // Every row of this kernel is computed alone, so a partial pass on it gives its
+    // rows the bits of the whole pass.
+    if a.pass_rows.unwrap_or(m) > DECODE_ROWS
+        && a.bf16_dot_fits
+        && matches!(w.data(), m2tok_kernels::WeightData::Bf16(_))
+    {
+        return ProductPath::Bf16Dot;
     }
     if m <= int8::MAX_ROWS
         && a.int8_fits
@@ -164,6 +179,7 @@ mod tests {
         let all = Available {
             amx_fits: true,
             amx_packed_fits: true,
+            bf16_dot_fits: false,
             int8_fits: true,
             int8_rows_fit: false,
             int8_rows_min: DECODE_ROWS + 1,
@@ -172,6 +188,7 @@ mod tests {
         let none = Available {
             amx_fits: false,
             amx_packed_fits: false,
+            bf16_dot_fits: false,
             int8_fits: false,
             int8_rows_fit: false,
             int8_rows_min: DECODE_ROWS + 1,
@@ -273,6 +290,46 @@ mod tests {
             int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q4_0)
                 < int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q8_0)
         );
+        // AVX-512 BF16: BF16 weights above the decode rows (or in a longer pass),
+        // after AMX, never for other weight types.
+        let wb = [0u16; 64];
+        let bf = Matrix::new(m2tok_kernels::WeightData::Bf16(&wb), 1, 64).unwrap();
+        let bf16_on = Available {
+            bf16_dot_fits: true,
+            ..rows_no_amx
+        };
+        assert_eq!(
+            product_path(DECODE_ROWS + 1, &bf, false, bf16_on),
+            ProductPath::Bf16Dot
+        );
+        assert_eq!(product_path(256, &bf, false, bf16_on), ProductPath::Bf16Dot);
+        assert_eq!(
+            product_path(DECODE_ROWS, &bf, false, bf16_on),
+            ProductPath::F32
+        );
+        let bf16_long_pass = Available {
+            pass_rows: Some(40),
+            ..bf16_on
+        };
+        assert_eq!(
+            product_path(2, &bf, false, bf16_long_pass),
+            ProductPath::Bf16Dot
+        );
+        assert_eq!(product_path(64, &q8, false, bf16_on), ProductPath::Int8Rows);
+        assert_eq!(product_path(64, &f32m, false, bf16_on), ProductPath::F32);
+        let bf16_and_amx = Available {
+            bf16_dot_fits: true,
+            ..all
+        };
+        assert_eq!(
+            product_path(32, &bf, false, bf16_and_amx),
+            ProductPath::AmxBf16
+        );
+        assert_eq!(
+            product_path(31, &bf, false, bf16_and_amx),
+            ProductPath::Bf16Dot
+        );
+        assert_eq!(product_path(64, &bf, false, rows_no_amx), ProductPath::F32);
         assert_eq!(product_path(1, &f32m, false, all), ProductPath::F32);
         assert_eq!(product_path(1, &q8, false, none), ProductPath::F32);
         assert_eq!(product_path(64, &q8, true, none), ProductPath::F32);

@@ -4,6 +4,7 @@ use super::Compute;
 use super::paths::{self, Available, ProductPath};
 use crate::error::Result;
 use m2tok_kernels::matmul::amx::{self, PackedWeights};
+use m2tok_kernels::matmul::bf16dot;
 use m2tok_kernels::matmul::int8::{self, QuantizedActs};
 use m2tok_kernels::{KernelError, Matrix, matmul};
 
@@ -46,6 +47,10 @@ impl Compute {
         let a = Available {
             amx_fits: amx_len > 0 && amx_len >= amx::scratch_len(m, k, self.threads()),
             amx_packed_fits: amx_len > 0 && amx_len >= amx::packed_scratch_len(m, k),
+            bf16_dot_fits: self
+                .bf16_dot
+                .as_ref()
+                .is_some_and(|s| s.len() >= bf16dot::scratch_len(m, k)),
             int8_fits: self.int8.as_ref().is_some_and(|s| k <= s.depth),
             int8_rows_fit: self
                 .int8
@@ -102,6 +107,10 @@ impl Compute {
         }
         let isa = self.isa;
         let par = m2tok_kernels::Par::Pool(&mut self.pool);
+        if let (ProductPath::Bf16Dot, Some(scratch)) = (path, self.bf16_dot.as_mut()) {
+            bf16dot::matmul(par, isa, w, x, m, b, y, scratch)?;
+            return Ok(());
+        }
         match (path, packed, self.amx.as_mut(), self.int8.as_mut()) {
             (ProductPath::AmxPacked, Some(p), Some(scratch), _) => {
                 amx::matmul(par, isa, amx::AmxWeights::Packed(p), x, m, b, y, scratch)?

@@ -73,6 +73,9 @@ pub struct DaemonConfig {
     /// With AMX, lay the product weights out as AMX tiles at load (~2 bytes per weight
     /// more memory, faster vision and prefill; see `PolicyOptions::pack_amx_weights`).
     pub amx_pack: bool,
+    /// AVX-512 BF16 (`vdpbf16ps`) for many-row products of BF16 weights where the CPU
+    /// has it (see `PolicyOptions::bf16_dot`); on by default, as AMX is.
+    pub bf16_dot: bool,
     /// int8 activations for decode products with Q8_0/Q4_0 weights (every vector
     /// instruction set; on by default, not exact, see `PolicyOptions::int8_activations`).
     pub int8: bool,
@@ -121,6 +124,7 @@ pub const KEYS: &[&str] = &[
     "threads",
     "amx",
     "amx_pack",
+    "bf16_dot",
     "int8",
     "drafter",
     "max_draft",
@@ -165,6 +169,7 @@ struct Raw {
     threads: Option<usize>,
     amx: Option<bool>,
     amx_pack: Option<bool>,
+    bf16_dot: Option<bool>,
     int8: Option<bool>,
     drafter: Option<String>,
     max_draft: Option<usize>,
@@ -362,6 +367,7 @@ impl DaemonConfig {
             threads: ranged("threads", r.threads, 2, 1, 64)?,
             amx: r.amx.unwrap_or(true),
             amx_pack: r.amx_pack.unwrap_or(true),
+            bf16_dot: r.bf16_dot.unwrap_or(true),
             int8: r.int8.unwrap_or(true),
             drafter,
             max_draft: ranged("max_draft", r.max_draft, 16, 2, 64)?,

@@ -131,6 +131,11 @@ impl<'f> InferenceLoop<'f> {
         self.policy.uses_amx()
     }
 
+    /// Whether many-row BF16 products run on AVX-512 BF16.
+    pub fn uses_bf16_dot(&self) -> bool {
+        self.policy.uses_bf16_dot()
+    }
+
     /// Waits up to `timeout` for a client's `observation_ready` event (returns at once if
     /// one came since the last wait); a cycle after it finds the observation.
     pub fn wait_for_observation(&self, timeout: std::time::Duration) {

@@ -234,6 +234,7 @@ pub fn load_policy<'f>(
         threads: cfg.threads,
         amx: cfg.amx,
         pack_amx_weights: cfg.amx_pack,
+        bf16_dot: cfg.bf16_dot,
         int8_activations: cfg.int8,
         drafter: cfg.drafter,
         max_draft: cfg.max_draft,
@@ -377,7 +378,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         let names = m2tok_client::service_names(&cfg.prefix);
         log::info!(
             target: "m2tokd",
-            "ready in {:.1} ms ({} {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}{}, int8 activations {}",
+            "ready in {:.1} ms ({} {:.1} ms, policy {:.1} ms, ipc {:.1} ms); serving {} → {}, health on {}; {} Hz control{}{}, AMX {}{}, AVX-512 BF16 {}, int8 activations {}",
             t0.elapsed().as_secs_f64() * 1e3,
             if cfg.model_copy {
                 "sealed model copy"
@@ -403,6 +404,7 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
                 0 => String::new(),
                 b => format!(" ({:.1} MB of weights packed as tiles)", b as f64 / 1e6),
             },
+            if inference.uses_bf16_dot() { "on" } else { "off" },
             if inference.uses_int8() { "on" } else { "off" }
         );
 

@@ -189,6 +189,9 @@ impl<'a> Policy<'a> {
             attention_amx: vision.attn_amx_len().max(lm.attn_amx_len(n, positions)),
         };
         let amx_on = opts.amx && compute.enable_amx(&needs);
+        if opts.bf16_dot {
+            compute.enable_bf16_dot(&needs);
+        }
         if opts.int8_activations {
             compute.enable_int8(&needs, opts.int8_many_rows);
         }
@@ -303,6 +306,11 @@ impl<'a> Policy<'a> {
     /// Whether prefill-sized products go through AMX.
     pub fn uses_amx(&self) -> bool {
         self.compute.amx_on()
+    }
+
+    /// Whether many-row BF16 products run on AVX-512 BF16 ([`PolicyOptions::bf16_dot`]).
+    pub fn uses_bf16_dot(&self) -> bool {
+        self.compute.bf16_dot_on()
     }
 
     /// Bytes of weights laid out as AMX tiles at load ([`PolicyOptions::pack_amx_weights`]).

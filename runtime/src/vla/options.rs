@@ -19,6 +19,11 @@ pub struct PolicyOptions {
     /// Faster, but rounds those products' inputs to bfloat16: results differ slightly
     /// from the F32 path.
     pub amx: bool,
+    /// Route products of BF16 weights with more than 4 rows (vision, projector, M²Tok's
+    /// BF16 layers) through AVX-512 BF16 `vdpbf16ps` when the CPU has it without AMX
+    /// taking them (AMD Zen 4 and later): about twice the f32 FMA path's speed, and like
+    /// AMX it rounds those products' inputs to bfloat16.
+    pub bf16_dot: bool,
     /// Quantize the activations of decode-sized products (≤ 4 rows) with Q8_0/Q4_0 weights
     /// to int8 per 32-value block and use integer dot products (VNNI, AVX2 `vpmaddubsw`,
     /// NEON `sdot`: `m2tok_kernels::matmul::int8::Int8Kernel`; ignored only on the scalar
@@ -87,6 +92,7 @@ impl Default for PolicyOptions {
             frame_height: 480,
             threads: 2,
             amx: false,
+            bf16_dot: false,
             int8_activations: true,
             int8_many_rows: None,
             pack_amx_weights: true,
