@@ -1341,10 +1341,20 @@ fn run(o: Options) {
         };
         // The crossover is a property of one profile's kernel, so it follows `M2TOK_ISA`
         // (the rows above compare every instruction set side by side instead).
-        let (text, failures) =
-            crate::int8_crossover::crossover_table(Isa::detect(), 4864, 896, &run);
-        crossover = text;
-        ctx.failures.extend(failures);
+        // Where the CPU has VNNI, the AVX-512 BW kernel (Skylake-class CPUs) is measured
+        // too, on the same core: the token may claim less than the CPU has.
+        let isa = Isa::detect();
+        let mut profiles = vec![isa];
+        if isa.has(m2tok_kernels::Cap::Vnni512) {
+            profiles.push(isa.without(m2tok_kernels::Cap::Vnni512));
+        }
+        let mut texts = Vec::new();
+        for p in profiles {
+            let (text, failures) = crate::int8_crossover::crossover_table(p, 4864, 896, &run);
+            texts.push(text);
+            ctx.failures.extend(failures);
+        }
+        crossover = texts.join("\n\n");
     }
     let amx_line = if amx::is_available() {
         "available (probe passed in a child process)"

@@ -40,22 +40,26 @@ pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
 /// many-row kernel repacks each weight panel on every call, which few rows do not
 /// amortise. Measured with `kernels --only crossover` (Qwen up 896→4864, one thread,
 /// benches/results/int8_crossover.md; the many-row time against the groups' at the row
-/// count chosen and the one below), after the packing was inlined into the kernels, on a
-/// Xeon at 2.0 GHz without VNNI:
-/// - AVX-512 BW (fastest of four runs): Q8_0 from 48 rows (10.6 against 11.2 ms; 8.4
-///   against 7.8 at 32), Q4_0 from 24 (5.1 against 6.2; 4.5 against 4.0 at 16);
-/// - AVX2 (`M2TOK_ISA=avx2`, fastest of two): Q8_0 kept at 64 (18.3 against 19.8; 14.5
-///   against 14.7 at 48, and 64 on an AMD EPYC before the packing change), Q4_0 from 32
-///   (8.2 against 11.6; 8.1 against 8.4 at 24; 96 on the EPYC before the packing change).
+/// count chosen and the one below):
+/// - AVX-512 VNNI and AVX-512 BW, with the gather packing (`int8/avx512.rs`), on an AMD
+///   EPYC (Zen 4) core, two runs (BW: the same core with VNNI left out of the token):
+///   VNNI Q8_0 from 12 rows (0.84 / 0.75 of the groups' time; 1.10 / 0.94 at 8), VNNI
+///   Q4_0 from 5 (0.87 / 0.90); BW Q8_0 from 48 (0.91 / 0.84; 1.03 / 0.92 at 32, and
+///   48 on a Xeon before the gather packing), BW Q4_0 from 5 (0.89 / 0.88; 24 on the
+///   Xeon with the scalar packing);
+/// - AVX2 (`M2TOK_ISA=avx2`, fastest of two, Xeon at 2.0 GHz): Q8_0 kept at 64 (18.3
+///   against 19.8; 14.5 against 14.7 at 48, and 64 on an AMD EPYC before the packing
+///   change), Q4_0 from 32 (8.2 against 11.6; 8.1 against 8.4 at 24; 96 on the EPYC
+///   before the packing change).
 ///
-/// The other kernels are not measured on a CPU that has them and keep the many-row
-/// kernel from 5 rows.
+/// The other kernels (AVX-VNNI, NEON dot product) are not measured on a CPU that has
+/// them and keep the many-row kernel from 5 rows.
 pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
     match (kernel, layout) {
         (Int8Kernel::Avx2, ActLayout::Q8_0) => AVX2_Q8_0_ROWS_MIN,
         (Int8Kernel::Avx2, ActLayout::Q4_0) => AVX2_Q4_0_ROWS_MIN,
         (Int8Kernel::Avx512Bw, ActLayout::Q8_0) => AVX512BW_Q8_0_ROWS_MIN,
-        (Int8Kernel::Avx512Bw, ActLayout::Q4_0) => AVX512BW_Q4_0_ROWS_MIN,
+        (Int8Kernel::Avx512Vnni, ActLayout::Q8_0) => AVX512VNNI_Q8_0_ROWS_MIN,
         _ => DECODE_ROWS + 1,
     }
 }
@@ -63,12 +67,12 @@ pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
 const AVX2_Q8_0_ROWS_MIN: usize = 64;
 const AVX2_Q4_0_ROWS_MIN: usize = 32;
 const AVX512BW_Q8_0_ROWS_MIN: usize = 48;
-const AVX512BW_Q4_0_ROWS_MIN: usize = 24;
+const AVX512VNNI_Q8_0_ROWS_MIN: usize = 12;
 const _: () = assert!(
     AVX2_Q8_0_ROWS_MIN > DECODE_ROWS
         && AVX2_Q4_0_ROWS_MIN > DECODE_ROWS
         && AVX512BW_Q8_0_ROWS_MIN > DECODE_ROWS
-        && AVX512BW_Q4_0_ROWS_MIN > DECODE_ROWS
+        && AVX512VNNI_Q8_0_ROWS_MIN > DECODE_ROWS
 );
 
 /// The kernel a matrix product runs on.
@@ -288,6 +292,24 @@ mod tests {
         );
         assert!(
             int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q4_0)
+                < int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q8_0)
+        );
+        // VNNI, measured on Zen 4: Q8_0 from 12 rows (before: from 5, at 5× the groups'
+        // time with the scalar packing), Q4_0 from 5.
+        let vnni_rows = Available {
+            int8_rows_min: int8_rows_min_rows(Int8Kernel::Avx512Vnni, ActLayout::Q8_0),
+            ..rows_no_amx
+        };
+        assert_eq!(
+            product_path(AVX512VNNI_Q8_0_ROWS_MIN - 1, &q8, false, vnni_rows),
+            ProductPath::Int8Groups(ActLayout::Q8_0)
+        );
+        assert_eq!(
+            product_path(AVX512VNNI_Q8_0_ROWS_MIN, &q8, false, vnni_rows),
+            ProductPath::Int8Rows
+        );
+        assert!(
+            int8_rows_min_rows(Int8Kernel::Avx512Vnni, ActLayout::Q8_0)
                 < int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q8_0)
         );
         // AVX-512 BF16: BF16 weights above the decode rows (or in a longer pass),

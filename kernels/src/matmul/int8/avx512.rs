@@ -306,6 +306,109 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     ) {
         unsafe { for_rows!(rows, tile_r::<_, VNNI, Q4>(panel, nblk, x, kx, d, nd, out)) }
     }
+    #[inline(always)]
+    unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
+        unsafe { pack_gather::<VNNI>(w, j0, b0, nblk, panel) }
+    }
+}
+
+/// [`gemm::pack`] for 32-column panels with gathers: per block and 16 columns, one
+/// gather per quad (Q8_0) or per 4 nibble bytes (Q4_0, both quads from it), the column
+/// sums by `vpdpbusd` (or `vpmaddubsw` + `vpmaddwd`) against ones, the scales by one
+/// gather and `vcvtph2ps`. The same bytes as the generic packing (a test compares them):
+/// the scalar packing was 58 % of the many-row kernel's time over the crossover rows.
+///
+/// # Safety
+/// As [`gemm::GemmTile::pack`], with `VNNI` only where the CPU has AVX-512 VNNI.
+#[inline(always)]
+unsafe fn pack_gather<const VNNI: bool>(
+    w: &Matrix<'_>,
+    j0: usize,
+    b0: usize,
+    nblk: usize,
+    panel: &mut gemm::Panel,
+) {
+    const NC: usize = 32;
+    let nb = w.cols() / QK;
+    let live = w.rows().saturating_sub(j0).min(NC);
+    let (base, block_bytes, q4) = match w.data() {
+        WeightData::Q8_0(d) => (
+            d.as_ptr() as *const u8,
+            std::mem::size_of::<BlockQ8_0>(),
+            false,
+        ),
+        WeightData::Q4_0(d) => (
+            d.as_ptr() as *const u8,
+            std::mem::size_of::<BlockQ4_0>(),
+            true,
+        ),
+        _ => return,
+    };
+    unsafe {
+        let ones8 = _mm512_set1_epi8(1);
+        let ones16 = _mm512_set1_epi16(1);
+        let low = _mm512_set1_epi8(0x0f);
+        let eight = _mm512_set1_epi8(8);
+        let col_bytes = (nb * block_bytes) as i32;
+        let lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        for half in 0..NC / 16 {
+            let c0 = half * 16;
+            let n_live = live.saturating_sub(c0).min(16);
+            let mask: __mmask16 = ((1u32 << n_live) - 1) as __mmask16;
+            let offs = _mm512_mullo_epi32(lane, _mm512_set1_epi32(col_bytes));
+            // Column j0 + c0's first block; masked lanes are never read.
+            let first = base.wrapping_add(((j0 + c0) * nb + b0) * block_bytes);
+            for b in 0..nblk {
+                let blk = first.wrapping_add(b * block_bytes) as *const i32;
+                let gather = |byte: i32| -> __m512i {
+                    _mm512_mask_i32gather_epi32::<1>(
+                        _mm512_setzero_si512(),
+                        mask,
+                        _mm512_add_epi32(offs, _mm512_set1_epi32(byte)),
+                        blk,
+                    )
+                };
+                let mut quads = [_mm512_setzero_si512(); QK / 4];
+                if q4 {
+                    for pair in 0..4 {
+                        let v = gather(2 + 4 * pair as i32);
+                        let lo = _mm512_sub_epi8(_mm512_and_si512(v, low), eight);
+                        let hi = _mm512_sub_epi8(
+                            _mm512_and_si512(_mm512_srli_epi16::<4>(v), low),
+                            eight,
+                        );
+                        // Masked-out columns stay zero, not −8.
+                        quads[pair] = _mm512_maskz_mov_epi32(mask, lo);
+                        quads[pair + 4] = _mm512_maskz_mov_epi32(mask, hi);
+                    }
+                } else {
+                    for (q, v) in quads.iter_mut().enumerate() {
+                        *v = gather(2 + 4 * q as i32);
+                    }
+                }
+                let mut sum = _mm512_setzero_si512();
+                let out = panel.qs.as_mut_ptr().add(b * (QK / 4) * NC * 4 + c0 * 4);
+                for (q, &v) in quads.iter().enumerate() {
+                    _mm512_storeu_si512(out.add(q * NC * 4) as *mut __m512i, v);
+                    sum = if VNNI {
+                        _mm512_dpbusd_epi32(sum, ones8, v)
+                    } else {
+                        _mm512_add_epi32(
+                            sum,
+                            _mm512_madd_epi16(_mm512_maddubs_epi16(ones8, v), ones16),
+                        )
+                    };
+                }
+                let d16 = _mm512_cvtepi32_epi16(gather(0));
+                let dw = _mm512_maskz_mov_ps(mask, _mm512_cvtph_ps(d16));
+                _mm512_storeu_ps(panel.dw.as_mut_ptr().add(b * NC + c0), dw);
+                _mm512_storeu_si512(
+                    panel.sw.as_mut_ptr().add(b * NC + c0) as *mut __m512i,
+                    _mm512_slli_epi32::<7>(sum),
+                );
+            }
+        }
+    }
 }
 
 #[inline(always)]
@@ -412,6 +515,85 @@ pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
             _mm_storeu_si128(qs.as_mut_ptr().add(b * QK) as *mut __m128i, lo);
             _mm_storeu_si128(qs.as_mut_ptr().add(b * QK + 16) as *mut __m128i, hi);
             *db = s;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dtype::{quantize_row_q4_0, quantize_row_q8_0};
+    use gemm::GemmTile;
+
+    fn empty_panel() -> Box<gemm::Panel> {
+        Box::new(gemm::Panel {
+            qs: [0x55; gemm::KC_BLOCKS * (QK / 4) * gemm::MAX_NC * 4],
+            dw: [f32::NAN; gemm::KC_BLOCKS * gemm::MAX_NC],
+            sw: [12345; gemm::KC_BLOCKS * gemm::MAX_NC],
+        })
+    }
+
+    /// The gather packing writes the generic packing's bytes, scales and sums, for both
+    /// weight types, whole and ragged panels (columns past the matrix) and short depths.
+    #[test]
+    fn gather_packing_equals_the_generic_packing() {
+        let isa = Isa::detect();
+        if !crate::cpu::require("avx512", isa.kind() == IsaKind::Avx512) {
+            return;
+        }
+        let vnni = isa.has(Cap::Vnni512);
+        let (n, k) = (45, 11 * QK);
+        let mut st = 7u32;
+        let vals: Vec<f32> = (0..n * k)
+            .map(|_| {
+                st = st.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (st >> 8) as f32 / (1u32 << 24) as f32 * 6.0 - 3.0
+            })
+            .collect();
+        let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];
+        let mut q4 = vec![
+            BlockQ4_0 {
+                d: 0,
+                qs: [0; QK / 2]
+            };
+            n * k / QK
+        ];
+        for (r, row) in vals.chunks_exact(k).enumerate() {
+            quantize_row_q8_0(row, &mut q8[r * k / QK..(r + 1) * k / QK]);
+            quantize_row_q4_0(row, &mut q4[r * k / QK..(r + 1) * k / QK]);
+        }
+        let mats = [
+            Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap(),
+            Matrix::new(WeightData::Q4_0(&q4), n, k).unwrap(),
+        ];
+        for w in &mats {
+            for (j0, b0, nblk) in [(0, 0, 8), (32, 0, 8), (0, 8, 3), (32, 8, 3), (40, 5, 1)] {
+                let mut want = empty_panel();
+                gemm::pack(w, j0, 32, b0, nblk, &mut want);
+                let bits = |p: &gemm::Panel| {
+                    p.dw[..nblk * 32]
+                        .iter()
+                        .map(|v| v.to_bits())
+                        .collect::<Vec<_>>()
+                };
+                // The BW form everywhere, the VNNI form where the CPU has it.
+                for form_vnni in [false, true].into_iter().filter(|&f| !f || vnni) {
+                    let mut got = empty_panel();
+                    // SAFETY: AVX-512 checked above, VNNI only where present.
+                    unsafe {
+                        if form_vnni {
+                            Tile::<true, false>::pack(w, j0, b0, nblk, &mut got);
+                        } else {
+                            Tile::<false, false>::pack(w, j0, b0, nblk, &mut got);
+                        }
+                    }
+                    let used = nblk * (QK / 4) * 32 * 4;
+                    let what = format!("{:?} j0 {j0} b0 {b0} vnni {form_vnni}", w.dtype());
+                    assert_eq!(want.qs[..used], got.qs[..used], "{what}: bytes");
+                    assert_eq!(want.sw[..nblk * 32], got.sw[..nblk * 32], "{what}: sums");
+                    assert_eq!(bits(&want), bits(&got), "{what}: scales");
+                }
+            }
         }
     }
 }

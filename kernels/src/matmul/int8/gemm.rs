@@ -71,6 +71,16 @@ pub(super) trait GemmTile {
         rows: usize,
         out: &mut [f32; MAX_MR * MAX_NC],
     );
+    /// Lays out the panel of columns `j0 .. j0 + NC` and blocks `b0 .. b0 + nblk` of `w`
+    /// ([`pack`], which a kernel may replace by a vector form of the same bytes).
+    ///
+    /// # Safety
+    /// The CPU has the kernel's features; `w` is Q8_0 or Q4_0 with more than `b0 + nblk
+    /// - 1` blocks per row and `nblk <= KC_BLOCKS`.
+    #[inline(always)]
+    unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut Panel) {
+        pack(w, j0, Self::NC, b0, nblk, panel)
+    }
 }
 
 /// Which kernel runs [`gemm`] under `isa`: the decode kernel's family, except plain
@@ -205,7 +215,14 @@ impl PanelBlock for BlockQ4_0 {
 /// vectorise with that kernel's instructions (profiled on AVX-512: the per-block match
 /// and scalar byte loops took 85 % of a 5-row product).
 #[inline(always)]
-fn pack(w: &Matrix<'_>, j0: usize, nc: usize, b0: usize, nblk: usize, panel: &mut Panel) {
+pub(super) fn pack(
+    w: &Matrix<'_>,
+    j0: usize,
+    nc: usize,
+    b0: usize,
+    nblk: usize,
+    panel: &mut Panel,
+) {
     match w.data() {
         WeightData::Q8_0(d) => pack_blocks(d, w, j0, nc, b0, nblk, panel),
         WeightData::Q4_0(d) => pack_blocks(d, w, j0, nc, b0, nblk, panel),
@@ -350,7 +367,8 @@ pub(super) unsafe fn drive<T: GemmTile>(job: &GemmJob<'_>) {
         let mut b0 = 0;
         while b0 < nb {
             let nblk = (nb - b0).min(KC_BLOCKS);
-            pack(w, j0, T::NC, b0, nblk, &mut panel);
+            // SAFETY: the caller's promise (the kernel's features, checked shapes).
+            unsafe { T::pack(w, j0, b0, nblk, &mut panel) };
             let mut i0 = 0;
             while i0 < m {
                 let rows = (m - i0).min(T::MR);
@@ -368,16 +386,23 @@ pub(super) unsafe fn drive<T: GemmTile>(job: &GemmJob<'_>) {
                     )
                 };
                 for r in 0..rows {
-                    for c in 0..nv {
-                        let j = j0 + c;
-                        // SAFETY: (i0 + r, j) is inside y and in this thread's columns.
-                        let o = unsafe { &mut *y.add((i0 + r) * n + j) };
-                        let v = tile[r * T::NC + c];
-                        *o = if b0 == 0 {
-                            v + bias.map_or(0.0, |b| b[j])
-                        } else {
-                            *o + v
-                        };
+                    // SAFETY: row i0 + r, columns j0 .. j0 + nv are inside y and in this
+                    // thread's columns. As slices, the adds below vectorise.
+                    let out =
+                        unsafe { std::slice::from_raw_parts_mut(y.add((i0 + r) * n + j0), nv) };
+                    let part = &tile[r * T::NC..r * T::NC + nv];
+                    match (b0 == 0, bias) {
+                        (true, Some(b)) => {
+                            for ((o, &v), &bj) in out.iter_mut().zip(part).zip(&b[j0..j0 + nv]) {
+                                *o = v + bj;
+                            }
+                        }
+                        (true, None) => out.copy_from_slice(part),
+                        (false, _) => {
+                            for (o, &v) in out.iter_mut().zip(part) {
+                                *o += v;
+                            }
+                        }
                     }
                 }
                 i0 += rows;
