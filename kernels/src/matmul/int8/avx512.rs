@@ -290,6 +290,10 @@ unsafe fn rows_m<const M: usize, D: PairDot>(w: &[D::Block], job: &RowsJob<'_>) 
 ///   `2 · 255 · 8 · 8 ≤ 32 767`, is asserted in `gemm.rs`).
 struct Tile<const VNNI: bool, const Q4: bool>;
 
+/// A stack buffer aligned for 512-bit stores.
+#[repr(C, align(64))]
+struct Aligned64<T>(T);
+
 impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     const NC: usize = 32;
     const MR: usize = 4;
@@ -408,6 +412,23 @@ unsafe fn pack_gather<const VNNI: bool>(
                 );
             }
         }
+        // The next panel's bytes (the same columns deeper, or the next columns from the
+        // start): 32 rows of the matrix read a few hundred bytes each, a pattern the
+        // hardware prefetcher does not follow, so each gather would wait on DRAM. They
+        // arrive while the row tiles run on this panel.
+        let (nj0, nb0) = if b0 + nblk < nb {
+            (j0, b0 + nblk)
+        } else {
+            (j0 + NC, 0)
+        };
+        let nblk_next = (nb - nb0).min(gemm::KC_BLOCKS);
+        let bytes = nblk_next * block_bytes;
+        for c in 0..NC.min(w.rows().saturating_sub(nj0)) {
+            let start = base.wrapping_add(((nj0 + c) * nb + nb0) * block_bytes);
+            for off in (0..bytes + 63).step_by(64) {
+                _mm_prefetch::<_MM_HINT_T0>(start.wrapping_add(off.min(bytes - 1)) as *const i8);
+            }
+        }
     }
 }
 
@@ -428,6 +449,29 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
         let ones = _mm512_set1_epi16(1);
         let zero = _mm512_setzero_si512();
         let mut facc = [[_mm512_setzero_ps(); 2]; R];
+        // The forms that take unsigned activations get them flipped once per tile, 64
+        // bytes at a time, so the quad loop broadcasts straight from memory (a load-port
+        // broadcast, no shuffle) with no flip per quad and row.
+        let mut xf = Aligned64([[0i8; gemm::KC_BLOCKS * QK]; R]);
+        if VNNI || Q4 {
+            for (r, row) in xf.0.iter_mut().enumerate() {
+                for c in (0..nblk * QK).step_by(64) {
+                    let v = if c + 64 <= nblk * QK {
+                        _mm512_loadu_si512(x.add(r * kx + c) as *const __m512i)
+                    } else {
+                        _mm512_inserti64x4(
+                            _mm512_setzero_si512(),
+                            _mm256_loadu_si256(x.add(r * kx + c) as *const __m256i),
+                            0,
+                        )
+                    };
+                    _mm512_store_si512(
+                        row.as_mut_ptr().add(c) as *mut __m512i,
+                        _mm512_xor_si512(v, flip),
+                    );
+                }
+            }
+        }
         for b in 0..nblk {
             let mut iacc = [[zero; 2]; R];
             let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
@@ -437,13 +481,22 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
                 let (a0, a1) = (_mm512_abs_epi8(w0), _mm512_abs_epi8(w1));
                 let (n0, n1) = (_mm512_movepi8_mask(w0), _mm512_movepi8_mask(w1));
                 for (r, acc) in iacc.iter_mut().enumerate() {
+                    if VNNI || Q4 {
+                        let xu = _mm512_broadcastd_epi32(_mm_loadu_si32(
+                            xf.0[r].as_ptr().add(b * QK + 4 * q) as *const u8,
+                        ));
+                        if VNNI {
+                            acc[0] = _mm512_dpbusd_epi32(acc[0], xu, w0);
+                            acc[1] = _mm512_dpbusd_epi32(acc[1], xu, w1);
+                        } else {
+                            acc[0] = _mm512_add_epi16(acc[0], _mm512_maddubs_epi16(xu, w0));
+                            acc[1] = _mm512_add_epi16(acc[1], _mm512_maddubs_epi16(xu, w1));
+                        }
+                        continue;
+                    }
                     let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
                     let xv = _mm512_set1_epi32(quad);
-                    if VNNI {
-                        let xu = _mm512_xor_si512(xv, flip);
-                        acc[0] = _mm512_dpbusd_epi32(acc[0], xu, w0);
-                        acc[1] = _mm512_dpbusd_epi32(acc[1], xu, w1);
-                    } else if Q4 {
+                    if Q4 {
                         let xu = _mm512_xor_si512(xv, flip);
                         acc[0] = _mm512_add_epi16(acc[0], _mm512_maddubs_epi16(xu, w0));
                         acc[1] = _mm512_add_epi16(acc[1], _mm512_maddubs_epi16(xu, w1));
