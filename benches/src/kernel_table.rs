@@ -1361,9 +1361,16 @@ fn run(o: Options) {
     } else {
         "not usable here"
     };
+    let (vnni_peak, bf16_peak) = crate::peak_dot_ops(Isa::detect());
+    let dot_line = |name: &str, unit: &str, v: Option<f64>| match v {
+        Some(v) => format!(", {name} peak {:.0} {unit}", v / 1e9),
+        None => String::new(),
+    };
+    let dots =
+        dot_line("vpdpbusd", "GOP/s", vnni_peak) + &dot_line("vdpbf16ps", "GFLOP/s", bf16_peak);
     let mut report = String::new();
     report += &format!(
-        "Machine ceilings (same run): read bandwidth {:.1} GB/s (1 thread {:.1}, 2 threads {:.1}), copy bandwidth {:.1} GB/s, FMA peak ({}) {:.1} GFLOP/s, \
+        "Machine ceilings (same run): read bandwidth {:.1} GB/s (1 thread {:.1}, 2 threads {:.1}), copy bandwidth {:.1} GB/s, FMA peak ({}) {:.1} GFLOP/s{dots}, \
          F32 product {gm}×{gk}→{gn} {:.1} GFLOP/s ({:.0}% of peak); AMX-BF16 {amx_line}. Kernel columns: one thread.\n\n",
         read_bw / 1e9,
         read_bw1 / 1e9,

@@ -144,6 +144,27 @@ pub fn peak_flops(isa: m2tok_kernels::Isa) -> f64 {
     (iters * probe::FMA_CHAINS * probe::lanes(isa) * 2) as f64 / t.median
 }
 
+/// Peak int8 operations per second of one core's `vpdpbusd` (register-only chains), and
+/// peak FLOP/s of its `vdpbf16ps`; `None` for what `isa` does not have.
+pub fn peak_dot_ops(isa: m2tok_kernels::Isa) -> (Option<f64>, Option<f64>) {
+    use m2tok_kernels::probe;
+    let iters = 1 << 18;
+    let per = (iters * probe::FMA_CHAINS) as f64;
+    let vnni = probe::vnni_peak(isa, 1).map(|_| {
+        let t = time(7, Duration::from_millis(100), || {
+            black_box(probe::vnni_peak(isa, black_box(iters)));
+        });
+        per * probe::DOT_OPS_PER_INSTR[0] as f64 / t.median
+    });
+    let bf16 = probe::bf16_peak(isa, 1).map(|_| {
+        let t = time(7, Duration::from_millis(100), || {
+            black_box(probe::bf16_peak(isa, black_box(iters)));
+        });
+        per * probe::DOT_OPS_PER_INSTR[1] as f64 / t.median
+    });
+    (vnni, bf16)
+}
+
 /// FLOP/s of the AMX BF16 product on weights packed at load, on `threads` threads, with
 /// operands in cache (a SigLIP-sized 256×1152→1152 product repeated): the rate the
 /// tile loads allow, a ceiling for prefill-sized products. `None` without AMX.

@@ -184,19 +184,20 @@ impl Isa {
     }
 
     /// The best supported instruction set, or the one named by the environment variable
-    /// `M2TOK_ISA` (`scalar`, `avx2`, `avx512`, `neon`) when that one is supported.
+    /// `M2TOK_ISA` (`scalar`, `avx2`, `avx512`, `neon`) when that one is supported,
+    /// without the capabilities `M2TOK_CAPS_OFF` names (comma-separated [`Cap::name`]s,
+    /// e.g. `vnni,bf16`: an AVX-512 CPU without them, measured on one that has them).
     /// Detected once per process.
     pub fn detect() -> Isa {
         static DETECTED: OnceLock<Isa> = OnceLock::new();
         *DETECTED.get_or_init(|| {
-            if let Some(kind) = std::env::var("M2TOK_ISA")
+            let isa = std::env::var("M2TOK_ISA")
                 .ok()
                 .and_then(|s| IsaKind::from_name(&s))
-                && let Some(isa) = Isa::new(kind)
-            {
-                return isa;
-            }
-            Isa::best()
+                .and_then(Isa::new)
+                .unwrap_or_else(Isa::best);
+            let off = std::env::var("M2TOK_CAPS_OFF").unwrap_or_default();
+            caps_off(isa, &off)
         })
     }
 
@@ -249,6 +250,23 @@ impl Isa {
     }
 }
 
+/// `isa` without the capabilities named in `list` (comma-separated [`Cap::name`]s); a
+/// name that is no capability is reported on stderr and ignored, so that a typo does not
+/// stop a daemon (the tests' `M2TOK_EXPECT` catches a capability left on).
+fn caps_off(isa: Isa, list: &str) -> Isa {
+    let mut out = isa;
+    for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+        match Cap::ALL.into_iter().find(|c| c.name() == name) {
+            Some(cap) => out = out.without(cap),
+            None => eprintln!(
+                "M2TOK_CAPS_OFF: {name:?} is not a capability (known: {:?}); ignored",
+                Cap::ALL.map(Cap::name)
+            ),
+        }
+    }
+    out
+}
+
 /// Capabilities a run can require with `M2TOK_EXPECT` (comma-separated): the machine
 /// kind CI runs on has them, so a detection or permission regression fails the tests
 /// instead of skipping the fast path quietly.
@@ -280,7 +298,7 @@ pub fn require(cap: &str, available: bool) -> bool {
     }
     assert!(
         !expected(cap),
-        "{cap} is expected (M2TOK_EXPECT) but not usable in this run: detection, an override (M2TOK_ISA, M2TOK_AMX) or a permission turned it off"
+        "{cap} is expected (M2TOK_EXPECT) but not usable in this run: detection, an override (M2TOK_ISA, M2TOK_AMX, M2TOK_CAPS_OFF) or a permission turned it off"
     );
     eprintln!("{cap} not usable here; its path is not exercised");
     false
@@ -337,6 +355,17 @@ mod tests {
                 assert_ne!(isa.kind(), IsaKind::Scalar, "{cap:?} on the scalar path");
             }
         }
+        // M2TOK_CAPS_OFF's parsing: named capabilities go, others stay, junk is ignored.
+        let best = Isa::best();
+        let off = caps_off(best, " vnni, bf16 ,nonsense,,");
+        for cap in best.caps() {
+            assert_eq!(
+                off.has(cap),
+                !matches!(cap, Cap::Vnni512 | Cap::Bf16),
+                "{cap:?}"
+            );
+        }
+        assert_eq!(off.kind(), best.kind());
         if let Some(avx2) = Isa::new(IsaKind::Avx2) {
             for cap in [Cap::Vnni512, Cap::Bf16, Cap::Amx] {
                 assert!(!avx2.has(cap), "{cap:?} under AVX2");

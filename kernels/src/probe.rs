@@ -48,3 +48,72 @@ pub fn lanes(isa: crate::Isa) -> usize {
         crate::IsaKind::Scalar => 1,
     }
 }
+
+/// Register-only chains of the widest int8 dot product `isa` has (`vpdpbusd` on 512-bit
+/// vectors with [`crate::Cap::Vnni512`]): `iters × FMA_CHAINS` instructions of
+/// [`DOT_OPS_PER_INSTR`] integer operations each. `None` where there is none.
+pub fn vnni_peak(isa: crate::Isa, iters: usize) -> Option<i32> {
+    #[cfg(target_arch = "x86_64")]
+    if isa.kind() == crate::IsaKind::Avx512 && isa.has(crate::Cap::Vnni512) {
+        // SAFETY: the token proves AVX-512 VNNI.
+        return Some(unsafe { x86::vnni(iters) });
+    }
+    let _ = (isa, iters);
+    None
+}
+
+/// The same for `vdpbf16ps` ([`crate::Cap::Bf16`]): [`DOT_OPS_PER_INSTR`] flops per
+/// instruction. `None` where there is none.
+pub fn bf16_peak(isa: crate::Isa, iters: usize) -> Option<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if isa.kind() == crate::IsaKind::Avx512 && isa.has(crate::Cap::Bf16) {
+        // SAFETY: the token proves AVX-512 BF16.
+        return Some(unsafe { x86::bf16(iters) });
+    }
+    let _ = (isa, iters);
+    None
+}
+
+/// Operations one 512-bit dot-product instruction does: `vpdpbusd` 64 multiply-adds,
+/// `vdpbf16ps` 32 (each counted as two).
+pub const DOT_OPS_PER_INSTR: [usize; 2] = [128, 64];
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::FMA_CHAINS;
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub(super) unsafe fn vnni(iters: usize) -> i32 {
+        let mut acc = [_mm512_setzero_si512(); FMA_CHAINS];
+        let (a, b) = (_mm512_set1_epi8(3), _mm512_set1_epi8(-2));
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = _mm512_dpbusd_epi32(*v, a, b);
+            }
+        }
+        let mut t = _mm512_setzero_si512();
+        for v in acc {
+            t = _mm512_add_epi32(t, v);
+        }
+        _mm512_reduce_add_epi32(t)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    pub(super) unsafe fn bf16(iters: usize) -> f32 {
+        let mut acc = [_mm512_setzero_ps(); FMA_CHAINS];
+        // 1.0 in bfloat16: the chains stay finite.
+        // SAFETY: both types are 512 bits of plain data.
+        let one: __m512bh = unsafe { std::mem::transmute(_mm512_set1_epi16(0x3f80)) };
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = _mm512_dpbf16_ps(*v, one, one);
+            }
+        }
+        let mut t = _mm512_setzero_ps();
+        for v in acc {
+            t = _mm512_add_ps(t, v);
+        }
+        _mm512_reduce_add_ps(t)
+    }
+}

@@ -1,6 +1,6 @@
 //! The run-time overrides reach every path: under `M2TOK_ISA=avx2` nothing beyond AVX2
-//! (AVX-512 VNNI, BF16, AMX) is used, and under `M2TOK_AMX=0` no AMX, whatever the CPU
-//! has. Each case runs in a child process (the detection is once per process). x86-64
+//! (AVX-512 VNNI, BF16, AMX) is used, under `M2TOK_AMX=0` no AMX, and under
+//! `M2TOK_CAPS_OFF=vnni,bf16` neither VNNI nor BF16, whatever the CPU has. Each case runs in a child process (the detection is once per process). x86-64
 //! only: the capabilities capped are x86's, and a cross-built test binary cannot re-run
 //! itself without its emulator.
 #![cfg(target_arch = "x86_64")]
@@ -38,6 +38,14 @@ fn child_checks(case: &str) {
             assert!(!isa.has(Cap::Amx) && !amx::is_available());
             assert!(Isa::all_supported().all(|i| !i.has(Cap::Amx)));
         }
+        "caps-off" => {
+            assert!(!isa.has(Cap::Vnni512) && !isa.has(Cap::Bf16));
+            assert_eq!(isa.kind(), Isa::best().kind());
+            assert!(!m2tok_kernels::matmul::bf16dot::is_available(isa));
+            if isa.kind() == IsaKind::Avx512 {
+                assert_eq!(int8::Int8Kernel::for_isa(isa), int8::Int8Kernel::Avx512Bw);
+            }
+        }
         other => panic!("unknown case {other}"),
     }
 }
@@ -53,6 +61,7 @@ fn overrides_reach_every_fast_path() {
         ("avx2", "M2TOK_ISA", "avx2"),
         ("scalar", "M2TOK_ISA", "scalar"),
         ("no-amx", "M2TOK_AMX", "0"),
+        ("caps-off", "M2TOK_CAPS_OFF", "vnni,bf16"),
     ] {
         let out = std::process::Command::new(&exe)
             .args(["--exact", "overrides_reach_every_fast_path", "--nocapture"])
