@@ -452,7 +452,9 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
         // The forms that take unsigned activations get them flipped once per tile, 64
         // bytes at a time, so the quad loop broadcasts straight from memory (a load-port
         // broadcast, no shuffle) with no flip per quad and row.
-        let mut xf = Aligned64([[0i8; gemm::KC_BLOCKS * QK]; R]);
+        // Left uninitialised (a memset per tile showed in profiles): only the first
+        // `nblk · 32` bytes of each row are written, and only those are read.
+        let mut xf = Aligned64([[std::mem::MaybeUninit::<i8>::uninit(); gemm::KC_BLOCKS * QK]; R]);
         if VNNI || Q4 {
             for (r, row) in xf.0.iter_mut().enumerate() {
                 for c in (0..nblk * QK).step_by(64) {
@@ -483,6 +485,7 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
                 for (r, acc) in iacc.iter_mut().enumerate() {
                     if VNNI || Q4 {
                         let xu = _mm512_broadcastd_epi32(_mm_loadu_si32(
+                            // Written above: b · 32 + 4q + 4 <= nblk · 32.
                             xf.0[r].as_ptr().add(b * QK + 4 * q) as *const u8,
                         ));
                         if VNNI {
