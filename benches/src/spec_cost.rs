@@ -21,7 +21,7 @@ use std::path::PathBuf;
 /// The usage text (`--help`).
 pub const USAGE: &str =
     "usage: spec_cost --model NAME=FILE.gguf ... [--max-k 35] [--reps 5] [--threads 2]
-       [--no-int8] [--no-amx] [--out FILE.md]
+       [--no-int8] [--no-amx] [--no-bf16-dot] [--out FILE.md]
        spec_cost --help";
 
 struct Args {
@@ -31,6 +31,7 @@ struct Args {
     threads: usize,
     int8: bool,
     amx: bool,
+    bf16_dot: bool,
     out: Option<PathBuf>,
 }
 
@@ -42,6 +43,7 @@ fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
         threads: 2,
         int8: true,
         amx: true,
+        bf16_dot: true,
         out: None,
     };
     while let Some(arg) = p.next()? {
@@ -53,6 +55,7 @@ fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
             Arg::Long("threads") => a.threads = cli::positive(p, "--threads")?,
             Arg::Long("no-int8") => a.int8 = false,
             Arg::Long("no-amx") => a.amx = false,
+            Arg::Long("no-bf16-dot") => a.bf16_dot = false,
             Arg::Long("out") => a.out = Some(PathBuf::from(cli::string(p, "--out")?)),
             other => return Err(other.unexpected().into()),
         }
@@ -93,6 +96,7 @@ fn run(a: Args) -> Result<(), String> {
         let opts = PolicyOptions {
             threads: a.threads,
             amx: a.amx,
+            bf16_dot: a.bf16_dot,
             int8_activations: a.int8,
             extra_positions: a.max_k,
             ..PolicyOptions::default()
@@ -115,7 +119,7 @@ fn run(a: Args) -> Result<(), String> {
     let _ = writeln!(
         out,
         "# Cost of one LM pass over k positions (speculative verify)\n\n\
-         {} threads, {} (int8 activations {}, AMX {}); read bandwidth {:.1} GB/s measured in this run. \
+         {} threads, {} (int8 activations {}, AMX {}, AVX-512 BF16 {}); read bandwidth {:.1} GB/s measured in this run. \
          Cells: median ms over {} passes. *exact*: every row on the decode arithmetic (groups of {} rows, \
          attention per query) — what a verify pass runs; *many-row*: prefill's paths (not row-exact); \
          *floor*: the LM's weights read once per group of {} rows; *plain*: k one-token passes (k × the k = 1 \
@@ -124,6 +128,7 @@ fn run(a: Args) -> Result<(), String> {
         isa.name(),
         a.int8,
         a.amx,
+        a.bf16_dot,
         bw / 1e9,
         a.reps,
         DECODE_ROWS,

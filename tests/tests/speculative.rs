@@ -96,17 +96,21 @@ fn speculative_decoding_is_bit_identical_to_plain_decoding() {
     ] {
         let path = tiny_vla(&d, name, &types);
         let file = ModelFile::open(&path).unwrap();
-        for (threads, amx, int8) in [
-            (1, false, false),
-            (2, false, true),
-            (2, true, true),
-            (1, false, true),
+        // The last case runs BF16 products on AVX-512 BF16, whose verify passes are
+        // not split into row groups.
+        for (threads, amx, int8, bf16_dot) in [
+            (1, false, false, false),
+            (2, false, true, false),
+            (2, true, true, false),
+            (1, false, true, false),
+            (2, false, true, true),
         ] {
             let opts = PolicyOptions {
                 frame_width: FRAME.0,
                 frame_height: FRAME.1,
                 threads,
                 amx,
+                bf16_dot,
                 int8_activations: int8,
                 ..PolicyOptions::default()
             };
@@ -114,6 +118,15 @@ fn speculative_decoding_is_bit_identical_to_plain_decoding() {
             if amx && !require("amx", plain.uses_amx()) {
                 continue;
             }
+            if bf16_dot
+                && !require(
+                    "bf16",
+                    m2tok_kernels::matmul::bf16dot::is_available(m2tok_kernels::Isa::detect()),
+                )
+            {
+                continue;
+            }
+            assert_eq!(plain.uses_bf16_dot(), bf16_dot);
             let spec_opts = PolicyOptions {
                 drafter: Drafter::PreviousAnswer,
                 ..opts.clone()

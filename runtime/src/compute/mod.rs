@@ -84,7 +84,8 @@ impl Compute {
     /// query by query: each row then gets exactly the arithmetic of a one-token pass (the
     /// decode kernels are row-deterministic for 1 ..= `DECODE_ROWS` rows). What a
     /// speculative verify pass needs to be bit-identical to plain decoding; costs one
-    /// weight read per group instead of one per pass.
+    /// weight read per group instead of one per pass. Products on the AVX-512 BF16 path
+    /// stay whole: it gives every row the same bits at any row count.
     pub fn set_rows_exact(&mut self, on: bool) {
         self.rows_exact = on;
     }
@@ -107,10 +108,11 @@ impl Compute {
         true
     }
 
-    /// Switches the AVX-512 BF16 path on for products of BF16 weights with more than
-    /// [`paths::DECODE_ROWS`] rows (vision, projector, M²Tok), if `isa` carries
-    /// [`Cap::Bf16`]; returns whether it is on. Those products then round their inputs
-    /// to bfloat16, as AMX does (AMX, where on, still takes products of its size).
+    /// Switches the AVX-512 BF16 path on for products of BF16 weights (vision,
+    /// projector, M²Tok, a BF16 LM's prefill and decode), if `isa` carries [`Cap::Bf16`];
+    /// returns whether it is on. Those products then round their inputs to bfloat16, as
+    /// AMX does (AMX, where on, still takes products of its size). The path computes
+    /// every row alone, so [`Compute::set_rows_exact`] keeps its products whole.
     pub fn enable_bf16_dot(&mut self, needs: &ComputeNeeds) -> bool {
         use m2tok_kernels::matmul::bf16dot;
         if !bf16dot::is_available(self.isa) {

@@ -4,12 +4,12 @@
 //! |---|---|---|
 //! | product, `m` rows | `m ≥ AMX_MIN_ROWS`, AMX on, weights packed at load | [`ProductPath::AmxPacked`] |
 //! | | `m ≥ AMX_MIN_ROWS`, AMX on | [`ProductPath::AmxBf16`] (weights expanded per call) |
-//! | | `m` (or the pass's rows) `> DECODE_ROWS`, BF16 weights, AVX-512 BF16 on | [`ProductPath::Bf16Dot`] |
+//! | | BF16 weights, AVX-512 BF16 on (any row count: every row is computed alone, so the path is row-exact) | [`ProductPath::Bf16Dot`] |
 //! | | `m ≤ int8::MAX_ROWS`, int8 on, Q8_0/Q4_0 weights | [`ProductPath::Int8`] |
 //! | | int8 on for many rows, `m` (or the pass's rows, [`super::Compute::set_pass_rows`]) below the kernel's [`int8_rows_min_rows`], Q8_0/Q4_0 weights | [`ProductPath::Int8Groups`] |
 //! | | int8 on for many rows (by default where `int8::gemm_pays`: every vector kernel but plain NEON's), Q8_0/Q4_0 weights | [`ProductPath::Int8Rows`] |
 //! | | otherwise | [`ProductPath::F32`] (streaming for ≤ 4 rows, packed-panel above) |
-//! | product, rows exact (speculative verify) | `m > DECODE_ROWS` | groups of `DECODE_ROWS` rows, each on the row above that a pass of its size takes |
+//! | product, rows exact (speculative verify) | `m > DECODE_ROWS`, not on `Bf16Dot` | groups of `DECODE_ROWS` rows, each on the row above that a pass of its size takes |
 //! | attention, `n_q` queries | `n_q ≥ GEMM_ATTENTION_MIN_QUERIES` | [`AttentionPath::Gemm`] (KV heads split over threads; its products through AMX when on) |
 //! | | otherwise, or rows exact | [`AttentionPath::PerQuery`] (KV heads split over threads) |
 //!
@@ -125,12 +125,10 @@ pub fn product_path(m: usize, w: &Matrix<'_>, packed: bool, a: Available) -> Pro
     if m >= AMX_MIN_ROWS && a.amx_fits {
         return ProductPath::AmxBf16;
     }
-    // Every row of this kernel is computed alone, so a partial pass on it gives its
-    // rows the bits of the whole pass.
-    if a.pass_rows.unwrap_or(m) > DECODE_ROWS
-        && a.bf16_dot_fits
-        && matches!(w.data(), m2tok_kernels::WeightData::Bf16(_))
-    {
+    // Every row of this kernel is computed alone, whatever the row count: a decode pass,
+    // a verify pass of k rows and a partial prefill give each row the same bits, so it
+    // takes products of every size (decode is bandwidth-bound either way).
+    if a.bf16_dot_fits && matches!(w.data(), m2tok_kernels::WeightData::Bf16(_)) {
         return ProductPath::Bf16Dot;
     }
     if m <= int8::MAX_ROWS
@@ -312,8 +310,8 @@ mod tests {
             int8_rows_min_rows(Int8Kernel::Avx512Vnni, ActLayout::Q8_0)
                 < int8_rows_min_rows(Int8Kernel::Avx512Bw, ActLayout::Q8_0)
         );
-        // AVX-512 BF16: BF16 weights above the decode rows (or in a longer pass),
-        // after AMX, never for other weight types.
+        // AVX-512 BF16: BF16 weights at every row count, after AMX, never for other
+        // weight types.
         let wb = [0u16; 64];
         let bf = Matrix::new(m2tok_kernels::WeightData::Bf16(&wb), 1, 64).unwrap();
         let bf16_on = Available {
@@ -325,16 +323,9 @@ mod tests {
             ProductPath::Bf16Dot
         );
         assert_eq!(product_path(256, &bf, false, bf16_on), ProductPath::Bf16Dot);
+        assert_eq!(product_path(1, &bf, false, bf16_on), ProductPath::Bf16Dot);
         assert_eq!(
             product_path(DECODE_ROWS, &bf, false, bf16_on),
-            ProductPath::F32
-        );
-        let bf16_long_pass = Available {
-            pass_rows: Some(40),
-            ..bf16_on
-        };
-        assert_eq!(
-            product_path(2, &bf, false, bf16_long_pass),
             ProductPath::Bf16Dot
         );
         assert_eq!(product_path(64, &q8, false, bf16_on), ProductPath::Int8Rows);

@@ -96,8 +96,10 @@ impl Compute {
             .into());
         }
         let path = self.product_path(w, packed.is_some(), m);
-        if (self.rows_exact || matches!(path, ProductPath::Int8Groups(_))) && m > paths::DECODE_ROWS
-        {
+        // `Bf16Dot` computes every row alone already: a verify pass on it reads the
+        // weights once.
+        let exact_groups = self.rows_exact && path != ProductPath::Bf16Dot;
+        if (exact_groups || matches!(path, ProductPath::Int8Groups(_))) && m > paths::DECODE_ROWS {
             for r0 in (0..m).step_by(paths::DECODE_ROWS) {
                 let g = (m - r0).min(paths::DECODE_ROWS);
                 let (xg, yg) = (&x[r0 * k..(r0 + g) * k], &mut y[r0 * n..(r0 + g) * n]);

@@ -19,10 +19,11 @@ pub struct PolicyOptions {
     /// Faster, but rounds those products' inputs to bfloat16: results differ slightly
     /// from the F32 path.
     pub amx: bool,
-    /// Route products of BF16 weights with more than 4 rows (vision, projector, M²Tok's
-    /// BF16 layers) through AVX-512 BF16 `vdpbf16ps` when the CPU has it without AMX
-    /// taking them (AMD Zen 4 and later): about twice the f32 FMA path's speed, and like
-    /// AMX it rounds those products' inputs to bfloat16.
+    /// Route products of BF16 weights (vision, projector, M²Tok's BF16 layers, a BF16
+    /// LM's prefill and decode) through AVX-512 BF16 `vdpbf16ps` when the CPU has it and
+    /// AMX does not take them (AMD Zen 4 and later): about twice the f32 FMA path's speed
+    /// for many rows, and like AMX it rounds those products' inputs to bfloat16. Every
+    /// row is computed alone, so a speculative verify pass reads the weights once.
     pub bf16_dot: bool,
     /// Quantize the activations of decode-sized products (≤ 4 rows) with Q8_0/Q4_0 weights
     /// to int8 per 32-value block and use integer dot products (VNNI, AVX2 `vpmaddubsw`,

@@ -59,6 +59,14 @@ pub(super) unsafe fn columns(
             // Rows past the share repeat its last one; their sums are not stored.
             let wp: [*const u16; TILE] =
                 std::array::from_fn(|r| w[(j + r.min(nj - 1)) * k..].as_ptr());
+            // The next weight tile of the share (this one again at its end), fetched
+            // while the first row tile runs on this one: with few rows the product is a
+            // stream of weights, four rows at a time, that the hardware prefetcher
+            // alone left waiting (a 1-token BF16 pass took 53 ms against 33 ms on the
+            // f32 streaming kernel, which prefetches).
+            let jn = if j + TILE < cols.end { j + TILE } else { j };
+            let next: [*const u16; TILE] =
+                std::array::from_fn(|r| w[(jn + r).min(cols.end - 1) * k..].as_ptr());
             let mut b4 = [0.0f32; TILE];
             if let Some(b) = bias {
                 b4[..nj].copy_from_slice(&b[j..j + nj]);
@@ -71,7 +79,13 @@ pub(super) unsafe fn columns(
                 let xp: [*const u16; TILE] =
                     std::array::from_fn(|r| xb[(i + r.min(ni - 1)) * k..].as_ptr());
                 // SAFETY: every pointer starts a whole row of k values.
-                let sums = unsafe { tile(xp, wp, k) };
+                let sums = unsafe {
+                    if i == i0 {
+                        tile::<true>(xp, wp, next, k)
+                    } else {
+                        tile::<false>(xp, wp, next, k)
+                    }
+                };
                 let mut buf = [0.0f32; TILE * TILE];
                 // SAFETY: 16 floats.
                 unsafe { _mm512_storeu_ps(buf.as_mut_ptr(), sums) };
@@ -100,16 +114,27 @@ pub(super) unsafe fn columns(
 }
 
 /// The 16 dot products of 4 activation rows with 4 weight rows over `k` values, lane
-/// `4i + j` holding row `i` · weight row `j`.
+/// `4i + j` holding row `i` · weight row `j`; with `PREFETCH`, the rows `next` are
+/// fetched alongside, a cache line per row and step.
 ///
 /// # Safety
 /// Every pointer starts `k` readable values; the CPU has AVX-512 BW and BF16.
 #[inline(always)]
-unsafe fn tile(x: [*const u16; TILE], w: [*const u16; TILE], k: usize) -> __m512 {
+unsafe fn tile<const PREFETCH: bool>(
+    x: [*const u16; TILE],
+    w: [*const u16; TILE],
+    next: [*const u16; TILE],
+    k: usize,
+) -> __m512 {
     unsafe {
         let mut acc = [_mm512_setzero_ps(); TILE * TILE];
         let mut c = 0;
         while c + STEP <= k {
+            if PREFETCH {
+                for p in next {
+                    _mm_prefetch::<_MM_HINT_T0>(p.add(c) as *const i8);
+                }
+            }
             let mut wv = [_mm512_setzero_si512(); TILE];
             for j in 0..TILE {
                 wv[j] = _mm512_loadu_si512(w[j].add(c) as *const __m512i);
