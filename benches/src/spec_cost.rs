@@ -76,12 +76,14 @@ pub fn main_with_args(
     cli::main_with_args(args, "spec_cost", USAGE, parse, run)
 }
 
-/// One model's curve: (exact µs, many-row µs) per k, and its LM bytes per row group.
+/// One model's curve: (exact µs, many-row µs) per k, its LM bytes per row group, and
+/// the rows an exact pass reads the weights once for.
 struct Curve {
     name: String,
     exact: Vec<f64>,
     many: Vec<f64>,
     bytes: usize,
+    group: usize,
 }
 
 fn run(a: Args) -> Result<(), String> {
@@ -113,6 +115,13 @@ fn run(a: Args) -> Result<(), String> {
             exact,
             many,
             bytes: p.lm().decode_bytes(0),
+            // A BF16 LM (its tied embeddings tell) on the AVX-512 BF16 path keeps verify
+            // products whole: one weight read per pass.
+            group: if p.uses_bf16_dot() && p.lm().embed.dtype() == m2tok_kernels::DType::BF16 {
+                usize::MAX
+            } else {
+                DECODE_ROWS
+            },
         });
     }
     let mut out = String::new();
@@ -122,7 +131,7 @@ fn run(a: Args) -> Result<(), String> {
          {} threads, {} (int8 activations {}, AMX {}, AVX-512 BF16 {}); read bandwidth {:.1} GB/s measured in this run. \
          Cells: median ms over {} passes. *exact*: every row on the decode arithmetic (groups of {} rows, \
          attention per query) — what a verify pass runs; *many-row*: prefill's paths (not row-exact); \
-         *floor*: the LM's weights read once per group of {} rows; *plain*: k one-token passes (k × the k = 1 \
+         *floor*: the LM's weights read once per group of {} rows (once per pass for a BF16 LM on AVX-512 BF16, whose rows are exact whole); *plain*: k one-token passes (k × the k = 1 \
          exact pass), what decoding the same tokens costs without a draft.\n",
         a.threads,
         isa.name(),
@@ -150,7 +159,7 @@ fn run(a: Args) -> Result<(), String> {
     for (i, &k) in ks.iter().enumerate() {
         let _ = write!(out, "| {k} |");
         for c in &curves {
-            let floor = c.bytes as f64 * k.div_ceil(DECODE_ROWS) as f64 / bw * 1e3;
+            let floor = c.bytes as f64 * k.div_ceil(c.group) as f64 / bw * 1e3;
             let _ = write!(
                 out,
                 " {:.2} | {:.2} | {:.2} | {:.2} |",
