@@ -23,7 +23,7 @@ mod avx512;
 
 use crate::cpu::{Cap, Isa, IsaKind};
 use crate::dtype::{bf16_to_f32, f32_to_bf16};
-use crate::error::{KernelError, check, check_len, check_scratch};
+use crate::error::{KernelError, check, check_scratch};
 use crate::matmul::{Matrix, WeightData};
 use crate::par::Par;
 use crate::pool::{SendPtr, split_range};
@@ -56,18 +56,12 @@ fn check_product(
     bias: Option<&[f32]>,
     y: &[f32],
 ) -> Result<(), KernelError> {
-    check(kernel, m > 0, "m must be positive")?;
+    crate::matmul::check_shapes(kernel, w, x, m, bias, y)?;
     check(
         kernel,
         matches!(w.data(), WeightData::Bf16(_)),
         "weights must be bfloat16",
-    )?;
-    check_len(kernel, "x", x.len(), m.saturating_mul(w.cols()))?;
-    check_len(kernel, "y", y.len(), m.saturating_mul(w.rows()))?;
-    if let Some(b) = bias {
-        check_len(kernel, "bias", b.len(), w.rows())?;
-    }
-    Ok(())
+    )
 }
 
 /// `y[i, j] = Σ_k bf16(x[i, k]) · w[j, k] (+ bias[j])` for BF16 weights `w` (`[n, k]`),
