@@ -124,7 +124,7 @@ pub fn matmul(
             avx512::columns(xb, m, k, wd, n, cols, bias, out.get())
         };
         #[cfg(not(target_arch = "x86_64"))]
-        let _ = (cols, wd, &out);
+        let _ = (cols, wd, &out, xb);
     };
     par.run(K, &work)
 }
