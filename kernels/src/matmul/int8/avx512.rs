@@ -316,11 +316,53 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     }
 }
 
-/// [`gemm::pack`] for 32-column panels with gathers: per block and 16 columns, one
-/// gather per quad (Q8_0) or per 4 nibble bytes (Q4_0, both quads from it), the column
-/// sums by `vpdpbusd` (or `vpmaddubsw` + `vpmaddwd`) against ones, the scales by one
-/// gather and `vcvtph2ps`. The same bytes as the generic packing (a test compares them):
-/// the scalar packing was 58 % of the many-row kernel's time over the crossover rows.
+/// The 8 quads of one Q8_0 block for 16 columns (`out[q]` lane `c` = column `c`'s values
+/// `4q..4q+4`): each column's 32 values loaded whole and the 16 × 8 dword matrix
+/// transposed in registers.
+///
+/// # Safety
+/// `blk` points to column 0's block, column `c`'s at `c · stride` bytes (`c < 16`); the
+/// CPU has AVX-512 F.
+#[inline(always)]
+unsafe fn q8_quads(blk: *const u8, stride: usize) -> [__m512i; QK / 4] {
+    unsafe {
+        let qs = blk.add(std::mem::offset_of!(BlockQ8_0, qs));
+        let ld = |c: usize| _mm256_loadu_si256(qs.add(c * stride) as *const __m256i);
+        // z[i] holds columns i and i + 4 (i < 4), z[4 + i] columns 8 + i and 12 + i, so
+        // that the last step's chunk order is the column order.
+        let mut z = [_mm512_setzero_si512(); 8];
+        for i in 0..4 {
+            z[i] = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(ld(i)), ld(i + 4));
+            z[4 + i] = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(ld(8 + i)), ld(12 + i));
+        }
+        let mut u = [_mm512_setzero_si512(); 8];
+        for g in 0..2 {
+            let (r0, r1, r2, r3) = (z[4 * g], z[4 * g + 1], z[4 * g + 2], z[4 * g + 3]);
+            let (t0, t1) = (_mm512_unpacklo_epi32(r0, r1), _mm512_unpackhi_epi32(r0, r1));
+            let (t2, t3) = (_mm512_unpacklo_epi32(r2, r3), _mm512_unpackhi_epi32(r2, r3));
+            u[4 * g] = _mm512_unpacklo_epi64(t0, t2);
+            u[4 * g + 1] = _mm512_unpackhi_epi64(t0, t2);
+            u[4 * g + 2] = _mm512_unpacklo_epi64(t1, t3);
+            u[4 * g + 3] = _mm512_unpackhi_epi64(t1, t3);
+        }
+        // u[e] chunks: quads e and e + 4 of columns 0..4, then of 4..8; u[4 + e] the same
+        // for columns 8..12 and 12..16.
+        let mut out = [_mm512_setzero_si512(); QK / 4];
+        for e in 0..4 {
+            out[e] = _mm512_shuffle_i32x4::<0b10_00_10_00>(u[e], u[4 + e]);
+            out[e + 4] = _mm512_shuffle_i32x4::<0b11_01_11_01>(u[e], u[4 + e]);
+        }
+        out
+    }
+}
+
+/// [`gemm::pack`] for 32-column panels: per block and 16 columns, Q8_0 values by one
+/// load per column and a register transpose ([`q8_quads`]; a ragged last panel gathers),
+/// Q4_0 by one gather per 4 nibble bytes (both quads from it), the column sums by
+/// `vpdpbusd` (or `vpmaddubsw` + `vpmaddwd`) against ones, the scales by one gather and
+/// `vcvtph2ps`. The same bytes as the generic packing (a test compares them): the scalar
+/// packing was 58 % of the many-row kernel's time over the crossover rows, and a gather
+/// per Q8_0 quad half of what remained at 5 rows.
 ///
 /// # Safety
 /// As [`gemm::GemmTile::pack`], with `VNNI` only where the CPU has AVX-512 VNNI.
@@ -385,6 +427,8 @@ unsafe fn pack_gather<const VNNI: bool>(
                         quads[pair] = _mm512_maskz_mov_epi32(mask, lo);
                         quads[pair + 4] = _mm512_maskz_mov_epi32(mask, hi);
                     }
+                } else if n_live == 16 {
+                    quads = q8_quads(blk as *const u8, col_bytes as usize);
                 } else {
                     for (q, v) in quads.iter_mut().enumerate() {
                         *v = gather(2 + 4 * q as i32);
