@@ -41,12 +41,12 @@ pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
 /// amortise. Measured with `kernels --only crossover` (Qwen up 896→4864, one thread,
 /// benches/results/int8_crossover.md; the many-row time against the groups' at the row
 /// count chosen and the one below):
-/// - AVX-512 VNNI and AVX-512 BW, with the vector packing (`int8/avx512.rs`: Q8_0 panels
-///   by row loads and a register transpose, Q4_0 by gathers), on an AMD EPYC (Zen 4)
-///   core (BW: the same core with VNNI left out of the token): VNNI Q8_0 from 5 rows
-///   (0.56 of the groups' time at 5), VNNI Q4_0 from 8 (0.76; 1.02 at 5); BW Q8_0 from 5
-///   (0.87–0.96 in three runs; 48 on a Xeon with the scalar packing), BW Q4_0 from 5
-///   (0.88–0.95; 24 on the Xeon);
+/// - AVX-512 VNNI and AVX-512 BW, with the vector packing (`int8/avx512.rs`: panels by
+///   one load per column and a register transpose), on an AMD EPYC (Zen 4) core (BW: the
+///   same core with VNNI left out of the token): every one from 5 rows, the many-row
+///   time against the groups' at 5 rows VNNI Q8_0 0.56, VNNI Q4_0 0.57–0.61, BW Q8_0
+///   0.87–0.96, BW Q4_0 0.56–0.63 (48 and 24 rows on a Xeon with the scalar packing, 12
+///   for VNNI Q8_0 with a gather per quad);
 /// - AVX2 (`M2TOK_ISA=avx2`, fastest of two, Xeon at 2.0 GHz): Q8_0 kept at 64 (18.3
 ///   against 19.8; 14.5 against 14.7 at 48, and 64 on an AMD EPYC before the packing
 ///   change), Q4_0 from 32 (8.2 against 11.6; 8.1 against 8.4 at 24; 96 on the EPYC
@@ -58,19 +58,13 @@ pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
     match (kernel, layout) {
         (Int8Kernel::Avx2, ActLayout::Q8_0) => AVX2_Q8_0_ROWS_MIN,
         (Int8Kernel::Avx2, ActLayout::Q4_0) => AVX2_Q4_0_ROWS_MIN,
-        (Int8Kernel::Avx512Vnni, ActLayout::Q4_0) => AVX512VNNI_Q4_0_ROWS_MIN,
         _ => DECODE_ROWS + 1,
     }
 }
 
 const AVX2_Q8_0_ROWS_MIN: usize = 64;
 const AVX2_Q4_0_ROWS_MIN: usize = 32;
-const AVX512VNNI_Q4_0_ROWS_MIN: usize = 8;
-const _: () = assert!(
-    AVX2_Q8_0_ROWS_MIN > DECODE_ROWS
-        && AVX2_Q4_0_ROWS_MIN > DECODE_ROWS
-        && AVX512VNNI_Q4_0_ROWS_MIN > DECODE_ROWS
-);
+const _: () = assert!(AVX2_Q8_0_ROWS_MIN > DECODE_ROWS && AVX2_Q4_0_ROWS_MIN > DECODE_ROWS);
 
 /// The kernel a matrix product runs on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -268,34 +262,14 @@ mod tests {
             int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q4_0)
                 < int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q8_0)
         );
-        // AVX-512, measured on Zen 4 with the vector packing: BW from 5 rows for both
-        // types and VNNI Q8_0 too (before: BW Q8_0 from 48, and with the scalar packing
-        // VNNI took 5 rows at 5× the groups' time); VNNI Q4_0, whose panels still gather,
-        // from 8.
-        for layout in [ActLayout::Q8_0, ActLayout::Q4_0] {
-            assert_eq!(
-                int8_rows_min_rows(Int8Kernel::Avx512Bw, layout),
-                DECODE_ROWS + 1
-            );
+        // AVX-512, measured on Zen 4 with the vector packing: the many-row kernel from 5
+        // rows for both kernels and weight types (before: BW from 48 / 24 rows, and with
+        // the scalar packing VNNI took 5 rows at 5× the groups' time).
+        for kernel in [Int8Kernel::Avx512Bw, Int8Kernel::Avx512Vnni] {
+            for layout in [ActLayout::Q8_0, ActLayout::Q4_0] {
+                assert_eq!(int8_rows_min_rows(kernel, layout), DECODE_ROWS + 1);
+            }
         }
-        assert_eq!(
-            int8_rows_min_rows(Int8Kernel::Avx512Vnni, ActLayout::Q8_0),
-            DECODE_ROWS + 1
-        );
-        let vnni_q4 = Available {
-            int8_rows_min: int8_rows_min_rows(Int8Kernel::Avx512Vnni, ActLayout::Q4_0),
-            ..rows_no_amx
-        };
-        let w4 = [m2tok_kernels::dtype::BlockQ4_0 { d: 0, qs: [0; 16] }; 2];
-        let q4 = Matrix::new(m2tok_kernels::WeightData::Q4_0(&w4), 1, 64).unwrap();
-        assert_eq!(
-            product_path(AVX512VNNI_Q4_0_ROWS_MIN - 1, &q4, false, vnni_q4),
-            ProductPath::Int8Groups(ActLayout::Q4_0)
-        );
-        assert_eq!(
-            product_path(AVX512VNNI_Q4_0_ROWS_MIN, &q4, false, vnni_q4),
-            ProductPath::Int8Rows
-        );
         // AVX-512 BF16: BF16 weights at every row count, after AMX, never for other
         // weight types.
         let wb = [0u16; 64];

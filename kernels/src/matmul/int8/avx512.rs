@@ -356,9 +356,46 @@ unsafe fn q8_quads(blk: *const u8, stride: usize) -> [__m512i; QK / 4] {
     }
 }
 
+/// The 4 dwords of nibble bytes of one Q4_0 block for 16 columns (`out[g]` lane `c` =
+/// column `c`'s bytes `4g..4g+4`): each column's 16 bytes loaded whole, four columns to a
+/// vector, and transposed 4 × 4 within each 128-bit chunk.
+///
+/// # Safety
+/// `blk` points to column 0's block, column `c`'s at `c · stride` bytes (`c < 16`); the
+/// CPU has AVX-512 F.
+#[inline(always)]
+unsafe fn q4_dwords(blk: *const u8, stride: usize) -> [__m512i; 4] {
+    unsafe {
+        let qs = blk.add(std::mem::offset_of!(BlockQ4_0, qs));
+        let ld = |c: usize| _mm_loadu_si128(qs.add(c * stride) as *const __m128i);
+        // z[i] chunk `ch` holds column 4·ch + i, so that the transposed chunks come out
+        // in column order.
+        let mut z = [_mm512_setzero_si512(); 4];
+        for (i, v) in z.iter_mut().enumerate() {
+            let lo = _mm256_inserti128_si256::<1>(_mm256_castsi128_si256(ld(i)), ld(4 + i));
+            let hi = _mm256_inserti128_si256::<1>(_mm256_castsi128_si256(ld(8 + i)), ld(12 + i));
+            *v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo), hi);
+        }
+        let (t0, t1) = (
+            _mm512_unpacklo_epi32(z[0], z[1]),
+            _mm512_unpackhi_epi32(z[0], z[1]),
+        );
+        let (t2, t3) = (
+            _mm512_unpacklo_epi32(z[2], z[3]),
+            _mm512_unpackhi_epi32(z[2], z[3]),
+        );
+        [
+            _mm512_unpacklo_epi64(t0, t2),
+            _mm512_unpackhi_epi64(t0, t2),
+            _mm512_unpacklo_epi64(t1, t3),
+            _mm512_unpackhi_epi64(t1, t3),
+        ]
+    }
+}
+
 /// [`gemm::pack`] for 32-column panels: per block and 16 columns, Q8_0 values by one
-/// load per column and a register transpose ([`q8_quads`]; a ragged last panel gathers),
-/// Q4_0 by one gather per 4 nibble bytes (both quads from it), the column sums by
+/// load per column and a register transpose ([`q8_quads`], [`q4_dwords`]: both quads of
+/// a Q4_0 dword come from it; a ragged last panel gathers), the column sums by
 /// `vpdpbusd` (or `vpmaddubsw` + `vpmaddwd`) against ones, the scales by one gather and
 /// `vcvtph2ps`. The same bytes as the generic packing (a test compares them): the scalar
 /// packing was 58 % of the many-row kernel's time over the crossover rows, and a gather
@@ -416,8 +453,13 @@ unsafe fn pack_gather<const VNNI: bool>(
                 };
                 let mut quads = [_mm512_setzero_si512(); QK / 4];
                 if q4 {
+                    let whole =
+                        (n_live == 16).then(|| q4_dwords(blk as *const u8, col_bytes as usize));
                     for pair in 0..4 {
-                        let v = gather(2 + 4 * pair as i32);
+                        let v = match whole {
+                            Some(d) => d[pair],
+                            None => gather(2 + 4 * pair as i32),
+                        };
                         let lo = _mm512_sub_epi8(_mm512_and_si512(v, low), eight);
                         let hi = _mm512_sub_epi8(
                             _mm512_and_si512(_mm512_srli_epi16::<4>(v), low),
