@@ -1,34 +1,11 @@
-//! The `vdpbf16ps` tile and the activation rounding, compiled for AVX-512 BF16.
+//! The `vdpbf16ps` tile, compiled for AVX-512 BF16.
 
 use super::{STEP, TILE};
-use crate::simd::Simd;
-use crate::simd::avx512::Avx512;
 use std::arch::x86_64::*;
 
 /// Bytes of activation rows one row chunk keeps in cache while every weight tile of a
 /// thread's columns passes over it (half of a 1 MiB L2).
 const CHUNK_BYTES: usize = 512 * 1024;
-
-/// `x` rounded to bfloat16 bits into `out` (same length), ties to even, NaN quieted:
-/// the bits of [`crate::dtype::f32_to_bf16`].
-///
-/// # Safety
-/// The CPU has AVX-512 F/BW/DQ/VL.
-#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
-pub(super) unsafe fn round(x: &[f32], out: &mut [u16]) {
-    // SAFETY: the caller's CPU has the features.
-    let s = unsafe { Avx512::new_unchecked() };
-    let n = x.len().min(out.len());
-    let mut c = 0;
-    while c + 16 <= n {
-        // SAFETY: c + 16 <= n values in both.
-        unsafe { s.store_bf16(out.as_mut_ptr().add(c), s.load(x.as_ptr().add(c))) };
-        c += 16;
-    }
-    for (o, &v) in out[c..n].iter_mut().zip(&x[c..n]) {
-        *o = crate::dtype::f32_to_bf16(v);
-    }
-}
 
 /// Columns `cols` of `y = xb · wᵀ (+ bias)`: `xb` `m × k` bfloat16 activations, `w`
 /// `n × k` bfloat16 weights, `y` `m × n` f32.

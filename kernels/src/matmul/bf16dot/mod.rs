@@ -1,6 +1,6 @@
-//! Many-row products of BF16 weights on AVX-512 BF16 (`vdpbf16ps`), for CPUs that have
-//! it without AMX (AMD Zen 4 and later): the vision tower, the projector and M²Tok's
-//! BF16 layers, which otherwise run as f32 FMAs on weights widened one by one.
+//! Products of BF16 weights on AVX-512 BF16 (`vdpbf16ps`), for CPUs that have it without
+//! AMX (AMD Zen 4 and later): the vision tower, the projector, M²Tok's BF16 layers and a
+//! BF16 LM, which otherwise run as f32 FMAs on weights widened one by one.
 //!
 //! The activations are rounded to bfloat16 once per call (ties to even, as the AMX path
 //! and [`crate::dtype::f32_to_bf16`] round), the weights are read as stored, and each
@@ -65,9 +65,10 @@ fn check_product(
 }
 
 /// `y[i, j] = Σ_k bf16(x[i, k]) · w[j, k] (+ bias[j])` for BF16 weights `w` (`[n, k]`),
-/// `x` `[m, k]` row-major, `y` `[m, n]`; f32 accumulation. The threads of `par` first
-/// round the activations into `scratch` (rows split), then take disjoint ranges of
-/// output columns. Needs [`is_available`]; `scratch` holds [`scratch_len`] elements.
+/// `x` `[m, k]` row-major, `y` `[m, n]`; f32 accumulation. The activations are rounded
+/// into `scratch` on the calling thread (a few µs even for the vision tower's 256 × 4304,
+/// less than a pool dispatch), then the threads of `par` take disjoint ranges of output
+/// columns. Needs [`is_available`]; `scratch` holds [`scratch_len`] elements.
 #[allow(clippy::too_many_arguments)] // the product's operands, the threads and the scratch
 pub fn matmul(
     mut par: Par<'_>,
@@ -94,21 +95,7 @@ pub fn matmul(
     };
     let t = par.threads();
     let xb = &mut scratch[..m * k];
-    {
-        let xp = SendPtr(xb.as_mut_ptr());
-        let round = |i: usize| {
-            let r = split_range(m, t, 1, i);
-            if r.is_empty() {
-                return;
-            }
-            // SAFETY: the row ranges of different threads are disjoint and inside the
-            // scratch (m × k, checked).
-            let out =
-                unsafe { std::slice::from_raw_parts_mut(xp.get().add(r.start * k), r.len() * k) };
-            round_rows(isa, &x[r.start * k..r.end * k], out);
-        };
-        par.run("bf16dot_round", &round)?;
-    }
+    crate::elementwise::f32_to_bf16_slice(isa, &x[..m * k], xb);
     let xb: &[u16] = xb;
     let out = SendPtr(y.as_mut_ptr());
     let work = |i: usize| {
@@ -127,20 +114,6 @@ pub fn matmul(
         let _ = (cols, wd, &out, xb);
     };
     par.run(K, &work)
-}
-
-/// `x` rounded to bfloat16 bits into `out` (same length).
-fn round_rows(isa: Isa, x: &[f32], out: &mut [u16]) {
-    #[cfg(target_arch = "x86_64")]
-    if isa.kind() == IsaKind::Avx512 {
-        // SAFETY: an AVX-512 token proves the features.
-        unsafe { avx512::round(x, out) };
-        return;
-    }
-    let _ = isa;
-    for (o, &v) in out.iter_mut().zip(x) {
-        *o = f32_to_bf16(v);
-    }
 }
 
 /// The scalar twin of [`matmul`]: activations rounded to bfloat16, exact products summed
