@@ -22,6 +22,10 @@ use crate::error::{KernelError, check_len};
 use crate::par::Par;
 use crate::pool::SendPtr;
 
+/// A buffer aligned to a cache line (one 512-bit vector), for the kernels' stack panels.
+#[repr(C, align(64))]
+pub(crate) struct Aligned<T>(pub(crate) T);
+
 /// Rows of `x` at or below which the weight-streaming kernel is used.
 pub const STREAM_MAX_ROWS: usize = 4;
 

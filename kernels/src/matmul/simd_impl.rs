@@ -1,7 +1,7 @@
 //! Generic SIMD bodies of the matrix products, one per weight element type through
 //! [`RowKind`].
 
-use super::{Matrix, STREAM_MAX_ROWS, WeightData};
+use super::{Aligned, Matrix, STREAM_MAX_ROWS, WeightData};
 use crate::dtype::{BlockQ4_0, BlockQ8_0, QK, bf16_to_f32, f16_to_f32};
 use crate::simd::Simd;
 
@@ -356,10 +356,6 @@ fn stream_tile<S: Simd, R: RowKind, const M: usize, const NR: usize>(
         }
     }
 }
-
-/// A buffer aligned to a cache line.
-#[repr(C, align(64))]
-struct Aligned<T>(T);
 
 /// Depth of one packed weight panel.
 const KC: usize = 256;

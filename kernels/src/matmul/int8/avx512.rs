@@ -290,10 +290,6 @@ unsafe fn rows_m<const M: usize, D: PairDot>(w: &[D::Block], job: &RowsJob<'_>) 
 ///   `2 · 255 · 8 · 8 ≤ 32 767`, is asserted in `gemm.rs`).
 struct Tile<const VNNI: bool, const Q4: bool>;
 
-/// A stack buffer aligned for 512-bit stores.
-#[repr(C, align(64))]
-struct Aligned64<T>(T);
-
 impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     const NC: usize = 32;
     const MR: usize = 4;
@@ -312,7 +308,7 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     }
     #[inline(always)]
     unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
-        unsafe { pack_gather::<VNNI>(w, j0, b0, nblk, panel) }
+        unsafe { pack_panel::<VNNI>(w, j0, b0, nblk, panel) }
     }
 }
 
@@ -393,18 +389,17 @@ unsafe fn q4_dwords(blk: *const u8, stride: usize) -> [__m512i; 4] {
     }
 }
 
-/// [`gemm::pack`] for 32-column panels: per block and 16 columns, Q8_0 values by one
-/// load per column and a register transpose ([`q8_quads`], [`q4_dwords`]: both quads of
-/// a Q4_0 dword come from it; a ragged last panel gathers), the column sums by
-/// `vpdpbusd` (or `vpmaddubsw` + `vpmaddwd`) against ones, the scales by one gather and
-/// `vcvtph2ps`. The same bytes as the generic packing (a test compares them): the scalar
+/// [`gemm::pack`] for 32-column panels: per block and 16 columns, the values by one load
+/// per column and a register transpose ([`q8_quads`]; [`q4_dwords`], both quads of a
+/// Q4_0 dword from it; a ragged last panel gathers them), the column sums by `vpdpbusd`
+/// (or `vpmaddubsw` + `vpmaddwd`) against ones, the scales by one gather and `vcvtph2ps`. The same bytes as the generic packing (a test compares them): the scalar
 /// packing was 58 % of the many-row kernel's time over the crossover rows, and a gather
 /// per Q8_0 quad half of what remained at 5 rows.
 ///
 /// # Safety
 /// As [`gemm::GemmTile::pack`], with `VNNI` only where the CPU has AVX-512 VNNI.
 #[inline(always)]
-unsafe fn pack_gather<const VNNI: bool>(
+unsafe fn pack_panel<const VNNI: bool>(
     w: &Matrix<'_>,
     j0: usize,
     b0: usize,
@@ -500,7 +495,7 @@ unsafe fn pack_gather<const VNNI: bool>(
         }
         // The next panel's bytes (the same columns deeper, or the next columns from the
         // start): 32 rows of the matrix read a few hundred bytes each, a pattern the
-        // hardware prefetcher does not follow, so each gather would wait on DRAM. They
+        // hardware prefetcher does not follow, so each panel's loads would wait on DRAM. They
         // arrive while the row tiles run on this panel.
         let (nj0, nb0) = if b0 + nblk < nb {
             (j0, b0 + nblk)
@@ -540,7 +535,9 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
         // broadcast, no shuffle) with no flip per quad and row.
         // Left uninitialised (a memset per tile showed in profiles): only the first
         // `nblk · 32` bytes of each row are written, and only those are read.
-        let mut xf = Aligned64([[std::mem::MaybeUninit::<i8>::uninit(); gemm::KC_BLOCKS * QK]; R]);
+        let mut xf = crate::matmul::Aligned(
+            [[std::mem::MaybeUninit::<i8>::uninit(); gemm::KC_BLOCKS * QK]; R],
+        );
         if VNNI || Q4 {
             for (r, row) in xf.0.iter_mut().enumerate() {
                 for c in (0..nblk * QK).step_by(64) {
@@ -581,15 +578,9 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
                             acc[0] = _mm512_add_epi16(acc[0], _mm512_maddubs_epi16(xu, w0));
                             acc[1] = _mm512_add_epi16(acc[1], _mm512_maddubs_epi16(xu, w1));
                         }
-                        continue;
-                    }
-                    let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
-                    let xv = _mm512_set1_epi32(quad);
-                    if Q4 {
-                        let xu = _mm512_xor_si512(xv, flip);
-                        acc[0] = _mm512_add_epi16(acc[0], _mm512_maddubs_epi16(xu, w0));
-                        acc[1] = _mm512_add_epi16(acc[1], _mm512_maddubs_epi16(xu, w1));
                     } else {
+                        let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
+                        let xv = _mm512_set1_epi32(quad);
                         let s0 = _mm512_mask_sub_epi8(xv, n0, zero, xv);
                         let s1 = _mm512_mask_sub_epi8(xv, n1, zero, xv);
                         acc[0] = _mm512_add_epi32(acc[0], maddubs4(a0, s0));
