@@ -149,20 +149,23 @@ pub fn peak_flops(isa: m2tok_kernels::Isa) -> f64 {
 pub fn peak_dot_ops(isa: m2tok_kernels::Isa) -> (Option<f64>, Option<f64>) {
     use m2tok_kernels::probe;
     let iters = 1 << 18;
-    let per = (iters * probe::FMA_CHAINS) as f64;
-    let vnni = probe::vnni_peak(isa, 1).map(|_| {
-        let t = time(7, Duration::from_millis(100), || {
-            black_box(probe::vnni_peak(isa, black_box(iters)));
-        });
-        per * probe::DOT_OPS_PER_INSTR[0] as f64 / t.median
-    });
-    let bf16 = probe::bf16_peak(isa, 1).map(|_| {
-        let t = time(7, Duration::from_millis(100), || {
-            black_box(probe::bf16_peak(isa, black_box(iters)));
-        });
-        per * probe::DOT_OPS_PER_INSTR[1] as f64 / t.median
-    });
-    (vnni, bf16)
+    // Operations per second of `run(iters)`, if `run(1)` says the instruction exists.
+    let rate = |ops_per_instr: usize, run: &dyn Fn(usize) -> bool| {
+        run(1).then(|| {
+            let t = time(7, Duration::from_millis(100), || {
+                black_box(run(black_box(iters)));
+            });
+            (iters * probe::FMA_CHAINS * ops_per_instr) as f64 / t.median
+        })
+    };
+    (
+        rate(probe::DOT_OPS_PER_INSTR[0], &|i| {
+            probe::vnni_peak(isa, i).is_some()
+        }),
+        rate(probe::DOT_OPS_PER_INSTR[1], &|i| {
+            probe::bf16_peak(isa, i).is_some()
+        }),
+    )
 }
 
 /// FLOP/s of the AMX BF16 product on weights packed at load, on `threads` threads, with

@@ -30,7 +30,7 @@ const USAGE: &str = "usage:
       jacobi: the last answer refined by each verify pass, Jacobi iteration);
       fails if any answer differs, else prints the acceptance (drafted, accepted, LM
       passes per step) and the decode times
-options: --threads N (2)  --amx  --bf16-dot (AVX-512 BF16 for many-row BF16 products)  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
+options: --threads N (2)  --amx  --bf16-dot (AVX-512 BF16 for products of BF16 weights)  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
   m2tok-policy --help";
 
 struct Args {

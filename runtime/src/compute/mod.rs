@@ -122,7 +122,7 @@ impl Compute {
         true
     }
 
-    /// Whether many-row BF16 products run on AVX-512 BF16.
+    /// Whether products of BF16 weights run on AVX-512 BF16.
     pub fn bf16_dot_on(&self) -> bool {
         self.bf16_dot.is_some()
     }

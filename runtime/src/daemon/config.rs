@@ -73,7 +73,7 @@ pub struct DaemonConfig {
     /// With AMX, lay the product weights out as AMX tiles at load (~2 bytes per weight
     /// more memory, faster vision and prefill; see `PolicyOptions::pack_amx_weights`).
     pub amx_pack: bool,
-    /// AVX-512 BF16 (`vdpbf16ps`) for many-row products of BF16 weights where the CPU
+    /// AVX-512 BF16 (`vdpbf16ps`) for products of BF16 weights where the CPU
     /// has it (see `PolicyOptions::bf16_dot`); on by default, as AMX is.
     pub bf16_dot: bool,
     /// int8 activations for decode products with Q8_0/Q4_0 weights (every vector

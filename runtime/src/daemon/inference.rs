@@ -131,7 +131,7 @@ impl<'f> InferenceLoop<'f> {
         self.policy.uses_amx()
     }
 
-    /// Whether many-row BF16 products run on AVX-512 BF16.
+    /// Whether products of BF16 weights run on AVX-512 BF16.
     pub fn uses_bf16_dot(&self) -> bool {
         self.policy.uses_bf16_dot()
     }

@@ -308,7 +308,7 @@ impl<'a> Policy<'a> {
         self.compute.amx_on()
     }
 
-    /// Whether many-row BF16 products run on AVX-512 BF16 ([`PolicyOptions::bf16_dot`]).
+    /// Whether products of BF16 weights run on AVX-512 BF16 ([`PolicyOptions::bf16_dot`]).
     pub fn uses_bf16_dot(&self) -> bool {
         self.compute.bf16_dot_on()
     }
