@@ -149,9 +149,10 @@ pub fn peak_flops(isa: m2tok_kernels::Isa) -> f64 {
 pub fn peak_dot_ops(isa: m2tok_kernels::Isa) -> (Option<f64>, Option<f64>) {
     use m2tok_kernels::probe;
     let iters = 1 << 18;
-    // Operations per second of `run(iters)`, if `run(1)` says the instruction exists.
-    let rate = |ops_per_instr: usize, run: &dyn Fn(usize) -> bool| {
-        run(1).then(|| {
+    // Operations per second of `run(iters)`, if `run(1)` says the instruction exists
+    // (its result goes through `black_box`, so the chains are kept).
+    let rate = |ops_per_instr: usize, run: &dyn Fn(usize) -> Option<f64>| {
+        run(1).map(|_| {
             let t = time(7, Duration::from_millis(100), || {
                 black_box(run(black_box(iters)));
             });
@@ -160,10 +161,10 @@ pub fn peak_dot_ops(isa: m2tok_kernels::Isa) -> (Option<f64>, Option<f64>) {
     };
     (
         rate(probe::DOT_OPS_PER_INSTR[0], &|i| {
-            probe::vnni_peak(isa, i).is_some()
+            probe::vnni_peak(isa, i).map(f64::from)
         }),
         rate(probe::DOT_OPS_PER_INSTR[1], &|i| {
-            probe::bf16_peak(isa, i).is_some()
+            probe::bf16_peak(isa, i).map(f64::from)
         }),
     )
 }
