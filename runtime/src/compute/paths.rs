@@ -87,6 +87,15 @@ pub enum ProductPath {
     F32,
 }
 
+impl ProductPath {
+    /// Whether the path computes every row alone, so that a product of many rows gives
+    /// each row the bits of a one-row product on the same path: such products need no
+    /// splitting into decode-sized groups for [`super::Compute::set_rows_exact`].
+    pub fn rows_independent(self) -> bool {
+        matches!(self, ProductPath::Bf16Dot)
+    }
+}
+
 /// What the choice depends on besides the shapes: what is on, and which scratch fits.
 #[derive(Clone, Copy, Debug)]
 pub struct Available {

@@ -96,9 +96,9 @@ impl Compute {
             .into());
         }
         let path = self.product_path(w, packed.is_some(), m);
-        // `Bf16Dot` computes every row alone already: a verify pass on it reads the
-        // weights once.
-        let exact_groups = self.rows_exact && path != ProductPath::Bf16Dot;
+        // A path that computes every row alone needs no groups: a verify pass on it reads
+        // the weights once.
+        let exact_groups = self.rows_exact && !path.rows_independent();
         if (exact_groups || matches!(path, ProductPath::Int8Groups(_))) && m > paths::DECODE_ROWS {
             for r0 in (0..m).step_by(paths::DECODE_ROWS) {
                 let g = (m - r0).min(paths::DECODE_ROWS);
