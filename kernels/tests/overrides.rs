@@ -66,6 +66,11 @@ fn overrides_reach_every_fast_path() {
         let out = std::process::Command::new(&exe)
             .args(["--exact", "overrides_reach_every_fast_path", "--nocapture"])
             .env(CHILD, case)
+            // Only this case's override: the parent's own (a test run under
+            // `M2TOK_ISA=avx2`, say) would change what the child may use.
+            .env_remove("M2TOK_ISA")
+            .env_remove("M2TOK_AMX")
+            .env_remove("M2TOK_CAPS_OFF")
             .env(var, value)
             .env_remove("M2TOK_EXPECT")
             .output()
