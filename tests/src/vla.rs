@@ -11,6 +11,13 @@ pub const FRAME: (usize, usize) = (64, 48);
 /// Converts the tiny fixture VLA into `dir/NAME.gguf` with `types` (`CLASS=TYPE` specs
 /// on top of all-F32) and returns the file's path.
 pub fn tiny_vla(dir: &Path, name: &str, types: &[&str]) -> PathBuf {
+    tiny_vla_chunk(dir, name, types, 8)
+}
+
+/// [`tiny_vla`] with a tokenizer that reads and writes chunks of `chunk_len` action
+/// steps (SPEC's 8, or a longer horizon; a multiple of 4, the tiny tokenizer's two
+/// halvings), from the same weights.
+pub fn tiny_vla_chunk(dir: &Path, name: &str, types: &[&str], chunk_len: usize) -> PathBuf {
     let src = dir.join("src");
     let p = fixtures::write_tiny_vla(&src, 5).expect("write the fixtures");
     let out = dir.join(format!("{name}.gguf"));
@@ -19,6 +26,7 @@ pub fn tiny_vla(dir: &Path, name: &str, types: &[&str]) -> PathBuf {
     o.vision = Some(p.vision);
     o.projectors = Some(p.projectors);
     o.tokenizer = Some(p.tokenizer);
+    o.chunk_len = chunk_len;
     o.types = TypeChoice::all(DType::F32);
     for t in types {
         o.types.set(t).expect("a valid type spec");

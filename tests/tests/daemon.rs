@@ -11,7 +11,7 @@ use m2tok_runtime::daemon::{self, config::DaemonConfig, error_code};
 use m2tok_runtime::text::TextTokenizer;
 use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
 use m2tok_tests::temp_dir;
-use m2tok_tests::vla::{FRAME, observation, tiny_vla};
+use m2tok_tests::vla::{FRAME, observation, tiny_vla, tiny_vla_chunk};
 use m2tok_weights::ModelFile;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -26,6 +26,81 @@ fn connect(prefix: &str) -> Client {
             }
             Err(e) => panic!("connect: {e}"),
         }
+    }
+}
+
+/// A model whose tokenizer writes 16-step chunks (a longer horizon than SPEC's 8) is
+/// served whole: the chunk message says 16 steps and carries the policy's 16 × 14 targets,
+/// and the control loop plays the chunk (health: running, not holding for want of one).
+#[test]
+fn daemon_serves_a_longer_chunk_whole() {
+    let d = temp_dir("daemon-long");
+    let model = tiny_vla_chunk(&d, "f32", &[], 16);
+    let prefix = format!("m2tok-daemon-long-{}", std::process::id());
+    let cfg = DaemonConfig::from_json(&format!(
+        r#"{{"model": "{}", "prefix": "{prefix}", "control_hz": 50, "frame_width": {}, "frame_height": {},
+            "threads": 1, "amx": false, "deadline_ms": 5000, "stale_ms": 5000}}"#,
+        model.display(),
+        FRAME.0,
+        FRAME.1
+    ))
+    .unwrap();
+    let file = ModelFile::open(&model).unwrap();
+    let opts = PolicyOptions {
+        frame_width: FRAME.0,
+        frame_height: FRAME.1,
+        threads: 1,
+        ..PolicyOptions::default()
+    };
+    let mut policy = Policy::load(&file, opts).unwrap();
+    assert_eq!(policy.chunk_len(), 16 * JOINTS);
+    let tok = TextTokenizer::from_model_file(&file).unwrap();
+    let text = "pick up the cube";
+    let ids = tok.encode(text).unwrap();
+    let (frame, qpos, _) = observation(22, 0);
+    let mut want = vec![0.0; policy.chunk_len()];
+    let obs = Observation {
+        frame: &frame,
+        qpos: &qpos,
+        text: &ids,
+    };
+    policy.step(&obs, &mut want).unwrap();
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|s| {
+        let daemon = s.spawn(|| daemon::run(&cfg, &stop));
+        let mut client = connect(&prefix);
+        let seq = client
+            .send_observation(|m| {
+                m.frame_width = FRAME.0 as u32;
+                m.frame_height = FRAME.1 as u32;
+                m.qpos.copy_from_slice(&qpos);
+                m.instruction[..text.len()].copy_from_slice(text.as_bytes());
+                m.instruction_len = text.len() as u32;
+                m.frame[..frame.len()].copy_from_slice(&frame);
+            })
+            .unwrap();
+        let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
+        let got: Vec<f32> = c.chunk().iter().flatten().copied().collect();
+        stop_after(&stop, || {
+            assert_eq!((c.error, c.steps), (0, 16));
+            assert_eq!(
+                got, want,
+                "the daemon's 16-step chunk differs from the policy's"
+            );
+            assert!(c.actions[16..].iter().flatten().all(|&v| v == 0.0));
+        });
+        let r = daemon.join().unwrap();
+        assert!(r.is_ok(), "{r:?}");
+    });
+}
+
+/// Runs `body`, then stops the daemon whether or not it passed (a failed assertion would
+/// otherwise leave the scope waiting for the daemon thread for ever).
+fn stop_after(stop: &AtomicBool, body: impl FnOnce()) {
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(body));
+    stop.store(true, Ordering::Relaxed);
+    if let Err(e) = r {
+        std::panic::resume_unwind(e);
     }
 }
 
@@ -95,7 +170,8 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         let seq = client.send_observation(|m| fill(m, &qpos)).unwrap();
         let c = client.wait_chunk(seq, Duration::from_secs(20)).unwrap();
         assert_eq!(c.error, 0);
-        let got: Vec<f32> = c.actions.iter().flatten().copied().collect();
+        let got: Vec<f32> = c.chunk().iter().flatten().copied().collect();
+        assert_eq!(c.steps as usize * 14, want.len(), "the chunk's step count");
         assert_eq!(got, want, "the daemon's chunk differs from the policy's");
         assert!(c.stage_us[6] > 0.0 && c.published_ns >= c.received_ns);
 

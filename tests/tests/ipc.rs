@@ -3,7 +3,7 @@
 //! back, and a chunk with another layout is refused.
 
 use iceoryx2::prelude::*;
-use m2tok_client::msg::{CHUNK_STEPS, JOINTS};
+use m2tok_client::msg::{JOINTS, MAX_CHUNK_STEPS};
 use m2tok_client::{
     ChunkMsg, Client, ClientError, ENTRY_KEY, Header, HealthMsg, Kind, ObservationMsg,
     service_names,
@@ -121,7 +121,8 @@ fn observation_in_and_chunk_out_through_shared_memory() {
         session: got.session,
         obs_capture_ns: got.capture_ns,
         published_ns: 1,
-        actions: [[0.5; JOINTS]; CHUNK_STEPS],
+        steps: 8,
+        actions: [[0.5; JOINTS]; MAX_CHUNK_STEPS],
         ..chunk0
     };
     c.header.version += 1;

@@ -18,8 +18,9 @@ import time
 import iceoryx2 as iox2
 
 MAGIC = int.from_bytes(b"M2TK", "little")
-LAYOUT_VERSION = 3
-JOINTS, CHUNK_STEPS, STAGES = 14, 8, 7
+LAYOUT_VERSION = 4
+# MAX_CHUNK_STEPS: the most action steps a chunk carries; ChunkMsg.steps says how many it does.
+JOINTS, MAX_CHUNK_STEPS, STAGES = 14, 64, 7
 MAX_FRAME_WIDTH, MAX_FRAME_HEIGHT = 640, 480
 MAX_FRAME_BYTES = MAX_FRAME_WIDTH * MAX_FRAME_HEIGHT * 3
 MAX_INSTRUCTION_BYTES = 256
@@ -69,12 +70,18 @@ class ChunkMsg(ctypes.Structure):
     _fields_ = [("header", Header), ("error", ctypes.c_uint32), ("obs_seq", ctypes.c_uint64),
                 ("obs_capture_ns", ctypes.c_uint64), ("received_ns", ctypes.c_uint64),
                 ("published_ns", ctypes.c_uint64), ("session", ctypes.c_uint64),
-                ("stage_us", ctypes.c_float * STAGES),
-                ("actions", (ctypes.c_float * JOINTS) * CHUNK_STEPS)]
+                ("stage_us", ctypes.c_float * STAGES), ("steps", ctypes.c_uint32),
+                ("actions", (ctypes.c_float * JOINTS) * MAX_CHUNK_STEPS)]
 
     @staticmethod
     def type_name():
         return "M2TokChunk"
+
+    def chunk(self):
+        """The chunk's targets as a (steps, 14) float32 array (a copy)."""
+        import numpy as np
+        n = min(self.steps, MAX_CHUNK_STEPS)
+        return np.ctypeslib.as_array(self.actions)[:n].copy()
 
 
 class HealthMsg(ctypes.Structure):

@@ -103,7 +103,8 @@ def main():
         seq = client.send_observation(frame, qpos, text)
         c = client.wait_chunk(seq, timeout=30)
         assert c.error == 0, f"error chunk {c.error}"
-        got = np.ctypeslib.as_array(c.actions).copy()
+        got = c.chunk()
+        assert c.steps == 8 and got.shape == (8, 14), (c.steps, got.shape)
 
         # The same observation through the Rust policy CLI.
         ids = json.loads(subprocess.run([str(bin_dir / "m2tok-text"), str(model)], input=text + "\n",

@@ -72,7 +72,7 @@ LOW = np.array([-3.14, -1.85, -1.76, -3.14, -1.87, -3.14, 0.0] * 2)
 HIGH = np.array([3.14, 1.26, 1.61, 3.14, 2.23, 3.14, 1.0] * 2)
 STAGES = ["preprocess", "vision", "projector", "prefill", "decode", "m2tok", "total"]
 TOOLS = Path(__file__).resolve().parent.parent
-CHUNK = 8  # actions per chunk (the M²Tok chunk length)
+SPEC_CHUNK = 8  # SPEC's M²Tok chunk length; a model's own comes with each chunk (ChunkMsg.steps)
 
 
 class TorchChunk:
@@ -82,12 +82,15 @@ class TorchChunk:
         self.actions, self.ids, self.error = actions, ids, 0
         self.obs_capture_ns, self.published_ns = t_ns, t_ns + dt_ns
 
+    def chunk(self):
+        return self.actions
+
 
 class TorchPolicy:
     """The PyTorch reference policy behind `send_observation`/`wait_chunk`, synchronously."""
 
-    def __init__(self, model_dir, instruction, n_ids):
-        self.n_ids = n_ids
+    def __init__(self, model_dir, instruction, n_ids, chunk_len):
+        self.n_ids, self.k = n_ids, chunk_len
         self.p = subprocess.Popen([str(TOOLS.parent / ".venv/bin/python"), "-m", "vla.policy_pipe",
                                    str(Path(model_dir).resolve()), "--instruction", instruction,
                                    "--text-bin", str(TOOLS.parent / "target/release/m2tok-text")],
@@ -99,12 +102,12 @@ class TorchPolicy:
         self.p.stdin.write(np.ascontiguousarray(frame, np.uint8).tobytes())
         self.p.stdin.write(np.ascontiguousarray(qpos, "<f4").tobytes())
         self.p.stdin.flush()
-        want = CHUNK * 14 * 4 + self.n_ids * 4
+        want = self.k * 14 * 4 + self.n_ids * 4
         buf = self.p.stdout.read(want)
         if len(buf) != want:
             raise RuntimeError(f"vla.policy_pipe stopped (exit {self.p.poll()})")
-        actions = np.frombuffer(buf[:CHUNK * 56], "<f4").reshape(CHUNK, 14)
-        ids = np.frombuffer(buf[CHUNK * 56:], "<i4")
+        actions = np.frombuffer(buf[:self.k * 56], "<f4").reshape(self.k, 14)
+        ids = np.frombuffer(buf[self.k * 56:], "<i4")
         self.seq += 1
         self.answer = TorchChunk(actions, ids, t0, time.monotonic_ns() - t0)
         return self.seq
@@ -116,9 +119,6 @@ class TorchPolicy:
         self.p.stdin.close()
         self.p.wait()
 
-
-def as_array(actions):
-    return np.array(actions) if isinstance(actions, np.ndarray) else np.ctypeslib.as_array(actions).copy()
 
 
 def write_video(path, ticks, frames, steps, fps=50):
@@ -164,12 +164,13 @@ class DaggerEpisode:
     """One seed's DAgger data: the scripted demonstration of the seed as the expert, the
     observations the policy was sent and the expert's chunk for each as its label."""
 
-    def __init__(self, seed, steps, expert_mix, return_ticks, max_return):
+    def __init__(self, seed, steps, expert_mix, return_ticks, max_return, chunk_len):
         from aloha_demos import record  # the end-effector script: only this mode needs it
         demo = record("transfer_cube", seed)
         if demo["final_reward"] != 4:
             raise ScriptFails(f"the scripted demonstration of seed {seed} fails (its labels would teach the failure)")
-        self.seed, self.expert = seed, NearestTickExpert(demo["action"], demo["qpos"], CHUNK,
+        self.chunk_len = chunk_len
+        self.seed, self.expert = seed, NearestTickExpert(demo["action"], demo["qpos"], chunk_len,
                                                           return_ticks=return_ticks, max_return=max_return)
         self.action = np.zeros((steps, 14), np.float32)
         self.qpos = np.zeros((steps, 14), np.float32)
@@ -181,12 +182,12 @@ class DaggerEpisode:
         _, chunk = self.expert(qpos)
         # A re-plan inside the previous chunk's rows (a failed answer) overwrites them:
         # that observation's label is gone, so it is dropped rather than mislabelled.
-        while self.ticks and self.ticks[-1] + CHUNK > tick:
+        while self.ticks and self.ticks[-1] + self.chunk_len > tick:
             self.ticks.pop()
             self.frames.pop()
-        n = min(CHUNK, len(self.action) - tick)
+        n = min(self.chunk_len, len(self.action) - tick)
         self.action[tick:tick + n] = chunk[:n]
-        if n == CHUNK:
+        if n == self.chunk_len:
             self.ticks.append(tick)
             self.frames.append(np.asarray(frame, np.uint8).copy())
         return np.asarray(chunk, np.float32)
@@ -204,7 +205,7 @@ class DaggerEpisode:
         # Rows no chunk covered (none in a whole sync episode) hold the measured joints.
         covered = np.zeros(len(self.action), bool)
         for t in self.ticks:
-            covered[t:t + CHUNK] = True
+            covered[t:t + self.chunk_len] = True
         self.action[~covered] = self.qpos[~covered]
         write_episode(out / f"dagger_{self.seed:04d}.hdf5", self.action, self.qpos, np.stack(self.frames),
                       self.ticks, instruction, success=success, task="transfer_cube", seed=self.seed)
@@ -238,6 +239,8 @@ def main():
                     help="with --sync: keep each observation sent, labelled by the scripted expert")
     ap.add_argument("--expert-mix", type=float, default=0.0, metavar="BETA",
                     help="with --dagger: the fraction of chunks the expert plays instead of the policy")
+    ap.add_argument("--chunk-len", type=int, default=SPEC_CHUNK,
+                    help="with --dagger: the expert's chunk length, the served model's (--torch: read from it)")
     ap.add_argument("--return-ticks", type=int, default=16,
                     help="with --dagger: the expert's way back to the path takes this many ticks")
     ap.add_argument("--max-return", type=float, default=0.15,
@@ -246,7 +249,8 @@ def main():
     if a.torch is not None:
         meta = json.loads((a.torch / "vla.json").read_text())["m2tok"]
         steps = meta["chunk_len"] // 2 ** meta["down_blocks"]
-        client = TorchPolicy(a.torch, a.instruction, 2 * steps * meta["quant_heads"])
+        a.chunk_len = meta["chunk_len"]
+        client = TorchPolicy(a.torch, a.instruction, 2 * steps * meta["quant_heads"], a.chunk_len)
         a.sync = True
     else:
         client = connect(a.prefix, a.connect_timeout)
@@ -277,7 +281,7 @@ def main():
     delays = []  # ticks from an observation's send to its chunk's arrival (real time)
     for ep in range(a.episodes):
         try:
-            dagger = DaggerEpisode(a.seed + ep, a.steps, a.expert_mix, a.return_ticks, a.max_return) \
+            dagger = DaggerEpisode(a.seed + ep, a.steps, a.expert_mix, a.return_ticks, a.max_return, a.chunk_len) \
                 if a.dagger is not None else None
         except ScriptFails as e:
             print(f"episode {ep}: skipped, {e}", flush=True)
@@ -293,7 +297,7 @@ def main():
         render_s = []
         for tick in range(a.steps):
             if a.sync:
-                replan = playing is None or tick - play_from >= CHUNK
+                replan = playing is None or tick - play_from >= len(playing)
                 if a.record_ticks:
                     frame = physics.render(height=480, width=640, camera_id="top")
                     keep(ep, tick, frame, qpos)
@@ -312,7 +316,7 @@ def main():
                         for i, s in enumerate(STAGES):
                             stage[s].append(c.stage_us[i] / 1e3)
                         if c.error == 0:
-                            playing, play_from = as_array(c.actions), tick
+                            playing, play_from = c.chunk(), tick
                         else:
                             playing, misses = None, misses + 1
                 if dagger is not None:
@@ -347,15 +351,15 @@ def main():
                     ipc_out_us.append((recv - c.published_ns) / 1e3)
                     for i, s in enumerate(STAGES):
                         stage[s].append(c.stage_us[i] / 1e3)
-                    if delay < CHUNK:
-                        playing, play_from = as_array(c.actions), tick - delay
+                    if delay < c.steps:
+                        playing, play_from = c.chunk(), tick - delay
                     else:
                         misses += 1
             k = tick - play_from
-            if playing is not None and k < CHUNK:
+            if playing is not None and k < len(playing):
                 action = np.clip(playing[k], LOW, HIGH)
             else:
-                if playing is not None and k == CHUNK:
+                if playing is not None and k == len(playing):
                     misses += 1  # ran out before the next chunk arrived
                 action = np.clip(qpos, LOW, HIGH)  # hold
             ts = env.step(action)

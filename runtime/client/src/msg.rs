@@ -35,11 +35,13 @@ use iceoryx2::prelude::ZeroCopySend;
 /// `"M2TK"` little-endian: every message's first four bytes.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"M2TK");
 /// Bumped whenever a layout below changes.
-pub const LAYOUT_VERSION: u16 = 3;
+pub const LAYOUT_VERSION: u16 = 4;
 /// Joint values per observation and per action step (2 arms × (6 joints + gripper)).
 pub const JOINTS: usize = 14;
-/// Action steps per chunk.
-pub const CHUNK_STEPS: usize = 8;
+/// Most action steps one chunk carries (1.28 s at 50 Hz); a chunk's own count is
+/// [`ChunkMsg::steps`], the model's chunk length (SPEC's M²Tok has 8; a tokenizer trained
+/// on longer chunks gives fewer, longer answers).
+pub const MAX_CHUNK_STEPS: usize = 64;
 /// Largest camera frame, pixels (the paper's D435 at 640 × 480).
 pub const MAX_FRAME_WIDTH: usize = 640;
 /// See [`MAX_FRAME_WIDTH`].
@@ -265,8 +267,11 @@ pub struct ChunkMsg {
     pub session: u64,
     /// Per-stage time, µs (see [`STAGES`]).
     pub stage_us: [f32; STAGES],
-    /// Absolute joint targets, `[step][joint]`.
-    pub actions: [[f32; JOINTS]; CHUNK_STEPS],
+    /// Action steps in `actions` (the model's chunk length, at most [`MAX_CHUNK_STEPS`]);
+    /// the rows after them are zero.
+    pub steps: u32,
+    /// Absolute joint targets, `[step][joint]`; the first `steps` rows are the chunk.
+    pub actions: [[f32; JOINTS]; MAX_CHUNK_STEPS],
 }
 
 /// Daemon health, written every control tick.
@@ -375,8 +380,16 @@ impl ChunkMsg {
             published_ns: 0,
             session: 0,
             stage_us: [0.0; STAGES],
-            actions: [[0.0; JOINTS]; CHUNK_STEPS],
+            steps: 0,
+            actions: [[0.0; JOINTS]; MAX_CHUNK_STEPS],
         }
+    }
+
+    /// The chunk's targets: the first [`ChunkMsg::steps`] rows of `actions` (a count over
+    /// [`MAX_CHUNK_STEPS`] from a broken writer is cut there).
+    pub fn chunk(&self) -> &[[f32; JOINTS]] {
+        let n = (self.steps as usize).min(MAX_CHUNK_STEPS);
+        &self.actions[..n]
     }
 }
 
@@ -449,7 +462,13 @@ pub fn layout_table() -> Vec<(&'static str, usize, usize)> {
         f!(ChunkMsg, "published_ns", published_ns, u64),
         f!(ChunkMsg, "session", session, u64),
         f!(ChunkMsg, "stage_us", stage_us, [f32; STAGES]),
-        f!(ChunkMsg, "actions", actions, [[f32; JOINTS]; CHUNK_STEPS]),
+        f!(ChunkMsg, "steps", steps, u32),
+        f!(
+            ChunkMsg,
+            "actions",
+            actions,
+            [[f32; JOINTS]; MAX_CHUNK_STEPS]
+        ),
         ("HealthMsg", 0, HealthMsg::SIZE),
         f!(HealthMsg, "header", header, Header),
         f!(HealthMsg, "state", state, u32),

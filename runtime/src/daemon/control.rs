@@ -22,7 +22,7 @@ use crate::robot::{HoldReason, PiperArm, RobotError, TickOutcome};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event;
-use m2tok_client::msg::{CHUNK_STEPS, JOINTS, STAGES, command, fault, hold, state};
+use m2tok_client::msg::{JOINTS, MAX_CHUNK_STEPS, STAGES, command, fault, hold, state};
 use m2tok_client::{HealthMsg, monotonic_ns};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -299,10 +299,14 @@ impl ControlLoop {
             self.playing_session = h.session;
         }
         let capture_tick = h.capture_ns.saturating_sub(self.start_ns) / self.period_ns;
-        match self.player.offer(&h.actions, h.obs_seq, capture_tick) {
+        let steps = h.steps.min(MAX_CHUNK_STEPS);
+        match self
+            .player
+            .offer(&h.actions[..steps], h.obs_seq, capture_tick)
+        {
             Offer::TooLate { .. } => {
                 stats.deadline_misses.fetch_add(1, Ordering::Relaxed);
-                stats.delays[CHUNK_STEPS].fetch_add(1, Ordering::Relaxed);
+                stats.delays[MAX_CHUNK_STEPS].fetch_add(1, Ordering::Relaxed);
                 false
             }
             Offer::Taken { delay } => {

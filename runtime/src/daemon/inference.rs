@@ -21,7 +21,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
-use m2tok_client::msg::{CHUNK_STEPS, JOINTS, MAX_INSTRUCTION_BYTES};
+use m2tok_client::msg::{JOINTS, MAX_CHUNK_STEPS, MAX_INSTRUCTION_BYTES};
 use m2tok_client::{ChunkMsg, ObservationMsg, monotonic_ns};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -77,17 +77,19 @@ impl<'f> InferenceLoop<'f> {
     /// Creates (or, after a crashed daemon, reopens) the observation, chunk and event
     /// services under the config's prefix around a loaded policy. The observation service
     /// takes one publisher: one robot, one owner. Fails if another daemon serves the
-    /// prefix, or if the policy's chunk is not the message's 8 × 14.
+    /// prefix, or if the policy's chunk is not whole steps of 14 joints, at most
+    /// [`MAX_CHUNK_STEPS`] of them.
     pub fn open(
         cfg: &DaemonConfig,
         policy: Policy<'f>,
         tokenizer: TextTokenizer,
         shared: Arc<Shared>,
     ) -> Result<Self, DaemonError> {
-        if policy.chunk_len() != CHUNK_STEPS * JOINTS {
+        let values = policy.chunk_len();
+        if values == 0 || !values.is_multiple_of(JOINTS) || values > MAX_CHUNK_STEPS * JOINTS {
             return Err(DaemonError::ChunkShape {
-                got: policy.chunk_len(),
-                want: CHUNK_STEPS * JOINTS,
+                got: values,
+                want: MAX_CHUNK_STEPS * JOINTS,
             });
         }
         let prefix = &cfg.prefix;
@@ -193,6 +195,7 @@ impl<'f> InferenceLoop<'f> {
             && let Ok(mut h) = self.shared.handoff.lock()
         {
             h.actions = out.actions;
+            h.steps = out.steps as usize;
             h.obs_seq = out.obs_seq;
             h.session = out.session;
             h.capture_ns = out.obs_capture_ns;
@@ -251,7 +254,8 @@ impl<'f> InferenceLoop<'f> {
         if let Err(e) = self.policy.check(&obs) {
             return refuse(error_code::BAD_INPUT, format_args!("{e}"));
         }
-        let played = self.last_capture_ns.map_or(CHUNK_STEPS as u64, |prev| {
+        let steps = self.policy.chunk_len() / JOINTS;
+        let played = self.last_capture_ns.map_or(steps as u64, |prev| {
             msg.capture_ns
                 .saturating_sub(prev)
                 .saturating_add(self.period_ns / 2)
@@ -259,8 +263,12 @@ impl<'f> InferenceLoop<'f> {
         });
         self.policy
             .set_executed(usize::try_from(played).unwrap_or(usize::MAX));
-        match self.policy.step(&obs, out.actions.as_flattened_mut()) {
+        match self
+            .policy
+            .step(&obs, &mut out.actions.as_flattened_mut()[..steps * JOINTS])
+        {
             Ok(rep) => {
+                out.steps = steps as u32;
                 self.last_capture_ns = Some(msg.capture_ns);
                 let stats = &self.shared.stats;
                 for (c, n) in [
@@ -289,7 +297,7 @@ impl<'f> InferenceLoop<'f> {
                     error_code::MODEL_FAULT,
                     format_args!("{e}"),
                 );
-                out.actions = [[0.0; JOINTS]; CHUNK_STEPS];
+                out.actions = [[0.0; JOINTS]; MAX_CHUNK_STEPS];
                 error_code::MODEL_FAULT
             }
         }

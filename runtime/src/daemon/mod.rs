@@ -27,7 +27,7 @@ use control::ControlLoop;
 use iceoryx2::prelude::*;
 use inference::InferenceLoop;
 use m2tok_client::monotonic_ns;
-use m2tok_client::msg::{CHUNK_STEPS, JOINTS, STAGES};
+use m2tok_client::msg::{JOINTS, MAX_CHUNK_STEPS, STAGES};
 use realtime::RtError;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -123,7 +123,9 @@ pub use m2tok_client::msg::error as error_code;
 /// The newest chunk, handed from the inference loop to the control loop.
 #[derive(Clone, Copy)]
 struct Handoff {
-    actions: [[f32; JOINTS]; CHUNK_STEPS],
+    /// The first `steps` rows are the chunk.
+    actions: [[f32; JOINTS]; MAX_CHUNK_STEPS],
+    steps: usize,
     obs_seq: u64,
     session: u64,
     capture_ns: u64,
@@ -132,7 +134,6 @@ struct Handoff {
 }
 
 /// Counters both loops update, read for health.
-#[derive(Default)]
 struct Stats {
     steps: AtomicU64,
     bad_inputs: AtomicU64,
@@ -140,12 +141,29 @@ struct Stats {
     /// Observations superseded before they were served.
     dropped_observations: AtomicU64,
     /// Chunks taken by the control loop with `d` of their actions already in the past
-    /// (`d < 8`), at index `d`; index 8 counts the chunks that came too late to play.
-    delays: [AtomicU64; CHUNK_STEPS + 1],
+    /// (`d` below the chunk's steps), at index `d`; the last index counts the chunks that
+    /// came too late to play.
+    delays: [AtomicU64; MAX_CHUNK_STEPS + 1],
     /// LM decode passes, speculative draft tokens and accepted ones, over all steps.
     decode_passes: AtomicU64,
     drafted_tokens: AtomicU64,
     accepted_tokens: AtomicU64,
+}
+
+impl Default for Stats {
+    /// Every counter zero (derived `Default` stops at arrays of 32).
+    fn default() -> Self {
+        Stats {
+            steps: AtomicU64::new(0),
+            bad_inputs: AtomicU64::new(0),
+            deadline_misses: AtomicU64::new(0),
+            dropped_observations: AtomicU64::new(0),
+            delays: std::array::from_fn(|_| AtomicU64::new(0)),
+            decode_passes: AtomicU64::new(0),
+            drafted_tokens: AtomicU64::new(0),
+            accepted_tokens: AtomicU64::new(0),
+        }
+    }
 }
 
 /// What the two loops share: the newest chunk, the counters and two flags. Made once at
@@ -170,7 +188,8 @@ impl Shared {
     pub fn new() -> Arc<Self> {
         Arc::new(Shared {
             handoff: Mutex::new(Handoff {
-                actions: [[0.0; JOINTS]; CHUNK_STEPS],
+                actions: [[0.0; JOINTS]; MAX_CHUNK_STEPS],
+                steps: 0,
                 obs_seq: 0,
                 session: 0,
                 capture_ns: 0,
@@ -186,8 +205,9 @@ impl Shared {
     }
 
     /// Chunks the control loop took per delay in consumed actions (index `d` for `d` of
-    /// their 8 actions in the past; index 8: too late to play at all).
-    pub fn delay_histogram(&self) -> [u64; CHUNK_STEPS + 1] {
+    /// their actions in the past; the last index, [`MAX_CHUNK_STEPS`]: too late to play at
+    /// all).
+    pub fn delay_histogram(&self) -> [u64; MAX_CHUNK_STEPS + 1] {
         std::array::from_fn(|i| self.stats.delays[i].load(Ordering::Relaxed))
     }
 
@@ -460,19 +480,22 @@ pub fn run(cfg: &DaemonConfig, stop: &AtomicBool) -> Result<(), DaemonError> {
         let lateness = join_control(control)?;
         let (steps, bad, misses) = shared.counters();
         let h = shared.delay_histogram();
-        let taken: u64 = h[..CHUNK_STEPS].iter().sum();
-        if taken + h[CHUNK_STEPS] > 0 {
-            let mean = h[..CHUNK_STEPS]
+        let (played, late) = (&h[..MAX_CHUNK_STEPS], h[MAX_CHUNK_STEPS]);
+        let taken: u64 = played.iter().sum();
+        if taken + late > 0 {
+            let mean = played
                 .iter()
                 .enumerate()
                 .map(|(d, &n)| d as f64 * n as f64)
                 .sum::<f64>()
                 / taken.max(1) as f64;
+            // Up to the largest delay seen: a chunk of 8 steps prints 8 bins, not 64.
+            let shown = played.iter().rposition(|&n| n > 0).map_or(0, |i| i + 1);
             log::info!(
                 target: "m2tokd",
-                "chunk delay in consumed actions: mean {mean:.2}; histogram 0..7 {:?}, too late {}",
-                &h[..CHUNK_STEPS],
-                h[CHUNK_STEPS]
+                "chunk delay in consumed actions: mean {mean:.2}; histogram 0..{} {:?}, too late {late}",
+                shown.saturating_sub(1),
+                &played[..shown]
             );
         }
         let (passes, drafted, accepted) = shared.decode_counters();

@@ -8,14 +8,16 @@
 //! first overlapping steps mix the old and new targets with fixed weights.
 
 use super::config::Overlap;
-use m2tok_client::msg::{CHUNK_STEPS, JOINTS};
+use m2tok_client::msg::{JOINTS, MAX_CHUNK_STEPS};
 
 /// One control target: 14 joint values.
 pub type Target = [f32; JOINTS];
 
 #[derive(Clone, Copy, Debug)]
 struct Playing {
-    actions: [Target; CHUNK_STEPS],
+    /// The first `steps` rows are the chunk (a fixed array: the player allocates nothing).
+    actions: [Target; MAX_CHUNK_STEPS],
+    steps: usize,
     capture_tick: u64,
     obs_seq: u64,
 }
@@ -23,7 +25,7 @@ struct Playing {
 impl Playing {
     fn at(&self, tick: u64) -> Option<&Target> {
         tick.checked_sub(self.capture_tick)
-            .and_then(|k| self.actions.get(k as usize))
+            .and_then(|k| self.actions[..self.steps].get(k as usize))
     }
 }
 
@@ -91,23 +93,23 @@ impl ChunkPlayer {
         self.previous = None;
     }
 
-    /// Offers a new chunk whose observation was captured at `capture_tick`.
-    pub fn offer(
-        &mut self,
-        actions: &[Target; CHUNK_STEPS],
-        obs_seq: u64,
-        capture_tick: u64,
-    ) -> Offer {
+    /// Offers a new chunk, one target per tick from `capture_tick`, the tick its
+    /// observation was captured at; steps past [`MAX_CHUNK_STEPS`] are not kept.
+    pub fn offer(&mut self, actions: &[Target], obs_seq: u64, capture_tick: u64) -> Offer {
         if self.current.is_some_and(|c| obs_seq <= c.obs_seq) {
             return Offer::Older;
         }
+        let steps = actions.len().min(MAX_CHUNK_STEPS);
         let delay = self.tick.saturating_sub(capture_tick);
-        if delay >= CHUNK_STEPS as u64 {
+        if delay >= steps as u64 {
             return Offer::TooLate { delay };
         }
+        let mut kept = [[0.0; JOINTS]; MAX_CHUNK_STEPS];
+        kept[..steps].copy_from_slice(&actions[..steps]);
         self.previous = self.current;
         self.current = Some(Playing {
-            actions: *actions,
+            actions: kept,
+            steps,
             capture_tick,
             obs_seq,
         });
@@ -145,12 +147,37 @@ impl ChunkPlayer {
 mod tests {
     use super::*;
 
-    fn chunk(base: f32) -> [Target; CHUNK_STEPS] {
-        let mut c = [[0.0; JOINTS]; CHUNK_STEPS];
-        for (k, row) in c.iter_mut().enumerate() {
-            *row = [base + k as f32; JOINTS];
+    /// SPEC's chunk: 8 steps, step `k` all `base + k`.
+    fn chunk(base: f32) -> Vec<Target> {
+        chunk_of(8, base)
+    }
+
+    fn chunk_of(steps: usize, base: f32) -> Vec<Target> {
+        (0..steps).map(|k| [base + k as f32; JOINTS]).collect()
+    }
+
+    #[test]
+    fn a_chunk_plays_its_own_length() {
+        let mut p = ChunkPlayer::new(Overlap::Switch);
+        // 32 steps captured at 0, arriving at tick 20: taken (8 steps would be too late).
+        p.tick = 20;
+        assert_eq!(p.offer(&chunk(0.0), 1, 0), Offer::TooLate { delay: 20 });
+        assert_eq!(
+            p.offer(&chunk_of(32, 0.0), 2, 0),
+            Offer::Taken { delay: 20 }
+        );
+        for k in 20..32 {
+            assert_eq!(p.advance().unwrap()[0], k as f32);
         }
-        c
+        assert_eq!(p.advance(), None, "holds after its 32nd step");
+        // Longer than a message can carry: the steps past MAX_CHUNK_STEPS are not played.
+        let t = p.tick();
+        p.offer(&chunk_of(MAX_CHUNK_STEPS + 5, 0.0), 3, t);
+        for _ in 0..MAX_CHUNK_STEPS {
+            assert!(p.advance().is_some());
+        }
+        assert_eq!(p.advance(), None);
+        assert_eq!(p.offer(&[], 4, p.tick()), Offer::TooLate { delay: 0 });
     }
 
     #[test]
