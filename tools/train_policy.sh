@@ -11,8 +11,10 @@
 # tokenizer steps, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
 # of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [10] closed-loop
-# episodes from seed EVAL_SEED [1000]. Everything lands in POLICY_DIR [target/policy]; a
-# stage whose output exists is skipped (delete it to redo).
+# episodes from seed EVAL_SEED [1000], CHUNK_LEN [16] action steps per chunk (SPEC's M²Tok has 8;
+# the tokenizer keeps 4 latent steps, so a longer chunk costs no more tokens: 16 halves the
+# policy's decisions per episode, and a chunk outlives its delay in real time). Everything
+# lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete it to redo).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --sim
@@ -21,7 +23,12 @@ episodes=${EPISODES:-150}
 dart_episodes=${DART_EPISODES:-120}
 bin=target/release
 mkdir -p "$dir"
-M2TOK='{"down_blocks": 1, "codes": 32}'
+chunk_len=${CHUNK_LEN:-16}
+case "$chunk_len" in
+    8) down_blocks=1 ;; 16) down_blocks=2 ;; 32) down_blocks=3 ;;
+    *) echo "train_policy: CHUNK_LEN must be 8, 16 or 32 (4 latent steps)" >&2; exit 2 ;;
+esac
+M2TOK="{\"down_blocks\": $down_blocks, \"codes\": 32, \"chunk_len\": $chunk_len}"
 
 echo "== demonstrations ($episodes TransferCube episodes, a frame every ${FRAMES_EVERY:-5} steps)"
 if [ ! -f "$dir/demos/transfer_cube_summary.json" ]; then
@@ -40,7 +47,7 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # Chunks relative to the joints measured at their first step (what the runtime's
     # qpos_now anchor reproduces), not the released in-chunk deltas (vla/train.py says why).
     # The demonstrations of seeds 0–49 (the tokenizer measured in the README saw those).
-    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/transfer_cube_00[0-4]?.hdf5 --k 8 \
+    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/transfer_cube_00[0-4]?.hdf5 --k "$chunk_len" \
         --val 0.1 --to-qpos)
     # Deviations from the released recipe, both needed here: lr 1e-3 (at 5e-5 nothing
     # trains in this budget) and dead-code restarts every 20 steps (without them 2–4 of
@@ -61,9 +68,9 @@ echo "== tokenizer error per episode phase on its held-out demonstrations (fast 
 
 echo "== replay bound: demonstrations replayed through each representation and the tokenizer"
 (cd tools && ../.venv/bin/python -m m2tok.replay_targets "$dir/replay" $(ls "$dir"/demos/*.hdf5 | head -10) \
-    --m2tok "$dir/tokenizer" >/dev/null)
+    --m2tok "$dir/tokenizer" --k "$chunk_len" >/dev/null)
 # Open loop and re-targeted at the measured joints, exactly and through the tokenizer.
-MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" --m2tok "$dir/tokenizer" \
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" --m2tok "$dir/tokenizer" --k "$chunk_len" \
     2> >(grep -v GLFW >&2)
 
 echo "== VLA"
@@ -91,12 +98,13 @@ if [ "$dagger_episodes" -gt 0 ]; then
     if [ ! -f "$dir/vla-dagger/model/vla.json" ]; then
         [ -f "$dir/policy-round0-f32.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
             --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-            --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
+            --chunk-len "$chunk_len" --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
         half=$((dagger_episodes / 2))
         for part in "a:300:0" "b:$((300 + half)):0.5"; do
             IFS=: read -r name seed mix <<< "$part"
             tools/serve_closed_loop.sh "$dir/policy-round0-f32.gguf" "$dir/dagger-$name.log" --episodes "$half" \
-                --seed "$seed" --steps 400 --sync --dagger "$dir/dagger-$name" --expert-mix "$mix" | grep -c '^episode'
+                --seed "$seed" --steps 400 --sync --dagger "$dir/dagger-$name" --expert-mix "$mix" \
+                --chunk-len "$chunk_len" | grep -c '^episode'
         done
         (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
             --data "${demos[@]}" "$dir"/dagger-[ab]/*.hdf5 --out "$dir/vla-dagger" --steps "${DAGGER_STEPS:-1200}" \
@@ -109,7 +117,7 @@ for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embe
     name=${spec%%:*}
     [ -f "$dir/policy-$name.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
         --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-        --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
+        --chunk-len "$chunk_len" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
 done
 
 echo "== closed loop through m2tokd (${EVAL_EPISODES:-10} held-out seeds from ${EVAL_SEED:-1000}; real time, and synchronous)"

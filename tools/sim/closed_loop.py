@@ -81,6 +81,9 @@ class TorchChunk:
     def __init__(self, actions, ids, t_ns, dt_ns):
         self.actions, self.ids, self.error = actions, ids, 0
         self.obs_capture_ns, self.published_ns = t_ns, t_ns + dt_ns
+        self.steps = len(actions)
+        # The pipe times only the whole step: the total, in the daemon's stage slots (µs).
+        self.stage_us = [0.0] * (len(STAGES) - 1) + [dt_ns / 1e3]
 
     def chunk(self):
         return self.actions
