@@ -5,6 +5,7 @@
 //! (it is another process in real use); one test in this binary, so no other test's
 //! allocations are counted.
 
+use m2tok_client::msg::MAX_CHUNK_STEPS;
 use m2tok_client::{Client, ObservationMsg, monotonic_ns};
 use m2tok_runtime::daemon::config::DaemonConfig;
 use m2tok_runtime::daemon::control::ControlLoop;
@@ -106,7 +107,7 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
             ctl.ticks() - ticks_before
         );
         let mut took = 0;
-        let too_late_before = shared.delay_histogram()[8];
+        let too_late_before = shared.delay_histogram()[MAX_CHUNK_STEPS];
         for i in 0..60 {
             let nan = i % 7 == 3;
             let seq = send(&mut client, i, nan);
@@ -135,8 +136,9 @@ fn daemon_cycles_and_ticks_do_not_allocate() {
             assert!(c.actions.iter().flatten().all(|v| v.is_finite()));
         }
         // Every good chunk reaches the control loop: played, or counted as too late to
-        // play when this shared machine delayed a cycle past the chunk's 8 actions.
-        let too_late = shared.delay_histogram()[8] - too_late_before;
+        // play when this shared machine delayed a cycle past the chunk's 8 actions (the
+        // histogram's last bin, MAX_CHUNK_STEPS, counts those).
+        let too_late = shared.delay_histogram()[MAX_CHUNK_STEPS] - too_late_before;
         assert_eq!(
             took as u64 + too_late,
             60 - 9,
