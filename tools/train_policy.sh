@@ -7,14 +7,16 @@
 # Sizes and lengths come from the environment (defaults in brackets): EPISODES [150]
 # demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
-# back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
-# tokenizer steps, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
+# back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [3000]
+# tokenizer steps of 512 chunks, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
 # of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [10] closed-loop
-# episodes from seed EVAL_SEED [1000], CHUNK_LEN [16] action steps per chunk (SPEC's M²Tok has 8;
-# the tokenizer keeps 4 latent steps, so a longer chunk costs no more tokens: 16 halves the
-# policy's decisions per episode, and a chunk outlives its delay in real time). Everything
-# lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete it to redo).
+# episodes from seed EVAL_SEED [1000], CHUNK_LEN [16] action steps per chunk (SPEC's M²Tok has 8:
+# 16 halves the policy's decisions per episode, and a chunk outlives its delay in real time) and
+# DOWN_BLOCKS [1] halvings in the tokenizer (16 steps → 8 latent steps, 128 action tokens per
+# answer: at 2 halvings, 4 latent steps, the tiny tokenizer's re-planned replays solve 0 of 10).
+# Everything lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete
+# it to redo).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --sim
@@ -24,10 +26,11 @@ dart_episodes=${DART_EPISODES:-120}
 bin=target/release
 mkdir -p "$dir"
 chunk_len=${CHUNK_LEN:-16}
-case "$chunk_len" in
-    8) down_blocks=1 ;; 16) down_blocks=2 ;; 32) down_blocks=3 ;;
-    *) echo "train_policy: CHUNK_LEN must be 8, 16 or 32 (4 latent steps)" >&2; exit 2 ;;
-esac
+down_blocks=${DOWN_BLOCKS:-1}
+if [ $((chunk_len % (1 << down_blocks))) -ne 0 ] || [ "$chunk_len" -gt 64 ]; then
+    echo "train_policy: CHUNK_LEN ($chunk_len) must be a multiple of 2^DOWN_BLOCKS and at most 64" >&2
+    exit 2
+fi
 M2TOK="{\"down_blocks\": $down_blocks, \"codes\": 32, \"chunk_len\": $chunk_len}"
 
 echo "== demonstrations ($episodes TransferCube episodes, a frame every ${FRAMES_EVERY:-5} steps)"
@@ -52,14 +55,15 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # Deviations from the released recipe, both needed here: lr 1e-3 (at 5e-5 nothing
     # trains in this budget) and dead-code restarts every 20 steps (without them 2–4 of
     # 16 codes per head stay in use and the reconstructed demonstrations fail).
-    # Four latent steps of 8 heads × 32 codes per arm-chunk (the tiny widths otherwise):
-    # at 2 steps × 16 codes the reconstruction (0.025 rad RMS) fails every replay. Two more
+    # A latent step per 2 action steps, 8 heads × 32 codes each (the tiny widths otherwise):
+    # at 2 steps × 16 codes per 8-step chunk the reconstruction (0.025 rad RMS) fails every
+    # replay, and so does one latent step per 4 action steps of a 16-step chunk. Two more
     # deviations: a cosine schedule, and chunks relative to a perturbed anchor (one N(0, 0.1²)
     # rad offset per joint and sample), without which a policy's correcting chunks fall
     # outside what the tokenizer reconstructs (re-targeted replays 0/10 → 10/10 with it).
     (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
-        --config "$M2TOK" --steps "${TOK_STEPS:-1500}" --batch 1024 --lr 1e-3 --threads 2 --codebook-restart 20 \
-        --representation to_qpos --val "$dir/chunks/val.npy" --schedule cosine --anchor-noise 0.1) | tail -2
+        --config "$M2TOK" --steps "${TOK_STEPS:-3000}" --batch 512 --lr 1e-3 --threads 2 --codebook-restart 20 \
+        --representation to_qpos --val "$dir/chunks/val.npy" --val-every 250 --schedule cosine --anchor-noise 0.1) | tail -2
 fi
 
 echo "== tokenizer error per episode phase on its held-out demonstrations (fast motion first)"
