@@ -5,7 +5,7 @@
 use m2tok_runtime::RuntimeError;
 use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
 use m2tok_tests::temp_dir;
-use m2tok_tests::vla::{FRAME, observation, tiny_vla};
+use m2tok_tests::vla::{FRAME, observation, tiny_vla, tiny_vla_chunk};
 use m2tok_weights::ModelFile;
 
 fn options(reuse: bool) -> PolicyOptions {
@@ -281,6 +281,22 @@ fn long_instructions_are_truncated_to_the_text_slots() {
         .unwrap();
     assert!(rep.text_truncated);
     assert_eq!(chunk, run(&mut p, &cut));
+}
+
+/// A tokenizer trained on 32-step chunks (8 latent steps at the tiny tokenizer's two
+/// halvings) makes an answer of 128 action tokens: the policy loads, steps twice to the
+/// same finite chunk of 32 × 14 targets (the timing table once stopped at 64 passes).
+#[test]
+fn a_long_answer_loads_and_steps() {
+    let d = temp_dir("policy-long");
+    let path = tiny_vla_chunk(&d, "f32", &[], 32);
+    let file = ModelFile::open(&path).unwrap();
+    let mut p = Policy::load(&file, options(false)).expect("a 128-token answer loads");
+    assert_eq!(p.chunk_len(), 32 * 14);
+    let obs = observation(3, 5);
+    let a = run(&mut p, &obs);
+    assert!(a.iter().all(|v| v.is_finite()));
+    assert_eq!(a, run(&mut p, &obs));
 }
 
 #[test]

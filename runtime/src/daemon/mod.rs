@@ -81,12 +81,12 @@ pub enum DaemonError {
     Realtime(#[from] RtError),
     /// The model's chunk does not fit the chunk message.
     #[error(
-        "the model's chunk has {got} values; the chunk message holds {want} (8 steps × 14 joints)"
+        "the model's chunk has {got} values; the chunk message takes whole steps of 14 joints, at most {want} values (64 steps)"
     )]
     ChunkShape {
         /// Values per chunk of the model.
         got: usize,
-        /// Values per chunk message.
+        /// Most values a chunk message holds.
         want: usize,
     },
     /// A loop's thread panicked.

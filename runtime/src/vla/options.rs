@@ -3,8 +3,9 @@
 use m2tok_kernels::Isa;
 
 /// Most LM passes one step can make (prefill, then one per generated token or forced
-/// group); sizes the timing table.
-pub const MAX_PASSES: usize = 64;
+/// group); sizes the timing table. 256: a 16-step chunk at one latent step per 2 action
+/// steps is 2 arms × 8 × 8 heads = 128 action tokens.
+pub const MAX_PASSES: usize = 256;
 
 /// Load-time choices of a policy.
 #[derive(Clone, Debug)]
