@@ -29,6 +29,16 @@ fn connect(prefix: &str) -> Client {
     }
 }
 
+/// Options of the in-process reference policy the daemon's chunks are compared with.
+fn reference_options() -> PolicyOptions {
+    PolicyOptions {
+        frame_width: FRAME.0,
+        frame_height: FRAME.1,
+        threads: 1,
+        ..PolicyOptions::default()
+    }
+}
+
 /// A model whose tokenizer writes 16-step chunks (a longer horizon than SPEC's 8) is
 /// served whole: the chunk message says 16 steps and carries the policy's 16 × 14 targets,
 /// and the control loop plays the chunk (health: running, not holding for want of one).
@@ -46,13 +56,7 @@ fn daemon_serves_a_longer_chunk_whole() {
     ))
     .unwrap();
     let file = ModelFile::open(&model).unwrap();
-    let opts = PolicyOptions {
-        frame_width: FRAME.0,
-        frame_height: FRAME.1,
-        threads: 1,
-        ..PolicyOptions::default()
-    };
-    let mut policy = Policy::load(&file, opts).unwrap();
+    let mut policy = Policy::load(&file, reference_options()).unwrap();
     assert_eq!(policy.chunk_len(), 16 * JOINTS);
     let tok = TextTokenizer::from_model_file(&file).unwrap();
     let text = "pick up the cube";
@@ -134,13 +138,7 @@ fn daemon_serves_chunks_refuses_bad_input_and_stops() {
         // The reference: the same policy in this process, decoding plainly (the daemon
         // drafts from its previous answer: exact, so the chunks must still be equal).
         let file = ModelFile::open(&model).unwrap();
-        let opts = PolicyOptions {
-            frame_width: FRAME.0,
-            frame_height: FRAME.1,
-            threads: 1,
-            ..PolicyOptions::default()
-        };
-        let mut policy = Policy::load(&file, opts).unwrap();
+        let mut policy = Policy::load(&file, reference_options()).unwrap();
         let tok = TextTokenizer::from_model_file(&file).unwrap();
         let text = "pick up the cube";
         let ids = tok.encode(text).unwrap();
