@@ -242,6 +242,8 @@ def main():
                     help="with --sync: keep each observation sent, labelled by the scripted expert")
     ap.add_argument("--expert-mix", type=float, default=0.0, metavar="BETA",
                     help="with --dagger: the fraction of chunks the expert plays instead of the policy")
+    ap.add_argument("--replan-every", type=int, default=0, metavar="TICKS",
+                    help="with --sync: ask for a new chunk after this many of a chunk's steps (0: the whole chunk)")
     ap.add_argument("--chunk-len", type=int, default=SPEC_CHUNK,
                     help="with --dagger: the expert's chunk length, the served model's (--torch: read from it)")
     ap.add_argument("--return-ticks", type=int, default=16,
@@ -300,7 +302,7 @@ def main():
         render_s = []
         for tick in range(a.steps):
             if a.sync:
-                replan = playing is None or tick - play_from >= len(playing)
+                replan = playing is None or tick - play_from >= min(len(playing), a.replan_every or len(playing))
                 if a.record_ticks:
                     frame = physics.render(height=480, width=640, camera_id="top")
                     keep(ep, tick, frame, qpos)
