@@ -194,8 +194,10 @@ impl<'f> InferenceLoop<'f> {
         if out.error == 0
             && let Ok(mut h) = self.shared.handoff.lock()
         {
-            h.actions = out.actions;
-            h.steps = out.steps as usize;
+            // Only the chunk's rows: the rest of the 64-step array is never read.
+            let n = (out.steps as usize).min(MAX_CHUNK_STEPS);
+            h.actions[..n].copy_from_slice(&out.actions[..n]);
+            h.steps = n;
             h.obs_seq = out.obs_seq;
             h.session = out.session;
             h.capture_ns = out.obs_capture_ns;

@@ -75,7 +75,7 @@ impl ChunkPlayer {
 
     /// Sequence number of the observation behind the chunk playing.
     pub fn playing_seq(&self) -> Option<u64> {
-        self.current.map(|c| c.obs_seq)
+        self.current.as_ref().map(|c| c.obs_seq)
     }
 
     /// Moves the next tick to `tick` if that lies ahead (time passed without ticks: their
@@ -96,7 +96,7 @@ impl ChunkPlayer {
     /// Offers a new chunk, one target per tick from `capture_tick`, the tick its
     /// observation was captured at; steps past [`MAX_CHUNK_STEPS`] are not kept.
     pub fn offer(&mut self, actions: &[Target], obs_seq: u64, capture_tick: u64) -> Offer {
-        if self.current.is_some_and(|c| obs_seq <= c.obs_seq) {
+        if self.current.as_ref().is_some_and(|c| obs_seq <= c.obs_seq) {
             return Offer::Older;
         }
         let steps = actions.len().min(MAX_CHUNK_STEPS);
@@ -104,15 +104,14 @@ impl ChunkPlayer {
         if delay >= steps as u64 {
             return Offer::TooLate { delay };
         }
-        let mut kept = [[0.0; JOINTS]; MAX_CHUNK_STEPS];
-        kept[..steps].copy_from_slice(&actions[..steps]);
-        self.previous = self.current;
-        self.current = Some(Playing {
-            actions: kept,
+        let mut next = Playing {
+            actions: [[0.0; JOINTS]; MAX_CHUNK_STEPS],
             steps,
             capture_tick,
             obs_seq,
-        });
+        };
+        next.actions[..steps].copy_from_slice(&actions[..steps]);
+        self.previous = self.current.replace(next);
         self.switched_at = self.tick;
         Offer::Taken { delay }
     }
@@ -127,8 +126,8 @@ impl ChunkPlayer {
     /// target twice); the next tick is then at least `t + 1`.
     pub fn play_at(&mut self, t: u64) -> Option<Target> {
         self.tick = self.tick.max(t + 1);
-        let cur = self.current?;
-        let new = *cur.at(t)?;
+        // By reference: a Playing is 3.5 KB, and this runs every control tick.
+        let new = *self.current.as_ref()?.at(t)?;
         if let (Overlap::Blend(w), Some(prev)) = (&self.overlap, &self.previous) {
             let i = t.saturating_sub(self.switched_at) as usize;
             if let (Some(&wi), Some(old)) = (w.get(i), prev.at(t)) {
