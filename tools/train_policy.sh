@@ -15,7 +15,9 @@
 # 16 halves the policy's decisions per episode, and a chunk outlives its delay in real time) and
 # DOWN_BLOCKS [1] halvings in the tokenizer (16 steps → 8 latent steps, 128 action tokens per
 # answer: at 2 halvings, 4 latent steps, the tiny tokenizer's re-planned replays solve 0 of 10).
-# Everything lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete
+# DECODE [parallel] is how the VLA decodes its answer: "parallel" (one LM pass, zeroed action
+# inputs, bidirectional within the answer: vla/reference.py) or "autoregressive" (SPEC's greedy
+# decoding, one pass per token, trained with CODE_NOISE). Everything lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete
 # it to redo).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,6 +34,12 @@ if [ $((chunk_len % (1 << down_blocks))) -ne 0 ] || [ "$chunk_len" -gt 64 ]; the
     exit 2
 fi
 M2TOK="{\"down_blocks\": $down_blocks, \"codes\": 32, \"chunk_len\": $chunk_len}"
+decode=${DECODE:-parallel}
+case "$decode" in
+    parallel) feedback=() ;;
+    autoregressive) feedback=(--code-noise "${CODE_NOISE:-0.25}") ;;
+    *) echo "train_policy: DECODE must be parallel or autoregressive, not $decode" >&2; exit 2 ;;
+esac
 
 echo "== demonstrations ($episodes TransferCube episodes, a frame every ${FRAMES_EVERY:-5} steps)"
 if [ ! -f "$dir/demos/transfer_cube_summary.json" ]; then
@@ -83,7 +91,7 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
         --m2tok "$M2TOK")
     (cd tools && ../.venv/bin/python -m vla.train --init "$dir/init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
         --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-2000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
-        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --code-noise "${CODE_NOISE:-0.25}") \
+        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}") \
         2> >(tail -c 2000 >&2)
 fi
 echo "== the policy's chunk error on held-out episodes, teacher-forced and decoding freely (every 10th sample)"
@@ -102,7 +110,7 @@ if [ "$dagger_episodes" -gt 0 ]; then
     if [ ! -f "$dir/vla-dagger/model/vla.json" ]; then
         [ -f "$dir/policy-round0-f32.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
             --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-            --chunk-len "$chunk_len" --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
+            --chunk-len "$chunk_len" --decode "$decode" --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
         half=$((dagger_episodes / 2))
         for part in "a:300:0" "b:$((300 + half)):0.5"; do
             IFS=: read -r name seed mix <<< "$part"
@@ -113,7 +121,7 @@ if [ "$dagger_episodes" -gt 0 ]; then
         (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
             --data "${demos[@]}" "$dir"/dagger-[ab]/*.hdf5 --out "$dir/vla-dagger" --steps "${DAGGER_STEPS:-1200}" \
             --batch "${BATCH:-16}" --lr 3e-4 --val 0.1 --val-every 300 --threads 2 --text-bin "../$bin/m2tok-text" \
-            --code-noise "${CODE_NOISE:-0.25}") 2> >(tail -c 2000 >&2)
+            --decode "$decode" "${feedback[@]}") 2> >(tail -c 2000 >&2)
     fi
     m="$dir/vla-dagger/model"
 fi
@@ -121,7 +129,7 @@ for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embe
     name=${spec%%:*}
     [ -f "$dir/policy-$name.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
         --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-        --chunk-len "$chunk_len" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
+        --chunk-len "$chunk_len" --decode "$decode" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
 done
 
 echo "== closed loop through m2tokd (${EVAL_EPISODES:-10} held-out seeds from ${EVAL_SEED:-1000}; real time, and synchronous)"

@@ -1,6 +1,7 @@
 //! A converted tiny VLA (the weights crate's fixtures) and observations for policy tests.
 
 use m2tok_kernels::DType;
+use m2tok_weights::DecodeMode;
 use m2tok_weights::convert::{self, ConvertOptions, TypeChoice};
 use m2tok_weights::fixtures;
 use std::path::{Path, PathBuf};
@@ -18,6 +19,18 @@ pub fn tiny_vla(dir: &Path, name: &str, types: &[&str]) -> PathBuf {
 /// steps (SPEC's 8, or a longer horizon; a multiple of 4, the tiny tokenizer's two
 /// halvings), from the same weights.
 pub fn tiny_vla_chunk(dir: &Path, name: &str, types: &[&str], chunk_len: usize) -> PathBuf {
+    tiny_vla_with(dir, name, types, chunk_len, DecodeMode::Autoregressive)
+}
+
+/// [`tiny_vla_chunk`] with the answer decoded as `decode` says (the same weights: a
+/// random model is no better at either).
+pub fn tiny_vla_with(
+    dir: &Path,
+    name: &str,
+    types: &[&str],
+    chunk_len: usize,
+    decode: DecodeMode,
+) -> PathBuf {
     let src = dir.join("src");
     let p = fixtures::write_tiny_vla(&src, 5).expect("write the fixtures");
     let out = dir.join(format!("{name}.gguf"));
@@ -27,6 +40,7 @@ pub fn tiny_vla_chunk(dir: &Path, name: &str, types: &[&str], chunk_len: usize) 
     o.projectors = Some(p.projectors);
     o.tokenizer = Some(p.tokenizer);
     o.chunk_len = chunk_len;
+    o.decode = decode;
     o.types = TypeChoice::all(DType::F32);
     for t in types {
         o.types.set(t).expect("a valid type spec");

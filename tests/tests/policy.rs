@@ -3,10 +3,11 @@
 //! truncated, and bad input is refused with the policy left usable.
 
 use m2tok_runtime::RuntimeError;
+use m2tok_runtime::vla::Drafter;
 use m2tok_runtime::vla::{Observation, Policy, PolicyOptions};
 use m2tok_tests::temp_dir;
-use m2tok_tests::vla::{FRAME, observation, tiny_vla, tiny_vla_chunk};
-use m2tok_weights::ModelFile;
+use m2tok_tests::vla::{FRAME, observation, tiny_vla, tiny_vla_chunk, tiny_vla_with};
+use m2tok_weights::{DecodeMode, ModelFile};
 
 fn options(reuse: bool) -> PolicyOptions {
     PolicyOptions {
@@ -297,6 +298,100 @@ fn a_long_answer_loads_and_steps() {
     let a = run(&mut p, &obs);
     assert!(a.iter().all(|v| v.is_finite()));
     assert_eq!(a, run(&mut p, &obs));
+}
+
+/// A model file marked for parallel decoding decides its whole answer in one LM pass
+/// after the prefill, for every weight type: the ids stay in their heads, the step is
+/// deterministic and equal on 1 and 2 threads, a drafter changes nothing (there is no
+/// draft to verify), and the logits are not the autoregressive decoding's of the same
+/// weights. A 32-step chunk's answer block (159 positions) is longer than the tiny
+/// prompt: the LM rows are sized for it. (Token agreement with the PyTorch reference is
+/// `vla.test_train`'s.)
+#[test]
+fn a_parallel_model_decodes_its_answer_in_one_pass() {
+    let d = temp_dir("policy-parallel");
+    for (name, types, chunk_len) in [
+        ("f32", vec![], 8),
+        ("q8", vec!["lm=q8_0", "embed=q8_0"], 8),
+        ("q4", vec!["lm=q4_0", "embed=q8_0"], 8),
+        ("f32-long", vec![], 32),
+    ] {
+        let par = tiny_vla_with(
+            &d,
+            &format!("par-{name}"),
+            &types,
+            chunk_len,
+            DecodeMode::Parallel,
+        );
+        let ar = tiny_vla_with(
+            &d,
+            &format!("ar-{name}"),
+            &types,
+            chunk_len,
+            DecodeMode::Autoregressive,
+        );
+        let (fp, fa) = (
+            ModelFile::open(&par).unwrap(),
+            ModelFile::open(&ar).unwrap(),
+        );
+        let mut p = Policy::load(&fp, options(false)).expect("a parallel model loads");
+        let mut one = Policy::load(
+            &fp,
+            PolicyOptions {
+                threads: 1,
+                drafter: Drafter::PreviousAnswer,
+                ..options(false)
+            },
+        )
+        .unwrap();
+        let mut a = Policy::load(&fa, options(false)).unwrap();
+        for seed in 0..3 {
+            let obs = observation(40 + seed, 6);
+            let (chunk, rep) = {
+                let mut c = vec![0.0; p.chunk_len()];
+                let o = Observation {
+                    frame: &obs.0,
+                    qpos: &obs.1,
+                    text: &obs.2,
+                };
+                let rep = p.step(&o, &mut c).unwrap();
+                (c, rep)
+            };
+            assert_eq!(rep.times.decode_passes, 1, "{name}: decode passes");
+            assert!(chunk.iter().all(|v| v.is_finite()), "{name}");
+            let st = p.stages().unwrap();
+            let (ids, logits) = (st.action_ids.to_vec(), st.step_logits.to_vec());
+            let codes = logits.len() / ids.len();
+            // Two arms × chunk_len / 4 latent steps (the tiny tokenizer halves twice).
+            let heads = ids.len() / (2 * chunk_len / 4);
+            for (s, &id) in ids.iter().enumerate() {
+                assert_eq!(
+                    id as usize / codes,
+                    s % heads,
+                    "{name}: slot {s} outside its head"
+                );
+            }
+            // Twice (the second step may reuse the text prefix's cache) and on one thread
+            // with a drafter: the same chunk bit for bit.
+            assert_eq!(run(&mut p, &obs), chunk, "{name}: not deterministic");
+            assert_eq!(
+                run(&mut one, &obs),
+                chunk,
+                "{name}: 1 thread + drafter differ"
+            );
+            assert_eq!(one.stages().unwrap().action_ids, &ids[..]);
+            run(&mut a, &obs);
+            let ar_logits = a.stages().unwrap().step_logits;
+            let diff = ar_logits
+                .iter()
+                .zip(&logits)
+                .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(
+                diff > 1e-3,
+                "{name}: parallel logits equal autoregressive ones"
+            );
+        }
+    }
 }
 
 #[test]

@@ -4,8 +4,8 @@
 
 use m2tok_runtime::vla::{Drafter, Observation, Policy, PolicyOptions};
 use m2tok_tests::temp_dir;
-use m2tok_tests::vla::{FRAME, observation, tiny_vla};
-use m2tok_weights::ModelFile;
+use m2tok_tests::vla::{FRAME, observation, tiny_vla_with};
+use m2tok_weights::{DecodeMode, ModelFile};
 
 #[global_allocator]
 static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
@@ -14,12 +14,26 @@ static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
 fn policy_steps_do_not_allocate() {
     m2tok_tests::assert_counting();
     let d = temp_dir("policy-no-alloc");
-    for (name, types) in [
-        ("f32", vec![]),
-        ("q8", vec!["vision=bf16", "lm=q8_0", "embed=q8_0"]),
-        ("q8 all", vec!["all=q8_0", "m2tok=f32"]),
+    for (name, types, decode) in [
+        ("f32", vec![], DecodeMode::Autoregressive),
+        (
+            "q8",
+            vec!["vision=bf16", "lm=q8_0", "embed=q8_0"],
+            DecodeMode::Autoregressive,
+        ),
+        (
+            "q8 all",
+            vec!["all=q8_0", "m2tok=f32"],
+            DecodeMode::Autoregressive,
+        ),
+        // One LM pass over the whole answer block (bidirectional attention).
+        (
+            "q8 parallel",
+            vec!["lm=q8_0", "embed=q8_0"],
+            DecodeMode::Parallel,
+        ),
     ] {
-        let path = tiny_vla(&d, name, &types);
+        let path = tiny_vla_with(&d, name, &types, 8, decode);
         let file = ModelFile::open(&path).unwrap();
         // int8 activations only matter for the quantized files (on every vector
         // instruction set); the last case forces them for many-row products too.

@@ -21,6 +21,20 @@ Answer: [<left_arm_soa> a(h0) … a(h7) <left_arm_eoa>] × R, the same for the r
 then </s>. Specials are forced; at the slot of head i only the ids act_base + i·codes …
 + codes − 1 are eligible. The embedding of a generated action token is the action
 projector applied to the L2-normalised code vector of (head i, code).
+
+Two decodings (`vla.json`'s "decode"; the model file's `m2tok.vla.decode`):
+- "autoregressive" (SPEC's greedy decoding): one pass per action token, each chosen code
+  fed back; the state one position before a slot chooses it.
+- "parallel" (SPEC's one-pass mode, as OpenVLA-OFT decodes): after the prefill (prompt and
+  the first <soa>), ONE pass over the rest of the answer up to the last <eoa>, every action
+  slot's input a zero vector and the specials in their places; the positions of that block
+  attend to the whole prompt and to each other (bidirectional within the block, pads still
+  masked), and each slot's own output state chooses its code. *(inferred: the released
+  code's parallel mode builds a bidirectional copy of the LM with zeroed action inputs; which
+  state reads which slot and where the block starts are our choices, kept identical in the
+  trainer, this reference and the Rust runtime.)* Nothing chosen is fed back, so decoding is
+  exactly what training scores: no exposure bias within the chunk, and one pass instead of
+  one per token.
 """
 import time
 from dataclasses import dataclass
@@ -31,6 +45,36 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from PIL import Image
+
+
+DECODES = ("autoregressive", "parallel")
+
+
+def block_mask(prefix_visible, block, dtype=torch.float32):
+    """The additive attention mask [1, 1, block, prefix + block] of a parallel-decoding
+    block after `prefix_visible` (0/1 per earlier position; pads 0): every block position
+    sees every visible earlier position and every block position."""
+    keys = torch.cat([torch.as_tensor(prefix_visible, dtype=torch.bool), torch.ones(block, dtype=torch.bool)])
+    m = torch.zeros(block, keys.numel(), dtype=dtype)
+    m[:, ~keys] = torch.finfo(dtype).min
+    return m[None, None]
+
+
+def answer_block(embed, t, heads, latent_steps):
+    """Input embeddings [1, G·(h+2) − 1, H] of the parallel block: per group h zero rows, its
+    <eoa>, then the next group's <soa> (none after the last <eoa>); and the block row of each
+    action slot, in answer order."""
+    rows, slot_rows = [], []
+    groups = [(t.left_soa, t.left_eoa)] * latent_steps + [(t.right_soa, t.right_eoa)] * latent_steps
+    hid = embed.weight.shape[1]
+    for g, (_, eoa) in enumerate(groups):
+        for _ in range(heads):
+            slot_rows.append(len(rows))
+            rows.append(torch.zeros(hid, dtype=embed.weight.dtype))
+        rows.append(embed(torch.tensor(eoa)))
+        if g + 1 < len(groups):
+            rows.append(embed(torch.tensor(groups[g + 1][0])))
+    return torch.stack(rows)[None], slot_rows
 
 
 @dataclass
@@ -92,7 +136,11 @@ class ReferencePolicy:
     """The VLA of SPEC §2 around transformers' models; `step` returns every stage."""
 
     def __init__(self, lm, vision, image_projector, action_projector, m2tok, specials: Specials,
-                 text_len=40, state_range=(-3.0, 3.0), mean=(0.5,) * 3, std=(0.5,) * 3, dtype=torch.float32):
+                 text_len=40, state_range=(-3.0, 3.0), mean=(0.5,) * 3, std=(0.5,) * 3, dtype=torch.float32,
+                 decode="autoregressive"):
+        if decode not in DECODES:
+            raise ValueError(f"decode {decode!r} is not one of {DECODES}")
+        self.decode = decode
         self.lm, self.vision = lm.eval().to(dtype), vision.eval().to(dtype)
         self.image_projector = image_projector.eval().to(dtype)
         self.action_projector = action_projector.eval().to(dtype)
@@ -161,9 +209,21 @@ class ReferencePolicy:
         logits = res.logits[0, -1]
         out["prefill_logits"] = logits[t.act_base:t.act_base + self.codes].float().numpy()
         chosen, step_logits = [], []
+        if self.decode == "parallel":
+            x, slot_rows = answer_block(embed, t, self.heads, self.latent_steps)
+            am = block_mask(mask, x.shape[1], x.dtype)
+            res = lm(inputs_embeds=x.to(self.dtype), attention_mask=am, past_key_values=past, use_cache=True)
+            for s, r in enumerate(slot_rows):
+                h = s % self.heads
+                lo = t.act_base + h * self.codes
+                row = res.logits[0, r, lo:lo + self.codes].float()
+                step_logits.append(row.numpy())
+                chosen.append(h * self.codes + int(row.argmax()))
+            clock.append(time.perf_counter())
+            times["decode"].append(clock[-1] - clock[-2])
         arms = (("left", t.left_soa, t.left_eoa), ("right", t.right_soa, t.right_eoa))
         groups = [(arm, s) for arm in arms for s in range(self.latent_steps)]
-        for g, (arm, _) in enumerate(groups):
+        for g, (arm, _) in enumerate(groups if self.decode == "autoregressive" else []):
             for h in range(self.heads):
                 lo = t.act_base + h * self.codes
                 row = logits[lo:lo + self.codes].float()
@@ -233,4 +293,5 @@ def load_dir(d, dtype=torch.float32):
     m2 = M2Tok(M2TokConfig(**meta["m2tok"]))
     m2.load_state_dict(load_file(d / "m2tok.safetensors"))
     sp = Specials(meta["base_len"], meta["state_bins"], m2.config.quant_heads * m2.config.codes)
-    return ReferencePolicy(lm, vision, img, act, m2, sp, text_len=meta["text_len"], dtype=dtype)
+    return ReferencePolicy(lm, vision, img, act, m2, sp, text_len=meta["text_len"], dtype=dtype,
+                           decode=meta.get("decode", "autoregressive"))

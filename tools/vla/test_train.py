@@ -8,7 +8,11 @@
    and mixed with the policy's own choices (`--self-feed`);
 4. the trainer's answer is the context the runtime decodes in: teacher-forced on the
    reference's own free-running choices, the trainer chooses them again, slot for slot;
-   `corrupt_codes` keeps every code in its head and draws per sample.
+   `corrupt_codes` keeps every code in its head and draws per sample;
+5. `--decode parallel` (one pass, zeroed action inputs, bidirectional answer block): the
+   trainer's choices are the reference's one-pass choices whatever codes it is given, the
+   export records the decoding, and the Rust policy converted with `--decode parallel`
+   chooses the reference's tokens in one LM pass; code noise is refused with it.
 
 usage: python -m vla.test_train WORKDIR
 """
@@ -59,6 +63,67 @@ def expect_refused(path, what):
 
 def curve(run):
     return [json.loads(l) for l in open(run / "log.jsonl")]
+
+
+def parallel_checks(check, py, common, work, paths, release, words):
+    """Part 5 of the module's checks: a policy trained and served with parallel decoding."""
+    import h5py
+    import torch
+    from vla.compare_rust import run_rust
+    from vla.reference import load_dir, pil_bicubic
+    from vla.train import TrainableVLA, pixels
+    r = subprocess.run([py, "-m", "vla.train", "--out", str(work / "par"), "--steps", "12", "--decode", "parallel",
+                        *common], capture_output=True, text=True)
+    check("trains with --decode parallel", r.returncode == 0, r.stderr[-1500:] if r.returncode else "")
+    if r.returncode:
+        return
+    model = work / "par" / "model"
+    meta = json.loads((model / "vla.json").read_text())
+    check("the export records the parallel decoding", meta.get("decode") == "parallel", f"({meta.get('decode')})")
+    refused = subprocess.run([py, "-m", "vla.train", "--out", str(work / "par_noise"), "--steps", "1",
+                              "--decode", "parallel", "--code-noise", "0.2", *common], capture_output=True, text=True)
+    check("parallel decoding refuses --code-noise", refused.returncode != 0 and "parallel" in refused.stderr,
+          refused.stderr[-300:])
+    ref = load_dir(model)
+    tv = TrainableVLA(ref).eval()
+    gguf = work / "par.gguf"
+    conv = subprocess.run([str(release / "m2tok-model"), "convert", "--m2tok", str(model / "m2tok.safetensors"),
+                           "--lm", str(model / "lm"), "--vision", str(model / "vision"),
+                           "--projectors", str(model / "projectors.safetensors"),
+                           "--tokenizer", str(model / "tokenizer.json"), "--out", str(gguf), "--type", "all=f32",
+                           "--decode", "parallel"], capture_output=True, text=True)
+    check("a parallel model converts", conv.returncode == 0, conv.stderr[-500:])
+    agree, same_slots, passes, differ = [], [], [], []
+    for i, p in enumerate(paths[:3]):
+        with h5py.File(p) as f:
+            frame, qpos = f["observations/images/top"][2 + i], f["observations/qpos"][8 + 4 * i]
+        out = ref.step(frame, qpos, words)
+        want = out["action_ids"]
+        ids, img_at, mask = ref.prompt_ids(words, qpos)
+        pix = pixels(torch.from_numpy(pil_bicubic(frame, ref.vision.config.image_size).copy())[None],
+                     ref.mean, ref.std)
+        # Any fed codes: parallel decoding must not read them.
+        g = torch.Generator().manual_seed(i)
+        n = ref.latent_steps * ref.heads
+        fed = (torch.randint(0, ref.codes, (1, 2, n), generator=g) + (torch.arange(n) % ref.heads) * ref.codes)
+        with torch.no_grad():
+            forced = tv(pix, torch.tensor([ids]), torch.tensor([mask]), img_at, fed, choices=True)[3]
+        same_slots.append(float((forced.flatten().numpy() == want).mean()))
+        ref.decode = "autoregressive"
+        # The trained model may choose the same ids both ways; its logits cannot agree.
+        differ.append(float(np.abs(ref.step(frame, qpos, words)["step_logits"] - out["step_logits"]).max()))
+        ref.decode = "parallel"
+        if conv.returncode == 0:
+            got = run_rust(release, gguf, (frame, qpos, words), work)
+            agree.append(float((got["action_ids"].astype(np.int64) == want).mean()))
+            passes.append(got["_report"].get("decode_passes"))
+    check("the trainer's parallel choices are the reference's one-pass choices, whatever is fed",
+          min(same_slots) == 1.0, f"(per observation {same_slots})")
+    check("parallel and autoregressive decoding of one model differ (the mode is applied)", min(differ) > 1e-3,
+          f"(largest logit difference per observation {[f'{d:.3g}' for d in differ]})")
+    check("Rust (--decode parallel) and PyTorch choose the same tokens in one pass",
+          conv.returncode == 0 and min(agree, default=0) == 1.0 and set(passes) == {1},
+          f"(agreement {agree}, decode passes {passes})")
 
 
 def main():
@@ -192,6 +257,9 @@ def main():
         check("mix_codes takes each slot from one of its two inputs, per sample",
               from_either and bool((mix_codes(ids, other_ids, 1.0, [3, 4]) == other_ids).all())
               and bool((mix_codes(ids[1:], other_ids[1:], 0.5, [4]) == mixed[1:]).all()))
+
+    if conv.returncode == 0:
+        parallel_checks(check, py, common, work, paths, release, words)
 
     # The answer's codes corrupted and mixed with the policy's own choices in both runs
     # (the draws follow each sample's seed, so the split over processes must not change them).

@@ -72,6 +72,7 @@ class TrainableVLA(nn.Module):
             p.requires_grad_(True)
         self.register_buffer("codebooks", ref.codebooks.clone(), persistent=False)  # [h, N, d]
         self.heads, self.codes, self.steps = ref.heads, ref.codes, ref.latent_steps
+        self.parallel = ref.decode == "parallel"
 
     def forward(self, pix, prompt, mask, img_at, ids, choices=False, inputs=None):
         """pix [B, 3, S, S], prompt/mask [B, P], ids [B, 2, R·h] (offset by head·codes) →
@@ -90,6 +91,8 @@ class TrainableVLA(nn.Module):
         fed = local if inputs is None else inputs.view(b, 2, self.steps, h) - torch.arange(h, device=ids.device) * n
         codes = self.codebooks[torch.arange(h, device=ids.device), fed]  # [B, 2, R, h, d]
         acts = self.action_projector(codes)  # [B, 2, R, h, H]
+        if self.parallel:
+            acts = torch.zeros_like(acts)  # parallel decoding feeds nothing back
         soa = embed(torch.tensor([t.left_soa, t.right_soa], device=ids.device))  # [2, H]
         eoa = embed(torch.tensor([t.left_eoa, t.right_eoa], device=ids.device))
         hid = acts.shape[-1]
@@ -98,12 +101,15 @@ class TrainableVLA(nn.Module):
         answer = torch.cat([soa, acts, eoa], 3).reshape(b, -1, hid)  # groups of h + 2
         x = torch.cat([x, answer], 1)
         full_mask = torch.cat([mask, torch.ones(b, answer.shape[1], dtype=mask.dtype, device=mask.device)], 1)
-        hidden = self.lm.model(inputs_embeds=x, attention_mask=full_mask).last_hidden_state
-        # The state before action slot i of a group is at the group's offset + i (the <soa>
-        # or the previous code); only that head's rows of the output matrix are eligible.
         p0 = prompt.shape[1]
+        if self.parallel:
+            full_mask = parallel_mask(full_mask, p0 + 1, x.dtype)
+        hidden = self.lm.model(inputs_embeds=x, attention_mask=full_mask).last_hidden_state
+        # Autoregressive: the state before action slot i of a group is at the group's offset
+        # + i (the <soa> or the previous code); parallel: the slot's own state (offset +
+        # 1 + i). Only that head's rows of the output matrix are eligible.
         g = torch.arange(2 * self.steps, device=ids.device)[:, None] * (h + 2)
-        before = p0 + g + torch.arange(h, device=ids.device)[None]  # [groups, h]
+        before = p0 + g + int(self.parallel) + torch.arange(h, device=ids.device)[None]  # [groups, h]
         hsel = hidden[:, before.flatten()].view(b, 2 * self.steps, h, hid)
         lo = t.act_base
         w = self.lm.lm_head.weight[lo:lo + h * n].view(h, n, hid)
@@ -115,6 +121,20 @@ class TrainableVLA(nn.Module):
             chosen = logits.argmax(-1) + torch.arange(h, device=ids.device) * n  # [B, groups, h]
             return loss, correct, target.numel(), chosen.reshape(ids.shape)
         return loss, correct, target.numel()
+
+
+def parallel_mask(mask, block_at, dtype):
+    """The additive mask [B, 1, L, L] of a parallel-decoding sequence: causal over the
+    positions before `block_at` (the prompt and the first <soa>), every position from
+    `block_at` on sees all of them and every other block position; keys whose `mask` is 0
+    (pads) are seen by none. The reference's `block_mask` is its last rows."""
+    b, n = mask.shape
+    allowed = torch.ones(n, n, dtype=torch.bool, device=mask.device).tril()
+    allowed[block_at:, block_at:] = True
+    allowed = allowed[None] & mask.bool()[:, None, :]
+    out = torch.zeros(b, 1, n, n, dtype=dtype, device=mask.device)
+    out.masked_fill_(~allowed[:, None], torch.finfo(dtype).min)
+    return out
 
 
 def corrupt_codes(ids, heads, codes, p, seeds):
@@ -229,7 +249,7 @@ def lr_at(step, total, warmup, base):
     return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def export(model, ref_dir, out, m2tok=None):
+def export(model, ref_dir, out, m2tok=None, decode=None):
     """`out/` in `vla.make_tiny`'s layout, the trained weights in place of the initial ones;
     the M²Tok is the one trained with (`m2tok`, the `--m2tok` file) — never the init's,
     whose codebooks the model did not see."""
@@ -240,8 +260,10 @@ def export(model, ref_dir, out, m2tok=None):
     proj.update({f"action_projector.{k}": v for k, v in model.action_projector.state_dict().items()})
     save_file({k: v.detach().contiguous().cpu() for k, v in proj.items()}, str(out / "projectors.safetensors"))
     shutil.copy(m2tok or ref_dir / "m2tok.safetensors", out / "m2tok.safetensors")
-    for name in ("tokenizer.json", "vla.json"):
-        shutil.copy(ref_dir / name, out / name)
+    shutil.copy(ref_dir / "tokenizer.json", out / "tokenizer.json")
+    meta = json.loads((ref_dir / "vla.json").read_text())
+    meta["decode"] = decode or meta.get("decode", "autoregressive")
+    (out / "vla.json").write_text(json.dumps(meta, indent=1))
 
 
 @torch.no_grad()
@@ -284,6 +306,10 @@ def main():
     ap.add_argument("--self-feed", type=float, default=0.0, metavar="P",
                     help="feed back, at a fraction P of the answer's slots, the policy's own teacher-forced "
                          "choices from a no-grad pass (parallel scheduled sampling), before --code-noise")
+    ap.add_argument("--decode", choices=["autoregressive", "parallel"],
+                    help="how the policy decodes its answer (default: the init's vla.json, else autoregressive): "
+                         "parallel is one pass with zeroed action inputs, bidirectional within the answer "
+                         "(vla.reference); nothing is fed back, so --code-noise and --self-feed do not apply")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
@@ -294,6 +320,10 @@ def main():
     frame_hw = tuple(int(v) for v in a.frame.split("x"))
     torch.manual_seed(a.seed)
     ref = load_dir(a.init)
+    if a.decode:
+        ref.decode = a.decode
+    if ref.decode == "parallel" and (a.code_noise > 0 or a.self_feed > 0):
+        raise SystemExit("--code-noise and --self-feed change the fed-back codes, and parallel decoding feeds none back")
     if a.m2tok:
         ref.m2tok.load_state_dict(load_file(a.m2tok))
         ref.codebooks = ref.m2tok.quantizer.normalized_codes().detach()
@@ -324,7 +354,7 @@ def main():
             "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
             "augment": not a.no_augment, "frame": a.frame, "code_noise": a.code_noise,
-            "self_feed": a.self_feed}, indent=1))
+            "self_feed": a.self_feed, "decode": ref.decode}, indent=1))
     local = a.batch // world
     warmup = max(1, int(a.warmup * a.steps))
     bar = tqdm(total=a.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
@@ -383,7 +413,7 @@ def main():
         bar.close()
         with open(a.out / "log.jsonl", "w") as f:
             f.write("".join(json.dumps(e) + "\n" for e in log))
-        export(model, a.init, a.out / "model", a.m2tok)
+        export(model, a.init, a.out / "model", a.m2tok, ref.decode)
         last = log[-1]
         val_txt = f", val loss {last['val_loss']:.4f} acc {last['val_acc']:.3f}" if "val_loss" in last else ""
         print(f"trained {step} steps ({n_params / 1e6:.2f} M parameters, {len(train['frames'])} samples) in "

@@ -16,8 +16,8 @@ pub mod model_file;
 pub mod tokenizer_json;
 
 pub use config::{
-    AnchorMode, M2TokConfig, ModelKind, ProjectorConfig, Qwen2Config, SiglipConfig, SpecialTokens,
-    VlaConfig,
+    AnchorMode, DecodeMode, M2TokConfig, ModelKind, ProjectorConfig, Qwen2Config, SiglipConfig,
+    SpecialTokens, VlaConfig,
 };
 pub use error::{Result, WeightsError};
 pub use manifest::ModelConfig;

@@ -200,8 +200,9 @@ fn step_cmd(model: &str, input: &Path, out: &Path, mut a: Args) -> Result<()> {
     let side = ((s.resized.len() / 3) as f64).sqrt() as usize;
     npy::write_u8(&out.join("resized.npy"), &[side, side, 3], s.resized)?;
     let json = format!(
-        "{{\"total_ms\": {:.3}, \"text_truncated\": {}, \"reused_text_prefix\": {}, \"amx\": {}, \"int8\": {}}}\n",
+        "{{\"total_ms\": {:.3}, \"decode_passes\": {}, \"text_truncated\": {}, \"reused_text_prefix\": {}, \"amx\": {}, \"int8\": {}}}\n",
         rep.times.total_us / 1e3,
+        rep.times.decode_passes,
         rep.text_truncated,
         rep.reused_text_prefix,
         policy.uses_amx(),

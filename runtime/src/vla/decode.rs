@@ -225,6 +225,68 @@ impl Policy<'_> {
         Ok(counts)
     }
 
+    /// Parallel decoding (`m2tok.vla.decode = parallel`): one LM pass over the answer
+    /// after the prefill's first `<soa>`, [`parallel_block_len`] positions: per group
+    /// `heads` zero rows (the action slots), its `<eoa>`, then the next group's `<soa>`.
+    /// The block's positions attend to each other both ways and to the visible prompt
+    /// ([`super::qwen2::Qwen2::forward_block`]); each slot's own output row, final-normed,
+    /// chooses its code among its head's logits. Nothing chosen is fed back, so the ids
+    /// do not depend on each other's rounding, and there are no drafts to verify.
+    pub(super) fn decode_parallel(&mut self, rep: &mut StepReport) -> Result<SpecCounts> {
+        let tk = self.vla.tokens.clone();
+        let (heads, groups) = (self.heads, self.groups);
+        let hd = self.lm.cfg.hidden;
+        let r = groups / ARMS;
+        let arm_tokens = |g: usize| {
+            if g / r == 0 {
+                (tk.left_soa, tk.left_eoa)
+            } else {
+                (tk.right_soa, tk.right_eoa)
+            }
+        };
+        let start = self.layout.prefill_len();
+        let rows = parallel_block_len(groups, heads);
+        let t = Instant::now();
+        {
+            let d = self.h.decode.borrow(&mut self.arena)?;
+            let have = d.embeddings.len();
+            let e = d
+                .embeddings
+                .get_mut(..rows * hd)
+                .ok_or(RuntimeError::WrongSize {
+                    what: "parallel answer embeddings",
+                    got: have,
+                    expected: rows * hd,
+                })?;
+            e.fill(0.0);
+            for g in 0..groups {
+                let eoa = g * (heads + 2) + heads;
+                self.lm
+                    .embed_token(arm_tokens(g).1, &mut e[eoa * hd..(eoa + 1) * hd])?;
+                if g + 1 < groups {
+                    self.lm
+                        .embed_token(arm_tokens(g + 1).0, &mut e[(eoa + 1) * hd..(eoa + 2) * hd])?;
+                }
+            }
+        }
+        self.visible[start..start + rows].fill(true);
+        {
+            let mut b = self.h.lm.borrow(&mut self.arena)?;
+            self.lm
+                .forward_block(&mut self.compute, &mut b, &self.visible, start, rows)?;
+        }
+        for s in 0..groups * heads {
+            self.choose_from_row(s, Some((s / heads) * (heads + 2) + s % heads))?;
+        }
+        rep.times.decode_us[0] = us(t);
+        rep.times.decode_passes = 1;
+        rep.times.decode_total_us = rep.times.decode_us[0];
+        Ok(SpecCounts {
+            plain: true,
+            ..SpecCounts::default()
+        })
+    }
+
     /// Chooses slot `s`'s code from row `row` of the last pass, final-normed into the
     /// decode `hidden` first; `None`: the pass's last row, whose norm is already there.
     fn choose_from_row(&mut self, s: usize, row: Option<usize>) -> Result<()> {
@@ -259,6 +321,12 @@ impl Policy<'_> {
         self.lm
             .forward(&mut self.compute, &mut b, &self.visible, start, count)
     }
+}
+
+/// Positions of a parallel-decoding answer block after the prefill's first `<soa>`:
+/// `groups` groups of `heads` codes and their `<eoa>`, a `<soa>` between two groups.
+pub(super) fn parallel_block_len(groups: usize, heads: usize) -> usize {
+    groups * (heads + 2) - 1
 }
 
 /// Exponential average with weight ½ on the new value; the first value as it is.

@@ -26,7 +26,7 @@ use buffers::{PolicyDims, PolicyHandles};
 pub use decode::SpecCounts;
 use m2tok_kernels::fpenv::FlushDenormals;
 use m2tok_kernels::rope;
-use m2tok_weights::{AnchorMode, ModelConfig, ModelFile, ModelKind, VlaConfig};
+use m2tok_weights::{AnchorMode, DecodeMode, ModelConfig, ModelFile, ModelKind, VlaConfig};
 pub use options::{Drafter, MAX_PASSES, Observation, PolicyOptions, StageTimes, StepReport};
 use preprocess::Preprocess;
 use projector::Projector;
@@ -144,7 +144,11 @@ impl<'a> Policy<'a> {
             lm_cfg.kv_heads * lm_cfg.head_dim,
             lm_cfg.intermediate,
         );
-        let n = layout.prefill_len();
+        // LM rows one pass runs: the prefill's, or a parallel answer block's if longer.
+        let n = layout.prefill_len().max(match vla.decode {
+            DecodeMode::Parallel => decode::parallel_block_len(groups, heads),
+            DecodeMode::Autoregressive => 0,
+        });
         let (pr, per) = pre.patches_shape();
         let pw = image_proj.widest().max(action_proj.widest());
         let dims = PolicyDims {
@@ -383,8 +387,11 @@ impl<'a> Policy<'a> {
     /// [`PolicyOptions::drafter`] set, the answer is decoded speculatively from that draft
     /// (same ids and chunk, bit for bit, in fewer LM passes when the draft is good).
     pub fn step(&mut self, obs: &Observation<'_>, chunk: &mut [f32]) -> Result<StepReport> {
-        let drafting =
-            self.opts.drafter != Drafter::Off && self.have_answer && self.spec.try_drafts();
+        // A parallel-decoding model decides every slot in one pass: nothing to draft.
+        let drafting = self.opts.drafter != Drafter::Off
+            && self.vla.decode == DecodeMode::Autoregressive
+            && self.have_answer
+            && self.spec.try_drafts();
         let draft = if !drafting {
             1
         } else {
@@ -448,7 +455,10 @@ impl<'a> Policy<'a> {
         let mut rep = StepReport::default();
         self.have_answer = false;
         self.front(obs, &mut rep)?;
-        rep.spec = self.decode_answer(&mut rep, max_draft, refine)?;
+        rep.spec = match self.vla.decode {
+            DecodeMode::Autoregressive => self.decode_answer(&mut rep, max_draft, refine)?,
+            DecodeMode::Parallel => self.decode_parallel(&mut rep)?,
+        };
         let slots = self.groups * self.heads;
         if rep.spec.plain {
             self.spec.record_plain(slots, rep.times.decode_total_us);

@@ -161,6 +161,32 @@ impl<'a> Qwen2<'a> {
         start: usize,
         n: usize,
     ) -> Result<()> {
+        self.forward_with(c, b, visible, start, n, true)
+    }
+
+    /// [`Qwen2::forward`] with the `n` new positions attending to each other both ways
+    /// (a block: each sees every visible earlier position and every block position), as
+    /// parallel decoding runs the answer.
+    pub fn forward_block(
+        &self,
+        c: &mut Compute,
+        b: &mut LmBuffers<'_>,
+        visible: &[bool],
+        start: usize,
+        n: usize,
+    ) -> Result<()> {
+        self.forward_with(c, b, visible, start, n, false)
+    }
+
+    fn forward_with(
+        &self,
+        c: &mut Compute,
+        b: &mut LmBuffers<'_>,
+        visible: &[bool],
+        start: usize,
+        n: usize,
+        causal: bool,
+    ) -> Result<()> {
         let cfg = &self.cfg;
         let end = start + n;
         let positions = visible.len();
@@ -212,7 +238,7 @@ impl<'a> Qwen2<'a> {
                 kv: KvLayout::packed(&shape),
                 vis: Visibility::Masked {
                     mask: &visible[..end],
-                    causal_offset: Some(start),
+                    causal_offset: causal.then_some(start),
                 },
                 scale,
             };

@@ -1,7 +1,7 @@
 //! `m2tok-model`: convert checkpoints to a model file, list a model file, verify one.
 
 use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
-use m2tok_weights::config::AnchorMode;
+use m2tok_weights::config::{AnchorMode, DecodeMode};
 use m2tok_weights::convert::{self, ConvertOptions};
 use m2tok_weights::{ModelConfig, ModelFile, WeightsError};
 use std::path::PathBuf;
@@ -12,6 +12,7 @@ const USAGE: &str = "usage:
         [--lm QWEN2_DIR --vision SIGLIP_DIR --projectors PROJ.safetensors --tokenizer tokenizer.json]
         [--type CLASS=TYPE]... (CLASS: lm embed vision projector m2tok all; TYPE: f32 f16 bf16 q8_0 q4_0)
         [--chunk-len 8] [--m2tok-heads 8] [--vision-feature-layer -2] [--anchor qpos_now|none]
+        [--decode autoregressive|parallel] (what the checkpoint was trained for; vla.json's \"decode\")
         [--text-len 40] [--state-bins 512] [--name NAME]
   m2tok-model inspect MODEL.gguf
   m2tok-model verify MODEL.gguf
@@ -65,6 +66,12 @@ fn parse(p: &mut Parser) -> Result<Command<Cmd>, UsageError> {
                 let v = cli::string(p, &flag)?;
                 opts.anchor = AnchorMode::from_name(&v)
                     .ok_or_else(|| UsageError(format!("--anchor: {v:?} (qpos_now, none)")))?;
+            }
+            "--decode" => {
+                let v = cli::string(p, &flag)?;
+                opts.decode = DecodeMode::from_name(&v).ok_or_else(|| {
+                    UsageError(format!("--decode: {v:?} (autoregressive, parallel)"))
+                })?;
             }
             _ => return Err(UsageError(format!("invalid option '{flag}'"))),
         }

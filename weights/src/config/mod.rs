@@ -12,7 +12,7 @@ mod vla;
 pub use lm::Qwen2Config;
 pub use m2tok::M2TokConfig;
 pub use vision::{ProjectorConfig, SiglipConfig};
-pub use vla::{AnchorMode, SPECIAL_TOKEN_NAMES, SpecialTokens, VlaConfig};
+pub use vla::{AnchorMode, DecodeMode, SPECIAL_TOKEN_NAMES, SpecialTokens, VlaConfig};
 
 use crate::error::{Result, WeightsError};
 use crate::gguf::Gguf;
@@ -96,6 +96,7 @@ mod tests {
             state_max: 3.2,
             anchor: AnchorMode::QposNow,
             action_scale: 1.0,
+            decode: DecodeMode::Parallel,
         };
         let mut w = GgufWriter::new();
         m2.write(&mut w);

@@ -33,6 +33,36 @@ impl AnchorMode {
     }
 }
 
+/// How the policy decodes its answer (`m2tok.vla.decode`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DecodeMode {
+    /// Greedy, one LM pass per action token, each chosen code fed back (SPEC §2).
+    Autoregressive,
+    /// One LM pass over the whole answer after the prefill's first `<soa>`: action inputs
+    /// zeroed, specials in place, the block's positions attending to each other
+    /// (bidirectional) and to the prompt; each slot's own state chooses its code. SPEC's
+    /// optional one-pass mode, for checkpoints trained for it (`vla.train --decode parallel`).
+    Parallel,
+}
+
+impl DecodeMode {
+    /// Name stored in the file.
+    pub fn name(self) -> &'static str {
+        match self {
+            DecodeMode::Autoregressive => "autoregressive",
+            DecodeMode::Parallel => "parallel",
+        }
+    }
+    /// Parses a stored name.
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "autoregressive" => Some(DecodeMode::Autoregressive),
+            "parallel" => Some(DecodeMode::Parallel),
+            _ => None,
+        }
+    }
+}
+
 config_keys! {
     /// Ids of the tokens the VLA appends to the base tokenizer, in SPEC §2 order.
     #[derive(Clone, Debug, PartialEq, Eq)]
@@ -174,6 +204,8 @@ pub struct VlaConfig {
     pub anchor: AnchorMode,
     /// Factor the decoded values are multiplied by before anchoring (1.0 released).
     pub action_scale: f32,
+    /// How the answer is decoded.
+    pub decode: DecodeMode,
 }
 
 impl VlaConfig {
@@ -183,7 +215,11 @@ impl VlaConfig {
             .iter()
             .chain(VlaNumbers::KEYS)
             .copied()
-            .chain(["m2tok.vla.action.representation", "m2tok.vla.action.anchor"])
+            .chain([
+                "m2tok.vla.action.representation",
+                "m2tok.vla.action.anchor",
+                "m2tok.vla.decode",
+            ])
     }
     /// Writes the `m2tok.vla.*` keys.
     pub fn write(&self, w: &mut GgufWriter) {
@@ -204,6 +240,7 @@ impl VlaConfig {
             "m2tok.vla.action.anchor",
             Value::String(self.anchor.name().into()),
         );
+        w.set("m2tok.vla.decode", Value::String(self.decode.name().into()));
     }
     /// Reads and validates the `m2tok.vla.*` keys.
     pub fn read(h: &Gguf) -> Result<Self> {
@@ -218,6 +255,13 @@ impl VlaConfig {
         let anchor_name = h.string("m2tok.vla.action.anchor")?;
         let anchor = AnchorMode::from_name(anchor_name)
             .ok_or_else(|| invalid("vla config", format!("unknown anchor {anchor_name:?}")))?;
+        let decode_name = h.string("m2tok.vla.decode")?;
+        let decode = DecodeMode::from_name(decode_name).ok_or_else(|| {
+            invalid(
+                "vla config",
+                format!("unknown decode {decode_name:?} (autoregressive, parallel)"),
+            )
+        })?;
         let n = VlaNumbers::read(h)?;
         let c = VlaConfig {
             tokens,
@@ -227,6 +271,7 @@ impl VlaConfig {
             state_max: n.state_max,
             anchor,
             action_scale: n.action_scale,
+            decode,
         };
         if c.state_max.is_nan() || c.state_max <= c.state_min {
             return Err(invalid("vla config", "state.max must exceed state.min"));

@@ -8,7 +8,7 @@ mod types;
 
 pub use types::{TensorClass, TypeChoice, encode};
 
-use crate::config::{AnchorMode, KEY_HF_TOKENIZER, M2TokConfig, ModelKind, VlaConfig};
+use crate::config::{AnchorMode, DecodeMode, KEY_HF_TOKENIZER, M2TokConfig, ModelKind, VlaConfig};
 use crate::error::{Result, WeightsError};
 use crate::gguf::{GgufWriter, PendingTensor, Value};
 use crate::manifest::{self, Expected, ModelConfig};
@@ -44,6 +44,8 @@ pub struct ConvertOptions {
     pub types: TypeChoice,
     /// Anchor of decoded deltas.
     pub anchor: AnchorMode,
+    /// How the policy decodes its answer (what the checkpoint was trained for).
+    pub decode: DecodeMode,
     /// Instruction positions.
     pub text_len: usize,
     /// State bins per joint.
@@ -67,6 +69,7 @@ impl ConvertOptions {
             vision_feature_layer: -2,
             types: TypeChoice::default(),
             anchor: AnchorMode::QposNow,
+            decode: DecodeMode::Autoregressive,
             text_len: 40,
             state_bins: 512,
             name: "m2tok".into(),
@@ -134,6 +137,7 @@ pub fn convert(opts: &ConvertOptions) -> Result<ConvertReport> {
             state_max: 3.0,
             anchor: opts.anchor,
             action_scale: 1.0,
+            decode: opts.decode,
         });
         tokenizer_text = Some(text);
     }
