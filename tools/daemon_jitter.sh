@@ -13,7 +13,7 @@ cargo build -q --release -p m2tok-weights -p m2tok-runtime
 bin=target/release
 work=target/jitter
 mkdir -p "$work"
-if [ ! -f "$work/demo-vla.gguf" ]; then
+if ! { [ -f "$work/demo-vla.gguf" ] && $bin/m2tok-model verify "$work/demo-vla.gguf" >/dev/null 2>&1; }; then
     $bin/m2tok-model fixtures "$work" 1 >/dev/null
     $bin/m2tok-model convert --m2tok "$work/m2tok.safetensors" --lm "$work/lm" --vision "$work/vision" \
         --projectors "$work/projectors.safetensors" --tokenizer "$work/tokenizer.json" \

@@ -108,7 +108,8 @@ dagger_episodes=${DAGGER_EPISODES:-0}
 if [ "$dagger_episodes" -gt 0 ]; then
     echo "== DAgger: $dagger_episodes episodes of the policy's own states (seeds from 300), labelled by the script"
     if [ ! -f "$dir/vla-dagger/model/vla.json" ]; then
-        [ -f "$dir/policy-round0-f32.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
+        { [ -f "$dir/policy-round0-f32.gguf" ] && $bin/m2tok-model verify "$dir/policy-round0-f32.gguf" >/dev/null 2>&1; } ||
+            $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
             --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
             --chunk-len "$chunk_len" --decode "$decode" --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
         half=$((dagger_episodes / 2))
@@ -127,7 +128,9 @@ if [ "$dagger_episodes" -gt 0 ]; then
 fi
 for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embed=q8_0"; do
     name=${spec%%:*}
-    [ -f "$dir/policy-$name.gguf" ] || $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
+    # An existing file is kept only while this runtime still reads it (verify).
+    { [ -f "$dir/policy-$name.gguf" ] && $bin/m2tok-model verify "$dir/policy-$name.gguf" >/dev/null 2>&1; } ||
+        $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
         --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
         --chunk-len "$chunk_len" --decode "$decode" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
 done

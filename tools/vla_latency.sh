@@ -14,7 +14,9 @@ if [ ! -f "$dir/vla.json" ]; then
 fi
 conv() {
     name=$1; shift
-    [ -f "$dir/$name.gguf" ] || target/release/m2tok-model convert --m2tok "$dir/m2tok.safetensors" \
+    # An existing file is kept only while this runtime still reads it (verify).
+    { [ -f "$dir/$name.gguf" ] && target/release/m2tok-model verify "$dir/$name.gguf" >/dev/null 2>&1; } ||
+        target/release/m2tok-model convert --m2tok "$dir/m2tok.safetensors" \
         --lm "$dir/lm" --vision "$dir/vision" --projectors "$dir/projectors.safetensors" \
         --tokenizer "$dir/tokenizer.json" --out "$dir/$name.gguf" "$@" >/dev/null
 }

@@ -255,6 +255,14 @@ impl VlaConfig {
         let anchor_name = h.string("m2tok.vla.action.anchor")?;
         let anchor = AnchorMode::from_name(anchor_name)
             .ok_or_else(|| invalid("vla config", format!("unknown anchor {anchor_name:?}")))?;
+        if h.get("m2tok.vla.decode").is_none() {
+            // Files converted before the decoding was recorded: say how to make one.
+            return Err(invalid(
+                "vla config",
+                "metadata key \"m2tok.vla.decode\" is missing: convert the checkpoint again \
+                 (m2tok-model convert --decode autoregressive|parallel, as it was trained)",
+            ));
+        }
         let decode_name = h.string("m2tok.vla.decode")?;
         let decode = DecodeMode::from_name(decode_name).ok_or_else(|| {
             invalid(
