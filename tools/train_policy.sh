@@ -7,14 +7,15 @@
 # Sizes and lengths come from the environment (defaults in brackets): EPISODES [150]
 # demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
-# back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [3000]
-# tokenizer steps of 512 chunks, VLA_STEPS [2000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
+# back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
+# tokenizer steps of TOK_BATCH [1024] chunks, VLA_STEPS [4000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
 # of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [10] closed-loop
-# episodes from seed EVAL_SEED [1000], CHUNK_LEN [16] action steps per chunk (SPEC's M²Tok has 8:
-# 16 halves the policy's decisions per episode, and a chunk outlives its delay in real time) and
-# DOWN_BLOCKS [1] halvings in the tokenizer (16 steps → 8 latent steps, 128 action tokens per
-# answer: at 2 halvings, 4 latent steps, the tiny tokenizer's re-planned replays solve 0 of 10).
+# episodes from seed EVAL_SEED [1000], CHUNK_LEN [8] action steps per chunk (SPEC's; up to 64, e.g. 16 with TOK_STEPS 3000 and
+# TOK_BATCH 512, the README's 16-step rows) and DOWN_BLOCKS [1] halvings in the tokenizer (8 steps →
+# 4 latent steps, 64 action tokens per answer: at 2 halvings the re-planned replays solve 4 of 10).
+# The tokenizer's replay bound varies with its training seed (7/10 and 2/10 for two seeds of the
+# same recipe): read it below before training the VLA on it.
 # DECODE [parallel] is how the VLA decodes its answer: "parallel" (one LM pass, zeroed action
 # inputs, bidirectional within the answer: vla/reference.py) or "autoregressive" (SPEC's greedy
 # decoding, one pass per token, trained with CODE_NOISE). Everything lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete
@@ -27,7 +28,7 @@ episodes=${EPISODES:-150}
 dart_episodes=${DART_EPISODES:-120}
 bin=target/release
 mkdir -p "$dir"
-chunk_len=${CHUNK_LEN:-16}
+chunk_len=${CHUNK_LEN:-8}
 down_blocks=${DOWN_BLOCKS:-1}
 if [ $((chunk_len % (1 << down_blocks))) -ne 0 ] || [ "$chunk_len" -gt 64 ]; then
     echo "train_policy: CHUNK_LEN ($chunk_len) must be a multiple of 2^DOWN_BLOCKS and at most 64" >&2
@@ -70,7 +71,7 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # rad offset per joint and sample), without which a policy's correcting chunks fall
     # outside what the tokenizer reconstructs (re-targeted replays 0/10 → 10/10 with it).
     (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
-        --config "$M2TOK" --steps "${TOK_STEPS:-3000}" --batch 512 --lr 1e-3 --threads 2 --codebook-restart 20 \
+        --config "$M2TOK" --steps "${TOK_STEPS:-1500}" --batch "${TOK_BATCH:-1024}" --lr 1e-3 --threads 2 --codebook-restart 20 \
         --representation to_qpos --val "$dir/chunks/val.npy" --val-every 250 --schedule cosine --anchor-noise 0.1) | tail -2
 fi
 
@@ -90,7 +91,7 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
         --m2tok "$M2TOK")
     (cd tools && ../.venv/bin/python -m vla.train --init "$dir/init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
-        --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-2000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
+        --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-4000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
         --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}") \
         2> >(tail -c 2000 >&2)
 fi
