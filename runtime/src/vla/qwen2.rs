@@ -164,21 +164,10 @@ impl<'a> Qwen2<'a> {
         self.forward_with(c, b, visible, start, n, true)
     }
 
-    /// [`Qwen2::forward`] with the `n` new positions attending to each other both ways
-    /// (a block: each sees every visible earlier position and every block position), as
-    /// parallel decoding runs the answer.
-    pub fn forward_block(
-        &self,
-        c: &mut Compute,
-        b: &mut LmBuffers<'_>,
-        visible: &[bool],
-        start: usize,
-        n: usize,
-    ) -> Result<()> {
-        self.forward_with(c, b, visible, start, n, false)
-    }
-
-    fn forward_with(
+    /// [`Qwen2::forward`]; with `causal` false the `n` new positions attend to each other
+    /// both ways (a block: each sees every visible earlier position and every block
+    /// position), as parallel decoding runs the answer.
+    pub fn forward_with(
         &self,
         c: &mut Compute,
         b: &mut LmBuffers<'_>,
