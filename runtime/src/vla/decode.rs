@@ -229,7 +229,7 @@ impl Policy<'_> {
     /// after the prefill's first `<soa>`, [`parallel_block_len`] positions: per group
     /// `heads` zero rows (the action slots), its `<eoa>`, then the next group's `<soa>`.
     /// The block's positions attend to each other both ways and to the visible prompt
-    /// ([`super::qwen2::Qwen2::forward_with`], not causal); each slot's own output row, final-normed,
+    /// ([`super::qwen2::Qwen2::forward`], not causal); each slot's own output row, final-normed,
     /// chooses its code among its head's logits. Nothing chosen is fed back, so the ids
     /// do not depend on each other's rounding, and there are no drafts to verify.
     pub(super) fn decode_parallel(&mut self, rep: &mut StepReport) -> Result<SpecCounts> {
@@ -273,7 +273,7 @@ impl Policy<'_> {
         {
             let mut b = self.h.lm.borrow(&mut self.arena)?;
             self.lm
-                .forward_with(&mut self.compute, &mut b, &self.visible, start, rows, false)?;
+                .forward(&mut self.compute, &mut b, &self.visible, start, rows, false)?;
         }
         for s in 0..groups * heads {
             self.choose_from_row(s, Some((s / heads) * (heads + 2) + s % heads))?;
@@ -319,7 +319,7 @@ impl Policy<'_> {
     pub(super) fn lm_pass(&mut self, start: usize, count: usize) -> Result<()> {
         let mut b = self.h.lm.borrow(&mut self.arena)?;
         self.lm
-            .forward(&mut self.compute, &mut b, &self.visible, start, count)
+            .forward(&mut self.compute, &mut b, &self.visible, start, count, true)
     }
 }
 

@@ -152,22 +152,11 @@ impl<'a> Qwen2<'a> {
     /// are in `b.x`, then the final norm of the last one into `b.hidden`; leaves the last
     /// layer's output (before the final norm) in `b.x` and the new keys/values in the
     /// cache. `visible` (`[positions]`, the cache's capacity) is `false` for pads, which
-    /// no query attends to.
+    /// no query attends to. `causal`: each new position sees the ones before it; false:
+    /// the `n` new positions attend to each other both ways (a block: each sees every
+    /// visible earlier position and every block position), as parallel decoding runs the
+    /// answer.
     pub fn forward(
-        &self,
-        c: &mut Compute,
-        b: &mut LmBuffers<'_>,
-        visible: &[bool],
-        start: usize,
-        n: usize,
-    ) -> Result<()> {
-        self.forward_with(c, b, visible, start, n, true)
-    }
-
-    /// [`Qwen2::forward`]; with `causal` false the `n` new positions attend to each other
-    /// both ways (a block: each sees every visible earlier position and every block
-    /// position), as parallel decoding runs the answer.
-    pub fn forward_with(
         &self,
         c: &mut Compute,
         b: &mut LmBuffers<'_>,
