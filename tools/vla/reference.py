@@ -50,14 +50,18 @@ from PIL import Image
 DECODES = ("autoregressive", "parallel")
 
 
-def block_mask(prefix_visible, block, dtype=torch.float32):
-    """The additive attention mask [1, 1, block, prefix + block] of a parallel-decoding
-    block after `prefix_visible` (0/1 per earlier position; pads 0): every block position
-    sees every visible earlier position and every block position."""
-    keys = torch.cat([torch.as_tensor(prefix_visible, dtype=torch.bool), torch.ones(block, dtype=torch.bool)])
-    m = torch.zeros(block, keys.numel(), dtype=dtype)
-    m[:, ~keys] = torch.finfo(dtype).min
-    return m[None, None]
+def parallel_mask(mask, block_at, dtype=torch.float32):
+    """The additive mask [B, 1, L, L] of a parallel-decoding sequence with key mask `mask`
+    [B, L] (0 for pads): causal over the positions before `block_at` (the prompt and the
+    first <soa>), every position from `block_at` on sees all of them and every other block
+    position; pads are seen by none. The trainer uses it whole, `step` its block rows."""
+    b, n = mask.shape
+    allowed = torch.ones(n, n, dtype=torch.bool, device=mask.device).tril()
+    allowed[block_at:, block_at:] = True
+    allowed = allowed[None] & mask.bool()[:, None, :]
+    out = torch.zeros(b, 1, n, n, dtype=dtype, device=mask.device)
+    out.masked_fill_(~allowed[:, None], torch.finfo(dtype).min)
+    return out
 
 
 def answer_block(embed, t, heads, latent_steps):
@@ -211,7 +215,8 @@ class ReferencePolicy:
         chosen, step_logits = [], []
         if self.decode == "parallel":
             x, slot_rows = answer_block(embed, t, self.heads, self.latent_steps)
-            am = block_mask(mask, x.shape[1], x.dtype)
+            n = len(mask)
+            am = parallel_mask(torch.tensor([mask + [1] * x.shape[1]]), n, x.dtype)[:, :, n:]
             res = lm(inputs_embeds=x.to(self.dtype), attention_mask=am, past_key_values=past, use_cache=True)
             for s, r in enumerate(slot_rows):
                 h = s % self.heads
@@ -221,28 +226,29 @@ class ReferencePolicy:
                 chosen.append(h * self.codes + int(row.argmax()))
             clock.append(time.perf_counter())
             times["decode"].append(clock[-1] - clock[-2])
-        arms = (("left", t.left_soa, t.left_eoa), ("right", t.right_soa, t.right_eoa))
-        groups = [(arm, s) for arm in arms for s in range(self.latent_steps)]
-        for g, (arm, _) in enumerate(groups if self.decode == "autoregressive" else []):
-            for h in range(self.heads):
-                lo = t.act_base + h * self.codes
-                row = logits[lo:lo + self.codes].float()
-                step_logits.append(row.numpy())
-                code = int(row.argmax())
-                chosen.append(h * self.codes + code)
-                last_group = g == len(groups) - 1
-                if h == self.heads - 1 and last_group:
-                    break  # the rest of the answer is forced and feeds nothing
-                e = self.action_embedding(h, code)[None, None]
-                if h == self.heads - 1:
-                    # Forced: this arm's <eoa>, then the next group's <soa>.
-                    nxt = groups[g + 1][0][1]
-                    e = torch.cat([e, embed(torch.tensor([[arm[2], nxt]]))], 1)
-                mask_t = torch.cat([mask_t, torch.ones(1, e.shape[1], dtype=mask_t.dtype)], 1)
-                res = lm(inputs_embeds=e, attention_mask=mask_t, past_key_values=past, use_cache=True)
-                past, logits = res.past_key_values, res.logits[0, -1]
-                clock.append(time.perf_counter())
-                times["decode"].append(clock[-1] - clock[-2])
+        else:
+            arms = (("left", t.left_soa, t.left_eoa), ("right", t.right_soa, t.right_eoa))
+            groups = [(arm, s) for arm in arms for s in range(self.latent_steps)]
+            for g, (arm, _) in enumerate(groups):
+                for h in range(self.heads):
+                    lo = t.act_base + h * self.codes
+                    row = logits[lo:lo + self.codes].float()
+                    step_logits.append(row.numpy())
+                    code = int(row.argmax())
+                    chosen.append(h * self.codes + code)
+                    last_group = g == len(groups) - 1
+                    if h == self.heads - 1 and last_group:
+                        break  # the rest of the answer is forced and feeds nothing
+                    e = self.action_embedding(h, code)[None, None]
+                    if h == self.heads - 1:
+                        # Forced: this arm's <eoa>, then the next group's <soa>.
+                        nxt = groups[g + 1][0][1]
+                        e = torch.cat([e, embed(torch.tensor([[arm[2], nxt]]))], 1)
+                    mask_t = torch.cat([mask_t, torch.ones(1, e.shape[1], dtype=mask_t.dtype)], 1)
+                    res = lm(inputs_embeds=e, attention_mask=mask_t, past_key_values=past, use_cache=True)
+                    past, logits = res.past_key_values, res.logits[0, -1]
+                    clock.append(time.perf_counter())
+                    times["decode"].append(clock[-1] - clock[-2])
         out["action_ids"] = np.array(chosen, np.int64)  # head·codes + code, left arm first
         out["step_logits"] = np.stack(step_logits)
         n = self.latent_steps * self.heads

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from m2tok.train import global_batches, start_processes
 from vla.episodes import read_episode, samples, split_by_episode
-from vla.reference import load_dir, pil_bicubic, tower_features
+from vla.reference import load_dir, parallel_mask, pil_bicubic, tower_features
 
 SHIFT = 4  # pixels of random shift (each side)
 
@@ -89,10 +89,11 @@ class TrainableVLA(nn.Module):
         # Answer: per arm and latent step, <soa> then the step's h codes then <eoa>.
         local = ids.view(b, 2, self.steps, h) - torch.arange(h, device=ids.device) * n
         fed = local if inputs is None else inputs.view(b, 2, self.steps, h) - torch.arange(h, device=ids.device) * n
-        codes = self.codebooks[torch.arange(h, device=ids.device), fed]  # [B, 2, R, h, d]
-        acts = self.action_projector(codes)  # [B, 2, R, h, H]
-        if self.parallel:
-            acts = torch.zeros_like(acts)  # parallel decoding feeds nothing back
+        if self.parallel:  # parallel decoding feeds nothing back: zero inputs
+            acts = x.new_zeros(b, 2, self.steps, h, x.shape[-1])
+        else:
+            codes = self.codebooks[torch.arange(h, device=ids.device), fed]  # [B, 2, R, h, d]
+            acts = self.action_projector(codes)  # [B, 2, R, h, H]
         soa = embed(torch.tensor([t.left_soa, t.right_soa], device=ids.device))  # [2, H]
         eoa = embed(torch.tensor([t.left_eoa, t.right_eoa], device=ids.device))
         hid = acts.shape[-1]
@@ -121,20 +122,6 @@ class TrainableVLA(nn.Module):
             chosen = logits.argmax(-1) + torch.arange(h, device=ids.device) * n  # [B, groups, h]
             return loss, correct, target.numel(), chosen.reshape(ids.shape)
         return loss, correct, target.numel()
-
-
-def parallel_mask(mask, block_at, dtype):
-    """The additive mask [B, 1, L, L] of a parallel-decoding sequence: causal over the
-    positions before `block_at` (the prompt and the first <soa>), every position from
-    `block_at` on sees all of them and every other block position; keys whose `mask` is 0
-    (pads) are seen by none. The reference's `block_mask` is its last rows."""
-    b, n = mask.shape
-    allowed = torch.ones(n, n, dtype=torch.bool, device=mask.device).tril()
-    allowed[block_at:, block_at:] = True
-    allowed = allowed[None] & mask.bool()[:, None, :]
-    out = torch.zeros(b, 1, n, n, dtype=dtype, device=mask.device)
-    out.masked_fill_(~allowed[:, None], torch.finfo(dtype).min)
-    return out
 
 
 def corrupt_codes(ids, heads, codes, p, seeds):

@@ -4,6 +4,7 @@
 
 use super::{ARMS, Policy, StepReport, us};
 use crate::error::{Result, RuntimeError};
+use m2tok_weights::SpecialTokens;
 use std::time::Instant;
 
 /// Slots decided per pass below which a step's drafts are judged not to pay.
@@ -118,17 +119,10 @@ impl Policy<'_> {
         let (heads, codes, groups) = (self.heads, self.codes, self.groups);
         let slots = groups * heads;
         let hd = self.lm.cfg.hidden;
-        let r = groups / ARMS;
         let p0 = self.layout.prefill_len();
         // Slot s's token sits here; the state that chooses it, one position before.
         let tok_pos = |s: usize| p0 + (s / heads) * (heads + 2) + s % heads;
-        let arm_tokens = |g: usize| {
-            if g / r == 0 {
-                (tk.left_soa, tk.left_eoa)
-            } else {
-                (tk.right_soa, tk.right_eoa)
-            }
-        };
+        let arm_tokens = |g: usize| group_specials(&tk, groups, g);
         let mut counts = SpecCounts {
             plain: max_draft <= 1,
             ..SpecCounts::default()
@@ -236,14 +230,7 @@ impl Policy<'_> {
         let tk = self.vla.tokens.clone();
         let (heads, groups) = (self.heads, self.groups);
         let hd = self.lm.cfg.hidden;
-        let r = groups / ARMS;
-        let arm_tokens = |g: usize| {
-            if g / r == 0 {
-                (tk.left_soa, tk.left_eoa)
-            } else {
-                (tk.right_soa, tk.right_eoa)
-            }
-        };
+        let arm_tokens = |g: usize| group_specials(&tk, groups, g);
         let start = self.layout.prefill_len();
         let rows = parallel_block_len(groups, heads);
         let t = Instant::now();
@@ -320,6 +307,15 @@ impl Policy<'_> {
         let mut b = self.h.lm.borrow(&mut self.arena)?;
         self.lm
             .forward(&mut self.compute, &mut b, &self.visible, start, count, true)
+    }
+}
+
+/// `<soa>` and `<eoa>` of answer group `g` of `groups` (the left arm's half first).
+fn group_specials(t: &SpecialTokens, groups: usize, g: usize) -> (u32, u32) {
+    if g < groups / ARMS {
+        (t.left_soa, t.left_eoa)
+    } else {
+        (t.right_soa, t.right_eoa)
     }
 }
 
