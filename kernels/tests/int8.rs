@@ -385,7 +385,8 @@ fn every_vector_family_has_a_vector_int8_kernel() {
 }
 
 /// The many-row product of every kernel against its twin: shapes ragged against the
-/// panels (32 or 8 columns), the row tiles (4) and the depth chunks (8 blocks).
+/// panels (32 or 8 columns), the row tiles (4) and the depth chunks (8 blocks for 32-column
+/// panels, 32 for 8-column ones).
 fn run_gemm_case(q4: bool, m: usize, n: usize, kb: usize, bias: bool, seed: u64) {
     let k = kb * QK;
     let mut rng = Rng::new(seed);
@@ -471,14 +472,36 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(40))]
     #[test]
     fn int8_many_row_products_match_the_twin(q4 in any::<bool>(), m in 1usize..14, n in 1usize..75,
-                                             kb in 1usize..20, bias in any::<bool>(), seed in any::<u64>()) {
+                                             kb in 1usize..40, bias in any::<bool>(), seed in any::<u64>()) {
         run_gemm_case(q4, m, n, kb, bias, seed);
+    }
+}
+
+/// The block sums the many-row quantizer writes after the scales (the unsigned-weight
+/// tiles subtract `c · Σ x` with them) are the sums of the quantized values, on every
+/// instruction set, and the scales are those of the decode quantizer's blocks.
+#[test]
+fn block_quantizer_writes_each_blocks_sum() {
+    let mut rng = Rng::new(17);
+    let (m, k) = (7, 5 * QK);
+    let x = rng.values(m * k);
+    let (nq, nd) = int8::gemm_acts_len(m, k);
+    assert_eq!(nd, 2 * m * (k / QK), "scales then sums");
+    for isa in tokens().into_iter().chain([Isa::SCALAR]) {
+        let (mut qs, mut d) = (vec![0i8; nq], vec![f32::NAN; nd]);
+        int8::quantize_blocks(isa, &x, m, k, &mut qs, &mut d).unwrap();
+        let (scales, sums) = d.split_at(nd / 2);
+        for (b, (q, &s)) in qs.chunks_exact(QK).zip(sums).enumerate() {
+            let want: i32 = q.iter().map(|&v| v as i32).sum();
+            assert_eq!(s, want as f32, "{}: block {b}", isa.name());
+            assert!(scales[b] > 0.0, "{}: block {b} scale", isa.name());
+        }
     }
 }
 
 #[test]
 fn prefill_sized_int8_products_match() {
-    for (q4, m, n, k) in [(false, 37, 131, 896), (true, 33, 70, 1152)] {
+    for (q4, m, n, k) in [(false, 37, 131, 1152), (true, 33, 70, 1152)] {
         run_gemm_case(q4, m, n, k / QK, true, 11);
     }
 }

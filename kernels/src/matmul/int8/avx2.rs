@@ -303,15 +303,20 @@ unsafe fn rows_m<const M: usize, D: HalfDot>(w: &[D::Block], job: &RowsJob<'_>) 
 /// each row's 4 bytes against the column vector. Three forms:
 /// - `VNNI`: `vpdpbusd` on unsigned activations (`x + 128`), `128 · Σ w` out per block;
 /// - plain AVX2 (`Q4` false): `vpmaddubsw(|w|, x · sign w)` + `vpmaddwd` per quad;
-/// - plain AVX2 for Q4_0 weights (`Q4`): unsigned activations against the signed nibbles
-///   (`q − 8`), no sign instruction, and `vpmaddubsw`'s 16-bit pair sums added in 16 bits
-///   over the block's 8 quads before one `vpmaddwd` widens them — one multiply per row and
-///   quad instead of two. No lane overflows: a pair is at most `2 · 255 · 8 = 4080` in
-///   magnitude, a block `32 640 < 32 767` (asserted in `gemm.rs`). Q8_0 weights reach ±127, so
-///   they keep the sign form.
+/// - plain AVX2 for Q4_0 weights (`Q4`): the nibbles `q` themselves (0..15) as the
+///   unsigned operand against the activations as they are, no sign instruction, and
+///   `vpmaddubsw`'s 16-bit pair sums added in 16 bits over the block's 8 quads before one
+///   `vpmaddwd` widens them — one multiply per row and quad instead of two; the block's
+///   `8 · Σ x` ([`gemm::quantize_blocks`]' sums) comes off after, exactly, in f32. No lane
+///   overflows ([`Q4_BLOCK_SUM_MAX`]). Q8_0 weights reach ±127, so they keep the sign form.
 ///
 /// Every form computes the twin's integers.
 struct Tile<const VNNI: bool, const Q4: bool>;
+
+/// The largest magnitude a 16-bit lane of the Q4_0 tile reaches: per quad one pair of
+/// nibbles (≤ 15) times activations (|x| ≤ 127), 8 quads a block.
+const Q4_BLOCK_SUM_MAX: usize = 2 * 15 * 127 * (QK / 4);
+const _: () = assert!(Q4_BLOCK_SUM_MAX <= i16::MAX as usize);
 
 impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     const NC: usize = 8;
@@ -323,11 +328,17 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
         x: *const i8,
         kx: usize,
         d: *const f32,
+        sums: *const f32,
         nd: usize,
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
     ) {
-        unsafe { for_rows!(rows, tile_r::<_, VNNI, Q4>(panel, nblk, x, kx, d, nd, out)) }
+        unsafe {
+            for_rows!(
+                rows,
+                tile_r::<_, VNNI, Q4>(panel, nblk, x, kx, d, sums, nd, out)
+            )
+        }
     }
 }
 
@@ -339,29 +350,56 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
     x: *const i8,
     kx: usize,
     d: *const f32,
+    sums: *const f32,
     nd: usize,
     out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
 ) {
     const NC: usize = 8;
+    const KC: usize = <Tile<false, false> as gemm::GemmTile>::KC;
     unsafe {
         let flip = _mm256_set1_epi8(-128);
         let ones = _mm256_set1_epi16(1);
         let mut facc = [_mm256_setzero_ps(); R];
+        // VNNI takes unsigned activations: they are flipped once per tile, so that the
+        // quad loop broadcasts straight from memory (a flip and a register broadcast
+        // per row and quad doubled the Q4_0 form's instructions when it flipped too).
+        // Only the first `nblk · 32` bytes of a row are written, and only those are read.
+        let mut xf = crate::matmul::Aligned([[std::mem::MaybeUninit::<i8>::uninit(); KC * QK]; R]);
+        if VNNI {
+            for (r, row) in xf.0.iter_mut().enumerate() {
+                for c in (0..nblk * QK).step_by(32) {
+                    let v = _mm256_loadu_si256(x.add(r * kx + c) as *const __m256i);
+                    _mm256_store_si256(
+                        row.as_mut_ptr().add(c) as *mut __m256i,
+                        _mm256_xor_si256(v, flip),
+                    );
+                }
+            }
+        }
         for b in 0..nblk {
             let mut iacc = [_mm256_setzero_si256(); R];
             let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
             for q in 0..QK / 4 {
                 let w = _mm256_load_si256(qb.add(q * NC * 4) as *const __m256i);
-                let a = _mm256_abs_epi8(w);
+                // Q4: the panel holds `q − 8`; the nibbles come back as unsigned bytes.
+                let a = if Q4 {
+                    _mm256_add_epi8(w, _mm256_set1_epi8(8))
+                } else {
+                    _mm256_abs_epi8(w)
+                };
                 for (r, acc) in iacc.iter_mut().enumerate() {
-                    let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
-                    let xv = _mm256_set1_epi32(quad);
                     *acc = if VNNI {
-                        _mm256_dpbusd_avx_epi32(*acc, _mm256_xor_si256(xv, flip), w)
-                    } else if Q4 {
-                        _mm256_add_epi16(*acc, _mm256_maddubs_epi16(_mm256_xor_si256(xv, flip), w))
+                        // Written above: b · 32 + 4q + 4 <= nblk · 32.
+                        let quad = (xf.0[r].as_ptr().add(b * QK + 4 * q) as *const i32).read();
+                        _mm256_dpbusd_avx_epi32(*acc, _mm256_set1_epi32(quad), w)
                     } else {
-                        _mm256_add_epi32(*acc, maddubs4(a, _mm256_sign_epi8(xv, w)))
+                        let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
+                        let xv = _mm256_set1_epi32(quad);
+                        if Q4 {
+                            _mm256_add_epi16(*acc, _mm256_maddubs_epi16(a, xv))
+                        } else {
+                            _mm256_add_epi32(*acc, maddubs4(a, _mm256_sign_epi8(xv, w)))
+                        }
                     };
                 }
             }
@@ -370,13 +408,15 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
             for (r, (f, &i)) in facc.iter_mut().zip(&iacc).enumerate() {
                 let dx = _mm256_set1_ps(*d.add(r * nd + b));
                 let v = if VNNI {
-                    _mm256_sub_epi32(i, sw)
+                    _mm256_cvtepi32_ps(_mm256_sub_epi32(i, sw))
                 } else if Q4 {
-                    _mm256_sub_epi32(_mm256_madd_epi16(i, ones), sw)
+                    // Both terms are integers below 2²⁴: the difference is exact.
+                    let s8 = _mm256_set1_ps(8.0 * *sums.add(r * nd + b));
+                    _mm256_sub_ps(_mm256_cvtepi32_ps(_mm256_madd_epi16(i, ones)), s8)
                 } else {
-                    i
+                    _mm256_cvtepi32_ps(i)
                 };
-                *f = _mm256_fmadd_ps(_mm256_cvtepi32_ps(v), _mm256_mul_ps(dw, dx), *f);
+                *f = _mm256_fmadd_ps(v, _mm256_mul_ps(dw, dx), *f);
             }
         }
         for (r, f) in facc.iter().enumerate() {

@@ -300,6 +300,7 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
         x: *const i8,
         kx: usize,
         d: *const f32,
+        _sums: *const f32,
         nd: usize,
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],

@@ -23,8 +23,9 @@
 
 use super::*;
 
-/// Blocks of depth per panel (256 values): the panel (`NC × 256` bytes plus scales)
-/// stays in L1 while every row tile streams past it.
+/// Blocks of depth per panel of the widest kernels (256 values): the panel (`NC × 256`
+/// bytes plus scales) stays in L1 while every row tile streams past it. Narrower kernels
+/// take the same bytes deeper ([`GemmTile::KC`]).
 pub const KC_BLOCKS: usize = 8;
 /// Quads (4 values) per block.
 const QUADS: usize = QK / 4;
@@ -56,10 +57,15 @@ pub(super) trait GemmTile {
     const NC: usize;
     /// Rows of a tile.
     const MR: usize;
+    /// Blocks of depth per panel: as many as fill the panel's bytes, so that a narrow
+    /// kernel passes over the output fewer times (each pass reads and writes every row
+    /// of its columns once; for 8-column panels of 256 values that traffic, missing the
+    /// caches, was 15 % of an AVX2 product).
+    const KC: usize = KC_BLOCKS * MAX_NC / Self::NC;
     /// # Safety
-    /// `x` points to `rows` rows of `nblk · 32` bytes with stride `kx`, `d` to their
-    /// `nblk` scales with stride `nd`; `out` has `MR · NC` floats; the CPU has the
-    /// kernel's features.
+    /// `x` points to `rows` rows of `nblk · 32` bytes with stride `kx`, `d` and `sums`
+    /// to their `nblk` scales and block sums ([`quantize_blocks`]) with stride `nd`;
+    /// `out` has `MR · NC` floats; the CPU has the kernel's features.
     #[allow(clippy::too_many_arguments)]
     unsafe fn tile(
         panel: &Panel,
@@ -67,6 +73,7 @@ pub(super) trait GemmTile {
         x: *const i8,
         kx: usize,
         d: *const f32,
+        sums: *const f32,
         nd: usize,
         rows: usize,
         out: &mut [f32; MAX_MR * MAX_NC],
@@ -76,7 +83,7 @@ pub(super) trait GemmTile {
     ///
     /// # Safety
     /// The CPU has the kernel's features; `w` is Q8_0 or Q4_0 with more than `b0 + nblk
-    /// - 1` blocks per row and `nblk <= KC_BLOCKS`.
+    /// - 1` blocks per row and `nblk <= Self::KC`.
     #[inline(always)]
     unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut Panel) {
         pack(w, j0, Self::NC, b0, nblk, panel)
@@ -102,13 +109,17 @@ pub fn gemm_pays(isa: Isa) -> bool {
     gemm_kernel(isa) != Int8Kernel::Scalar
 }
 
-/// Activation buffers for [`gemm`]: `(qs bytes, scales)` for `m` rows of `k` values.
+/// Activation buffers for [`gemm`]: `(qs bytes, scales)` for `m` rows of `k` values
+/// (the scales buffer also holds each block's sum, [`quantize_blocks`]).
 pub fn gemm_acts_len(m: usize, k: usize) -> (usize, usize) {
-    (m * k, m * (k / QK))
+    (m * k, 2 * m * (k / QK))
 }
 
 /// Quantizes `m × k` activations per 32-value block into `qs` (row-major, natural order)
-/// and `d` (one scale per row and block), as [`quantize`] does per value.
+/// and `d`: one scale per row and block, as [`quantize`] does per value, then (from
+/// `d[m · k / 32]` on) the sum of each block's quantized values, an exact integer in f32
+/// (|Σ| ≤ 32 · 127). Kernels that take the weights as unsigned bytes (`w + c`) subtract
+/// `c · Σ x` per block with it, so that the activations go in as they are.
 pub fn quantize_blocks(
     isa: Isa,
     x: &[f32],
@@ -127,6 +138,7 @@ pub fn quantize_blocks(
     let (nq, nd) = gemm_acts_len(m, k);
     check_len(K, "qs", qs.len(), nq)?;
     check_len(K, "d", d.len(), nd)?;
+    let (d, sums) = d.split_at_mut(nd / 2);
     // SAFETY (each arm): the instruction set is proven by `isa`; the lengths were checked.
     match Int8Kernel::for_isa(isa) {
         #[cfg(target_arch = "x86_64")]
@@ -143,7 +155,22 @@ pub fn quantize_blocks(
             }
         }
     }
+    for (sb, qb) in sums.iter_mut().zip(qs.chunks_exact(QK)) {
+        *sb = block_sum(qb) as f32;
+    }
     Ok(())
+}
+
+/// The sum of one block's values (a fixed-length loop the compiler vectorises).
+#[inline]
+fn block_sum(q: &[i8]) -> i32 {
+    let mut acc = [0i16; 16];
+    for half in q.chunks_exact(16) {
+        for (a, &v) in acc.iter_mut().zip(half) {
+            *a += v as i16;
+        }
+    }
+    acc.iter().map(|&a| a as i32).sum()
 }
 
 fn check_gemm(
@@ -345,7 +372,7 @@ pub(super) struct GemmJob<'a> {
 }
 
 /// The driver every kernel shares: panels of `T::NC` columns of `cols`, depth in
-/// chunks of [`KC_BLOCKS`], row tiles of `T::MR`.
+/// chunks of `T::KC` blocks, row tiles of `T::MR`.
 ///
 /// # Safety
 /// As [`gemm`]'s part: `job.y` is `m × w.rows()`, this thread owns columns `job.cols`, the
@@ -361,12 +388,13 @@ pub(super) unsafe fn drive<T: GemmTile>(job: &GemmJob<'_>) {
         sw: [0; KC_BLOCKS * MAX_NC],
     };
     let mut tile = [0.0f32; MAX_MR * MAX_NC];
+    const { assert!(T::KC * T::NC <= KC_BLOCKS * MAX_NC && T::NC.is_multiple_of(8)) };
     let mut j0 = job.cols.start;
     while j0 < job.cols.end {
         let nv = (job.cols.end - j0).min(T::NC);
         let mut b0 = 0;
         while b0 < nb {
-            let nblk = (nb - b0).min(KC_BLOCKS);
+            let nblk = (nb - b0).min(T::KC);
             // SAFETY: the caller's promise (the kernel's features, checked shapes).
             unsafe { T::pack(w, j0, b0, nblk, &mut panel) };
             let mut i0 = 0;
@@ -380,6 +408,7 @@ pub(super) unsafe fn drive<T: GemmTile>(job: &GemmJob<'_>) {
                         qs.as_ptr().add(i0 * k + b0 * QK),
                         k,
                         d.as_ptr().add(i0 * nb + b0),
+                        d.as_ptr().add((m + i0) * nb + b0),
                         nb,
                         rows,
                         &mut tile,
@@ -387,22 +416,17 @@ pub(super) unsafe fn drive<T: GemmTile>(job: &GemmJob<'_>) {
                 };
                 for r in 0..rows {
                     // SAFETY: row i0 + r, columns j0 .. j0 + nv are inside y and in this
-                    // thread's columns. As slices, the adds below vectorise.
+                    // thread's columns.
                     let out =
                         unsafe { std::slice::from_raw_parts_mut(y.add((i0 + r) * n + j0), nv) };
                     let part = &tile[r * T::NC..r * T::NC + nv];
-                    match (b0 == 0, bias) {
-                        (true, Some(b)) => {
-                            for ((o, &v), &bj) in out.iter_mut().zip(part).zip(&b[j0..j0 + nv]) {
-                                *o = v + bj;
-                            }
-                        }
-                        (true, None) => out.copy_from_slice(part),
-                        (false, _) => {
-                            for (o, &v) in out.iter_mut().zip(part) {
-                                *o += v;
-                            }
-                        }
+                    let bias = bias.filter(|_| b0 == 0).map(|b| &b[j0..j0 + nv]);
+                    if nv == T::NC {
+                        // Whole panels in 8-float pieces: plain vector loads and stores
+                        // (a run of unknown length became masked moves, microcoded on AMD).
+                        emit_whole(out, part, bias, b0 == 0);
+                    } else {
+                        emit(out, part, bias, b0 == 0);
                     }
                 }
                 i0 += rows;
@@ -410,6 +434,54 @@ pub(super) unsafe fn drive<T: GemmTile>(job: &GemmJob<'_>) {
             b0 += nblk;
         }
         j0 += nv;
+    }
+}
+
+/// One tile row into the output: `out = part (+ bias)` on the first depth chunk, else
+/// `out += part`.
+#[inline(always)]
+fn emit(out: &mut [f32], part: &[f32], bias: Option<&[f32]>, first: bool) {
+    match (first, bias) {
+        (true, Some(b)) => {
+            for ((o, &v), &bj) in out.iter_mut().zip(part).zip(b) {
+                *o = v + bj;
+            }
+        }
+        (true, None) => out.copy_from_slice(part),
+        (false, _) => {
+            for (o, &v) in out.iter_mut().zip(part) {
+                *o += v;
+            }
+        }
+    }
+}
+
+/// [`emit`] for a length that is a multiple of 8, piece by fixed-size piece.
+#[inline(always)]
+fn emit_whole(out: &mut [f32], part: &[f32], bias: Option<&[f32]>, first: bool) {
+    for (i, (o, p)) in out
+        .chunks_exact_mut(8)
+        .zip(part.chunks_exact(8))
+        .enumerate()
+    {
+        let (o, p): (&mut [f32; 8], &[f32; 8]) = match (o.try_into(), p.try_into()) {
+            (Ok(o), Ok(p)) => (o, p),
+            _ => return,
+        };
+        let b = bias.and_then(|b| <&[f32; 8]>::try_from(&b[i * 8..i * 8 + 8]).ok());
+        match (first, b) {
+            (true, Some(b)) => {
+                for k in 0..8 {
+                    o[k] = p[k] + b[k];
+                }
+            }
+            (true, None) => *o = *p,
+            (false, _) => {
+                for k in 0..8 {
+                    o[k] += p[k];
+                }
+            }
+        }
     }
 }
 

@@ -257,6 +257,7 @@ impl gemm::GemmTile for Tile {
         x: *const i8,
         kx: usize,
         d: *const f32,
+        _sums: *const f32,
         nd: usize,
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
