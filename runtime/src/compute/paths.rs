@@ -37,34 +37,26 @@ pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
 
 /// Rows from which a product of `layout` weights takes the many-row int8 kernel rather
 /// than the decode kernel in groups of [`DECODE_ROWS`] rows, per int8 kernel. The
-/// many-row kernel repacks each weight panel on every call, which few rows do not
-/// amortise. Measured with `kernels --only crossover` (Qwen up 896→4864, one thread,
-/// benches/results/int8_crossover.md; the many-row time against the groups' at the row
-/// count chosen and the one below):
-/// - AVX-512 VNNI and AVX-512 BW, with the vector packing (`int8/avx512.rs`: panels by
-///   one load per column and a register transpose), on an AMD EPYC (Zen 4) core (BW: the
-///   same core with VNNI left out of the token): every one from 5 rows, the many-row
-///   time against the groups' at 5 rows VNNI Q8_0 0.56, VNNI Q4_0 0.57–0.61, BW Q8_0
-///   0.87–0.96, BW Q4_0 0.56–0.63 (48 and 24 rows on a Xeon with the scalar packing, 12
-///   for VNNI Q8_0 with a gather per quad);
-/// - AVX2 (`M2TOK_ISA=avx2`, fastest of two, Xeon at 2.0 GHz): Q8_0 kept at 64 (18.3
-///   against 19.8; 14.5 against 14.7 at 48, and 64 on an AMD EPYC before the packing
-///   change), Q4_0 from 32 (8.2 against 11.6; 8.1 against 8.4 at 24; 96 on the EPYC
-///   before the packing change).
+/// many-row kernel repacks each weight panel on every call, which few rows amortise only
+/// where the packing is vector code. Measured with `kernels --only crossover` (Qwen up
+/// 896→4864, one thread, benches/results/int8_crossover.md; the many-row time against the
+/// groups' at 5 rows):
+/// - AVX-512 VNNI and AVX-512 BW (panels by one load per column and a register
+///   transpose), an AMD EPYC Zen 4 core (BW: the same core with VNNI left out of the
+///   token): VNNI Q8_0 0.56, VNNI Q4_0 0.57–0.61, BW Q8_0 0.87–0.96, BW Q4_0 0.56–0.63
+///   (48 and 24 rows on a Xeon with the scalar packing);
+/// - AVX2, the same vector packing on 8-column panels (`int8/avx2.rs`), an AMD EPYC Zen 3
+///   core (AVX2 only): Q8_0 0.77, Q4_0 0.60 (64 and 32 rows before, when the scalar
+///   packing cost 3 ms per call at any row count: 4.8× the groups' time at 5 rows).
 ///
 /// The other kernels (AVX-VNNI, NEON dot product) are not measured on a CPU that has
-/// them and keep the many-row kernel from 5 rows.
+/// them and keep the many-row kernel from 5 rows, as every measured one does now. The
+/// table stays a function of the kernel: a kernel whose packing does not pay for few
+/// rows gets its row here, and [`product_path`] sends fewer rows to decode groups.
 pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
-    match (kernel, layout) {
-        (Int8Kernel::Avx2, ActLayout::Q8_0) => AVX2_Q8_0_ROWS_MIN,
-        (Int8Kernel::Avx2, ActLayout::Q4_0) => AVX2_Q4_0_ROWS_MIN,
-        _ => DECODE_ROWS + 1,
-    }
+    let _ = (kernel, layout);
+    DECODE_ROWS + 1
 }
-
-const AVX2_Q8_0_ROWS_MIN: usize = 64;
-const AVX2_Q4_0_ROWS_MIN: usize = 32;
-const _: () = assert!(AVX2_Q8_0_ROWS_MIN > DECODE_ROWS && AVX2_Q4_0_ROWS_MIN > DECODE_ROWS);
 
 /// The kernel a matrix product runs on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -231,50 +223,52 @@ mod tests {
             product_path(64, &f32m, false, rows_no_amx),
             ProductPath::F32
         );
-        // Below the kernel's crossover, many rows go in decode-kernel groups.
-        let avx2_rows = Available {
-            int8_rows_min: int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q8_0),
+        // Below a kernel's crossover (a kernel that crossed at 64 rows, as AVX2 did with
+        // its scalar packing), many rows go in decode-kernel groups.
+        const LATE: usize = 64;
+        let late_rows = Available {
+            int8_rows_min: LATE,
             ..rows_no_amx
         };
         assert_eq!(
-            product_path(5, &q8, false, avx2_rows),
+            product_path(5, &q8, false, late_rows),
             ProductPath::Int8Groups(ActLayout::Q8_0)
         );
         assert_eq!(
-            product_path(AVX2_Q8_0_ROWS_MIN - 1, &q8, false, avx2_rows),
+            product_path(LATE - 1, &q8, false, late_rows),
             ProductPath::Int8Groups(ActLayout::Q8_0)
         );
         assert_eq!(
-            product_path(AVX2_Q8_0_ROWS_MIN, &q8, false, avx2_rows),
+            product_path(LATE, &q8, false, late_rows),
             ProductPath::Int8Rows
         );
-        assert_eq!(product_path(5, &f32m, false, avx2_rows), ProductPath::F32);
+        assert_eq!(product_path(5, &f32m, false, late_rows), ProductPath::F32);
         // A partial pass follows its whole pass's choice, either way.
         let in_long_pass = Available {
-            pass_rows: Some(AVX2_Q8_0_ROWS_MIN),
-            ..avx2_rows
+            pass_rows: Some(LATE),
+            ..late_rows
         };
         assert_eq!(
             product_path(5, &q8, false, in_long_pass),
             ProductPath::Int8Rows
         );
         let in_short_pass = Available {
-            pass_rows: Some(AVX2_Q8_0_ROWS_MIN - 1),
-            ..avx2_rows
+            pass_rows: Some(LATE - 1),
+            ..late_rows
         };
         assert_eq!(
-            product_path(AVX2_Q8_0_ROWS_MIN, &q8, false, in_short_pass),
+            product_path(LATE, &q8, false, in_short_pass),
             ProductPath::Int8Groups(ActLayout::Q8_0)
-        );
-        // The Q4_0 tiles (one multiply per row and quad) cross earlier than Q8_0's.
-        assert!(
-            int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q4_0)
-                < int8_rows_min_rows(Int8Kernel::Avx2, ActLayout::Q8_0)
         );
         // AVX-512, measured on Zen 4 with the vector packing: the many-row kernel from 5
         // rows for both kernels and weight types (before: BW from 48 / 24 rows, and with
         // the scalar packing VNNI took 5 rows at 5× the groups' time).
-        for kernel in [Int8Kernel::Avx512Bw, Int8Kernel::Avx512Vnni] {
+        // AVX2 on Zen 3 with the vector packing: from 5 rows too (before: 64 / 32).
+        for kernel in [
+            Int8Kernel::Avx512Bw,
+            Int8Kernel::Avx512Vnni,
+            Int8Kernel::Avx2,
+        ] {
             for layout in [ActLayout::Q8_0, ActLayout::Q4_0] {
                 assert_eq!(int8_rows_min_rows(kernel, layout), DECODE_ROWS + 1);
             }

@@ -260,14 +260,16 @@ mod tests {
         }
     }
 
-    /// Below the int8 kernel's crossover (`paths::int8_rows_min_rows`) a many-row product
-    /// runs as groups of `DECODE_ROWS` rows on the decode kernel — the same bits as those
-    /// groups computed one by one — and from it on the many-row kernel, for every ISA this
-    /// CPU has (so AVX2's thresholds are checked on an AVX-512 machine too), Q8_0 and Q4_0,
-    /// one and two threads. Before the table had the row, 5 rows on AVX2 took the
-    /// many-row kernel at 3–5× the time.
+    /// From `DECODE_ROWS + 1` rows every vector int8 kernel takes the many-row kernel
+    /// (`paths::int8_rows_min_rows`): with the vector packing it beats decode-kernel
+    /// groups from 5 rows on every kernel measured. Before AVX2 packed in vector code, its
+    /// products of 5–63 rows went in groups (the many-row kernel was 3–5× slower there).
+    /// The many-row result equals the groups' within the int8 products' own tolerance
+    /// (they quantize the same blocks; only the summation order differs), for every ISA
+    /// this CPU has (AVX2 is checked on an AVX-512 machine too), Q8_0 and Q4_0, one and
+    /// two threads.
     #[test]
-    fn few_int8_rows_take_decode_groups_below_the_crossover() {
+    fn int8_products_of_five_rows_take_the_many_row_kernel() {
         let (n, k) = (40, 96);
         let wf = values(n * k, 7);
         let (q8, q4) = int8_weights(&wf, k);
@@ -288,18 +290,13 @@ mod tests {
                     continue;
                 }
                 for w in &mats {
-                    let layout = int8::ActLayout::for_weights(w).unwrap();
-                    let min = paths::int8_rows_min_rows(int8::Int8Kernel::for_isa(isa), layout);
-                    for m in [5, 13, min - 1, min] {
-                        if m <= paths::DECODE_ROWS {
-                            continue;
-                        }
-                        let want_path = if m < min {
-                            ProductPath::Int8Groups(layout)
-                        } else {
-                            ProductPath::Int8Rows
-                        };
-                        assert_eq!(c.product_path(w, false, m), want_path, "{isa:?} {m} rows");
+                    for m in [paths::DECODE_ROWS + 1, 13, 63, 64] {
+                        assert_eq!(
+                            c.product_path(w, false, m),
+                            ProductPath::Int8Rows,
+                            "{isa:?} {:?} {m} rows",
+                            w.dtype()
+                        );
                         let x = values(m * k, 100 + m as u64);
                         let mut all = vec![f32::NAN; m * n];
                         c.product(w, None, &x, m, None, &mut all).unwrap();
@@ -310,26 +307,21 @@ mod tests {
                                 (&x[r0 * k..(r0 + g) * k], &mut groups[r0 * n..(r0 + g) * n]);
                             c.product(w, None, xg, g, None, yg).unwrap();
                         }
-                        if m < min {
-                            let same = all
-                                .iter()
-                                .zip(&groups)
-                                .all(|(a, b)| a.to_bits() == b.to_bits());
+                        let scale = groups.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+                        for (i, (a, b)) in all.iter().zip(&groups).enumerate() {
                             assert!(
-                                same,
-                                "{isa:?} {:?} {m} rows: not the decode groups' bits",
+                                (a - b).abs() <= 1e-5 * scale,
+                                "{isa:?} {:?} {m} rows: output {i}: {a} vs groups {b}",
                                 w.dtype()
                             );
-                            checked += 1;
                         }
+                        checked += 1;
                     }
                 }
             }
         }
-        if int8::has_vector_kernel(Isa::detect())
-            && Isa::all_supported().any(|i| i.kind() == m2tok_kernels::IsaKind::Avx2)
-        {
-            assert!(checked > 0, "no product below a crossover was checked");
+        if int8::has_vector_kernel(Isa::detect()) {
+            assert!(checked > 0, "no many-row int8 product was checked");
         }
     }
 }

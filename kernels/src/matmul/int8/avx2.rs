@@ -340,6 +340,165 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
             )
         }
     }
+    #[inline(always)]
+    unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
+        unsafe { pack_panel::<VNNI>(w, j0, b0, nblk, panel) }
+    }
+}
+
+/// The 8 quads of one Q8_0 block for 8 columns (`out[q]` lane `c` = column `c`'s values
+/// `4q..4q+4`): each column's 32 values loaded whole and the 8 × 8 dword matrix
+/// transposed in registers.
+///
+/// # Safety
+/// `blk` points to column 0's block, column `c`'s at `c · stride` bytes (`c < 8`); the
+/// CPU has AVX2.
+#[inline(always)]
+unsafe fn q8_quads(blk: *const u8, stride: usize) -> [__m256i; QK / 4] {
+    unsafe {
+        let qs = blk.add(std::mem::offset_of!(BlockQ8_0, qs));
+        let c: [__m256i; 8] =
+            std::array::from_fn(|i| _mm256_loadu_si256(qs.add(i * stride) as *const __m256i));
+        // t[2p] / t[2p + 1]: columns 2p and 2p + 1 interleaved, low / high dword pairs.
+        let t: [__m256i; 8] = std::array::from_fn(|i| {
+            let (a, b) = (c[2 * (i / 2)], c[2 * (i / 2) + 1]);
+            if i % 2 == 0 {
+                _mm256_unpacklo_epi32(a, b)
+            } else {
+                _mm256_unpackhi_epi32(a, b)
+            }
+        });
+        // u[4g + e], 128-bit lane h: dword 4h + e of columns 4g .. 4g + 4.
+        let u: [__m256i; 8] = std::array::from_fn(|i| {
+            let (g, e) = (i / 4, i % 4);
+            let (a, b) = (t[4 * g + e / 2], t[4 * g + 2 + e / 2]);
+            if e % 2 == 0 {
+                _mm256_unpacklo_epi64(a, b)
+            } else {
+                _mm256_unpackhi_epi64(a, b)
+            }
+        });
+        std::array::from_fn(|q| {
+            if q < 4 {
+                _mm256_permute2x128_si256::<0x20>(u[q], u[4 + q])
+            } else {
+                _mm256_permute2x128_si256::<0x31>(u[q - 4], u[q])
+            }
+        })
+    }
+}
+
+/// The 4 dwords of nibble bytes of one Q4_0 block for 8 columns (`out[g]` lane `c` =
+/// column `c`'s bytes `4g..4g+4`): columns `i` and `i + 4` to a vector, transposed 4 × 4
+/// within each 128-bit lane.
+///
+/// # Safety
+/// As [`q8_quads`], for Q4_0 blocks.
+#[inline(always)]
+unsafe fn q4_dwords(blk: *const u8, stride: usize) -> [__m256i; 4] {
+    unsafe {
+        let qs = blk.add(std::mem::offset_of!(BlockQ4_0, qs));
+        let ld = |c: usize| _mm_loadu_si128(qs.add(c * stride) as *const __m128i);
+        let z: [__m256i; 4] = std::array::from_fn(|i| {
+            _mm256_inserti128_si256::<1>(_mm256_castsi128_si256(ld(i)), ld(4 + i))
+        });
+        let (t0, t1) = (
+            _mm256_unpacklo_epi32(z[0], z[1]),
+            _mm256_unpackhi_epi32(z[0], z[1]),
+        );
+        let (t2, t3) = (
+            _mm256_unpacklo_epi32(z[2], z[3]),
+            _mm256_unpackhi_epi32(z[2], z[3]),
+        );
+        [
+            _mm256_unpacklo_epi64(t0, t2),
+            _mm256_unpackhi_epi64(t0, t2),
+            _mm256_unpacklo_epi64(t1, t3),
+            _mm256_unpackhi_epi64(t1, t3),
+        ]
+    }
+}
+
+/// [`gemm::pack`] for 8-column panels: per block the values by one load per column and a
+/// register transpose ([`q8_quads`], [`q4_dwords`]), the scales by eight loads and
+/// `vcvtph2ps`, and `128 · Σ w` (by `vpmaddubsw` + `vpmaddwd` against ones) only for
+/// the VNNI form, the one tile that reads it. The same bytes as the generic packing (a
+/// test compares them), whose byte loops ran at ~1.5 GB/s: 3 ms of every Qwen up product
+/// whatever its rows, on a Zen 3 core. A ragged last panel takes the generic packing.
+///
+/// # Safety
+/// As [`gemm::GemmTile::pack`]; the CPU has AVX2.
+#[inline(always)]
+unsafe fn pack_panel<const VNNI: bool>(
+    w: &Matrix<'_>,
+    j0: usize,
+    b0: usize,
+    nblk: usize,
+    panel: &mut gemm::Panel,
+) {
+    const NC: usize = 8;
+    let nb = w.cols() / QK;
+    let (base, block_bytes, q4) = match w.data() {
+        WeightData::Q8_0(d) => (
+            d.as_ptr() as *const u8,
+            std::mem::size_of::<BlockQ8_0>(),
+            false,
+        ),
+        WeightData::Q4_0(d) => (
+            d.as_ptr() as *const u8,
+            std::mem::size_of::<BlockQ4_0>(),
+            true,
+        ),
+        _ => return,
+    };
+    if w.rows().saturating_sub(j0) < NC {
+        gemm::pack(w, j0, NC, b0, nblk, panel);
+        return;
+    }
+    unsafe {
+        let ones8 = _mm256_set1_epi8(1);
+        let ones16 = _mm256_set1_epi16(1);
+        let low = _mm256_set1_epi8(0x0f);
+        let eight = _mm256_set1_epi8(8);
+        let stride = nb * block_bytes;
+        let first = base.add((j0 * nb + b0) * block_bytes);
+        for b in 0..nblk {
+            let blk = first.add(b * block_bytes);
+            let quads = if q4 {
+                let d = q4_dwords(blk, stride);
+                let mut out = [_mm256_setzero_si256(); QK / 4];
+                for (g, &v) in d.iter().enumerate() {
+                    out[g] = _mm256_sub_epi8(_mm256_and_si256(v, low), eight);
+                    let hi = _mm256_and_si256(_mm256_srli_epi16::<4>(v), low);
+                    out[g + 4] = _mm256_sub_epi8(hi, eight);
+                }
+                out
+            } else {
+                q8_quads(blk, stride)
+            };
+            let out = panel.qs.as_mut_ptr().add(b * (QK / 4) * NC * 4);
+            let mut sum = _mm256_setzero_si256();
+            for (q, &v) in quads.iter().enumerate() {
+                _mm256_store_si256(out.add(q * NC * 4) as *mut __m256i, v);
+                if VNNI {
+                    // Ones (unsigned) against w (signed): no pair exceeds 2 · 128.
+                    let pairs = _mm256_maddubs_epi16(ones8, v);
+                    sum = _mm256_add_epi32(sum, _mm256_madd_epi16(pairs, ones16));
+                }
+            }
+            // The f16 scale leads each block.
+            let h: [i16; NC] =
+                std::array::from_fn(|c| (blk.add(c * stride) as *const i16).read_unaligned());
+            let d16 = _mm_setr_epi16(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]);
+            _mm256_storeu_ps(panel.dw.as_mut_ptr().add(b * NC), _mm256_cvtph_ps(d16));
+            if VNNI {
+                _mm256_storeu_si256(
+                    panel.sw.as_mut_ptr().add(b * NC) as *mut __m256i,
+                    _mm256_slli_epi32::<7>(sum),
+                );
+            }
+        }
+    }
 }
 
 #[inline(always)]
@@ -460,6 +619,84 @@ pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
             let (v, s) = block(x.as_ptr().add(b * QK));
             _mm256_storeu_si256(qs.as_mut_ptr().add(b * QK) as *mut __m256i, v);
             *db = s;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dtype::{quantize_row_q4_0, quantize_row_q8_0};
+    use gemm::GemmTile;
+
+    fn empty_panel() -> Box<gemm::Panel> {
+        Box::new(gemm::Panel {
+            qs: [0x55; gemm::KC_BLOCKS * (QK / 4) * gemm::MAX_NC * 4],
+            dw: [f32::NAN; gemm::KC_BLOCKS * gemm::MAX_NC],
+            sw: [12345; gemm::KC_BLOCKS * gemm::MAX_NC],
+        })
+    }
+
+    /// The vector packing writes the generic packing's bytes and scales (and, for the
+    /// VNNI form, its sums), for both weight types, whole and ragged panels (columns past
+    /// the matrix), full and short depths.
+    #[test]
+    fn vector_packing_equals_the_generic_packing() {
+        let isa = Isa::detect();
+        if !crate::cpu::require(
+            "avx2",
+            isa.kind() != IsaKind::Scalar && cfg!(target_arch = "x86_64"),
+        ) {
+            return;
+        }
+        let (n, k) = (21, 37 * QK);
+        let mut st = 11u32;
+        let vals: Vec<f32> = (0..n * k)
+            .map(|_| {
+                st = st.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (st >> 8) as f32 / (1u32 << 24) as f32 * 6.0 - 3.0
+            })
+            .collect();
+        let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];
+        let mut q4 = vec![
+            BlockQ4_0 {
+                d: 0,
+                qs: [0; QK / 2]
+            };
+            n * k / QK
+        ];
+        for (r, row) in vals.chunks_exact(k).enumerate() {
+            quantize_row_q8_0(row, &mut q8[r * k / QK..(r + 1) * k / QK]);
+            quantize_row_q4_0(row, &mut q4[r * k / QK..(r + 1) * k / QK]);
+        }
+        let mats = [
+            Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap(),
+            Matrix::new(WeightData::Q4_0(&q4), n, k).unwrap(),
+        ];
+        let kc = <Tile<false, false> as GemmTile>::KC;
+        for w in &mats {
+            for (j0, b0, nblk) in [(0, 0, kc), (8, 0, kc), (0, kc, 5), (8, 3, 1), (16, 0, kc)] {
+                let mut want = empty_panel();
+                gemm::pack(w, j0, 8, b0, nblk, &mut want);
+                let bits = |p: &gemm::Panel| {
+                    p.dw[..nblk * 8]
+                        .iter()
+                        .map(|v| v.to_bits())
+                        .collect::<Vec<_>>()
+                };
+                let used = nblk * (QK / 4) * 8 * 4;
+                let what = format!("{:?} j0 {j0} b0 {b0} nblk {nblk}", w.dtype());
+                let mut got = empty_panel();
+                // SAFETY: AVX2 checked above; the VNNI form's packing needs AVX2 only.
+                unsafe { Tile::<false, false>::pack(w, j0, b0, nblk, &mut got) };
+                assert_eq!(want.qs[..used], got.qs[..used], "{what}: bytes");
+                assert_eq!(bits(&want), bits(&got), "{what}: scales");
+                let mut got = empty_panel();
+                // SAFETY: as above.
+                unsafe { Tile::<true, false>::pack(w, j0, b0, nblk, &mut got) };
+                assert_eq!(want.qs[..used], got.qs[..used], "{what}: VNNI bytes");
+                assert_eq!(want.sw[..nblk * 8], got.sw[..nblk * 8], "{what}: VNNI sums");
+            }
         }
     }
 }
