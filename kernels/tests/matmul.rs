@@ -84,6 +84,20 @@ fn decode_and_prefill_sized_products_match() {
     }
 }
 
+/// The packed kernel's panels: whole (written by vector moves, transposed 8 × 8 where
+/// the set has it) and ragged ones, a second depth chunk with a tail that is not a
+/// multiple of 8 (the transpose takes the multiple, the scalar path the rest).
+#[test]
+fn packed_panels_with_depth_tails_match() {
+    for dtype in [DType::F32, DType::BF16, DType::F16] {
+        run_case(dtype, 13, 53, 256 + 37, 12, true);
+        run_case(dtype, 7, 64, 512 + 8, 13, false);
+    }
+    for dtype in [DType::Q8_0, DType::Q4_0] {
+        run_case(dtype, 13, 53, 256 + 96, 14, true);
+    }
+}
+
 #[test]
 fn one_by_one_and_long_rows() {
     run_case(DType::F32, 1, 1, 1, 9, true);

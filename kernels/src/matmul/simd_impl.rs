@@ -394,6 +394,31 @@ fn packed<S: Simd, R: RowKind>(
         while k0 < k {
             let kc = (k - k0).min(KC);
             // Expand and transpose the panel: panel[kk * nr + jj] = w[j0 + jj, k0 + kk].
+            // A whole panel on a set with a register transpose goes 8 × 8 at a time (the
+            // float-at-a-time scatter was 6 % of a BF16 product on a Zen 3 core); the
+            // rest (a depth tail, a ragged panel, other sets) as before.
+            let mut vec_done = 0;
+            if nv == nr && nr.is_multiple_of(8) && s.transpose8([s.zero(); 8]).is_some() {
+                vec_done = kc / 8 * 8;
+                for g in (0..nr).step_by(8) {
+                    let rows: [*const R::Elem; 8] =
+                        std::array::from_fn(|r| w[(j0 + g + r) * units..].as_ptr());
+                    let mut kk = 0;
+                    while kk < vec_done {
+                        // SAFETY: k0 + kk + 8 <= k (LANES = 8 here); the panel holds
+                        // kc rows of nr values, g + 8 <= nr.
+                        unsafe {
+                            let v = std::array::from_fn(|r| R::load(s, rows[r], k0 + kk));
+                            if let Some(t) = s.transpose8(v) {
+                                for (c, &tc) in t.iter().enumerate() {
+                                    s.store(panel.as_mut_ptr().add((kk + c) * nr + g), tc);
+                                }
+                            }
+                        }
+                        kk += 8;
+                    }
+                }
+            }
             for jj in 0..nr {
                 if jj >= nv {
                     for kk in 0..kc {
@@ -402,7 +427,7 @@ fn packed<S: Simd, R: RowKind>(
                     continue;
                 }
                 let row = &w[(j0 + jj) * units..(j0 + jj + 1) * units];
-                let mut kk = 0;
+                let mut kk = vec_done;
                 while kk + l <= kc {
                     // SAFETY: k0 + kk + LANES <= k; row_buf has KC >= kk + LANES slots.
                     unsafe {
@@ -415,10 +440,11 @@ fn packed<S: Simd, R: RowKind>(
                     let v = R::load_tail(s, row, k0 + kk);
                     s.store_partial(&mut row_buf[kk..kc], v);
                 }
-                for kk in 0..kc {
+                for kk in vec_done..kc {
                     panel[kk * nr + jj] = row_buf[kk];
                 }
             }
+            prefetch_next_panel::<S, R>(s, w, n, k, units, j0, k0, kc, nr);
             let first = k0 == 0;
             let mut i0 = 0;
             while i0 < m {
@@ -448,6 +474,42 @@ fn packed<S: Simd, R: RowKind>(
             k0 += kc;
         }
         j0 += nv;
+    }
+}
+
+/// Asks for the next panel's weights (the same rows deeper, or the next rows from the
+/// start) while the row tiles run on this one: `nr` rows of the matrix read a few hundred
+/// bytes each, a pattern the hardware prefetcher does not follow, so the packing of each
+/// panel waited on DRAM (on a Zen 3 core, BF16 vision weights: the widening's first use
+/// of each load was 4 % of the product, the packing 12 %).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn prefetch_next_panel<S: Simd, R: RowKind>(
+    s: S,
+    w: &[R::Elem],
+    n: usize,
+    k: usize,
+    units: usize,
+    j0: usize,
+    k0: usize,
+    kc: usize,
+    nr: usize,
+) {
+    let (nj0, nk0) = if k0 + kc < k {
+        (j0, k0 + kc)
+    } else {
+        (j0 + nr, 0)
+    };
+    let nkc = k.saturating_sub(nk0).min(KC);
+    let row_bytes = units * std::mem::size_of::<R::Elem>();
+    // The value range's bytes within a row (blocks hold their values in order).
+    let (b0, b1) = (nk0 * row_bytes / k, ((nk0 + nkc) * row_bytes).div_ceil(k));
+    let base = w.as_ptr() as *const u8;
+    for j in nj0..(nj0 + nr).min(n) {
+        let row = base.wrapping_add(j * row_bytes);
+        for off in (b0..b1).step_by(64) {
+            s.prefetch(row.wrapping_add(off));
+        }
     }
 }
 
@@ -484,6 +546,31 @@ fn packed_tile<S: Simd, const R: usize>(s: S, panel: &[f32], t: &TileArgs<'_>, y
             }
             p = p.add(nr);
         }
+    }
+    if t.nv == nr {
+        // A whole panel: the two vectors straight to the output row (a loop over an
+        // unknown length did this a float at a time).
+        for (i, a) in acc.iter().enumerate() {
+            let o = &mut y[(t.i0 + i) * t.n + t.j0..(t.i0 + i) * t.n + t.j0 + nr];
+            for (h, &v) in a.iter().enumerate() {
+                let p = o[h * l..].as_mut_ptr();
+                // SAFETY: o holds nr = 2 · LANES floats; h < 2.
+                unsafe {
+                    let v = if t.first {
+                        match t.bias {
+                            Some(b) => {
+                                s.add(v, s.load(b[t.j0 + h * l..t.j0 + (h + 1) * l].as_ptr()))
+                            }
+                            None => v,
+                        }
+                    } else {
+                        s.add(s.load(p), v)
+                    };
+                    s.store(p, v);
+                }
+            }
+        }
+        return;
     }
     let mut buf = [0.0f32; MAX_NR];
     for (i, a) in acc.iter().enumerate() {

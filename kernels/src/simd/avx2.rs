@@ -166,6 +166,38 @@ impl Simd for Avx2 {
         unsafe { _mm_prefetch::<_MM_HINT_T0>(p as *const i8) }
     }
     #[inline(always)]
+    fn transpose8(self, v: [__m256; 8]) -> Option<[__m256; 8]> {
+        // SAFETY: AVX is proven by the token.
+        unsafe {
+            let t: [__m256; 8] = std::array::from_fn(|i| {
+                let (a, b) = (v[2 * (i / 2)], v[2 * (i / 2) + 1]);
+                if i % 2 == 0 {
+                    _mm256_unpacklo_ps(a, b)
+                } else {
+                    _mm256_unpackhi_ps(a, b)
+                }
+            });
+            // u[4g + e], 128-bit lane h: element 4h + e of inputs 4g .. 4g + 4.
+            let u: [__m256; 8] = std::array::from_fn(|i| {
+                let (g, e) = (i / 4, i % 4);
+                let (a, b) = (t[4 * g + e / 2], t[4 * g + 2 + e / 2]);
+                let (a, b) = (_mm256_castps_pd(a), _mm256_castps_pd(b));
+                _mm256_castpd_ps(if e % 2 == 0 {
+                    _mm256_unpacklo_pd(a, b)
+                } else {
+                    _mm256_unpackhi_pd(a, b)
+                })
+            });
+            Some(std::array::from_fn(|r| {
+                if r < 4 {
+                    _mm256_permute2f128_ps::<0x20>(u[r], u[4 + r])
+                } else {
+                    _mm256_permute2f128_ps::<0x31>(u[r - 4], u[r])
+                }
+            }))
+        }
+    }
+    #[inline(always)]
     fn f16_scalar(self, h: u16) -> f32 {
         unsafe { _mm_cvtss_f32(_mm_cvtph_ps(_mm_cvtsi32_si128(h as i32))) }
     }

@@ -101,6 +101,14 @@ pub trait Simd: Copy {
     fn prefetch<T>(self, p: *const T) {
         let _ = p;
     }
+    /// The 8 × 8 transpose of eight vectors (lane `c` of output `r` = lane `r` of input
+    /// `c`), where `LANES` is 8 and the set has a register form of it; `None` elsewhere
+    /// (callers keep a scalar path).
+    #[inline(always)]
+    fn transpose8(self, v: [Self::V; 8]) -> Option<[Self::V; 8]> {
+        let _ = v;
+        None
+    }
     /// Loads `LANES` bytes and converts their high nibbles minus 8 to f32.
     /// # Safety
     /// `p` must point to `LANES` readable bytes.
