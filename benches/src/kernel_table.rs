@@ -1366,8 +1366,15 @@ fn run(o: Options) {
         Some(v) => format!(", {name} peak {:.0} {unit}", v / 1e9),
         None => String::new(),
     };
-    let dots =
-        dot_line("vpdpbusd", "GOP/s", vnni_peak) + &dot_line("vdpbf16ps", "GFLOP/s", bf16_peak);
+    let maddubs = crate::peak_maddubs_ops(Isa::detect());
+    let dots = dot_line("vpdpbusd", "GOP/s", vnni_peak)
+        + &dot_line("vdpbf16ps", "GFLOP/s", bf16_peak)
+        + &dot_line("int8 sign form (Q8_0, AVX2)", "GOP/s", maddubs.map(|m| m.0))
+        + &dot_line(
+            "int8 16-bit form (Q4_0, AVX2)",
+            "GOP/s",
+            maddubs.map(|m| m.1),
+        );
     let mut report = String::new();
     report += &format!(
         "Machine ceilings (same run): read bandwidth {:.1} GB/s (1 thread {:.1}, 2 threads {:.1}), copy bandwidth {:.1} GB/s, FMA peak ({}) {:.1} GFLOP/s{dots}, \

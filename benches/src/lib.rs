@@ -169,6 +169,22 @@ pub fn peak_dot_ops(isa: m2tok_kernels::Isa) -> (Option<f64>, Option<f64>) {
     )
 }
 
+/// Peak int8 operations per second of one core's AVX2 many-row steps (the Q8_0 sign
+/// form, the Q4_0 16-bit form: [`m2tok_kernels::probe::maddubs_peak`]); `None` unless
+/// `isa` is an AVX2 token.
+pub fn peak_maddubs_ops(isa: m2tok_kernels::Isa) -> Option<(f64, f64)> {
+    use m2tok_kernels::probe;
+    probe::maddubs_peak(isa, 1, false)?;
+    let iters = 1 << 18;
+    let rate = |q4: bool| {
+        let t = time(7, Duration::from_millis(100), || {
+            black_box(probe::maddubs_peak(isa, black_box(iters), q4));
+        });
+        (iters * probe::FMA_CHAINS * probe::MADDUBS_OPS_PER_STEP) as f64 / t.median
+    };
+    Some((rate(false), rate(true)))
+}
+
 /// FLOP/s of the AMX BF16 product on weights packed at load, on `threads` threads, with
 /// operands in cache (a SigLIP-sized 256×1152→1152 product repeated): the rate the
 /// tile loads allow, a ceiling for prefill-sized products. `None` without AMX.

@@ -74,6 +74,26 @@ pub fn bf16_peak(isa: crate::Isa, iters: usize) -> Option<f32> {
     None
 }
 
+/// Register-only chains of the AVX2 many-row int8 kernels' inner steps
+/// (`int8/avx2.rs`), where `isa` is an AVX2 token: `iters × FMA_CHAINS` steps of 32
+/// multiply-adds each ([`MADDUBS_OPS_PER_STEP`] operations). `q4` false: the Q8_0 sign
+/// form (`vpsignb`, `vpmaddubsw`, `vpmaddwd`, `vpaddd`); true: the Q4_0 form
+/// (`vpmaddubsw`, `vpaddw`). The integer multiplies, `vpsignb` and the FMAs share
+/// ports on some cores (Zen 3), so these are the ceilings of those kernels, below the
+/// instruction counts' naive ones. `None` for other tokens.
+pub fn maddubs_peak(isa: crate::Isa, iters: usize, q4: bool) -> Option<i32> {
+    #[cfg(target_arch = "x86_64")]
+    if isa.kind() == crate::IsaKind::Avx2 {
+        // SAFETY: the token proves AVX2.
+        return Some(unsafe { x86::maddubs(iters, q4) });
+    }
+    let _ = (isa, iters, q4);
+    None
+}
+
+/// Integer operations one step of [`maddubs_peak`] does (32 multiply-adds).
+pub const MADDUBS_OPS_PER_STEP: usize = 64;
+
 /// Operations one 512-bit dot-product instruction does: `vpdpbusd` 64 multiply-adds,
 /// `vdpbf16ps` 32 (each counted as two).
 pub const DOT_OPS_PER_INSTR: [usize; 2] = [128, 64];
@@ -97,6 +117,32 @@ mod x86 {
             t = _mm512_add_epi32(t, v);
         }
         _mm512_reduce_add_epi32(t)
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn maddubs(iters: usize, q4: bool) -> i32 {
+        let mut acc = [_mm256_setzero_si256(); FMA_CHAINS];
+        let w = _mm256_set1_epi8(-2);
+        let (a, u) = (_mm256_abs_epi8(w), _mm256_set1_epi8(7));
+        let ones = _mm256_set1_epi16(1);
+        // Each chain's activation bytes are its own accumulator, so that no product is
+        // shared between chains or hoisted out of the loop; 12 chains cover the
+        // step's latency (8 cycles for the sign form) at the ports' throughput.
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = if q4 {
+                    _mm256_add_epi16(*v, _mm256_maddubs_epi16(u, *v))
+                } else {
+                    let s = _mm256_sign_epi8(*v, w);
+                    _mm256_add_epi32(*v, _mm256_madd_epi16(_mm256_maddubs_epi16(a, s), ones))
+                };
+            }
+        }
+        let mut t = _mm256_setzero_si256();
+        for v in acc {
+            t = _mm256_add_epi32(t, v);
+        }
+        _mm256_extract_epi32::<0>(t)
     }
 
     #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
