@@ -342,7 +342,7 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
     }
     #[inline(always)]
     unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
-        unsafe { pack_panel::<VNNI>(w, j0, b0, nblk, panel) }
+        unsafe { pack_panel::<VNNI, Q4>(w, j0, b0, nblk, panel) }
     }
 }
 
@@ -424,12 +424,15 @@ unsafe fn q4_dwords(blk: *const u8, stride: usize) -> [__m256i; 4] {
 /// `vcvtph2ps`, and `128 · Σ w` (by `vpmaddubsw` + `vpmaddwd` against ones) only for
 /// the VNNI form, the one tile that reads it. The same bytes as the generic packing (a
 /// test compares them), whose byte loops ran at ~1.5 GB/s: 3 ms of every Qwen up product
-/// whatever its rows, on a Zen 3 core. A ragged last panel takes the generic packing.
+/// whatever its rows, on a Zen 3 core; for the plain Q4_0 tile (`UNSIGNED_Q4`) the
+/// nibbles `q` instead of `q − 8`, the operand it multiplies (adding 8 back per quad in
+/// the tile held a register per quad and cost 22 % of its time). A ragged last panel
+/// takes the generic packing.
 ///
 /// # Safety
 /// As [`gemm::GemmTile::pack`]; the CPU has AVX2.
 #[inline(always)]
-unsafe fn pack_panel<const VNNI: bool>(
+unsafe fn pack_panel<const VNNI: bool, const UNSIGNED_Q4: bool>(
     w: &Matrix<'_>,
     j0: usize,
     b0: usize,
@@ -453,13 +456,19 @@ unsafe fn pack_panel<const VNNI: bool>(
     };
     if w.rows().saturating_sub(j0) < NC {
         gemm::pack(w, j0, NC, b0, nblk, panel);
+        if UNSIGNED_Q4 && q4 {
+            // Missing columns were zero (`q − 8 = 0`): `q = 8`, as the tile wants.
+            for v in &mut panel.qs[..nblk * (QK / 4) * NC * 4] {
+                *v += 8;
+            }
+        }
         return;
     }
     unsafe {
         let ones8 = _mm256_set1_epi8(1);
         let ones16 = _mm256_set1_epi16(1);
         let low = _mm256_set1_epi8(0x0f);
-        let eight = _mm256_set1_epi8(8);
+        let eight = _mm256_set1_epi8(if UNSIGNED_Q4 { 0 } else { 8 });
         let stride = nb * block_bytes;
         let first = base.add((j0 * nb + b0) * block_bytes);
         for b in 0..nblk {
@@ -540,12 +549,8 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
             let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
             for q in 0..QK / 4 {
                 let w = _mm256_load_si256(qb.add(q * NC * 4) as *const __m256i);
-                // Q4: the panel holds `q − 8`; the nibbles come back as unsigned bytes.
-                let a = if Q4 {
-                    _mm256_add_epi8(w, _mm256_set1_epi8(8))
-                } else {
-                    _mm256_abs_epi8(w)
-                };
+                // Q4: the panel holds the nibbles `q` themselves (`pack_panel`).
+                let a = if Q4 { w } else { _mm256_abs_epi8(w) };
                 for (r, acc) in iacc.iter_mut().enumerate() {
                     *acc = if VNNI {
                         // Written above: b · 32 + 4q + 4 <= nblk · 32.
@@ -691,6 +696,14 @@ mod tests {
                 unsafe { Tile::<false, false>::pack(w, j0, b0, nblk, &mut got) };
                 assert_eq!(want.qs[..used], got.qs[..used], "{what}: bytes");
                 assert_eq!(bits(&want), bits(&got), "{what}: scales");
+                if w.dtype() == crate::DType::Q4_0 {
+                    let mut got = empty_panel();
+                    // SAFETY: as above.
+                    unsafe { Tile::<false, true>::pack(w, j0, b0, nblk, &mut got) };
+                    let nibbles: Vec<i8> = want.qs[..used].iter().map(|&v| v + 8).collect();
+                    assert_eq!(nibbles[..], got.qs[..used], "{what}: unsigned nibbles");
+                    assert_eq!(bits(&want), bits(&got), "{what}: Q4 scales");
+                }
                 let mut got = empty_panel();
                 // SAFETY: as above.
                 unsafe { Tile::<true, false>::pack(w, j0, b0, nblk, &mut got) };
