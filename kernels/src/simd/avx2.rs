@@ -168,34 +168,7 @@ impl Simd for Avx2 {
     #[inline(always)]
     fn transpose8(self, v: [__m256; 8]) -> Option<[__m256; 8]> {
         // SAFETY: AVX is proven by the token.
-        unsafe {
-            let t: [__m256; 8] = std::array::from_fn(|i| {
-                let (a, b) = (v[2 * (i / 2)], v[2 * (i / 2) + 1]);
-                if i % 2 == 0 {
-                    _mm256_unpacklo_ps(a, b)
-                } else {
-                    _mm256_unpackhi_ps(a, b)
-                }
-            });
-            // u[4g + e], 128-bit lane h: element 4h + e of inputs 4g .. 4g + 4.
-            let u: [__m256; 8] = std::array::from_fn(|i| {
-                let (g, e) = (i / 4, i % 4);
-                let (a, b) = (t[4 * g + e / 2], t[4 * g + 2 + e / 2]);
-                let (a, b) = (_mm256_castps_pd(a), _mm256_castps_pd(b));
-                _mm256_castpd_ps(if e % 2 == 0 {
-                    _mm256_unpacklo_pd(a, b)
-                } else {
-                    _mm256_unpackhi_pd(a, b)
-                })
-            });
-            Some(std::array::from_fn(|r| {
-                if r < 4 {
-                    _mm256_permute2f128_ps::<0x20>(u[r], u[4 + r])
-                } else {
-                    _mm256_permute2f128_ps::<0x31>(u[r - 4], u[r])
-                }
-            }))
-        }
+        Some(unsafe { transpose8x8(v) })
     }
     #[inline(always)]
     fn f16_scalar(self, h: u16) -> f32 {
@@ -223,5 +196,43 @@ impl Simd for Avx2 {
             let q = _mm256_sub_epi32(_mm256_srli_epi32::<4>(b), _mm256_set1_epi32(8));
             _mm256_cvtepi32_ps(q)
         }
+    }
+}
+
+/// The 8 × 8 transpose of eight 8-lane vectors (lane `c` of output `r` = lane `r` of input
+/// `c`): unpacks of 32- and 64-bit pairs, then 128-bit lane swaps. Also the int8 panel
+/// packing's dword transpose (`matmul/int8/avx2.rs`), through casts.
+///
+/// # Safety
+/// The CPU has AVX.
+#[inline(always)]
+pub(crate) unsafe fn transpose8x8(v: [__m256; 8]) -> [__m256; 8] {
+    unsafe {
+        let t: [__m256; 8] = std::array::from_fn(|i| {
+            let (a, b) = (v[2 * (i / 2)], v[2 * (i / 2) + 1]);
+            if i % 2 == 0 {
+                _mm256_unpacklo_ps(a, b)
+            } else {
+                _mm256_unpackhi_ps(a, b)
+            }
+        });
+        // u[4g + e], 128-bit lane h: element 4h + e of inputs 4g .. 4g + 4.
+        let u: [__m256; 8] = std::array::from_fn(|i| {
+            let (g, e) = (i / 4, i % 4);
+            let (a, b) = (t[4 * g + e / 2], t[4 * g + 2 + e / 2]);
+            let (a, b) = (_mm256_castps_pd(a), _mm256_castps_pd(b));
+            _mm256_castpd_ps(if e % 2 == 0 {
+                _mm256_unpacklo_pd(a, b)
+            } else {
+                _mm256_unpackhi_pd(a, b)
+            })
+        });
+        std::array::from_fn(|r| {
+            if r < 4 {
+                _mm256_permute2f128_ps::<0x20>(u[r], u[4 + r])
+            } else {
+                _mm256_permute2f128_ps::<0x31>(u[r - 4], u[r])
+            }
+        })
     }
 }

@@ -348,7 +348,7 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
 
 /// The 8 quads of one Q8_0 block for 8 columns (`out[q]` lane `c` = column `c`'s values
 /// `4q..4q+4`): each column's 32 values loaded whole and the 8 × 8 dword matrix
-/// transposed in registers.
+/// transposed in registers (the f32 transpose: dwords are moved, never computed on).
 ///
 /// # Safety
 /// `blk` points to column 0's block, column `c`'s at `c · stride` bytes (`c < 8`); the
@@ -357,34 +357,10 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
 unsafe fn q8_quads(blk: *const u8, stride: usize) -> [__m256i; QK / 4] {
     unsafe {
         let qs = blk.add(std::mem::offset_of!(BlockQ8_0, qs));
-        let c: [__m256i; 8] =
-            std::array::from_fn(|i| _mm256_loadu_si256(qs.add(i * stride) as *const __m256i));
-        // t[2p] / t[2p + 1]: columns 2p and 2p + 1 interleaved, low / high dword pairs.
-        let t: [__m256i; 8] = std::array::from_fn(|i| {
-            let (a, b) = (c[2 * (i / 2)], c[2 * (i / 2) + 1]);
-            if i % 2 == 0 {
-                _mm256_unpacklo_epi32(a, b)
-            } else {
-                _mm256_unpackhi_epi32(a, b)
-            }
+        let c: [__m256; 8] = std::array::from_fn(|i| {
+            _mm256_castsi256_ps(_mm256_loadu_si256(qs.add(i * stride) as *const __m256i))
         });
-        // u[4g + e], 128-bit lane h: dword 4h + e of columns 4g .. 4g + 4.
-        let u: [__m256i; 8] = std::array::from_fn(|i| {
-            let (g, e) = (i / 4, i % 4);
-            let (a, b) = (t[4 * g + e / 2], t[4 * g + 2 + e / 2]);
-            if e % 2 == 0 {
-                _mm256_unpacklo_epi64(a, b)
-            } else {
-                _mm256_unpackhi_epi64(a, b)
-            }
-        });
-        std::array::from_fn(|q| {
-            if q < 4 {
-                _mm256_permute2x128_si256::<0x20>(u[q], u[4 + q])
-            } else {
-                _mm256_permute2x128_si256::<0x31>(u[q - 4], u[q])
-            }
-        })
+        crate::simd::avx2::transpose8x8(c).map(|v| _mm256_castps_si256(v))
     }
 }
 
@@ -441,18 +417,8 @@ unsafe fn pack_panel<const VNNI: bool, const UNSIGNED_Q4: bool>(
 ) {
     const NC: usize = 8;
     let nb = w.cols() / QK;
-    let (base, block_bytes, q4) = match w.data() {
-        WeightData::Q8_0(d) => (
-            d.as_ptr() as *const u8,
-            std::mem::size_of::<BlockQ8_0>(),
-            false,
-        ),
-        WeightData::Q4_0(d) => (
-            d.as_ptr() as *const u8,
-            std::mem::size_of::<BlockQ4_0>(),
-            true,
-        ),
-        _ => return,
+    let Some((base, block_bytes, q4)) = gemm::raw_blocks(w) else {
+        return;
     };
     if w.rows().saturating_sub(j0) < NC {
         gemm::pack(w, j0, NC, b0, nblk, panel);
@@ -631,16 +597,8 @@ pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dtype::{quantize_row_q4_0, quantize_row_q8_0};
     use gemm::GemmTile;
-
-    fn empty_panel() -> Box<gemm::Panel> {
-        Box::new(gemm::Panel {
-            qs: [0x55; gemm::KC_BLOCKS * (QK / 4) * gemm::MAX_NC * 4],
-            dw: [f32::NAN; gemm::KC_BLOCKS * gemm::MAX_NC],
-            sw: [12345; gemm::KC_BLOCKS * gemm::MAX_NC],
-        })
-    }
+    use gemm::test_panels::empty_panel;
 
     /// The vector packing writes the generic packing's bytes and scales (and, for the
     /// VNNI form, its sums), for both weight types, whole and ragged panels (columns past
@@ -655,25 +613,7 @@ mod tests {
             return;
         }
         let (n, k) = (21, 37 * QK);
-        let mut st = 11u32;
-        let vals: Vec<f32> = (0..n * k)
-            .map(|_| {
-                st = st.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (st >> 8) as f32 / (1u32 << 24) as f32 * 6.0 - 3.0
-            })
-            .collect();
-        let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];
-        let mut q4 = vec![
-            BlockQ4_0 {
-                d: 0,
-                qs: [0; QK / 2]
-            };
-            n * k / QK
-        ];
-        for (r, row) in vals.chunks_exact(k).enumerate() {
-            quantize_row_q8_0(row, &mut q8[r * k / QK..(r + 1) * k / QK]);
-            quantize_row_q4_0(row, &mut q4[r * k / QK..(r + 1) * k / QK]);
-        }
+        let (q8, q4) = gemm::test_panels::random_blocks(n, k, 11);
         let mats = [
             Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap(),
             Matrix::new(WeightData::Q4_0(&q4), n, k).unwrap(),

@@ -410,18 +410,8 @@ unsafe fn pack_panel<const VNNI: bool>(
     const NC: usize = 32;
     let nb = w.cols() / QK;
     let live = w.rows().saturating_sub(j0).min(NC);
-    let (base, block_bytes, q4) = match w.data() {
-        WeightData::Q8_0(d) => (
-            d.as_ptr() as *const u8,
-            std::mem::size_of::<BlockQ8_0>(),
-            false,
-        ),
-        WeightData::Q4_0(d) => (
-            d.as_ptr() as *const u8,
-            std::mem::size_of::<BlockQ4_0>(),
-            true,
-        ),
-        _ => return,
+    let Some((base, block_bytes, q4)) = gemm::raw_blocks(w) else {
+        return;
     };
     unsafe {
         let ones8 = _mm512_set1_epi8(1);
@@ -656,16 +646,8 @@ pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dtype::{quantize_row_q4_0, quantize_row_q8_0};
     use gemm::GemmTile;
-
-    fn empty_panel() -> Box<gemm::Panel> {
-        Box::new(gemm::Panel {
-            qs: [0x55; gemm::KC_BLOCKS * (QK / 4) * gemm::MAX_NC * 4],
-            dw: [f32::NAN; gemm::KC_BLOCKS * gemm::MAX_NC],
-            sw: [12345; gemm::KC_BLOCKS * gemm::MAX_NC],
-        })
-    }
+    use gemm::test_panels::empty_panel;
 
     /// The gather packing writes the generic packing's bytes, scales and sums, for both
     /// weight types, whole and ragged panels (columns past the matrix) and short depths.
@@ -677,25 +659,7 @@ mod tests {
         }
         let vnni = isa.has(Cap::Vnni512);
         let (n, k) = (45, 11 * QK);
-        let mut st = 7u32;
-        let vals: Vec<f32> = (0..n * k)
-            .map(|_| {
-                st = st.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (st >> 8) as f32 / (1u32 << 24) as f32 * 6.0 - 3.0
-            })
-            .collect();
-        let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];
-        let mut q4 = vec![
-            BlockQ4_0 {
-                d: 0,
-                qs: [0; QK / 2]
-            };
-            n * k / QK
-        ];
-        for (r, row) in vals.chunks_exact(k).enumerate() {
-            quantize_row_q8_0(row, &mut q8[r * k / QK..(r + 1) * k / QK]);
-            quantize_row_q4_0(row, &mut q4[r * k / QK..(r + 1) * k / QK]);
-        }
+        let (q8, q4) = gemm::test_panels::random_blocks(n, k, 7);
         let mats = [
             Matrix::new(WeightData::Q8_0(&q8), n, k).unwrap(),
             Matrix::new(WeightData::Q4_0(&q4), n, k).unwrap(),

@@ -208,6 +208,25 @@ fn weight_block(w: &Matrix<'_>, j: usize, b: usize, out: &mut [i8; QK]) -> f32 {
     }
 }
 
+/// The raw bytes of a Q8_0 or Q4_0 matrix for the vector packings: its first block, the
+/// bytes per block, and whether it is Q4_0; `None` for other types.
+#[cfg(target_arch = "x86_64")]
+pub(super) fn raw_blocks(w: &Matrix<'_>) -> Option<(*const u8, usize, bool)> {
+    match w.data() {
+        WeightData::Q8_0(d) => Some((
+            d.as_ptr() as *const u8,
+            std::mem::size_of::<BlockQ8_0>(),
+            false,
+        )),
+        WeightData::Q4_0(d) => Some((
+            d.as_ptr() as *const u8,
+            std::mem::size_of::<BlockQ4_0>(),
+            true,
+        )),
+        _ => None,
+    }
+}
+
 /// A weight block as the many-row kernels take it.
 trait PanelBlock {
     /// The block's signed values into `out` (Q4_0: `q − 8`, low nibbles first); returns
@@ -535,4 +554,45 @@ pub fn scalar_gemm(
     };
     unsafe { scalar_columns(&job) };
     Ok(())
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+pub(super) mod test_panels {
+    //! What the per-kernel packing tests share.
+    use super::*;
+    use crate::dtype::{quantize_row_q4_0, quantize_row_q8_0};
+
+    /// A panel whose bytes, scales and sums are all values packing must overwrite.
+    pub fn empty_panel() -> Box<Panel> {
+        Box::new(Panel {
+            qs: [0x55; KC_BLOCKS * QUADS * MAX_NC * 4],
+            dw: [f32::NAN; KC_BLOCKS * MAX_NC],
+            sw: [12345; KC_BLOCKS * MAX_NC],
+        })
+    }
+
+    /// `n × k` pseudo-random weights in [−3, 3) (an LCG from `seed`) as Q8_0 and Q4_0
+    /// blocks, rows of `k / 32` blocks.
+    pub fn random_blocks(n: usize, k: usize, seed: u32) -> (Vec<BlockQ8_0>, Vec<BlockQ4_0>) {
+        let mut st = seed;
+        let vals: Vec<f32> = (0..n * k)
+            .map(|_| {
+                st = st.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (st >> 8) as f32 / (1u32 << 24) as f32 * 6.0 - 3.0
+            })
+            .collect();
+        let mut q8 = vec![BlockQ8_0 { d: 0, qs: [0; QK] }; n * k / QK];
+        let mut q4 = vec![
+            BlockQ4_0 {
+                d: 0,
+                qs: [0; QK / 2]
+            };
+            n * k / QK
+        ];
+        for (r, row) in vals.chunks_exact(k).enumerate() {
+            quantize_row_q8_0(row, &mut q8[r * k / QK..(r + 1) * k / QK]);
+            quantize_row_q4_0(row, &mut q4[r * k / QK..(r + 1) * k / QK]);
+        }
+        (q8, q4)
+    }
 }
