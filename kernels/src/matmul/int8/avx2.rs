@@ -26,6 +26,18 @@ trait HalfDot {
     /// # Safety
     /// The CPU has the variant's features.
     unsafe fn dot(w: Self::W, x: __m256i, corr: __m256i) -> __m256i;
+    /// Whether a pair's two halves cover the same blocks in each lane (the Q4_0 nibble
+    /// layout: both hold blocks `2p` and `2p + 1`, with the same scales), so that one
+    /// scaling serves both: [`HalfDot::dot_pair`] is then used.
+    const SHARED_SCALE: bool = false;
+    /// Per lane, both halves' dot products plus `corr` (the halves' corrections summed).
+    ///
+    /// # Safety
+    /// The CPU has the variant's features.
+    #[inline(always)]
+    unsafe fn dot_pair(w: [Self::W; 2], x: [__m256i; 2], corr: __m256i) -> __m256i {
+        unsafe { Self::dot(w[1], x[1], Self::dot(w[0], x[0], corr)) }
+    }
 }
 
 /// 8 lanes of one f16 scale.
@@ -146,7 +158,26 @@ impl HalfDot for MaddQ4 {
     unsafe fn dot(w: __m256i, x: __m256i, corr: __m256i) -> __m256i {
         unsafe { _mm256_add_epi32(corr, maddubs4(w, x)) }
     }
+    const SHARED_SCALE: bool = true;
+    /// The two halves' `vpmaddubsw` pair sums added in 16 bits before one `vpmaddwd`
+    /// ([`Q4_DECODE_PAIR_MAX`]): on Zen 3 the multiplies share two ports with the FMAs,
+    /// and this saves three of eight per block pair.
+    #[inline(always)]
+    unsafe fn dot_pair(w: [__m256i; 2], x: [__m256i; 2], corr: __m256i) -> __m256i {
+        unsafe {
+            let p = _mm256_add_epi16(
+                _mm256_maddubs_epi16(w[0], x[0]),
+                _mm256_maddubs_epi16(w[1], x[1]),
+            );
+            _mm256_add_epi32(corr, _mm256_madd_epi16(p, _mm256_set1_epi16(1)))
+        }
+    }
 }
+
+/// The largest magnitude a 16-bit lane of [`MaddQ4::dot_pair`] reaches: two halves, each a
+/// pair of nibbles (≤ 15) times activations (|x| ≤ 127).
+const Q4_DECODE_PAIR_MAX: usize = 2 * 2 * 15 * 127;
+const _: () = assert!(Q4_DECODE_PAIR_MAX <= i16::MAX as usize);
 
 /// Horizontal sum of 8 lanes.
 #[inline(always)]
@@ -280,6 +311,21 @@ unsafe fn rows_m<const M: usize, D: HalfDot>(w: &[D::Block], job: &RowsJob<'_>) 
             let halves = unsafe { D::load(row, p, nb) };
             for (r, a) in acc.iter_mut().enumerate() {
                 let o = (r * np + p) * LANES;
+                if D::SHARED_SCALE {
+                    // SAFETY: as below; both halves' lanes share block scales.
+                    unsafe {
+                        let xv = [0, 1]
+                            .map(|h| _mm256_loadu_si256(qs.add(o * 4 + 32 * h) as *const __m256i));
+                        let c = _mm256_add_epi32(
+                            _mm256_loadu_si256(corr.add(o) as *const __m256i),
+                            _mm256_loadu_si256(corr.add(o + 8) as *const __m256i),
+                        );
+                        let dot = D::dot_pair([halves[0].0, halves[1].0], xv, c);
+                        let s = _mm256_mul_ps(halves[0].1, _mm256_loadu_ps(scale.add(o)));
+                        *a = _mm256_fmadd_ps(_mm256_cvtepi32_ps(dot), s, *a);
+                    }
+                    continue;
+                }
                 for (h, &(u, dw)) in halves.iter().enumerate() {
                     // SAFETY: the activation buffers hold m rows of np pairs (checked).
                     unsafe {
