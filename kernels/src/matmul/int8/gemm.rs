@@ -27,7 +27,7 @@ use super::*;
 
 /// Blocks of depth per panel of the widest kernels (256 values): the panel (`NC × 256`
 /// bytes plus scales) stays in L1 while every row tile streams past it. Narrower kernels
-/// take the same bytes deeper ([`GemmTile::KC`]).
+/// take the same bytes deeper (`GemmTile::KC`).
 pub const KC_BLOCKS: usize = 8;
 /// Quads (4 values) per block.
 const QUADS: usize = QK / 4;
