@@ -398,15 +398,15 @@ fn packed<S: Simd, R: RowKind>(
             // float-at-a-time scatter was 6 % of a BF16 product on a Zen 3 core); the
             // rest (a depth tail, a ragged panel, other sets) as before.
             let mut vec_done = 0;
-            if nv == nr && nr.is_multiple_of(8) && s.transpose8([s.zero(); 8]).is_some() {
+            if S::HAS_TRANSPOSE8 && nv == nr {
                 vec_done = kc / 8 * 8;
                 for g in (0..nr).step_by(8) {
                     let rows: [*const R::Elem; 8] =
                         std::array::from_fn(|r| w[(j0 + g + r) * units..].as_ptr());
                     let mut kk = 0;
                     while kk < vec_done {
-                        // SAFETY: k0 + kk + 8 <= k (LANES = 8 here); the panel holds
-                        // kc rows of nr values, g + 8 <= nr.
+                        // SAFETY: k0 + kk + 8 <= k (LANES = 8 here, nr = 16); the panel
+                        // holds kc rows of nr values, g + 8 <= nr.
                         unsafe {
                             let v = std::array::from_fn(|r| R::load(s, rows[r], k0 + kk));
                             if let Some(t) = s.transpose8(v) {

@@ -165,6 +165,7 @@ impl Simd for Avx2 {
         // SAFETY: prefetch never faults, whatever the address.
         unsafe { _mm_prefetch::<_MM_HINT_T0>(p as *const i8) }
     }
+    const HAS_TRANSPOSE8: bool = true;
     #[inline(always)]
     fn transpose8(self, v: [__m256; 8]) -> Option<[__m256; 8]> {
         // SAFETY: AVX is proven by the token.

@@ -101,9 +101,10 @@ pub trait Simd: Copy {
     fn prefetch<T>(self, p: *const T) {
         let _ = p;
     }
+    /// Whether [`Simd::transpose8`] has a register form (`LANES` is then 8).
+    const HAS_TRANSPOSE8: bool = false;
     /// The 8 × 8 transpose of eight vectors (lane `c` of output `r` = lane `r` of input
-    /// `c`), where `LANES` is 8 and the set has a register form of it; `None` elsewhere
-    /// (callers keep a scalar path).
+    /// `c`) where [`Simd::HAS_TRANSPOSE8`]; `None` elsewhere (callers keep a scalar path).
     #[inline(always)]
     fn transpose8(self, v: [Self::V; 8]) -> Option<[Self::V; 8]> {
         let _ = v;

@@ -480,7 +480,7 @@ unsafe fn pack_panel<const VNNI: bool, const UNSIGNED_Q4: bool>(
         let ones8 = _mm256_set1_epi8(1);
         let ones16 = _mm256_set1_epi16(1);
         let low = _mm256_set1_epi8(0x0f);
-        let eight = _mm256_set1_epi8(if UNSIGNED_Q4 { 0 } else { 8 });
+        let eight = _mm256_set1_epi8(8);
         let stride = nb * block_bytes;
         let first = base.add((j0 * nb + b0) * block_bytes);
         for b in 0..nblk {
@@ -488,10 +488,17 @@ unsafe fn pack_panel<const VNNI: bool, const UNSIGNED_Q4: bool>(
             let quads = if q4 {
                 let d = q4_dwords(blk, stride);
                 let mut out = [_mm256_setzero_si256(); QK / 4];
+                // The plain Q4_0 tile takes the nibbles as they are, the others `q − 8`.
+                let centre = |n: __m256i| {
+                    if UNSIGNED_Q4 {
+                        n
+                    } else {
+                        _mm256_sub_epi8(n, eight)
+                    }
+                };
                 for (g, &v) in d.iter().enumerate() {
-                    out[g] = _mm256_sub_epi8(_mm256_and_si256(v, low), eight);
-                    let hi = _mm256_and_si256(_mm256_srli_epi16::<4>(v), low);
-                    out[g + 4] = _mm256_sub_epi8(hi, eight);
+                    out[g] = centre(_mm256_and_si256(v, low));
+                    out[g + 4] = centre(_mm256_and_si256(_mm256_srli_epi16::<4>(v), low));
                 }
                 out
             } else {
@@ -624,18 +631,35 @@ pub(super) unsafe fn gemm_avx2(job: &gemm::GemmJob<'_>) {
     }
 }
 
-/// [`gemm::quantize_blocks`] on AVX2: `x.len() / 32` blocks into `qs` and `d`.
+/// The sum of 32 signed bytes: `vpsadbw` on the bytes flipped to unsigned, less 32 · 128.
 ///
 /// # Safety
-/// The CPU has AVX2; `qs` holds `x.len()` bytes and `d` `x.len() / 32` floats.
+/// The CPU has AVX2.
+#[inline(always)]
+pub(super) unsafe fn sum32(v: __m256i) -> i32 {
+    unsafe {
+        let s = _mm256_sad_epu8(
+            _mm256_xor_si256(v, _mm256_set1_epi8(-128)),
+            _mm256_setzero_si256(),
+        );
+        let t = _mm_add_epi64(_mm256_castsi256_si128(s), _mm256_extracti128_si256::<1>(s));
+        _mm_cvtsi128_si32(t) + _mm_extract_epi32::<2>(t) - 32 * 128
+    }
+}
+
+/// [`gemm::quantize_blocks`] on AVX2: `x.len() / 32` blocks into `qs`, `d` and `sums`.
+///
+/// # Safety
+/// The CPU has AVX2; `qs` holds `x.len()` bytes, `d` and `sums` `x.len() / 32` floats.
 #[target_feature(enable = "avx2,fma,f16c")]
-pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
-    for (b, db) in d.iter_mut().enumerate().take(x.len() / QK) {
+pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32], sums: &mut [f32]) {
+    for (b, (db, sb)) in d.iter_mut().zip(sums).enumerate().take(x.len() / QK) {
         // SAFETY: block b lies inside x and qs (the caller's lengths).
         unsafe {
             let (v, s) = block(x.as_ptr().add(b * QK));
             _mm256_storeu_si256(qs.as_mut_ptr().add(b * QK) as *mut __m256i, v);
             *db = s;
+            *sb = sum32(v) as f32;
         }
     }
 }

@@ -629,16 +629,18 @@ pub(super) unsafe fn gemm_bw(job: &gemm::GemmJob<'_>) {
 /// [`gemm::quantize_blocks`] on AVX-512: `x.len() / 32` blocks into `qs` and `d`.
 ///
 /// # Safety
-/// The CPU has AVX-512 F/BW/VL; `qs` holds `x.len()` bytes and `d` `x.len() / 32` floats.
+/// The CPU has AVX-512 F/BW/VL; `qs` holds `x.len()` bytes, `d` and `sums` `x.len() / 32`
+/// floats.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
-pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
-    for (b, db) in d.iter_mut().enumerate().take(x.len() / QK) {
+pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32], sums: &mut [f32]) {
+    for (b, (db, sb)) in d.iter_mut().zip(sums).enumerate().take(x.len() / QK) {
         // SAFETY: block b lies inside x and qs (the caller's lengths).
         unsafe {
             let (lo, hi, s) = block(x.as_ptr().add(b * QK));
             _mm_storeu_si128(qs.as_mut_ptr().add(b * QK) as *mut __m128i, lo);
             _mm_storeu_si128(qs.as_mut_ptr().add(b * QK + 16) as *mut __m128i, hi);
             *db = s;
+            *sb = super::avx2::sum32(_mm256_set_m128i(hi, lo)) as f32;
         }
     }
 }

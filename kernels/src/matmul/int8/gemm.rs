@@ -142,37 +142,34 @@ pub fn quantize_blocks(
     check_len(K, "d", d.len(), nd)?;
     let (d, sums) = d.split_at_mut(nd / 2);
     // SAFETY (each arm): the instruction set is proven by `isa`; the lengths were checked.
+    // The vector arms sum each block while its bytes are in registers (a separate pass
+    // over the bytes was 30 % of the quantization).
     match Int8Kernel::for_isa(isa) {
         #[cfg(target_arch = "x86_64")]
         Int8Kernel::Avx512Vnni | Int8Kernel::Avx512Bw => unsafe {
-            super::avx512::quantize_blocks(x, qs, d)
+            super::avx512::quantize_blocks(x, qs, d, sums)
         },
         #[cfg(target_arch = "x86_64")]
-        Int8Kernel::AvxVnni | Int8Kernel::Avx2 => unsafe { super::avx2::quantize_blocks(x, qs, d) },
+        Int8Kernel::AvxVnni | Int8Kernel::Avx2 => unsafe {
+            super::avx2::quantize_blocks(x, qs, d, sums)
+        },
         #[cfg(target_arch = "aarch64")]
-        Int8Kernel::NeonDot | Int8Kernel::Neon => unsafe { super::neon::quantize_blocks(x, qs, d) },
+        Int8Kernel::NeonDot | Int8Kernel::Neon => unsafe {
+            super::neon::quantize_blocks(x, qs, d, sums)
+        },
         _ => {
-            for ((xb, qb), db) in x.chunks_exact(QK).zip(qs.chunks_exact_mut(QK)).zip(d) {
+            for (((xb, qb), db), sb) in x
+                .chunks_exact(QK)
+                .zip(qs.chunks_exact_mut(QK))
+                .zip(d)
+                .zip(sums)
+            {
                 *db = scalar::quantize_block(xb, qb);
+                *sb = qb.iter().map(|&v| v as i32).sum::<i32>() as f32;
             }
         }
     }
-    for (sb, qb) in sums.iter_mut().zip(qs.chunks_exact(QK)) {
-        *sb = block_sum(qb) as f32;
-    }
     Ok(())
-}
-
-/// The sum of one block's values (a fixed-length loop the compiler vectorises).
-#[inline]
-fn block_sum(q: &[i8]) -> i32 {
-    let mut acc = [0i16; 16];
-    for half in q.chunks_exact(16) {
-        for (a, &v) in acc.iter_mut().zip(half) {
-            *a += v as i16;
-        }
-    }
-    acc.iter().map(|&a| a as i32).sum()
 }
 
 fn check_gemm(
@@ -477,7 +474,8 @@ fn emit(out: &mut [f32], part: &[f32], bias: Option<&[f32]>, first: bool) {
     }
 }
 
-/// [`emit`] for a length that is a multiple of 8, piece by fixed-size piece.
+/// [`emit`] for a length that is a multiple of 8, in 8-float pieces whose length the
+/// compiler knows: plain vector moves.
 #[inline(always)]
 fn emit_whole(out: &mut [f32], part: &[f32], bias: Option<&[f32]>, first: bool) {
     for (i, (o, p)) in out
@@ -485,24 +483,7 @@ fn emit_whole(out: &mut [f32], part: &[f32], bias: Option<&[f32]>, first: bool) 
         .zip(part.chunks_exact(8))
         .enumerate()
     {
-        let (o, p): (&mut [f32; 8], &[f32; 8]) = match (o.try_into(), p.try_into()) {
-            (Ok(o), Ok(p)) => (o, p),
-            _ => return,
-        };
-        let b = bias.and_then(|b| <&[f32; 8]>::try_from(&b[i * 8..i * 8 + 8]).ok());
-        match (first, b) {
-            (true, Some(b)) => {
-                for k in 0..8 {
-                    o[k] = p[k] + b[k];
-                }
-            }
-            (true, None) => *o = *p,
-            (false, _) => {
-                for k in 0..8 {
-                    o[k] += p[k];
-                }
-            }
-        }
+        emit(o, p, bias.map(|b| &b[i * 8..i * 8 + 8]), first);
     }
 }
 

@@ -334,19 +334,20 @@ pub(super) unsafe fn gemm_dot(job: &gemm::GemmJob<'_>) {
     unsafe { gemm::drive::<Tile>(job) }
 }
 
-/// [`gemm::quantize_blocks`] on NEON: `x.len() / 32` blocks into `qs` and `d`.
+/// [`gemm::quantize_blocks`] on NEON: `x.len() / 32` blocks into `qs`, `d` and `sums`.
 ///
 /// # Safety
-/// `qs` holds `x.len()` bytes and `d` `x.len() / 32` floats.
+/// `qs` holds `x.len()` bytes, `d` and `sums` `x.len() / 32` floats.
 #[target_feature(enable = "neon")]
-pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32]) {
-    for (b, db) in d.iter_mut().enumerate().take(x.len() / QK) {
+pub(super) unsafe fn quantize_blocks(x: &[f32], qs: &mut [i8], d: &mut [f32], sums: &mut [f32]) {
+    for (b, (db, sb)) in d.iter_mut().zip(sums).enumerate().take(x.len() / QK) {
         // SAFETY: block b lies inside x and qs (the caller's lengths).
         unsafe {
             let (lo, hi, s) = block(x.as_ptr().add(b * QK));
             vst1q_s8(qs.as_mut_ptr().add(b * QK), lo);
             vst1q_s8(qs.as_mut_ptr().add(b * QK + 16), hi);
             *db = s;
+            *sb = (vaddlvq_s8(lo) as i32 + vaddlvq_s8(hi) as i32) as f32;
         }
     }
 }
