@@ -46,6 +46,15 @@ pystep text-tokenizer vla.test_text_tokenizer ../target/release
 # The daemon with the Python client: layouts, chunks equal to the policy's, bad input, a dead client.
 pystep client client.test_client ../target/release ../target/test_client
 pystep sim-commands sim.test_commands
+# The scripted Insertion demonstrations end on the pin (in the simulator's venv).
+if ! MUJOCO_GL=egl .venv-sim/bin/python tools/sim/test_insertion.py 2>target/test-logs/sim-insertion.stderr \
+    | tee -a target/test-python.log; then
+    echo "test step 'sim-insertion' failed; its stderr:" >&2
+    tail -n 60 target/test-logs/sim-insertion.stderr >&2
+    exit 1
+fi
+# LeRobot datasets: lerobot's own writer (.venv-lerobot), our reader, both trainers on them.
+pystep lerobot vla.test_lerobot ../target/test_lerobot
 # The VLA trainer: bad episodes refused, the loss falls, two DDP processes follow one, and
 # the exported model, converted, gives the Rust policy the reference's tokens.
 pystep vla-train vla.test_train ../target/test_vla_train

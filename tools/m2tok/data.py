@@ -5,7 +5,9 @@ Reads HDF5 episodes in either layout SPEC §4 names:
 - RoboTwin 2.0: `/joint_action/vector` (T × 14: left 6 joints, left gripper, right 6
   joints, right gripper);
 - the RDT-style layout the released M²Tok loader reads: `/action` (T × 14), with
-  `/observations/qpos`.
+  `/observations/qpos`;
+and LeRobot datasets (a dataset's root directory: `action` and `observation.state`, read
+by `vla.lerobot_episodes` without decoding its video).
 Cuts every episode into all chunks of k consecutive steps (stride 1), and splits train /
 validation **by episode** with a fixed seed, so no validation chunk shares an episode
 with training.
@@ -24,8 +26,16 @@ import numpy as np
 ACTION_KEYS = ("joint_action/vector", "action")
 
 
+def _lerobot(path):
+    from vla.lerobot_episodes import LeRobotRef
+    return isinstance(path, LeRobotRef)
+
+
 def read_actions(path):
     """The episode's [T, 14] joint actions, whichever layout it uses."""
+    if _lerobot(path):
+        from vla.lerobot_episodes import ACTION, read_vectors
+        return read_vectors(path, ACTION)
     with h5py.File(path, "r") as f:
         for key in ACTION_KEYS:
             if key in f:
@@ -58,6 +68,9 @@ def split_episodes(paths, val_fraction, seed):
 
 def read_qpos(path):
     """The episode's [T, 14] measured joints (`/observations/qpos`)."""
+    if _lerobot(path):
+        from vla.lerobot_episodes import STATE, read_vectors
+        return read_vectors(path, STATE)
     with h5py.File(path, "r") as f:
         if "observations/qpos" not in f:
             raise ValueError(f"{path}: missing key /observations/qpos (needed by --to-qpos)")
@@ -77,7 +90,8 @@ def chunks_to_qpos(actions, qpos, k, stride=1):
 def build(out, paths, k=8, val_fraction=0.1, seed=0, stride=1, to_qpos=False):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    train, val = split_episodes([str(p) for p in paths], val_fraction, seed)
+    from vla.lerobot_episodes import expand_sources
+    train, val = split_episodes(expand_sources(paths), val_fraction, seed)
     for name, eps in (("train", train), ("val", val)):
         if to_qpos:
             parts = [chunks_to_qpos(read_actions(p), read_qpos(p), k, stride) for p in eps]
@@ -87,8 +101,9 @@ def build(out, paths, k=8, val_fraction=0.1, seed=0, stride=1, to_qpos=False):
         np.save(out / f"{name}.npy", arr.astype(np.float32))
     (out / "split.json").write_text(json.dumps({"k": k, "seed": seed, "stride": stride,
                                                 "representation": "to_qpos" if to_qpos else "absolute",
-                                                "train": train, "val": val}, indent=1))
-    return train, val
+                                                "train": [str(p) for p in train], "val": [str(p) for p in val]},
+                                               indent=1))
+    return [str(p) for p in train], [str(p) for p in val]
 
 
 def main():

@@ -51,9 +51,11 @@ RESTING_Z = 0.02
 # Fingertip target below the cube's centre when grasping (m).
 GRASP_DZ = -0.005
 # Insertion: half-distance between the grippers when level, and at the end of the push (m).
-# With these values 6 of 30 seeds end with the peg on the pin; the rest jam at the socket.
+# The push ends with the peg's tip pressed lightly on the pin (centres ~0.099 m apart):
+# pushed on to the same point (0.0), the arms fight, the socket tips and the contact
+# flickers (6 of 30 seeds ended on the pin); 0.04 and 0.045 both end on it in 40/40.
 INSERT_GAP = 0.1
-INSERT_END = 0.0
+INSERT_END = 0.0425
 PEG_Z = 0.01
 PEG_GRASP_Z = 0.015
 SOCKET_Z = 0.022
@@ -63,6 +65,16 @@ SOCKET_Z = 0.022
 # is a step no chunk tokenizer reproduces (reconstructed, the first chunk overshoots and
 # the arm starts 0.27 rad off the demonstrated path, where a policy never recovers).
 START_BLEND = 25
+# Insertion: the steps of the push in which the held peg's offset from the socket is
+# measured, the distance between their centres along x (m) that counts as just before the
+# peg's tip meets the socket's mouth (peg and socket 0.12 m long: 0.12 is the mouth), how
+# many corrected reruns of the script are allowed, and the offset (m) below which none is.
+ALIGN_STEPS = slice(282, 350)
+ALIGN_DX = (0.125, 0.15)
+ALIGN_PASSES = 3
+ALIGN_TOL = 0.002
+# Insertion: the step by which a DART perturbation has faded out (over the 40 steps before).
+INSERT_NOISE_END = 280
 
 
 def quat_mul(a, b):
@@ -126,10 +138,11 @@ def transfer_cube_script(obs):
     return left, right
 
 
-def insertion_script(obs):
+def insertion_script(obs, peg_shift=np.zeros(3)):
     """Right gripper picks the peg, left picks the socket (each turned towards its object),
     both lift and come level at a meeting point, then close in along x so the peg enters
-    the socket."""
+    the socket. `peg_shift` (m) moves the right gripper's meeting and pushing targets: the
+    correction `record` measures for how the peg and socket actually sit in the grippers."""
     peg, socket = obs["env_state"][:3].copy(), obs["env_state"][7:10].copy()
     # The socket is grasped at its centre; the thin peg 5 mm above its centre (lower, the
     # fingers hit the table), so the right gripper stays 5 mm higher to keep the axes level.
@@ -150,9 +163,9 @@ def insertion_script(obs):
             w(350, meet + [-INSERT_END, 0, 0], left_meet, 0), w(400, meet + [-INSERT_END, 0, 0], left_meet, 0)]
     right = [w(0, right0[:3], right0[3:], 0), w(100, peg + [0, 0, 0.08], right_pick, 1),
              w(140, peg, right_pick, 1), w(170, peg, right_pick, 0),
-             w(230, peg + [0, 0, 0.12], right_pick, 0), w(290, meet + level + [INSERT_GAP, 0, 0], right_meet, 0),
-             w(350, meet + level + [INSERT_END, 0, 0], right_meet, 0),
-             w(400, meet + level + [INSERT_END, 0, 0], right_meet, 0)]
+             w(230, peg + [0, 0, 0.12], right_pick, 0), w(290, meet + level + peg_shift + [INSERT_GAP, 0, 0], right_meet, 0),
+             w(350, meet + level + peg_shift + [INSERT_END, 0, 0], right_meet, 0),
+             w(400, meet + level + peg_shift + [INSERT_END, 0, 0], right_meet, 0)]
     return left, right
 
 
@@ -210,8 +223,10 @@ def execution_noise(seed, steps, sigma, tau=10.0):
     return n
 
 
-def record(task, seed, frames_every=0, noise=0.0):
-    ee_xml, ee_task, joint_xml, joint_task, script = TASKS[task]
+def script_commands(task, seed, **script_args):
+    """The scripted run in the end-effector scene: (joint commands [T, 14], the objects' start
+    pose, the end-effector scene's final reward)."""
+    ee_xml, ee_task, _, _, script = TASKS[task]
     # The end-effector tasks sample object poses from an unseeded RNG: make them the seeded
     # samplers' poses so that an episode is reproducible from its seed.
     see.sample_box_pose = lambda: utils.sample_box_pose(seed)
@@ -222,33 +237,35 @@ def record(task, seed, frames_every=0, noise=0.0):
                               n_sub_steps=None, flat_observation=False)
     ts = env.reset()
     objects = ts.observation["env_state"].copy()
-    left, right = script(ts.observation)
+    left, right = script(ts.observation, **script_args)
     qpos, grip = [ts.observation["qpos"]], []
-    ee_rewards = []
+    ee_reward = 0.0
     for t in range(EPISODE_STEPS):
         pl, ql, gl = interpolate(left, t)
         pr, qr, gr = interpolate(right, t)
         ts = env.step(np.concatenate([pl, ql, [gl], pr, qr, [gr]]))
         qpos.append(ts.observation["qpos"])
         grip.append([gl, gr])
-        ee_rewards.append(ts.reward)
+        ee_reward = ts.reward
     qpos, grip = np.array(qpos[:-1]), np.array(grip)
     # Joint commands: measured arm joints, commanded normalised gripper openings.
     commands = qpos.copy()
     commands[:, 6], commands[:, 13] = grip[:, 0], grip[:, 1]
-    commands = blend_start(commands, START_BLEND)
+    return blend_start(commands, START_BLEND), objects, ee_reward
 
+
+def replay(task, objects, commands, frames_every=0):
+    """The joint commands executed in the joint-space scene from the objects' start pose:
+    measured joints, rewards and object poses per step, frames every `frames_every` steps."""
+    _, _, joint_xml, joint_task, _ = TASKS[task]
     joint_sim.BOX_POSE[0] = objects
     jphys = mujoco.Physics.from_xml_path(str(ASSETS_DIR / joint_xml))
     jphys.model.vis.quality.shadowsize = 0  # as the closed loop renders
     jenv = control.Environment(jphys, no_image_joint_task(joint_task), float("inf"), control_timestep=DT,
                                n_sub_steps=None, flat_observation=False)
     ts = jenv.reset()
-    # The recorded action stays the clean command: at a perturbed state it is the way
-    # back to the demonstrated path, which is what the policy must learn to do.
-    executed = commands + execution_noise(seed, len(commands), noise) if noise else commands
-    measured, rewards, frames, frame_steps, render_s = [], [], [], [], 0.0
-    for t, cmd in enumerate(executed):
+    measured, rewards, env_state, frames, frame_steps, render_s = [], [], [], [], [], 0.0
+    for t, cmd in enumerate(commands):
         measured.append(ts.observation["qpos"])
         if frames_every and t % frames_every == 0:
             t0 = time.perf_counter()
@@ -257,11 +274,49 @@ def record(task, seed, frames_every=0, noise=0.0):
             frame_steps.append(t)
         ts = jenv.step(cmd)
         rewards.append(ts.reward)
+        env_state.append(ts.observation["env_state"].copy())
     frames = np.stack(frames) if frames else np.zeros((0, *FRAME_HW, 3), np.uint8)
-    return {"action": commands.astype(np.float32), "qpos": np.array(measured, np.float32),
-            "frames": frames, "frame_steps": np.array(frame_steps, np.int64), "render_s": render_s,
-            "objects": objects, "ee_final_reward": ee_rewards[-1], "final_reward": rewards[-1],
-            "max_reward": max(rewards)}
+    return {"qpos": np.array(measured, np.float32), "rewards": np.array(rewards), "env_state": np.array(env_state),
+            "frames": frames, "frame_steps": np.array(frame_steps, np.int64), "render_s": render_s}
+
+
+def peg_offset(env_state):
+    """Mean (y, z) offset (m) of the peg's centre from the socket's over the push's last
+    steps before the peg's tip reaches the socket's mouth (centres ALIGN_DX apart along x):
+    the arms drift sideways as they close in, so the offset that matters is the one at the
+    mouth, not the one at the meeting point."""
+    d = env_state[ALIGN_STEPS, 0:3] - env_state[ALIGN_STEPS, 7:10]
+    near = (d[:, 0] >= ALIGN_DX[0]) & (d[:, 0] <= ALIGN_DX[1])
+    return np.array([0.0, *d[near if near.any() else slice(0, 8), 1:].mean(axis=0)])
+
+
+def record(task, seed, frames_every=0, noise=0.0):
+    commands, objects, ee_reward = script_commands(task, seed)
+    # The recorded action stays the clean command: at a perturbed state it is the way
+    # back to the demonstrated path, which is what the policy must learn to do.
+    perturb = execution_noise(seed, len(commands), noise) if noise else np.zeros_like(commands)
+    shift, passes = np.zeros(3), 1
+    if task == "insertion":
+        # The push has millimetres of clearance, less than the perturbation moves the
+        # grippers: the noise fades out before the peg and socket are lined up.
+        perturb *= np.clip((INSERT_NOISE_END - np.arange(len(commands))) / 40.0, 0.0, 1.0)[:, None]
+        # Where the peg and the socket sit in the fingers is only known once they are
+        # grasped, and a centimetre's misalignment jams the peg at the socket's mouth: the
+        # script is rerun with the right gripper's approach shifted by the offset the
+        # replay measured (the grasp, before the shift applies, is the same each pass).
+        for _ in range(ALIGN_PASSES):
+            off = peg_offset(replay(task, objects, commands + perturb)["env_state"])
+            if np.abs(off).max() < ALIGN_TOL:
+                break
+            shift -= off
+            passes += 1
+            commands, objects, ee_reward = script_commands(task, seed, peg_shift=shift)
+    run = replay(task, objects, commands + perturb, frames_every)
+    rewards = run["rewards"]
+    return {"action": commands.astype(np.float32), "qpos": run["qpos"], "frames": run["frames"],
+            "frame_steps": run["frame_steps"], "render_s": run["render_s"], "objects": objects,
+            "ee_final_reward": ee_reward, "final_reward": rewards[-1], "max_reward": rewards.max(),
+            "script_passes": passes, "peg_shift": shift}
 
 
 def main():

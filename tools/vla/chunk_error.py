@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vla.episodes import read_episode
+from vla.episodes import read_source
+from vla.lerobot_episodes import LeRobotRef, parse_source
 from vla.reference import load_dir
 from vla.train import TrainableVLA, build_samples, pixels, text_ids
 
@@ -42,13 +43,16 @@ def main():
     run = json.loads(a.run.read_text())
     # run.json paths are relative to where vla.train ran (tools/ in train_policy.sh).
     base = Path(run.get("cwd", Path(__file__).resolve().parents[1]))
-    paths = [p if p.is_absolute() else base / p for p in map(Path, run["val_episodes"])]
+    rebase = lambda p: p if p.is_absolute() else base / p
+    paths = [LeRobotRef(rebase(s.root), s.index) if isinstance(s, LeRobotRef) else rebase(s)
+             for s in map(parse_source, run["val_episodes"])]
+    frames_every = run.get("frames_every", 1)
     if not paths:
         raise SystemExit("chunk_error: the run held out no episodes")
     ref = load_dir(a.model)
     frame_hw = tuple(int(v) for v in run.get("frame", "480x640").split("x"))
     text_of = text_ids(a.model / "tokenizer.json", a.text_bin)
-    data = build_samples(ref, paths, frame_hw, text_of)
+    data = build_samples(ref, paths, frame_hw, text_of, frames_every=frames_every)
     model = TrainableVLA(ref).eval()
     chosen = []
     with torch.no_grad():
@@ -65,7 +69,7 @@ def main():
 
     policy, tokenizer = decode(chosen), decode(true)
     k = ref.m2tok.config.chunk_len
-    episodes = {str(p): read_episode(p, frame_hw, k) for p in paths}
+    episodes = {str(p): read_source(p, frame_hw, k, frames_every) for p in paths}
     demo = np.stack([episodes[p].action[t:t + k] - episodes[p].qpos[t] for p, t in data["where"]])
     ticks = np.array([t for _, t in data["where"]])
     rms = lambda x, s: float(np.sqrt(((x[s][..., ARM] - demo[s][..., ARM]) ** 2).mean()))

@@ -82,9 +82,21 @@ def samples(ep, chunk_len):
     return [(i, int(t)) for i, t in enumerate(ep.frame_steps) if t + chunk_len <= len(ep.action)]
 
 
+def read_source(src, frame_hw, chunk_len, frames_every=1):
+    """One episode from either source the trainers take: an HDF5 file in the layout above
+    (its frames as stored), or one episode of a LeRobot dataset (`vla.lerobot_episodes`:
+    a frame at every step, of which every `frames_every`-th is kept)."""
+    from vla.lerobot_episodes import LeRobotRef, read_lerobot_episode
+    if isinstance(src, LeRobotRef):
+        return read_lerobot_episode(src, frame_hw, chunk_len, frames_every)
+    return read_episode(src, frame_hw, chunk_len)
+
+
 def split_by_episode(paths, val_fraction, seed):
-    """(train, val) paths: validation episodes share no sample with training."""
-    paths = sorted(Path(p) for p in paths)
+    """(train, val) episode sources (HDF5 paths or LeRobot episodes): validation episodes
+    share no sample with training."""
+    from vla.lerobot_episodes import LeRobotRef
+    paths = sorted((p if isinstance(p, LeRobotRef) else Path(p) for p in paths), key=str)
     order = np.random.default_rng(seed).permutation(len(paths))
     n_val = max(1, int(round(val_fraction * len(paths)))) if len(paths) > 1 and val_fraction > 0 else 0
     val = set(int(i) for i in order[:n_val])

@@ -47,7 +47,8 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
 from m2tok.train import global_batches, start_processes
-from vla.episodes import read_episode, samples, split_by_episode
+from vla.episodes import read_source, samples, split_by_episode
+from vla.lerobot_episodes import expand_sources
 from vla.reference import load_dir, parallel_mask, pil_bicubic, tower_features
 
 SHIFT = 4  # pixels of random shift (each side)
@@ -179,15 +180,16 @@ def text_ids(tokenizer_path, text_bin):
     return ids
 
 
-def build_samples(ref, paths, frame_hw, text_of, targets="to_qpos"):
+def build_samples(ref, paths, frame_hw, text_of, targets="to_qpos", frames_every=1):
     """Everything a step needs that does not change between epochs: the resized u8 frames,
-    the prompts and masks, and the M²Tok ids of every sample of `paths`."""
+    the prompts and masks, and the M²Tok ids of every sample of `paths` (HDF5 files or
+    LeRobot episodes, of which every `frames_every`-th step's frame is a sample)."""
     cfg = ref.vision.config
     k = ref.m2tok.config.chunk_len
     frames, prompts, masks, chunks, where = [], [], [], [], []
     img_at = None
     for p in paths:
-        ep = read_episode(p, frame_hw, k)
+        ep = read_source(p, frame_hw, k, frames_every)
         words = text_of(ep.instruction)
         for i, t in samples(ep, k):
             frames.append(pil_bicubic(ep.frames[i], cfg.image_size))
@@ -271,7 +273,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--init", type=Path, required=True, help="initial checkpoints (vla.make_tiny layout)")
     ap.add_argument("--m2tok", type=Path, help="trained M²Tok weights (m2tok.safetensors) replacing the init's")
-    ap.add_argument("--data", type=Path, nargs="+", required=True, help="episode files (vla.episodes layout)")
+    ap.add_argument("--data", type=Path, nargs="+", required=True,
+                    help="episode files (vla.episodes layout) and/or LeRobot dataset roots")
+    ap.add_argument("--frames-every", type=int, default=5, metavar="N",
+                    help="LeRobot datasets (a frame at every step): every N-th step's frame is a sample "
+                         "(HDF5 episodes keep the frames they store)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--text-bin", type=Path, default=Path(__file__).resolve().parents[2] / "target/release/m2tok-text",
                     help="the runtime's tokenizer program (cargo build --release)")
@@ -315,9 +321,9 @@ def main():
         ref.m2tok.load_state_dict(load_file(a.m2tok))
         ref.codebooks = ref.m2tok.quantizer.normalized_codes().detach()
     text_of = text_ids(a.init / "tokenizer.json", a.text_bin)
-    train_paths, val_paths = split_by_episode(a.data, a.val, a.seed)
-    train = build_samples(ref, train_paths, frame_hw, text_of, a.targets)
-    val = build_samples(ref, val_paths, frame_hw, text_of, a.targets) if val_paths else None
+    train_paths, val_paths = split_by_episode(expand_sources(a.data), a.val, a.seed)
+    train = build_samples(ref, train_paths, frame_hw, text_of, a.targets, a.frames_every)
+    val = build_samples(ref, val_paths, frame_hw, text_of, a.targets, a.frames_every) if val_paths else None
     model = TrainableVLA(ref).to(device).train()
     net = DDP(model) if world > 1 else model
     params = [p for p in model.parameters() if p.requires_grad]
@@ -340,7 +346,8 @@ def main():
             "val_episodes": [str(p) for p in val_paths], "train_samples": len(train["frames"]),
             "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
-            "augment": not a.no_augment, "frame": a.frame, "code_noise": a.code_noise,
+            "augment": not a.no_augment, "frame": a.frame, "frames_every": a.frames_every,
+            "code_noise": a.code_noise,
             "self_feed": a.self_feed, "decode": ref.decode}, indent=1))
     local = a.batch // world
     warmup = max(1, int(a.warmup * a.steps))
