@@ -16,6 +16,10 @@
 # 4 latent steps, 64 action tokens per answer: at 2 halvings the re-planned replays solve 4 of 10).
 # The tokenizer's replay bound varies with its training seed (7/10 and 2/10 for two seeds of the
 # same recipe): read it below before training the VLA on it.
+# PRETRAIN_VISION [0] steps of teaching the init's vision tower where the cube is before the VLA
+# trains (vla.pretrain_vision on sim/cube_frames.py frames of seeds 2000-3499, never the
+# evaluation's; a stand-in for a pretrained SigLIP and a deviation from training from scratch;
+# 1000 is the README's row).
 # DECODE [parallel] is how the VLA decodes its answer: "parallel" (one LM pass, zeroed action
 # inputs, bidirectional within the answer: vla/reference.py) or "autoregressive" (SPEC's greedy
 # decoding, one pass per token, trained with CODE_NOISE). Everything lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete
@@ -90,7 +94,16 @@ echo "== VLA"
 if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
         --m2tok "$M2TOK")
-    (cd tools && ../.venv/bin/python -m vla.train --init "$dir/init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
+    init="$dir/init"
+    if [ "${PRETRAIN_VISION:-0}" -gt 0 ]; then
+        [ -f "$dir/cube_frames.npz" ] || MUJOCO_GL=egl .venv-sim/bin/python tools/sim/cube_frames.py \
+            "$dir/cube_frames.npz" --seed 2000 --count 1500 2> >(grep -v GLFW >&2)
+        [ -f "$dir/init-seen/pretrain_vision.json" ] || (cd tools && ../.venv/bin/python -m vla.pretrain_vision \
+            --init "$dir/init" --frames "$dir/cube_frames.npz" --out "$dir/init-seen" --steps "$PRETRAIN_VISION" \
+            --threads 2) 2> >(tail -c 2000 >&2)
+        init="$dir/init-seen"
+    fi
+    (cd tools && ../.venv/bin/python -m vla.train --init "$init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
         --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-4000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
         --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}") \
         2> >(tail -c 2000 >&2)
