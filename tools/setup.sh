@@ -94,18 +94,27 @@ fi
 # numpy < 2.3, apart from .venv's pins (tools/vla/to_lerobot.py runs in it).
 if [ "$mode" != --demo ]; then
     if ! .venv-lerobot/bin/python -c 'import lerobot.datasets.lerobot_dataset, h5py' 2>/dev/null; then
-        py312=""
-        for py in python3.12 python3.13; do
-            if command -v "$py" >/dev/null 2>&1 && "$py" -c 'import venv' 2>/dev/null; then py312=$py; break; fi
-        done
+        # A pyenv shim is on PATH for every installed version but runs only the selected
+        # ones, so each candidate is run, and pyenv's own installs are tried by path too.
+        usable_python() {
+            local py
+            for py in python3.12 python3.13 \
+                "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.1[23]*/bin/python3; do
+                if "$py" -c 'import sys, venv; sys.exit(sys.version_info < (3, 12))' >/dev/null 2>&1; then
+                    echo "$py"
+                    return
+                fi
+            done
+        }
+        py312=$(usable_python)
         if [ -z "$py312" ] && command -v apt-get >/dev/null 2>&1; then
             step "python3.12 and its venv module (Debian packages)"
             apt-get update -qq && apt-get install -y -qq python3.12 python3.12-venv >/dev/null || true
             done_step
-            command -v python3.12 >/dev/null 2>&1 && py312=python3.12
+            py312=$(usable_python)
         fi
         if [ -z "$py312" ]; then
-            echo "setup: the LeRobot writer needs Python >= 3.12 (python3.12 or python3.13 on PATH)" >&2
+            echo "setup: the LeRobot writer needs Python >= 3.12 (python3.12 or python3.13, or a pyenv install)" >&2
             exit 1
         fi
         [ -x .venv-lerobot/bin/python ] || "$py312" -m venv .venv-lerobot
