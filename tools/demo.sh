@@ -1,22 +1,37 @@
 #!/usr/bin/env bash
-# The main job on the built-in default: the policy daemon on the demo model (tiny random
-# checkpoints in the released layouts, converted with mixed weight types) and a simulated
-# robot (gym-aloha's MuJoCo TransferCube scene) in closed loop over shared memory. Prints
-# per-stage latency (median, p99), IPC latency, missed deadlines, and the daemon's
-# control-tick lateness. With random weights the robot does not solve the task: this
-# proves the plumbing (frames in, chunks out, timing, no drops).
+# The main job on the built-in default: the policy daemon and a simulated robot (gym-aloha's
+# MuJoCo TransferCube scene) in closed loop over shared memory, in real time at 50 Hz.
+# The model is the trained TransferCube policy where one ships (models/transfer_cube.gguf,
+# written by tools/train_policy.sh; its success rate is measured on held-out seeds from
+# 1000), or else the demo model: tiny random checkpoints in the released layouts,
+# converted with mixed weight types, which proves the plumbing (frames in, chunks out,
+# timing, no drops) but never solves the task. DEMO_MODEL=path serves another file.
+# Prints the success rate, per-stage latency (median, p99), IPC latency, missed deadlines
+# and the daemon's control-tick lateness; writes the first episode as an mp4 and a PNG of
+# latency, chunk delay and lateness (target/demo/closed_loop.{mp4,png}).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --demo
 
 demo=target/demo
 bin=target/release
-$bin/m2tok-model fixtures "$demo" 1 >/dev/null
-$bin/m2tok-model convert --m2tok "$demo/m2tok.safetensors" --lm "$demo/lm" --vision "$demo/vision" \
-    --projectors "$demo/projectors.safetensors" --tokenizer "$demo/tokenizer.json" \
-    --out "$demo/demo-vla.gguf" --type lm=q8_0 --type vision=bf16
-$bin/m2tok-model verify "$demo/demo-vla.gguf"
+mkdir -p "$demo"
+model=${DEMO_MODEL:-models/transfer_cube.gguf}
+if [ -f "$model" ]; then
+    episodes=${DEMO_EPISODES:-3} steps=400 seed=1000
+else
+    model=$demo/demo-vla.gguf episodes=${DEMO_EPISODES:-2} steps=250 seed=0
+    $bin/m2tok-model fixtures "$demo" 1 >/dev/null
+    $bin/m2tok-model convert --m2tok "$demo/m2tok.safetensors" --lm "$demo/lm" --vision "$demo/vision" \
+        --projectors "$demo/projectors.safetensors" --tokenizer "$demo/tokenizer.json" \
+        --out "$model" --type lm=q8_0 --type vision=bf16
+fi
+$bin/m2tok-model verify "$model"
 
-tools/serve_closed_loop.sh "$demo/demo-vla.gguf" "$demo/m2tokd.log" --episodes 2 --steps 250 \
-    --json "$demo/closed_loop.json"
+tools/serve_closed_loop.sh "$model" "$demo/m2tokd.log" --episodes "$episodes" --steps "$steps" --seed "$seed" \
+    --instruction "transfer the cube to the other arm" --json "$demo/closed_loop.json" --video "$demo/closed_loop.mp4"
 grep -e "ready in" -e "control ticks" "$demo/m2tokd.log"
+.venv-sim/bin/python -c "import json, sys; e = json.load(open(sys.argv[1]))['episodes']; \
+print(f'success: {sum(x[\"success\"] for x in e)} of {len(e)} episodes (seeds from $seed) with {sys.argv[2]}')" \
+    "$demo/closed_loop.json" "$model"
+.venv-sim/bin/python tools/plots.py closed_loop "$demo/closed_loop.png" "$demo/closed_loop.json" "$demo/m2tokd.log"

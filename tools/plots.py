@@ -8,11 +8,16 @@
 - `jitter PNG MODE=LOG ...`: the control-tick lateness histogram and the chunk delay
   histogram that `m2tokd` logs at exit, one series per daemon log (`tools/daemon_jitter.sh`
   calls it with its normal and real-time runs).
+- `closed_loop PNG JSON LOG`: one closed-loop run of the simulated robot (`sim/closed_loop.py
+  --json`) and its daemon's log: the policy step per stage (median), the observation → chunk
+  latency per chunk, the chunk delay and the control-tick lateness (`tools/demo.sh` calls it).
 
 usage: python tools/plots.py latency benches/results/vla_latency.md benches/results/vla_latency.png
        python tools/plots.py jitter benches/results/daemon_jitter.png normal=target/jitter/normal.log ...
+       python tools/plots.py closed_loop target/demo/closed_loop.png target/demo/closed_loop.json target/demo/m2tokd.log
 """
 import ast
+import json
 import textwrap
 import re
 import sys
@@ -69,10 +74,12 @@ def latency(md, png):
 
 
 def parse_jitter_log(path):
-    """(lateness bucket bounds µs, lateness counts, chunk delay counts 0..7, too late) from an m2tokd log."""
+    """(lateness bucket bounds µs, lateness counts, chunk delay counts 0.., too late) from an m2tokd log.
+
+    The daemon prints the delay histogram up to the largest delay it saw, so its length varies."""
     text = Path(path).read_text()
     m = re.search(r"lateness histogram: ticks below (\[[^\]]*\]) µs, and above: (\[[^\]]*\])", text)
-    d = re.search(r"chunk delay in consumed actions: mean [0-9.]+; histogram 0\.\.7 (\[[^\]]*\]), too late (\d+)", text)
+    d = re.search(r"chunk delay in consumed actions: mean [0-9.]+; histogram 0\.\.\d+ (\[[^\]]*\]), too late (\d+)", text)
     if not m or not d:
         raise SystemExit(f"{path}: no lateness or chunk delay histogram (did the daemon stop cleanly?)")
     return ast.literal_eval(m.group(1)), ast.literal_eval(m.group(2)), ast.literal_eval(d.group(1)), int(d.group(2))
@@ -80,26 +87,68 @@ def parse_jitter_log(path):
 
 def jitter(png, runs):
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    parsed = [(name, parse_jitter_log(path)) for name, path in runs]
+    bins = max(len(p[2]) for _, p in parsed)
     width = 0.8 / len(runs)
-    for k, (name, path) in enumerate(runs):
-        bounds, counts, delays, late = parse_jitter_log(path)
-        n = sum(counts)
-        labels = [f"<{x}" if x < 1000 else f"<{x // 1000}k" for x in bounds] + [f"≥{bounds[-1] // 1000}k"]
-        a.bar([i + k * width for i in range(len(counts))], [c / n for c in counts], width, label=name)
-        m = sum(delays) + late
-        b.bar([i + k * width for i in range(len(delays) + 1)], [c / m for c in delays + [late]], width, label=name)
-    a.set_xticks(range(len(labels)), labels, fontsize=7, rotation=45)
-    a.set_yscale("log")
-    a.set_xlabel("tick lateness after its deadline, µs")
-    a.set_ylabel("fraction of ticks")
-    a.legend(fontsize=8)
-    b.set_xticks(range(9), [str(i) for i in range(8)] + ["too late"], fontsize=8)
-    b.set_yscale("log")
-    b.set_xlabel("chunk delay: actions already in the past when taken")
-    b.set_ylabel("fraction of chunks")
-    b.legend(fontsize=8)
+    for k, (name, (bounds, counts, delays, late)) in enumerate(parsed):
+        lateness_bars(a, bounds, counts, k, width, name)
+        delays = delays + [0] * (bins - len(delays))
+        delay_bars(b, delays, late, k, width, name)
+    delay_axis(b, bins)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
+    print(f"wrote {png}")
+
+
+def lateness_bars(ax, bounds, counts, k, width, name):
+    """Control-tick lateness as fractions of ticks per bucket, series `k` of bars `width` wide."""
+    n = sum(counts)
+    labels = [f"<{x}" if x < 1000 else f"<{x // 1000}k" for x in bounds] + [f"≥{bounds[-1] // 1000}k"]
+    ax.bar([i + k * width for i in range(len(counts))], [c / max(n, 1) for c in counts], width, label=name)
+    ax.set_xticks(range(len(labels)), labels, fontsize=7, rotation=45)
+    ax.set_yscale("log")
+    ax.set_xlabel("tick lateness after its deadline, µs")
+    ax.set_ylabel("fraction of ticks")
+    ax.legend(fontsize=8)
+
+
+def delay_bars(ax, delays, late, k, width, name):
+    """Chunk delay (actions already past when a chunk is taken) as fractions of chunks."""
+    m = max(sum(delays) + late, 1)
+    ax.bar([i + k * width for i in range(len(delays) + 1)], [c / m for c in delays + [late]], width, label=name)
+
+
+def delay_axis(ax, bins):
+    ax.set_xticks(range(bins + 1), [str(i) for i in range(bins)] + ["too late"], fontsize=8)
+    ax.set_yscale("log")
+    ax.set_xlabel("chunk delay: actions already in the past when taken")
+    ax.set_ylabel("fraction of chunks")
+    ax.legend(fontsize=8)
+
+
+def closed_loop(png, summary_json, log):
+    """Four panels of one closed-loop run: stage medians, latency per chunk, chunk delay, lateness."""
+    r = json.loads(Path(summary_json).read_text())
+    bounds, counts, delays, late = parse_jitter_log(log)
+    episodes = r["episodes"]
+    solved = sum(e["success"] for e in episodes)
+    fig, ((s, h), (d, t)) = plt.subplots(2, 2, figsize=(11, 7.5))
+    stages = {k: v["p50"] for k, v in r["stages_ms"].items() if k != "total"}
+    s.barh(list(stages)[::-1], list(stages.values())[::-1], color="tab:blue")
+    s.set_xlabel("ms, median over chunks")
+    s.set_title(f"policy step per stage (total {r['stages_ms']['total']['p50']:.1f} ms)", fontsize=9)
+    samples = r.get("observation_to_chunk_ms_samples", [])
+    h.hist(samples, bins=40, color="tab:orange")
+    h.set_xlabel("observation → chunk, ms (capture to publish)")
+    h.set_ylabel("chunks")
+    h.set_title(f"p50 {r['observation_to_chunk_ms']['p50']:.1f} ms, p99 {r['observation_to_chunk_ms']['p99']:.1f} ms",
+                fontsize=9)
+    delay_bars(d, delays, late, 0, 0.8, "m2tokd")
+    delay_axis(d, len(delays))
+    lateness_bars(t, bounds, counts, 0, 0.8, "m2tokd")
+    fig.suptitle(f"closed loop: {solved} / {len(episodes)} episodes solved", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
     print(f"wrote {png}")
 
 
@@ -108,6 +157,8 @@ def main():
         latency(sys.argv[2], sys.argv[3])
     elif len(sys.argv) >= 4 and sys.argv[1] == "jitter":
         jitter(sys.argv[2], [tuple(a.split("=", 1)) for a in sys.argv[3:]])
+    elif len(sys.argv) == 5 and sys.argv[1] == "closed_loop":
+        closed_loop(*sys.argv[2:])
     else:
         sys.exit(__doc__)
 

@@ -77,14 +77,14 @@ fi
 
 # The simulated robot's venv (gym-aloha, MuJoCo, the iceoryx2 bindings): every mode.
 if true; then
-    if ! .venv-sim/bin/python -c 'import gym_aloha, dm_control, iceoryx2' 2>/dev/null; then
+    if ! .venv-sim/bin/python -c 'import gym_aloha, dm_control, iceoryx2, matplotlib' 2>/dev/null; then
         if [ ! -x .venv-sim/bin/python ] && ! python3 -m venv .venv-sim 2>/dev/null; then
             step "python3-venv (Debian package)"
             apt-get update -qq && apt-get install -y -qq python3-venv
             done_step
             python3 -m venv .venv-sim
         fi
-        step "Python venv .venv-sim from tools/requirements-sim.txt (MuJoCo, gym-aloha, ~250 MB)"
+        step "Python venv .venv-sim from tools/requirements-sim.txt (MuJoCo, gym-aloha, matplotlib, ~300 MB)"
         .venv-sim/bin/pip install -q --disable-pip-version-check -r tools/requirements-sim.txt
         done_step
     fi

@@ -385,6 +385,7 @@ def main():
     summary = {
         "episodes": results,
         "observation_to_chunk_ms": {"p50": pct(latency_ms, 50), "p99": pct(latency_ms, 99)},
+        "observation_to_chunk_ms_samples": [round(x, 3) for x in latency_ms],
         "ipc_in_us": {"p50": pct(ipc_in_us, 50), "p99": pct(ipc_in_us, 99)},
         "ipc_out_us": {"p50": pct(ipc_out_us, 50), "p99": pct(ipc_out_us, 99)},
         "stages_ms": {s: {"p50": pct(v, 50), "p99": pct(v, 99)} for s, v in stage.items()},
