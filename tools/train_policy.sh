@@ -140,7 +140,8 @@ if [ "$dagger_episodes" -gt 0 ]; then
     fi
     m="$dir/vla-dagger/model"
 fi
-for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embed=q8_0"; do
+for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embed=q8_0" \
+    "q4_0:--type all=f32 --type lm=q4_0 --type embed=q8_0"; do
     name=${spec%%:*}
     # An existing file is kept only while this runtime still reads it (verify).
     { [ -f "$dir/policy-$name.gguf" ] && $bin/m2tok-model verify "$dir/policy-$name.gguf" >/dev/null 2>&1; } ||
@@ -150,7 +151,7 @@ for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embe
 done
 
 echo "== closed loop through m2tokd (${EVAL_EPISODES:-10} held-out seeds from ${EVAL_SEED:-1000}; real time, and synchronous)"
-for run in f32 q8_0 f32:--sync; do
+for run in f32 q8_0 q4_0 f32:--sync; do
     name=${run%%:*}
     mode=${run#*:}
     [ "$mode" = "$run" ] && mode=""
