@@ -31,7 +31,5 @@ $bin/m2tok-model verify "$model"
 tools/serve_closed_loop.sh "$model" "$demo/m2tokd.log" --episodes "$episodes" --steps "$steps" --seed "$seed" \
     --instruction "transfer the cube to the other arm" --json "$demo/closed_loop.json" --video "$demo/closed_loop.mp4"
 grep -e "ready in" -e "control ticks" "$demo/m2tokd.log"
-.venv-sim/bin/python -c "import json, sys; e = json.load(open(sys.argv[1]))['episodes']; \
-print(f'success: {sum(x[\"success\"] for x in e)} of {len(e)} episodes (seeds from $seed) with {sys.argv[2]}')" \
-    "$demo/closed_loop.json" "$model"
+echo "model: $model"
 .venv-sim/bin/python tools/plots.py closed_loop "$demo/closed_loop.png" "$demo/closed_loop.json" "$demo/m2tokd.log"

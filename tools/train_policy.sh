@@ -159,7 +159,5 @@ for run in f32 q8_0 q4_0 f32:--sync; do
     tools/serve_closed_loop.sh "$dir/policy-$name.gguf" "$dir/m2tokd-$tag.log" \
         --episodes "${EVAL_EPISODES:-10}" --seed "${EVAL_SEED:-1000}" --steps 400 \
         --instruction "transfer the cube to the other arm" $mode --json "$dir/closed_loop-$tag.json" \
-        | grep -e '^episode' || true
-    .venv/bin/python -c "import json,sys; r=json.load(open(sys.argv[1])); e=r['episodes'] if isinstance(r,dict) else r; \
-n=sum(x['success'] for x in e); print(f'$tag: {n}/{len(e)} held-out episodes solved')" "$dir/closed_loop-$tag.json"
+        | grep -e '^episode' -e '^solved' | sed "s/^solved/$tag: solved/" || true
 done

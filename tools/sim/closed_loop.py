@@ -406,6 +406,7 @@ def main():
           f"deadline misses {sum(r['misses'] for r in results)}")
     if delays:
         print(f"chunk delay (ticks from observation to chunk): {summary['chunk_delay_ticks']}")
+    print(f"solved {sum(r['success'] for r in results)} of {len(results)} episodes (seeds from {a.seed})")
     if "decode" in summary:
         d = summary["decode"]
         print(f"decoding: {d['passes_per_step']:.2f} LM passes per step over {d['steps']} steps; "
