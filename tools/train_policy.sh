@@ -10,7 +10,7 @@
 # back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
 # tokenizer steps of TOK_BATCH [1024] chunks, VLA_STEPS [4000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
-# of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [10] closed-loop
+# of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [50] closed-loop
 # episodes from seed EVAL_SEED [1000], CHUNK_LEN [8] action steps per chunk (SPEC's; up to 64, e.g. 16 with TOK_STEPS 3000 and
 # TOK_BATCH 512, the README's 16-step rows) and DOWN_BLOCKS [1] halvings in the tokenizer (8 steps →
 # 4 latent steps, 64 action tokens per answer: at 2 halvings the re-planned replays solve 4 of 10).
@@ -150,14 +150,25 @@ for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embe
         --chunk-len "$chunk_len" --decode "$decode" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
 done
 
-echo "== closed loop through m2tokd (${EVAL_EPISODES:-10} held-out seeds from ${EVAL_SEED:-1000}; real time, and synchronous)"
+echo "== closed loop through m2tokd (${EVAL_EPISODES:-50} held-out seeds from ${EVAL_SEED:-1000}; real time, and synchronous)"
+instruction="transfer the cube to the other arm"
 for run in f32 q8_0 q4_0 f32:--sync; do
     name=${run%%:*}
     mode=${run#*:}
     [ "$mode" = "$run" ] && mode=""
     tag=$name${mode:+-sync}
+    # The real-time F32 loop keeps every 10th observation it sends, for the agreement below.
+    record=()
+    [ "$tag" = f32 ] && record=(--record "$dir/recorded-f32.npz")
     tools/serve_closed_loop.sh "$dir/policy-$name.gguf" "$dir/m2tokd-$tag.log" \
-        --episodes "${EVAL_EPISODES:-10}" --seed "${EVAL_SEED:-1000}" --steps 400 \
-        --instruction "transfer the cube to the other arm" $mode --json "$dir/closed_loop-$tag.json" \
+        --episodes "${EVAL_EPISODES:-50}" --seed "${EVAL_SEED:-1000}" --steps 400 \
+        --instruction "$instruction" $mode "${record[@]}" --json "$dir/closed_loop-$tag.json" \
         | grep -e '^episode' -e '^solved' | sed "s/^solved/$tag: solved/" || true
 done
+echo "== the PyTorch reference policy in-process and synchronously, on the same seeds"
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --torch "$m" --episodes "${EVAL_EPISODES:-50}" \
+    --seed "${EVAL_SEED:-1000}" --steps 400 --instruction "$instruction" --json "$dir/closed_loop-torch.json" \
+    2> >(grep -v -e GLFW -e warnings.warn >&2) | grep -e '^episode' -e '^solved' | sed "s/^solved/torch: solved/" || true
+echo "== Rust against PyTorch on the observations recorded from the real-time F32 loop"
+(cd tools && ../.venv/bin/python -m vla.agree_recorded "$m" "$dir/recorded-f32.npz" "$dir"/policy-{f32,q8_0,q4_0}.gguf \
+    --bin "../$bin" --instruction "$instruction" --json "$dir/agree.json") 2>/dev/null | tail -8
