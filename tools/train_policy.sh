@@ -150,8 +150,11 @@ for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embe
         --chunk-len "$chunk_len" --decode "$decode" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
 done
 
-echo "== closed loop through m2tokd (${EVAL_EPISODES:-50} held-out seeds from ${EVAL_SEED:-1000}; real time, and synchronous)"
+eval_episodes=${EVAL_EPISODES:-50} eval_seed=${EVAL_SEED:-1000}
 instruction="transfer the cube to the other arm"
+# Each episode's line, and the solved count named after its row.
+rows() { grep -e "^episode" -e "^solved" | sed "s/^solved/$1: solved/"; }
+echo "== closed loop through m2tokd ($eval_episodes held-out seeds from $eval_seed; real time, and synchronous)"
 for run in f32 q8_0 q4_0 f32:--sync; do
     name=${run%%:*}
     mode=${run#*:}
@@ -161,14 +164,13 @@ for run in f32 q8_0 q4_0 f32:--sync; do
     record=()
     [ "$tag" = f32 ] && record=(--record "$dir/recorded-f32.npz")
     tools/serve_closed_loop.sh "$dir/policy-$name.gguf" "$dir/m2tokd-$tag.log" \
-        --episodes "${EVAL_EPISODES:-50}" --seed "${EVAL_SEED:-1000}" --steps 400 \
-        --instruction "$instruction" $mode "${record[@]}" --json "$dir/closed_loop-$tag.json" \
-        | grep -e '^episode' -e '^solved' | sed "s/^solved/$tag: solved/" || true
+        --episodes "$eval_episodes" --seed "$eval_seed" --steps 400 \
+        --instruction "$instruction" $mode "${record[@]}" --json "$dir/closed_loop-$tag.json" | rows "$tag" || true
 done
 echo "== the PyTorch reference policy in-process and synchronously, on the same seeds"
-MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --torch "$m" --episodes "${EVAL_EPISODES:-50}" \
-    --seed "${EVAL_SEED:-1000}" --steps 400 --instruction "$instruction" --json "$dir/closed_loop-torch.json" \
-    2> >(grep -v -e GLFW -e warnings.warn >&2) | grep -e '^episode' -e '^solved' | sed "s/^solved/torch: solved/" || true
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --torch "$m" --episodes "$eval_episodes" \
+    --seed "$eval_seed" --steps 400 --instruction "$instruction" --json "$dir/closed_loop-torch.json" \
+    2> >(grep -v -e GLFW -e warnings.warn >&2) | rows torch || true
 echo "== Rust against PyTorch on the observations recorded from the real-time F32 loop"
 (cd tools && ../.venv/bin/python -m vla.agree_recorded "$m" "$dir/recorded-f32.npz" "$dir"/policy-{f32,q8_0,q4_0}.gguf \
-    --bin "../$bin" --instruction "$instruction" --json "$dir/agree.json") 2>/dev/null | tail -8
+    --bin "../$bin" --instruction "$instruction" --json "$dir/agree.json") 2> >(tail -c 2000 >&2) | tail -8
