@@ -46,6 +46,8 @@ pystep text-tokenizer vla.test_text_tokenizer ../target/release
 # The daemon with the Python client: layouts, chunks equal to the policy's, bad input, a dead client.
 pystep client client.test_client ../target/release ../target/test_client
 pystep sim-commands sim.test_commands
+# The robot-side chunk players (switch, temporal ensembling) the simulator plays chunks with.
+pystep chunk-players client.test_chunk_player
 # The scripted Insertion demonstrations end on the pin (in the simulator's venv).
 if ! MUJOCO_GL=egl .venv-sim/bin/python tools/sim/test_insertion.py 2>target/test-logs/sim-insertion.stderr \
     | tee -a target/test-python.log; then

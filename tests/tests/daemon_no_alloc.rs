@@ -24,15 +24,22 @@ static GLOBAL: m2tok_tests::Counting = m2tok_tests::Counting;
 fn daemon_cycles_and_ticks_do_not_allocate() {
     m2tok_tests::assert_counting();
     let d = temp_dir("daemon-no-alloc");
-    for (name, types, amx) in [
-        ("f32", vec![], false),
-        ("q8", vec!["vision=bf16", "lm=q8_0", "embed=q8_0"], true),
+    // The second case also plays its chunks by temporal ensembling (a ring of chunks).
+    for (name, types, amx, overlap) in [
+        ("f32", vec![], false, "switch"),
+        (
+            "q8",
+            vec!["vision=bf16", "lm=q8_0", "embed=q8_0"],
+            true,
+            "ensemble",
+        ),
     ] {
         let model = tiny_vla(&d, name, &types);
         let prefix = format!("m2tok-noalloc-{}-{name}", std::process::id());
         let cfg = DaemonConfig::from_json(&format!(
             r#"{{"model": "{}", "prefix": "{prefix}", "control_hz": 50, "frame_width": {}, "frame_height": {},
-                "threads": 2, "amx": {amx}, "deadline_ms": 5000, "stale_ms": 5000, "stall_ms": 10000}}"#,
+                "threads": 2, "amx": {amx}, "deadline_ms": 5000, "stale_ms": 5000, "stall_ms": 10000,
+                "overlap": "{overlap}"}}"#,
             model.display(),
             FRAME.0,
             FRAME.1

@@ -35,6 +35,9 @@ probability BETA (seeded per episode) instead of the policy's, as DAgger's first
 here, which in real time is 2 ticks less of every chunk's delay; the policy's answers on
 the same states rendered both ways agree to 98.9 % of tokens (`sim/render_pairs.py`,
 `vla.agree_renders`).
+`--ensemble M` plays the chunks by temporal ensembling (`client.chunk_player.EnsemblePlayer`,
+ACT's weights `exp(-M·i)` over every received chunk that covers a tick) instead of switching
+to the newest; with `--sync`, `--replan-every K` sets how often it asks (ACT asks every tick).
 `--video FILE.mp4` writes the
 first episode as the robot saw it: each observation's frame held until the next one, at
 the control rate (no extra renders, so real-time runs keep their timing).
@@ -42,7 +45,7 @@ the control rate (no extra renders, so real-time runs keep their timing).
 usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--prefix m2tok] [--episodes 2]
        [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
        [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--record-ticks]
-       [--video FILE.mp4] [--render-samples N] [--dagger DIR [--expert-mix BETA]]
+       [--video FILE.mp4] [--render-samples N] [--dagger DIR [--expert-mix BETA]] [--ensemble M]
 """
 import argparse
 import collections
@@ -61,6 +64,7 @@ from gym_aloha import utils
 from gym_aloha.tasks.sim import TransferCubeTask
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from client.chunk_player import EnsemblePlayer, SwitchPlayer  # noqa: E402
 from client.m2tok_client import connect  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -244,6 +248,10 @@ def main():
                     help="with --dagger: the fraction of chunks the expert plays instead of the policy")
     ap.add_argument("--replan-every", type=int, default=0, metavar="TICKS",
                     help="with --sync: ask for a new chunk after this many of a chunk's steps (0: the whole chunk)")
+    ap.add_argument("--ensemble", type=float, default=None, metavar="M",
+                    help="temporal ensembling of overlapping chunks (ACT's weights exp(-M·i), i = 0 the oldest "
+                         "prediction of a tick) instead of switching to each new chunk; with --sync, pair it with "
+                         "--replan-every (ACT asks every tick)")
     ap.add_argument("--chunk-len", type=int, default=SPEC_CHUNK,
                     help="with --dagger: the expert's chunk length, the served model's (--torch: read from it)")
     ap.add_argument("--return-ticks", type=int, default=16,
@@ -295,6 +303,7 @@ def main():
         ts = env.reset()
         qpos = np.asarray(ts.observation["qpos"], np.float32)
         playing, play_from, sent_tick = None, 0, {}
+        player = SwitchPlayer() if a.ensemble is None else EnsemblePlayer(a.ensemble)
         chunks = misses = 0
         pending = None
         t0 = time.monotonic()
@@ -324,9 +333,14 @@ def main():
                             playing, play_from = c.chunk(), tick
                         else:
                             playing, misses = None, misses + 1
+                    if playing is not None:
+                        player.offer(playing, play_from)
+                    else:
+                        player.clear()
                 if dagger is not None:
                     dagger.measured(tick, qpos)
-                action = np.clip(playing[tick - play_from] if playing is not None else qpos, LOW, HIGH)
+                target = player.at(tick)
+                action = np.clip(target if target is not None else qpos, LOW, HIGH)
                 ts = env.step(action)
                 qpos = np.asarray(ts.observation["qpos"], np.float32)
                 reward = ts.reward or 0
@@ -358,13 +372,14 @@ def main():
                         stage[s].append(c.stage_us[i] / 1e3)
                     if delay < c.steps:
                         playing, play_from = c.chunk(), tick - delay
+                        player.offer(playing, play_from)
                     else:
                         misses += 1
-            k = tick - play_from
-            if playing is not None and k < len(playing):
-                action = np.clip(playing[k], LOW, HIGH)
+            target = player.at(tick)
+            if target is not None:
+                action = np.clip(target, LOW, HIGH)
             else:
-                if playing is not None and k == len(playing):
+                if playing is not None and tick - play_from == len(playing):
                     misses += 1  # ran out before the next chunk arrived
                 action = np.clip(qpos, LOW, HIGH)  # hold
             ts = env.step(action)

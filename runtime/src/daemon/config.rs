@@ -17,6 +17,10 @@ pub enum Overlap {
     Switch,
     /// Blend the overlapping steps: step `i` of the overlap is `w[i]·new + (1 − w[i])·old`.
     Blend(Vec<f32>),
+    /// Temporal ensembling (ACT): each tick's target is the mean of every kept chunk's step
+    /// for that tick, weighted `exp(−m·i)` for its `i`-th oldest prediction (`m` per
+    /// prediction; `m > 0` trusts older chunks more, `0` is the plain mean).
+    Ensemble(f32),
 }
 
 /// Where one arm's commands go.
@@ -140,6 +144,7 @@ pub const KEYS: &[&str] = &[
     "feedback_timeout_ms",
     "overlap",
     "blend_weights",
+    "ensemble_decay",
     "arms",
 ];
 
@@ -185,6 +190,7 @@ struct Raw {
     feedback_timeout_ms: Option<f64>,
     overlap: Option<String>,
     blend_weights: Option<Vec<f32>>,
+    ensemble_decay: Option<f32>,
     arms: Option<Vec<RawArm>>,
 }
 
@@ -256,22 +262,46 @@ impl DaemonConfig {
                 bad(&path, inner)
             }
         })?;
-        let overlap = match (r.overlap.as_deref().unwrap_or("switch"), r.blend_weights) {
-            ("switch", None) => Overlap::Switch,
-            ("switch", Some(_)) => {
+        let overlap_name = r.overlap.as_deref().unwrap_or("switch");
+        if r.blend_weights.is_some() && overlap_name != "blend" {
+            return Err(bad(
+                "blend_weights",
+                "only used with \"overlap\": \"blend\"",
+            ));
+        }
+        if r.ensemble_decay.is_some() && overlap_name != "ensemble" {
+            return Err(bad(
+                "ensemble_decay",
+                "only used with \"overlap\": \"ensemble\"",
+            ));
+        }
+        let overlap = match overlap_name {
+            "switch" => Overlap::Switch,
+            "blend" => match r.blend_weights {
+                Some(w)
+                    if !w.is_empty()
+                        && w.len() <= 8
+                        && w.iter().all(|v| (0.0..=1.0).contains(v)) =>
+                {
+                    Overlap::Blend(w)
+                }
+                Some(_) => return Err(bad("blend_weights", "needs 1..=8 weights in [0, 1]")),
+                None => return Err(bad("overlap", "\"blend\" needs blend_weights")),
+            },
+            // ACT's default is 0.01; beyond ±10 one prediction has all the weight.
+            "ensemble" => Overlap::Ensemble(ranged(
+                "ensemble_decay",
+                r.ensemble_decay,
+                0.01,
+                -10.0,
+                10.0,
+            )?),
+            o => {
                 return Err(bad(
-                    "blend_weights",
-                    "only used with \"overlap\": \"blend\"",
+                    "overlap",
+                    format!("{o:?} is not switch, blend or ensemble"),
                 ));
             }
-            ("blend", Some(w)) => {
-                if w.is_empty() || w.len() > 8 || !w.iter().all(|v| (0.0..=1.0).contains(v)) {
-                    return Err(bad("blend_weights", "needs 1..=8 weights in [0, 1]"));
-                }
-                Overlap::Blend(w)
-            }
-            ("blend", None) => return Err(bad("overlap", "\"blend\" needs blend_weights")),
-            (o, _) => return Err(bad("overlap", format!("{o:?} is not switch or blend"))),
         };
         let drafter = match r.drafter.as_deref().unwrap_or("off") {
             "off" => Drafter::Off,
@@ -429,6 +459,13 @@ mod tests {
         )
         .unwrap();
         assert_eq!(b.overlap, Overlap::Blend(vec![0.25, 0.5, 0.75]));
+        let e = DaemonConfig::from_json(r#"{"model": "m", "overlap": "ensemble"}"#).unwrap();
+        assert_eq!(e.overlap, Overlap::Ensemble(0.01));
+        let e = DaemonConfig::from_json(
+            r#"{"model": "m", "overlap": "ensemble", "ensemble_decay": -0.5}"#,
+        )
+        .unwrap();
+        assert_eq!(e.overlap, Overlap::Ensemble(-0.5));
         let arms = r#"{"model": "m", "arms": [{"can": "can0", "min": [0,0,0,0,0,0,0], "max": [1,1,1,1,1,1,1]}, {"simulated": true}]}"#;
         let a = DaemonConfig::from_json(arms).unwrap();
         assert_eq!(a.arms[0].output, ArmOutput::Can("can0".into()));
@@ -485,6 +522,23 @@ mod tests {
             (r#"{"model": "m", "overlap": "blend"}"#, "overlap"),
             (r#"{"model": "m", "overlap": "mix"}"#, "overlap"),
             (r#"{"model": "m", "blend_weights": [0.5]}"#, "blend_weights"),
+            (
+                r#"{"model": "m", "overlap": "blend", "blend_weights": [2]}"#,
+                "blend_weights",
+            ),
+            (
+                r#"{"model": "m", "overlap": "ensemble", "blend_weights": [0.5]}"#,
+                "blend_weights",
+            ),
+            (r#"{"model": "m", "ensemble_decay": 0.1}"#, "ensemble_decay"),
+            (
+                r#"{"model": "m", "overlap": "ensemble", "ensemble_decay": 11}"#,
+                "ensemble_decay",
+            ),
+            (
+                r#"{"model": "m", "overlap": "ensemble", "ensemble_decay": "a"}"#,
+                "ensemble_decay",
+            ),
             (
                 r#"{"model": "m", "control_priority": 0}"#,
                 "control_priority",

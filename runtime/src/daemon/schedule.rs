@@ -5,13 +5,20 @@
 //! tick `t` is therefore `t − capture_tick` actions late (the delay counted in consumed
 //! actions, not wall time); its steps before the current tick are in the past and skipped.
 //! With [`Overlap::Switch`] the new chunk takes over at once; with [`Overlap::Blend`] the
-//! first overlapping steps mix the old and new targets with fixed weights.
+//! first overlapping steps mix the old and new targets with fixed weights; with
+//! [`Overlap::Ensemble`] every tick's target is the weighted mean of all kept chunks' steps
+//! for that tick (ACT's temporal ensembling), so a policy asked as often as it can answer
+//! moves smoothly instead of jumping at each new chunk.
 
 use super::config::Overlap;
 use m2tok_client::msg::{JOINTS, MAX_CHUNK_STEPS};
 
 /// One control target: 14 joint values.
 pub type Target = [f32; JOINTS];
+
+/// Chunks [`Overlap::Ensemble`] keeps (the newest): SPEC's 8-step chunks arriving every
+/// tick overlap 8 deep, and a prediction 16 chunks old has at most a tail left to add.
+pub const ENSEMBLE_CHUNKS: usize = 16;
 
 #[derive(Clone, Copy, Debug)]
 struct Playing {
@@ -54,17 +61,37 @@ pub struct ChunkPlayer {
     current: Option<Playing>,
     previous: Option<Playing>,
     switched_at: u64,
+    /// [`Overlap::Ensemble`] only: the newest chunks, a ring of [`ENSEMBLE_CHUNKS`] sized at
+    /// construction (empty otherwise) whose oldest entry is `kept_len` before `kept_next`.
+    kept: Box<[Playing]>,
+    kept_next: usize,
+    kept_len: usize,
 }
 
 impl ChunkPlayer {
     /// A player with this overlap policy, at tick 0.
     pub fn new(overlap: Overlap) -> Self {
+        let ring = if matches!(overlap, Overlap::Ensemble(_)) {
+            ENSEMBLE_CHUNKS
+        } else {
+            0
+        };
+        let empty = Playing {
+            actions: [[0.0; JOINTS]; MAX_CHUNK_STEPS],
+            steps: 0,
+            capture_tick: 0,
+            obs_seq: 0,
+        };
         ChunkPlayer {
             overlap,
             tick: 0,
             current: None,
             previous: None,
             switched_at: 0,
+            // From a Vec: a boxed array literal would be built on the stack first (56 KB).
+            kept: vec![empty; ring].into_boxed_slice(),
+            kept_next: 0,
+            kept_len: 0,
         }
     }
 
@@ -91,6 +118,7 @@ impl ChunkPlayer {
     pub fn clear(&mut self) {
         self.current = None;
         self.previous = None;
+        self.kept_len = 0;
     }
 
     /// Offers a new chunk, one target per tick from `capture_tick`, the tick its
@@ -111,6 +139,11 @@ impl ChunkPlayer {
             obs_seq,
         };
         next.actions[..steps].copy_from_slice(&actions[..steps]);
+        if !self.kept.is_empty() {
+            self.kept[self.kept_next] = next;
+            self.kept_next = (self.kept_next + 1) % self.kept.len();
+            self.kept_len = (self.kept_len + 1).min(self.kept.len());
+        }
         self.previous = self.current.replace(next);
         self.switched_at = self.tick;
         Offer::Taken { delay }
@@ -127,6 +160,9 @@ impl ChunkPlayer {
     pub fn play_at(&mut self, t: u64) -> Option<Target> {
         self.tick = self.tick.max(t + 1);
         // By reference: a Playing is 3.5 KB, and this runs every control tick.
+        if let Overlap::Ensemble(m) = self.overlap {
+            return self.ensemble_at(t, m);
+        }
         let new = *self.current.as_ref()?.at(t)?;
         if let (Overlap::Blend(w), Some(prev)) = (&self.overlap, &self.previous) {
             let i = t.saturating_sub(self.switched_at) as usize;
@@ -139,6 +175,32 @@ impl ChunkPlayer {
             }
         }
         Some(new)
+    }
+
+    /// The weighted mean of the kept chunks' steps for tick `t`, oldest prediction first
+    /// (weight `exp(−m·i)` for the `i`-th); `None` when none covers `t`.
+    fn ensemble_at(&self, t: u64, m: f32) -> Option<Target> {
+        let n = self.kept.len();
+        let mut out = [0.0f32; JOINTS];
+        let (mut total, mut i) = (0.0f32, 0i32);
+        for back in (1..=self.kept_len).rev() {
+            let Some(step) = self.kept[(self.kept_next + n - back) % n].at(t) else {
+                continue;
+            };
+            let w = (-m * i as f32).exp();
+            for (o, s) in out.iter_mut().zip(step) {
+                *o += w * s;
+            }
+            total += w;
+            i += 1;
+        }
+        if i == 0 {
+            return None;
+        }
+        for o in &mut out {
+            *o /= total;
+        }
+        Some(out)
     }
 }
 
@@ -214,6 +276,58 @@ mod tests {
         p.clear();
         assert_eq!((p.advance(), p.playing_seq()), (None, None));
         assert_eq!(p.offer(&chunk(0.0), 1, 9), Offer::Taken { delay: 0 });
+    }
+
+    #[test]
+    fn ensemble_is_the_weighted_mean_of_every_chunk_covering_a_tick() {
+        let m = 0.5f32;
+        assert_eq!(ChunkPlayer::new(Overlap::Ensemble(m)).advance(), None);
+        let mut p = ChunkPlayer::new(Overlap::Ensemble(m));
+        // Chunks captured at ticks 0, 1, 2 (step k of the one at c is 10·c + k).
+        for c in 0..3u64 {
+            p.seek(c);
+            let ch: Vec<Target> = (0..8).map(|k| [(10 * c + k) as f32; JOINTS]).collect();
+            assert_eq!(p.offer(&ch, c + 1, c), Offer::Taken { delay: 0 });
+        }
+        // Tick 2: three predictions, oldest first 2, 11, 20, weights 1, e^-m, e^-2m.
+        let w = [1.0, (-m).exp(), (-2.0 * m).exp()];
+        let want = (2.0 * w[0] + 11.0 * w[1] + 20.0 * w[2]) / (w[0] + w[1] + w[2]);
+        let got = p.advance().unwrap();
+        assert!(
+            got.iter().all(|v| (v - want).abs() < 1e-4),
+            "{got:?} vs {want}"
+        );
+        // Ticks 8 and 9: the chunk from tick 0 has ended, then the one from tick 1.
+        p.seek(8);
+        let want = (17.0 * w[0] + 26.0 * w[1]) / (w[0] + w[1]);
+        assert!((p.advance().unwrap()[3] - want).abs() < 1e-4);
+        assert_eq!(
+            p.advance().unwrap()[0],
+            27.0,
+            "tick 9: only the last chunk is left"
+        );
+        assert_eq!(p.advance(), None, "every chunk ran out: hold");
+        p.clear();
+        assert_eq!(p.playing_seq(), None);
+        // Older than the newest is ignored; a cleared player starts from the next chunk alone.
+        assert_eq!(p.tick(), 11);
+        assert_eq!(p.offer(&chunk(0.0), 3, 11), Offer::Taken { delay: 0 });
+        assert_eq!(p.offer(&chunk(5.0), 2, 11), Offer::Older);
+        assert_eq!(p.advance().unwrap()[0], 0.0);
+    }
+
+    #[test]
+    fn ensemble_keeps_only_the_newest_chunks_and_m_zero_is_the_plain_mean() {
+        let mut p = ChunkPlayer::new(Overlap::Ensemble(0.0));
+        // 20 long chunks all covering tick 20: only the newest ENSEMBLE_CHUNKS count.
+        for c in 0..20u64 {
+            let ch: Vec<Target> = (0..32).map(|_| [c as f32; JOINTS]).collect();
+            p.offer(&ch, c + 1, 0);
+        }
+        p.seek(20);
+        let kept = (20 - ENSEMBLE_CHUNKS)..20;
+        let want = kept.clone().sum::<usize>() as f32 / kept.len() as f32;
+        assert!((p.advance().unwrap()[13] - want).abs() < 1e-4);
     }
 
     #[test]
