@@ -62,14 +62,14 @@ class EnsemblePlayer:
         """The ensembled target of `tick`, or `None` when no kept chunk covers it; chunks that
         end before `tick` are forgotten (time only runs forward)."""
         self.chunks = [(s, a) for s, a in self.chunks if tick < s + len(a)]
-        out, total, i = None, 0.0, 0
-        for s, a in self.chunks:  # oldest first: i counts predictions of this tick
-            if s <= tick:
-                w = float(np.exp(-self.m * i))
-                out = w * a[tick - s] if out is None else out + w * a[tick - s]
-                total += w
-                i += 1
-        return None if out is None else out / total
+        steps = [a[tick - s] for s, a in self.chunks if s <= tick]  # oldest first
+        if not steps:
+            return None
+        # Weights relative to the heaviest (oldest for m >= 0, newest for m < 0): none
+        # exceeds 1, so a large |m| cannot overflow.
+        i = np.arange(len(steps)) - (len(steps) - 1 if self.m < 0 else 0)
+        w = np.exp(-self.m * i)
+        return (w[:, None] * np.stack(steps)).sum(0).astype(np.float32) / np.float32(w.sum())
 
     def clear(self):
         self.chunks = []

@@ -31,6 +31,13 @@ def main():
     for c in range(10):
         flat.offer(np.full((32, 14), c, np.float32), 0)
 
+    extremes = []
+    for m, want in ((-50.0, 9.0), (50.0, 0.0)):  # e^(50·9) apart: all weight on one end
+        e = EnsemblePlayer(m)
+        for c in range(10):
+            e.offer(np.full((32, 14), c, np.float32), 0)
+        extremes.append(np.allclose(e.at(5), want))
+
     s = SwitchPlayer()
     s.offer(chunk(100), 3)
     switch_ok = s.at(2) is None and s.at(3)[0] == 100 and s.at(10)[5] == 107 and s.at(11) is None
@@ -54,6 +61,7 @@ def main():
         "ensemble: clear forgets every chunk": cleared,
         "ensemble: keeps only the newest chunks; m = 0 is the plain mean":
         np.allclose(flat.at(5), np.mean([6, 7, 8, 9])),
+        "ensemble: a large |m| stays finite, all weight on the newest (m < 0) or oldest (m > 0)": all(extremes),
         "switch: the newest chunk alone, from its capture tick, nothing after it": bool(switch_ok),
         "bad decay or keep is refused": len(refused) == 2,
     }

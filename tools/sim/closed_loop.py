@@ -10,7 +10,9 @@ task's stages: 1 the right gripper touches the cube, 2 lifts it, 3 both grippers
 4 the left holds it alone), chunks received, deadline
 misses (a chunk whose steps were all in the past on arrival, or no chunk at all when the
 playing one ran out), observation-to-chunk latency, the daemon's per-stage times, and
-IPC time. With the demo model this proves the plumbing; success needs a trained policy.
+IPC time, and the ticks held between chunks (commanding the measured joints; `--hold
+last` commands the last target sent instead, as m2tokd's CAN loop and the Piper hold).
+With the demo model this proves the plumbing; success needs a trained policy.
 
 `--sync` runs the same episodes synchronously instead, the simulation paused while the
 daemon answers: each chunk is played whole from its first step, then the next
@@ -252,6 +254,9 @@ def main():
                     help="temporal ensembling of overlapping chunks (ACT's weights exp(-M·i), i = 0 the oldest "
                          "prediction of a tick) instead of switching to each new chunk; with --sync, pair it with "
                          "--replan-every (ACT asks every tick)")
+    ap.add_argument("--hold", choices=["measured", "last"], default="measured",
+                    help="real time: what a tick no chunk covers commands: the measured joints (default) or "
+                         "the last target sent (as m2tokd's CAN loop and the Piper hold)")
     ap.add_argument("--chunk-len", type=int, default=SPEC_CHUNK,
                     help="with --dagger: the expert's chunk length, the served model's (--torch: read from it)")
     ap.add_argument("--return-ticks", type=int, default=16,
@@ -303,6 +308,7 @@ def main():
         ts = env.reset()
         qpos = np.asarray(ts.observation["qpos"], np.float32)
         playing, play_from, sent_tick = None, 0, {}
+        last_action, held = None, 0
         player = SwitchPlayer() if a.ensemble is None else EnsemblePlayer(a.ensemble)
         chunks = misses = 0
         pending = None
@@ -379,9 +385,14 @@ def main():
             if target is not None:
                 action = np.clip(target, LOW, HIGH)
             else:
-                if playing is not None and tick - play_from == len(playing):
-                    misses += 1  # ran out before the next chunk arrived
-                action = np.clip(qpos, LOW, HIGH)  # hold
+                if playing is not None:
+                    held += 1  # a tick between chunks (before the first one is not counted)
+                    if tick - play_from == len(playing):
+                        misses += 1  # ran out before the next chunk arrived
+                # Hold: the measured joints, or (--hold last) the last target sent, as
+                # m2tokd's CAN loop and the Piper do.
+                action = last_action if a.hold == "last" and last_action is not None else np.clip(qpos, LOW, HIGH)
+            last_action = action
             ts = env.step(action)
             qpos = np.asarray(ts.observation["qpos"], np.float32)
             reward = ts.reward or 0
@@ -389,13 +400,13 @@ def main():
         wall = time.monotonic() - t0
         res = {"episode": ep, "success": bool(reward == 4), "final_reward": float(reward),
                "max_reward": float(best), "ticks": a.steps,
-               "chunks": chunks, "misses": misses, "wall_s": round(wall, 2),
+               "chunks": chunks, "misses": misses, "held_ticks": held, "wall_s": round(wall, 2),
                "render_ms_p50": round(1e3 * pct(render_s, 50), 1)}
         results.append(res)
         if dagger is not None:
             res["dagger_samples"] = dagger.write(a.dagger, a.instruction, res["success"])
         print(f"episode {ep}: {'success' if res['success'] else 'no success'} (final reward {reward}, best {best}), "
-              f"{a.steps} ticks in {wall:.1f} s, {chunks} chunks, {misses} deadline misses, "
+              f"{a.steps} ticks in {wall:.1f} s, {chunks} chunks, {misses} deadline misses, {held} ticks held, "
               f"render {res['render_ms_p50']} ms", flush=True)
     summary = {
         "episodes": results,

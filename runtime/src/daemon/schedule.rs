@@ -181,21 +181,26 @@ impl ChunkPlayer {
     /// (weight `exp(−m·i)` for the `i`-th); `None` when none covers `t`.
     fn ensemble_at(&self, t: u64, m: f32) -> Option<Target> {
         let n = self.kept.len();
+        let covering = || {
+            (1..=self.kept_len)
+                .rev()
+                .filter_map(move |back| self.kept[(self.kept_next + n - back) % n].at(t))
+        };
+        let count = covering().count();
+        if count == 0 {
+            return None;
+        }
+        // Weights relative to the largest (the oldest for m ≥ 0, the newest for m < 0), so
+        // none exceeds 1: exp(10 · 15) would overflow f32 and make the target NaN.
+        let heaviest = if m < 0.0 { count - 1 } else { 0 };
         let mut out = [0.0f32; JOINTS];
-        let (mut total, mut i) = (0.0f32, 0i32);
-        for back in (1..=self.kept_len).rev() {
-            let Some(step) = self.kept[(self.kept_next + n - back) % n].at(t) else {
-                continue;
-            };
-            let w = (-m * i as f32).exp();
+        let mut total = 0.0f32;
+        for (i, step) in covering().enumerate() {
+            let w = (-m * (i as f32 - heaviest as f32)).exp();
             for (o, s) in out.iter_mut().zip(step) {
                 *o += w * s;
             }
             total += w;
-            i += 1;
-        }
-        if i == 0 {
-            return None;
         }
         for o in &mut out {
             *o /= total;
@@ -328,6 +333,20 @@ mod tests {
         let kept = (20 - ENSEMBLE_CHUNKS)..20;
         let want = kept.clone().sum::<usize>() as f32 / kept.len() as f32;
         assert!((p.advance().unwrap()[13] - want).abs() < 1e-4);
+        // The range's ends over a full ring: weights up to e^150 apart stay finite, and all
+        // the weight goes to the newest (m = −10) or the oldest kept prediction (m = 10).
+        for (m, want) in [(-10.0, 19.0), (10.0, (20 - ENSEMBLE_CHUNKS) as f32)] {
+            let mut p = ChunkPlayer::new(Overlap::Ensemble(m));
+            for c in 0..20u64 {
+                p.offer(&[[c as f32; JOINTS]; 32], c + 1, 0);
+            }
+            p.seek(20);
+            let got = p.advance().unwrap();
+            assert!(
+                got.iter().all(|v| (v - want).abs() < 1e-3),
+                "m {m}: {got:?}"
+            );
+        }
     }
 
     #[test]
