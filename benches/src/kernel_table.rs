@@ -1367,7 +1367,19 @@ fn run(o: Options) {
         None => String::new(),
     };
     let maddubs = crate::peak_maddubs_ops(Isa::detect());
-    let dots = dot_line("vpdpbusd", "GOP/s", vnni_peak)
+    // Under an override (`M2TOK_ISA=avx2`) the profile's own FMA peak is its floor.
+    let det = Isa::detect();
+    let profile_fma = (det.kind() != best.kind()).then(|| crate::peak_flops(det));
+    let dots = dot_line(
+        &format!("FMA ({}, the profile in use)", det.kind().name()),
+        "GFLOP/s",
+        profile_fma,
+    ) + &dot_line("vpdpbusd", "GOP/s", vnni_peak)
+        + &dot_line(
+            "AVX-VNNI vpdpbusd (256-bit)",
+            "GOP/s",
+            crate::peak_avx_vnni_ops(det),
+        )
         + &dot_line("vdpbf16ps", "GFLOP/s", bf16_peak)
         + &dot_line("int8 sign form (Q8_0, AVX2)", "GOP/s", maddubs.map(|m| m.0))
         + &dot_line(

@@ -169,6 +169,18 @@ pub fn peak_dot_ops(isa: m2tok_kernels::Isa) -> (Option<f64>, Option<f64>) {
     )
 }
 
+/// Peak int8 operations per second of one core's AVX-VNNI `vpdpbusd` on 256-bit vectors
+/// (register-only chains); `None` where `isa` does not have it.
+pub fn peak_avx_vnni_ops(isa: m2tok_kernels::Isa) -> Option<f64> {
+    use m2tok_kernels::probe;
+    probe::avx_vnni_peak(isa, 1)?;
+    let iters = 1 << 18;
+    let t = time(7, Duration::from_millis(100), || {
+        black_box(probe::avx_vnni_peak(isa, black_box(iters)));
+    });
+    Some((iters * probe::FMA_CHAINS * probe::DOT_OPS_PER_INSTR[0] / 2) as f64 / t.median)
+}
+
 /// Peak int8 operations per second of one core's AVX2 many-row steps (the Q8_0 sign
 /// form, the Q4_0 16-bit form: [`m2tok_kernels::probe::maddubs_peak`]); `None` unless
 /// `isa` is an AVX2 token.

@@ -62,6 +62,19 @@ pub fn vnni_peak(isa: crate::Isa, iters: usize) -> Option<i32> {
     None
 }
 
+/// The same for AVX-VNNI's VEX `vpdpbusd` on 256-bit vectors ([`crate::Cap::AvxVnni`],
+/// under an AVX2 or AVX-512 token): `iters × FMA_CHAINS` instructions of half
+/// [`DOT_OPS_PER_INSTR`]`[0]` integer operations each. `None` where there is none.
+pub fn avx_vnni_peak(isa: crate::Isa, iters: usize) -> Option<i32> {
+    #[cfg(target_arch = "x86_64")]
+    if isa.has(crate::Cap::AvxVnni) {
+        // SAFETY: the capability is only usable where the CPU has AVX2 and AVX-VNNI.
+        return Some(unsafe { x86::avx_vnni(iters) });
+    }
+    let _ = (isa, iters);
+    None
+}
+
 /// The same for `vdpbf16ps` ([`crate::Cap::Bf16`]): [`DOT_OPS_PER_INSTR`] flops per
 /// instruction. `None` where there is none.
 pub fn bf16_peak(isa: crate::Isa, iters: usize) -> Option<f32> {
@@ -119,6 +132,22 @@ mod x86 {
         _mm512_reduce_add_epi32(t)
     }
 
+    #[target_feature(enable = "avx2,avxvnni")]
+    pub(super) unsafe fn avx_vnni(iters: usize) -> i32 {
+        let mut acc = [_mm256_setzero_si256(); FMA_CHAINS];
+        let (a, b) = (_mm256_set1_epi8(3), _mm256_set1_epi8(-2));
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = _mm256_dpbusd_avx_epi32(*v, a, b);
+            }
+        }
+        let mut t = _mm256_setzero_si256();
+        for v in acc {
+            t = _mm256_add_epi32(t, v);
+        }
+        _mm256_extract_epi32::<0>(t)
+    }
+
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn maddubs(iters: usize, q4: bool) -> i32 {
         let mut acc = [_mm256_setzero_si256(); FMA_CHAINS];
@@ -161,5 +190,32 @@ mod x86 {
             t = _mm512_add_ps(t, v);
         }
         _mm512_reduce_add_ps(t)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Cap, Isa};
+
+    /// The chains compute what they claim (so a peak counts real work): each lane of a
+    /// chain gains 4 · (3 · −2) per instruction.
+    #[test]
+    fn dot_product_chains_compute_their_integers() {
+        let iters = 5;
+        let per_lane = (FMA_CHAINS * iters) as i32 * 4 * 3 * -2;
+        let mut avx_vnni_seen = false;
+        for isa in Isa::all_supported() {
+            let got = avx_vnni_peak(isa, iters);
+            assert_eq!(got.is_some(), isa.has(Cap::AvxVnni), "{isa:?}");
+            if let Some(v) = got {
+                assert_eq!(v, per_lane, "{isa:?}");
+                avx_vnni_seen = true;
+            }
+            if let Some(v) = vnni_peak(isa, iters) {
+                assert_eq!(v, 16 * per_lane, "{isa:?}");
+            }
+        }
+        crate::cpu::require("avxvnni", avx_vnni_seen);
     }
 }

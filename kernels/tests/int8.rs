@@ -62,6 +62,7 @@ fn tokens() -> Vec<Isa> {
     }
     let kernels: Vec<Int8Kernel> = out.iter().map(|&t| Int8Kernel::for_isa(t)).collect();
     m2tok_kernels::cpu::require("vnni", kernels.contains(&Int8Kernel::Avx512Vnni));
+    m2tok_kernels::cpu::require("avxvnni", kernels.contains(&Int8Kernel::AvxVnni));
     if m2tok_kernels::cpu::expected("avx512") {
         assert!(kernels.contains(&Int8Kernel::Avx512Bw));
     }

@@ -670,6 +670,15 @@ mod tests {
     use gemm::GemmTile;
     use gemm::test_panels::empty_panel;
 
+    /// AVX-VNNI multiplies Q4_0 in AVX2's forms and Q8_0 with `vpdpbusd`, as measured on
+    /// Zen 5 (`Int8Kernel::q4_uses_dot`); the AVX-512 VNNI kernel keeps `vpdpbusd` for
+    /// both (it won there: Q4_0 prefill 257 against 290 ms for the BW forms).
+    #[test]
+    fn avx_vnni_takes_the_16_bit_form_for_q4_0_only() {
+        assert!(!Int8Kernel::AvxVnni.q4_uses_dot());
+        assert!(Int8Kernel::Avx512Vnni.q4_uses_dot());
+    }
+
     /// The vector packing writes the generic packing's bytes and scales (and, for the
     /// VNNI form, its sums), for both weight types, whole and ragged panels (columns past
     /// the matrix), full and short depths.

@@ -361,6 +361,12 @@ pub fn gemm(
                 #[cfg(target_arch = "x86_64")]
                 Int8Kernel::Avx512Bw => super::avx512::gemm_bw(&job),
                 #[cfg(target_arch = "x86_64")]
+                Int8Kernel::AvxVnni
+                    if !Int8Kernel::AvxVnni.q4_uses_dot() && w.dtype() == crate::DType::Q4_0 =>
+                {
+                    super::avx2::gemm_avx2(&job)
+                }
+                #[cfg(target_arch = "x86_64")]
                 Int8Kernel::AvxVnni => super::avx2::gemm_vnni(&job),
                 #[cfg(target_arch = "x86_64")]
                 Int8Kernel::Avx2 => super::avx2::gemm_avx2(&job),

@@ -158,6 +158,17 @@ impl Int8Kernel {
         }
     }
 
+    /// Whether this kernel multiplies Q4_0 weights with its dot-product instruction
+    /// (`vpdpbusd`, `sdot`); `false` where another form of the family measured faster.
+    /// AVX-VNNI takes AVX2's Q4_0 forms (the 16-bit pair sums of `vpmaddubsw`; the
+    /// decode pass's block pairs added in 16 bits before one widening): on a Zen 5 core
+    /// (2026-12-23, full-size Q4_0 step) they ran a decode pass in 5.6 ms against 6.5 ms
+    /// and the prefill in 430 against 455 ms with VEX `vpdpbusd`, which still wins for
+    /// Q8_0 (prefill 478 against 629 ms). Unmeasured on Intel's AVX-VNNI cores.
+    pub fn q4_uses_dot(self) -> bool {
+        !matches!(self, Int8Kernel::AvxVnni)
+    }
+
     /// Lower-case name, as benches print it.
     pub fn name(self) -> &'static str {
         match self {
@@ -291,6 +302,14 @@ unsafe fn rows(isa: Isa, job: &RowsJob<'_>) {
             Int8Kernel::Avx512Vnni => avx512::rows_vnni(job),
             #[cfg(target_arch = "x86_64")]
             Int8Kernel::Avx512Bw => avx512::rows_bw(job),
+            // Dispatched here, not inside the AVX-VNNI entry: compiled with AVX-VNNI on,
+            // LLVM fuses the AVX2 form's `vpmaddwd` + `vpaddd` into `vpdpwssd` chains.
+            #[cfg(target_arch = "x86_64")]
+            Int8Kernel::AvxVnni
+                if !Int8Kernel::AvxVnni.q4_uses_dot() && job.w.dtype() == crate::DType::Q4_0 =>
+            {
+                avx2::rows_avx2(job)
+            }
             #[cfg(target_arch = "x86_64")]
             Int8Kernel::AvxVnni => avx2::rows_vnni(job),
             #[cfg(target_arch = "x86_64")]
