@@ -25,9 +25,9 @@ pystep() {
 
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets -- -D warnings
-# The kernels' property tests again on AArch64 (NEON path) under qemu, which has NEON
-# whatever this machine's M2TOK_EXPECT says.
-M2TOK_EXPECT=neon CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc \
+# The kernels' property tests again on AArch64 (NEON path) under qemu, whose default CPU
+# has NEON, the dot product and i8mm whatever this machine's M2TOK_EXPECT says.
+M2TOK_EXPECT=neon,i8mm CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc \
 CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu" \
     cargo test -p m2tok-kernels --target aarch64-unknown-linux-gnu 2>&1 | tee target/test-aarch64.log
 cargo test --workspace 2>&1 | tee target/test-rust.log

@@ -270,7 +270,9 @@ fn caps_off(isa: Isa, list: &str) -> Isa {
 /// Capabilities a run can require with `M2TOK_EXPECT` (comma-separated): the machine
 /// kind CI runs on has them, so a detection or permission regression fails the tests
 /// instead of skipping the fast path quietly.
-pub const CAPABILITIES: &[&str] = &["avx2", "avx512", "vnni", "avxvnni", "bf16", "amx", "neon"];
+pub const CAPABILITIES: &[&str] = &[
+    "avx2", "avx512", "vnni", "avxvnni", "bf16", "amx", "neon", "i8mm",
+];
 
 /// Whether `M2TOK_EXPECT` names capability `cap` (one of [`CAPABILITIES`]). Panics on a
 /// name it does not know, so a typo cannot turn a gate off.

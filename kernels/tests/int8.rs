@@ -51,6 +51,7 @@ fn tokens() -> Vec<Isa> {
     for isa in Isa::all_supported() {
         for t in [
             isa,
+            isa.without(Cap::I8mm),
             isa.without(Cap::Vnni512)
                 .without(Cap::AvxVnni)
                 .without(Cap::DotProd),
@@ -63,6 +64,8 @@ fn tokens() -> Vec<Isa> {
     let kernels: Vec<Int8Kernel> = out.iter().map(|&t| Int8Kernel::for_isa(t)).collect();
     m2tok_kernels::cpu::require("vnni", kernels.contains(&Int8Kernel::Avx512Vnni));
     m2tok_kernels::cpu::require("avxvnni", kernels.contains(&Int8Kernel::AvxVnni));
+    let gemm_kernels: Vec<Int8Kernel> = out.iter().map(|&t| int8::gemm_kernel(t)).collect();
+    m2tok_kernels::cpu::require("i8mm", gemm_kernels.contains(&Int8Kernel::NeonI8mm));
     if m2tok_kernels::cpu::expected("avx512") {
         assert!(kernels.contains(&Int8Kernel::Avx512Bw));
     }

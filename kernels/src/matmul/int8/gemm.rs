@@ -93,10 +93,12 @@ pub(super) trait GemmTile {
 }
 
 /// Which kernel runs [`gemm`] under `isa`: the decode kernel's family, except plain
-/// NEON, which has no many-row kernel (the twin runs; [`gemm_pays`] is false there).
+/// NEON, which has no many-row kernel (the twin runs; [`gemm_pays`] is false there), and
+/// NEON with i8mm, whose many-row tile is `smmla` ([`Int8Kernel::NeonI8mm`]).
 pub fn gemm_kernel(isa: Isa) -> Int8Kernel {
     match Int8Kernel::for_isa(isa) {
         Int8Kernel::Neon => Int8Kernel::Scalar,
+        Int8Kernel::NeonDot if isa.has(crate::Cap::I8mm) => Int8Kernel::NeonI8mm,
         k => k,
     }
 }
@@ -332,7 +334,7 @@ pub fn gemm(
         #[cfg(target_arch = "x86_64")]
         Int8Kernel::AvxVnni | Int8Kernel::Avx2 => 8,
         #[cfg(target_arch = "aarch64")]
-        Int8Kernel::NeonDot => 8,
+        Int8Kernel::NeonDot | Int8Kernel::NeonI8mm => 8,
         _ => 1,
     };
     let n = w.rows();
@@ -372,6 +374,8 @@ pub fn gemm(
                 Int8Kernel::Avx2 => super::avx2::gemm_avx2(&job),
                 #[cfg(target_arch = "aarch64")]
                 Int8Kernel::NeonDot => super::neon::gemm_dot(&job),
+                #[cfg(target_arch = "aarch64")]
+                Int8Kernel::NeonI8mm => super::neon::gemm_mmla(&job),
                 _ => scalar_columns(&job),
             }
         }

@@ -15,6 +15,7 @@
 //! | `AvxVnni` | AVX2 + AVX-VNNI | VEX `vpdpbusd` (32 bytes) |
 //! | `Avx2` | AVX2 | `vpmaddubsw` + `vpmaddwd` (32 bytes) |
 //! | `NeonDot` | NEON + dot product | `sdot` (16 bytes) |
+//! | `NeonI8mm` | NEON + dot product + i8mm | many rows only: `smmla`, 2 rows × 2 columns × 8 values |
 //! | `Neon` | NEON | `smull` + pairwise adds (16 bytes) |
 //! | `Scalar` | — | the plain twin, [`scalar`] |
 //!
@@ -138,6 +139,9 @@ pub enum Int8Kernel {
     Avx2,
     /// NEON with the dot-product extension.
     NeonDot,
+    /// NEON with the int8 matrix-multiply extension: the many-row kernel's `smmla` tile
+    /// ([`gemm_kernel`]); decode-sized products run [`Int8Kernel::NeonDot`]'s `sdot`.
+    NeonI8mm,
     /// NEON.
     Neon,
     /// The plain twin.
@@ -177,6 +181,7 @@ impl Int8Kernel {
             Int8Kernel::AvxVnni => "avx-vnni",
             Int8Kernel::Avx2 => "avx2",
             Int8Kernel::NeonDot => "neon-dotprod",
+            Int8Kernel::NeonI8mm => "neon-i8mm",
             Int8Kernel::Neon => "neon",
             Int8Kernel::Scalar => "scalar",
         }

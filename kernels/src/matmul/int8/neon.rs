@@ -334,6 +334,154 @@ pub(super) unsafe fn gemm_dot(job: &gemm::GemmJob<'_>) {
     unsafe { gemm::drive::<Tile>(job) }
 }
 
+/// `smmla`: the 2 × 2 int32 product of two 2 × 8 int8 matrices, `acc[2i + j] += Σ_t
+/// a[8i + t] · b[8j + t]` (rows of `a`: two activation rows; rows of `b`: two columns).
+///
+/// # Safety
+/// The CPU has the int8 matrix-multiply extension (the caller's `#[target_feature]`).
+#[inline(always)]
+unsafe fn smmla(mut acc: int32x4_t, a: int8x16_t, b: int8x16_t) -> int32x4_t {
+    unsafe {
+        std::arch::asm!(
+            "smmla {acc:v}.4s, {a:v}.16b, {b:v}.16b",
+            acc = inout(vreg) acc,
+            a = in(vreg) a,
+            b = in(vreg) b,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+    }
+    acc
+}
+
+/// The many-row kernel's tile with `smmla` (i8mm: Neoverse V1/N2, Graviton 3, Apple M2
+/// and later): 4 rows × 8 columns as 2 row pairs × 4 column pairs, each `smmla` a 2 × 2
+/// block of outputs over 8 values — twice the multiply-adds of an `sdot` by element. Its
+/// panel holds, per block and 8-value step `s`, each column pair's 16 bytes (column `2c`
+/// values `8s..8s+8`, then column `2c + 1`'s); scales as the shared layout has them.
+struct MmlaTile;
+
+impl gemm::GemmTile for MmlaTile {
+    const NC: usize = 8;
+    const MR: usize = 4;
+    #[inline(always)]
+    unsafe fn tile(
+        panel: &gemm::Panel,
+        nblk: usize,
+        x: *const i8,
+        kx: usize,
+        d: *const f32,
+        _sums: *const f32,
+        nd: usize,
+        rows: usize,
+        out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
+    ) {
+        unsafe { for_rows!(rows, mmla_tile_r::<_>(panel, nblk, x, kx, d, nd, out)) }
+    }
+    #[inline(always)]
+    unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
+        gemm::pack(w, j0, 8, b0, nblk, panel);
+        mmla_layout(panel, nblk);
+    }
+}
+
+/// Rewrites the shared layout's `[block][quad][column][4]` bytes of an 8-column panel
+/// as `[block][step][column pair][column of the pair][8]` for [`MmlaTile`].
+#[inline(always)]
+fn mmla_layout(panel: &mut gemm::Panel, nblk: usize) {
+    const NC: usize = 8;
+    for blk in panel.qs.chunks_exact_mut(QK * NC).take(nblk) {
+        let mut shared = [0i8; QK * NC];
+        shared.copy_from_slice(blk);
+        for (i, v) in blk.iter_mut().enumerate() {
+            // i = ((s · 4 + pair) · 2 + j) · 8 + t: value 8s + t of column 2 · pair + j.
+            let (t, j, pair, step) = (i % 8, (i / 8) % 2, (i / 16) % 4, i / 64);
+            let (c, val) = (2 * pair + j, 8 * step + t);
+            *v = shared[((val / 4) * NC + c) * 4 + val % 4];
+        }
+    }
+}
+
+// The pair indices address memory (rows, panel offsets, scales) as well as the arrays.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn mmla_tile_r<const R: usize>(
+    panel: &gemm::Panel,
+    nblk: usize,
+    x: *const i8,
+    kx: usize,
+    d: *const f32,
+    nd: usize,
+    out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
+) {
+    const NC: usize = 8;
+    unsafe {
+        // Row pairs; an odd last row is paired with zeros (never read past row R).
+        let pairs = R.div_ceil(2);
+        let mut facc = [[vdupq_n_f32(0.0); 4]; 2];
+        for b in 0..nblk {
+            let mut iacc = [[vdupq_n_s32(0); 4]; 2];
+            let qb = panel.qs.as_ptr().add(b * QK * NC);
+            for step in 0..QK / 8 {
+                let xs: [int8x16_t; 2] = std::array::from_fn(|p| {
+                    let (r0, r1) = (2 * p, 2 * p + 1);
+                    if r0 >= R {
+                        return vdupq_n_s8(0);
+                    }
+                    let lo = vld1_s8(x.add(r0 * kx + b * QK + 8 * step));
+                    let hi = if r1 < R {
+                        vld1_s8(x.add(r1 * kx + b * QK + 8 * step))
+                    } else {
+                        vdup_n_s8(0)
+                    };
+                    vcombine_s8(lo, hi)
+                });
+                for pair in 0..4 {
+                    let wv = vld1q_s8(qb.add((step * 4 + pair) * 16));
+                    for p in 0..pairs {
+                        iacc[p][pair] = smmla(iacc[p][pair], xs[p], wv);
+                    }
+                }
+            }
+            for p in 0..pairs {
+                let dx0 = *d.add(2 * p * nd + b);
+                let dx1 = if 2 * p + 1 < R {
+                    *d.add((2 * p + 1) * nd + b)
+                } else {
+                    0.0
+                };
+                let dx = vcombine_f32(vdup_n_f32(dx0), vdup_n_f32(dx1));
+                for pair in 0..4 {
+                    let dw2 = vld1_f32(panel.dw.as_ptr().add(b * NC + 2 * pair));
+                    // dw · dx, as the other tiles round it: one product per output.
+                    let scale = vmulq_f32(vcombine_f32(dw2, dw2), dx);
+                    facc[p][pair] = vfmaq_f32(facc[p][pair], vcvtq_f32_s32(iacc[p][pair]), scale);
+                }
+            }
+        }
+        for p in 0..pairs {
+            for pair in 0..4 {
+                let mut lanes = [0.0f32; 4];
+                vst1q_f32(lanes.as_mut_ptr(), facc[p][pair]);
+                for (i, &v) in lanes.iter().enumerate() {
+                    let (r, c) = (2 * p + i / 2, 2 * pair + i % 2);
+                    if r < R {
+                        out[r * NC + c] = v;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Columns `cols` of [`gemm::gemm`] with `smmla`.
+///
+/// # Safety
+/// As `gemm::drive`, and the CPU has the dot-product and int8 matrix-multiply extensions.
+#[target_feature(enable = "neon,dotprod,i8mm")]
+pub(super) unsafe fn gemm_mmla(job: &gemm::GemmJob<'_>) {
+    unsafe { gemm::drive::<MmlaTile>(job) }
+}
+
 /// [`gemm::quantize_blocks`] on NEON: `x.len() / 32` blocks into `qs`, `d` and `sums`.
 ///
 /// # Safety
