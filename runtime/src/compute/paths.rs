@@ -49,8 +49,10 @@ pub const GEMM_ATTENTION_MIN_QUERIES: usize = 8;
 ///   core (AVX2 only): Q8_0 0.77, Q4_0 0.60 (64 and 32 rows before, when the scalar
 ///   packing cost 3 ms per call at any row count: 4.8× the groups' time at 5 rows).
 ///
-/// The other kernels (AVX-VNNI, NEON dot product) are not measured on a CPU that has
-/// them and keep the many-row kernel from 5 rows, as every measured one does now. The
+/// - AVX-VNNI, an AMD EPYC Zen 5 core (`M2TOK_ISA=avx2`): Q8_0 0.70, Q4_0 0.66.
+///
+/// The NEON kernels (dot product, i8mm) are not measured on a CPU that has them and keep
+/// the many-row kernel from 5 rows, as every measured one does now. The
 /// table stays a function of the kernel: a kernel whose packing does not pay for few
 /// rows gets its row here, and [`product_path`] sends fewer rows to decode groups.
 pub fn int8_rows_min_rows(kernel: Int8Kernel, layout: ActLayout) -> usize {
