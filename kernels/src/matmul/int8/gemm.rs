@@ -484,16 +484,31 @@ fn emit(out: &mut [f32], part: &[f32], bias: Option<&[f32]>, first: bool) {
     }
 }
 
-/// [`emit`] for a length that is a multiple of 8, in 8-float pieces whose length the
-/// compiler knows: plain vector moves.
+/// [`emit`] for a length that is a multiple of 8, in 8-float arrays: plain vector moves.
+/// (Written on slices of 8, the loops stayed scalar in the AVX-512 entries — 74 `vaddss`
+/// per kernel, 17 % of a VNNI product's samples on Zen 5 — while the AVX2 ones
+/// vectorised.)
 #[inline(always)]
 fn emit_whole(out: &mut [f32], part: &[f32], bias: Option<&[f32]>, first: bool) {
-    for (i, (o, p)) in out
-        .chunks_exact_mut(8)
-        .zip(part.chunks_exact(8))
-        .enumerate()
-    {
-        emit(o, p, bias.map(|b| &b[i * 8..i * 8 + 8]), first);
+    let (outs, _) = out.as_chunks_mut::<8>();
+    let (parts, _) = part.as_chunks::<8>();
+    match (first, bias) {
+        (true, Some(b)) => {
+            let (bs, _) = b.as_chunks::<8>();
+            for ((o, p), b) in outs.iter_mut().zip(parts).zip(bs) {
+                *o = std::array::from_fn(|l| p[l] + b[l]);
+            }
+        }
+        (true, None) => {
+            for (o, p) in outs.iter_mut().zip(parts) {
+                *o = *p;
+            }
+        }
+        (false, _) => {
+            for (o, p) in outs.iter_mut().zip(parts) {
+                *o = std::array::from_fn(|l| o[l] + p[l]);
+            }
+        }
     }
 }
 
