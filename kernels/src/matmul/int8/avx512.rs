@@ -283,7 +283,10 @@ unsafe fn rows_m<const M: usize, D: PairDot>(w: &[D::Block], job: &RowsJob<'_>) 
 /// The many-row kernel's tile (`gemm.rs`): 4 rows × 32 columns (two vectors), per quad
 /// one broadcast of each row's 4 bytes against both column vectors. Three forms, as in
 /// `avx2.rs`:
-/// - `VNNI`: `vpdpbusd` on unsigned activations (`x + 128`), `128 · Σ w` out per block;
+/// - `VNNI`: `vpdpbusd` on unsigned weights (`w + 128`, flipped at packing) against the
+///   signed activations, `128 · Σ x` out per block in f32 (exact). The other way round
+///   (unsigned activations, `128 · Σ w` out) flipped every row's activations into a
+///   buffer per tile: prefill 200–209 → 193–194 ms on Zen 5 without it;
 /// - BW (`Q4` false): `vpmaddubsw(|w|, x · sign w)` + `vpmaddwd` per quad;
 /// - BW for Q4_0 weights (`Q4`): unsigned activations against the signed nibbles, the
 ///   16-bit pair sums added in 16 bits over the block before one `vpmaddwd` (the bound,
@@ -300,12 +303,17 @@ impl<const VNNI: bool, const Q4: bool> gemm::GemmTile for Tile<VNNI, Q4> {
         x: *const i8,
         kx: usize,
         d: *const f32,
-        _sums: *const f32,
+        sums: *const f32,
         nd: usize,
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
     ) {
-        unsafe { for_rows!(rows, tile_r::<_, VNNI, Q4>(panel, nblk, x, kx, d, nd, out)) }
+        unsafe {
+            for_rows!(
+                rows,
+                tile_r::<_, VNNI, Q4>(panel, nblk, x, kx, d, sums, nd, out)
+            )
+        }
     }
     #[inline(always)]
     unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
@@ -416,6 +424,7 @@ unsafe fn pack_panel<const VNNI: bool>(
     unsafe {
         let ones8 = _mm512_set1_epi8(1);
         let ones16 = _mm512_set1_epi16(1);
+        let flip = _mm512_set1_epi8(-128);
         let low = _mm512_set1_epi8(0x0f);
         let eight = _mm512_set1_epi8(8);
         let col_bytes = (nb * block_bytes) as i32;
@@ -465,23 +474,27 @@ unsafe fn pack_panel<const VNNI: bool>(
                 let mut sum = _mm512_setzero_si512();
                 let out = panel.qs.as_mut_ptr().add(b * (QK / 4) * NC * 4 + c0 * 4);
                 for (q, &v) in quads.iter().enumerate() {
-                    _mm512_storeu_si512(out.add(q * NC * 4) as *mut __m512i, v);
-                    sum = if VNNI {
-                        _mm512_dpbusd_epi32(sum, ones8, v)
+                    if VNNI {
+                        // w + 128 as unsigned bytes (the tile's operand order).
+                        let u = _mm512_xor_si512(v, flip);
+                        _mm512_storeu_si512(out.add(q * NC * 4) as *mut __m512i, u);
                     } else {
-                        _mm512_add_epi32(
+                        _mm512_storeu_si512(out.add(q * NC * 4) as *mut __m512i, v);
+                        sum = _mm512_add_epi32(
                             sum,
                             _mm512_madd_epi16(_mm512_maddubs_epi16(ones8, v), ones16),
-                        )
-                    };
+                        );
+                    }
                 }
                 let d16 = _mm512_cvtepi32_epi16(gather(0));
                 let dw = _mm512_maskz_mov_ps(mask, _mm512_cvtph_ps(d16));
                 _mm512_storeu_ps(panel.dw.as_mut_ptr().add(b * NC + c0), dw);
-                _mm512_storeu_si512(
-                    panel.sw.as_mut_ptr().add(b * NC + c0) as *mut __m512i,
-                    _mm512_slli_epi32::<7>(sum),
-                );
+                if !VNNI {
+                    _mm512_storeu_si512(
+                        panel.sw.as_mut_ptr().add(b * NC + c0) as *mut __m512i,
+                        _mm512_slli_epi32::<7>(sum),
+                    );
+                }
             }
         }
         // The next panel's bytes (the same columns deeper, or the next columns from the
@@ -512,6 +525,7 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
     x: *const i8,
     kx: usize,
     d: *const f32,
+    sums: *const f32,
     nd: usize,
     out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
 ) {
@@ -521,15 +535,16 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
         let ones = _mm512_set1_epi16(1);
         let zero = _mm512_setzero_si512();
         let mut facc = [[_mm512_setzero_ps(); 2]; R];
-        // The forms that take unsigned activations get them flipped once per tile, 64
+        // The BW Q4_0 form takes unsigned activations: they are flipped once per tile, 64
         // bytes at a time, so the quad loop broadcasts straight from memory (a load-port
-        // broadcast, no shuffle) with no flip per quad and row.
+        // broadcast, no shuffle) with no flip per quad and row. (VNNI takes the weights
+        // unsigned instead, flipped at packing, so its activations go in as they are.)
         // Left uninitialised (a memset per tile showed in profiles): only the first
         // `nblk · 32` bytes of each row are written, and only those are read.
         let mut xf = crate::matmul::Aligned(
             [[std::mem::MaybeUninit::<i8>::uninit(); gemm::KC_BLOCKS * QK]; R],
         );
-        if VNNI || Q4 {
+        if Q4 && !VNNI {
             for (r, row) in xf.0.iter_mut().enumerate() {
                 for c in (0..nblk * QK).step_by(64) {
                     let v = if c + 64 <= nblk * QK {
@@ -557,18 +572,20 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
                 let (a0, a1) = (_mm512_abs_epi8(w0), _mm512_abs_epi8(w1));
                 let (n0, n1) = (_mm512_movepi8_mask(w0), _mm512_movepi8_mask(w1));
                 for (r, acc) in iacc.iter_mut().enumerate() {
-                    if VNNI || Q4 {
+                    if VNNI {
+                        // Unsigned weights (w + 128) against the signed activations,
+                        // broadcast by the instruction's own memory operand.
+                        let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
+                        let xs = _mm512_set1_epi32(quad);
+                        acc[0] = _mm512_dpbusd_epi32(acc[0], w0, xs);
+                        acc[1] = _mm512_dpbusd_epi32(acc[1], w1, xs);
+                    } else if Q4 {
                         let xu = _mm512_broadcastd_epi32(_mm_loadu_si32(
                             // Written above: b · 32 + 4q + 4 <= nblk · 32.
                             xf.0[r].as_ptr().add(b * QK + 4 * q) as *const u8,
                         ));
-                        if VNNI {
-                            acc[0] = _mm512_dpbusd_epi32(acc[0], xu, w0);
-                            acc[1] = _mm512_dpbusd_epi32(acc[1], xu, w1);
-                        } else {
-                            acc[0] = _mm512_add_epi16(acc[0], _mm512_maddubs_epi16(xu, w0));
-                            acc[1] = _mm512_add_epi16(acc[1], _mm512_maddubs_epi16(xu, w1));
-                        }
+                        acc[0] = _mm512_add_epi16(acc[0], _mm512_maddubs_epi16(xu, w0));
+                        acc[1] = _mm512_add_epi16(acc[1], _mm512_maddubs_epi16(xu, w1));
                     } else {
                         let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
                         let xv = _mm512_set1_epi32(quad);
@@ -584,10 +601,16 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
                 .map(|c| _mm512_load_si512(panel.sw.as_ptr().add(b * NC + c) as *const __m512i));
             for (r, (f, i)) in facc.iter_mut().zip(&iacc).enumerate() {
                 let dx = _mm512_set1_ps(*d.add(r * nd + b));
+                // 128 · Σ x of the block: both terms exact integers below 2²⁴, so the
+                // difference in f32 is the twin's integer exactly.
+                let sx = _mm512_set1_ps(128.0 * *sums.add(r * nd + b));
                 for c in 0..2 {
-                    let v = if VNNI {
-                        _mm512_sub_epi32(i[c], sw[c])
-                    } else if Q4 {
+                    if VNNI {
+                        let v = _mm512_sub_ps(_mm512_cvtepi32_ps(i[c]), sx);
+                        f[c] = _mm512_fmadd_ps(v, _mm512_mul_ps(dw[c], dx), f[c]);
+                        continue;
+                    }
+                    let v = if Q4 {
                         _mm512_sub_epi32(_mm512_madd_epi16(i[c], ones), sw[c])
                     } else {
                         i[c]
@@ -689,8 +712,16 @@ mod tests {
                     }
                     let used = nblk * (QK / 4) * 32 * 4;
                     let what = format!("{:?} j0 {j0} b0 {b0} vnni {form_vnni}", w.dtype());
-                    assert_eq!(want.qs[..used], got.qs[..used], "{what}: bytes");
-                    assert_eq!(want.sw[..nblk * 32], got.sw[..nblk * 32], "{what}: sums");
+                    if form_vnni {
+                        // Unsigned: w + 128, the sign bit flipped; no sums (the tile
+                        // corrects with the activations' sums).
+                        let flipped: Vec<i8> =
+                            want.qs[..used].iter().map(|&v| v ^ i8::MIN).collect();
+                        assert_eq!(flipped[..], got.qs[..used], "{what}: bytes");
+                    } else {
+                        assert_eq!(want.qs[..used], got.qs[..used], "{what}: bytes");
+                        assert_eq!(want.sw[..nblk * 32], got.sw[..nblk * 32], "{what}: sums");
+                    }
                     assert_eq!(bits(&want), bits(&got), "{what}: scales");
                 }
             }
