@@ -243,11 +243,16 @@ unsafe fn sdot_lane<const L: u32>(mut acc: int32x4_t, w: int8x16_t, x: int8x16_t
     acc
 }
 
-/// The many-row kernel's tile (`gemm.rs`): 4 rows × 8 columns (two vectors of 4), one
-/// 16-byte load per row for 4 quads, each quad by element against both column vectors.
-struct Tile;
+/// The many-row kernel's tiles (`gemm.rs`), 4 rows × 8 columns: with `MMLA` false, one
+/// 16-byte load per row for 4 quads, each quad by `sdot` by element against both column
+/// vectors of 4; with `MMLA` (i8mm: Neoverse V1/N2, Graviton 3, Apple M2 and later), 2 row
+/// pairs × 4 column pairs, each `smmla` a 2 × 2 block of outputs over 8 values — twice the
+/// multiply-adds of an `sdot` by element — on a panel that holds, per block and 8-value
+/// step `s`, each column pair's 16 bytes (column `2c` values `8s..8s+8`, then column
+/// `2c + 1`'s; [`mmla_layout`]); scales as the shared layout has them.
+struct Tile<const MMLA: bool>;
 
-impl gemm::GemmTile for Tile {
+impl<const MMLA: bool> gemm::GemmTile for Tile<MMLA> {
     const NC: usize = 8;
     const MR: usize = 4;
     #[inline(always)]
@@ -262,7 +267,20 @@ impl gemm::GemmTile for Tile {
         rows: usize,
         out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
     ) {
-        unsafe { for_rows!(rows, tile_r::<_>(panel, nblk, x, kx, d, nd, out)) }
+        unsafe {
+            if MMLA {
+                for_rows!(rows, mmla_tile_r::<_>(panel, nblk, x, kx, d, nd, out))
+            } else {
+                for_rows!(rows, tile_r::<_>(panel, nblk, x, kx, d, nd, out))
+            }
+        }
+    }
+    #[inline(always)]
+    unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
+        gemm::pack(w, j0, 8, b0, nblk, panel);
+        if MMLA {
+            mmla_layout(panel, nblk);
+        }
     }
 }
 
@@ -331,7 +349,7 @@ unsafe fn tile_r<const R: usize>(
 /// As `gemm::drive`, and the CPU has the dot-product extension.
 #[target_feature(enable = "neon,dotprod")]
 pub(super) unsafe fn gemm_dot(job: &gemm::GemmJob<'_>) {
-    unsafe { gemm::drive::<Tile>(job) }
+    unsafe { gemm::drive::<Tile<false>>(job) }
 }
 
 /// `smmla`: the 2 × 2 int32 product of two 2 × 8 int8 matrices, `acc[2i + j] += Σ_t
@@ -353,39 +371,8 @@ unsafe fn smmla(mut acc: int32x4_t, a: int8x16_t, b: int8x16_t) -> int32x4_t {
     acc
 }
 
-/// The many-row kernel's tile with `smmla` (i8mm: Neoverse V1/N2, Graviton 3, Apple M2
-/// and later): 4 rows × 8 columns as 2 row pairs × 4 column pairs, each `smmla` a 2 × 2
-/// block of outputs over 8 values — twice the multiply-adds of an `sdot` by element. Its
-/// panel holds, per block and 8-value step `s`, each column pair's 16 bytes (column `2c`
-/// values `8s..8s+8`, then column `2c + 1`'s); scales as the shared layout has them.
-struct MmlaTile;
-
-impl gemm::GemmTile for MmlaTile {
-    const NC: usize = 8;
-    const MR: usize = 4;
-    #[inline(always)]
-    unsafe fn tile(
-        panel: &gemm::Panel,
-        nblk: usize,
-        x: *const i8,
-        kx: usize,
-        d: *const f32,
-        _sums: *const f32,
-        nd: usize,
-        rows: usize,
-        out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
-    ) {
-        unsafe { for_rows!(rows, mmla_tile_r::<_>(panel, nblk, x, kx, d, nd, out)) }
-    }
-    #[inline(always)]
-    unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
-        gemm::pack(w, j0, 8, b0, nblk, panel);
-        mmla_layout(panel, nblk);
-    }
-}
-
 /// Rewrites the shared layout's `[block][quad][column][4]` bytes of an 8-column panel
-/// as `[block][step][column pair][column of the pair][8]` for [`MmlaTile`].
+/// as `[block][step][column pair][column of the pair][8]` for the `smmla` tile.
 #[inline(always)]
 fn mmla_layout(panel: &mut gemm::Panel, nblk: usize) {
     const NC: usize = 8;
@@ -479,7 +466,7 @@ unsafe fn mmla_tile_r<const R: usize>(
 /// As `gemm::drive`, and the CPU has the dot-product and int8 matrix-multiply extensions.
 #[target_feature(enable = "neon,dotprod,i8mm")]
 pub(super) unsafe fn gemm_mmla(job: &gemm::GemmJob<'_>) {
-    unsafe { gemm::drive::<MmlaTile>(job) }
+    unsafe { gemm::drive::<Tile<true>>(job) }
 }
 
 /// [`gemm::quantize_blocks`] on NEON: `x.len() / 32` blocks into `qs`, `d` and `sums`.
