@@ -75,23 +75,35 @@ unsafe fn dot4_widening(acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t
     }
 }
 
-/// `sdot`: the same sums in one instruction.
-///
-/// # Safety
-/// The CPU has the dot-product extension (the caller's target features say so).
-#[inline(always)]
-unsafe fn dot4_sdot(mut acc: int32x4_t, w: int8x16_t, x: int8x16_t) -> int32x4_t {
-    unsafe {
-        std::arch::asm!(
-            "sdot {acc:v}.4s, {w:v}.16b, {x:v}.16b",
-            acc = inout(vreg) acc,
-            w = in(vreg) w,
-            x = in(vreg) x,
-            options(pure, nomem, nostack, preserves_flags)
-        );
-    }
-    acc
+/// An accumulating int8 instruction `INSN acc.4s, a.16b, b.16b` as a function: the
+/// intrinsics of `sdot` and `smmla` are not stable in Rust.
+macro_rules! accumulate_asm {
+    ($(#[$doc:meta])* $name:ident, $insn:literal) => {
+        $(#[$doc])*
+        #[inline(always)]
+        unsafe fn $name(mut acc: int32x4_t, a: int8x16_t, b: int8x16_t) -> int32x4_t {
+            unsafe {
+                std::arch::asm!(
+                    concat!($insn, " {acc:v}.4s, {a:v}.16b, {b:v}.16b"),
+                    acc = inout(vreg) acc,
+                    a = in(vreg) a,
+                    b = in(vreg) b,
+                    options(pure, nomem, nostack, preserves_flags)
+                );
+            }
+            acc
+        }
+    };
 }
+
+accumulate_asm!(
+    /// `sdot`: the same sums in one instruction.
+    ///
+    /// # Safety
+    /// The CPU has the dot-product extension (the caller's target features say so).
+    dot4_sdot,
+    "sdot"
+);
 
 /// One block's 32 values quantized to two 16-byte halves, and the scale.
 #[inline(always)]
@@ -352,24 +364,15 @@ pub(super) unsafe fn gemm_dot(job: &gemm::GemmJob<'_>) {
     unsafe { gemm::drive::<Tile<false>>(job) }
 }
 
-/// `smmla`: the 2 × 2 int32 product of two 2 × 8 int8 matrices, `acc[2i + j] += Σ_t
-/// a[8i + t] · b[8j + t]` (rows of `a`: two activation rows; rows of `b`: two columns).
-///
-/// # Safety
-/// The CPU has the int8 matrix-multiply extension (the caller's `#[target_feature]`).
-#[inline(always)]
-unsafe fn smmla(mut acc: int32x4_t, a: int8x16_t, b: int8x16_t) -> int32x4_t {
-    unsafe {
-        std::arch::asm!(
-            "smmla {acc:v}.4s, {a:v}.16b, {b:v}.16b",
-            acc = inout(vreg) acc,
-            a = in(vreg) a,
-            b = in(vreg) b,
-            options(pure, nomem, nostack, preserves_flags)
-        );
-    }
-    acc
-}
+accumulate_asm!(
+    /// `smmla`: the 2 × 2 int32 product of two 2 × 8 int8 matrices, `acc[2i + j] += Σ_t
+    /// a[8i + t] · b[8j + t]` (rows of `a`: two activation rows; rows of `b`: two columns).
+    ///
+    /// # Safety
+    /// The CPU has the int8 matrix-multiply extension (the caller's `#[target_feature]`).
+    smmla,
+    "smmla"
+);
 
 /// Rewrites the shared layout's `[block][quad][column][4]` bytes of an 8-column panel
 /// as `[block][step][column pair][column of the pair][8]` for the `smmla` tile.
