@@ -443,8 +443,8 @@ unsafe fn q4_dwords(blk: *const u8, stride: usize) -> [__m256i; 4] {
 
 /// [`gemm::pack`] for 8-column panels: per block the values by one load per column and a
 /// register transpose ([`q8_quads`], [`q4_dwords`]), the scales by eight loads and
-/// `vcvtph2ps`, and `128 · Σ w` (by `vpmaddubsw` + `vpmaddwd` against ones) only for
-/// the VNNI form, the one tile that reads it. The same bytes as the generic packing (a
+/// `vcvtph2ps`; for the VNNI form the bytes flipped to `w + 128`, the operand its
+/// `vpdpbusd` takes unsigned. The same bytes as the generic packing (a
 /// test compares them), whose byte loops ran at ~1.5 GB/s: 3 ms of every Qwen up product
 /// whatever its rows, on a Zen 3 core; for the plain Q4_0 tile (`UNSIGNED_Q4`) the
 /// nibbles `q` instead of `q − 8`, the operand it multiplies (adding 8 back per quad in
@@ -468,6 +468,11 @@ unsafe fn pack_panel<const VNNI: bool, const UNSIGNED_Q4: bool>(
     };
     if w.rows().saturating_sub(j0) < NC {
         gemm::pack(w, j0, NC, b0, nblk, panel);
+        if VNNI {
+            for v in &mut panel.qs[..nblk * (QK / 4) * NC * 4] {
+                *v ^= i8::MIN;
+            }
+        }
         if UNSIGNED_Q4 && q4 {
             // Missing columns were zero (`q − 8 = 0`): `q = 8`, as the tile wants.
             for v in &mut panel.qs[..nblk * (QK / 4) * NC * 4] {
@@ -477,10 +482,9 @@ unsafe fn pack_panel<const VNNI: bool, const UNSIGNED_Q4: bool>(
         return;
     }
     unsafe {
-        let ones8 = _mm256_set1_epi8(1);
-        let ones16 = _mm256_set1_epi16(1);
         let low = _mm256_set1_epi8(0x0f);
         let eight = _mm256_set1_epi8(8);
+        let flip = _mm256_set1_epi8(-128);
         let stride = nb * block_bytes;
         let first = base.add((j0 * nb + b0) * block_bytes);
         for b in 0..nblk {
@@ -505,26 +509,16 @@ unsafe fn pack_panel<const VNNI: bool, const UNSIGNED_Q4: bool>(
                 q8_quads(blk, stride)
             };
             let out = panel.qs.as_mut_ptr().add(b * (QK / 4) * NC * 4);
-            let mut sum = _mm256_setzero_si256();
             for (q, &v) in quads.iter().enumerate() {
+                // VNNI: `w + 128` as unsigned bytes (the tile's operand order).
+                let v = if VNNI { _mm256_xor_si256(v, flip) } else { v };
                 _mm256_store_si256(out.add(q * NC * 4) as *mut __m256i, v);
-                if VNNI {
-                    // Ones (unsigned) against w (signed): no pair exceeds 2 · 128.
-                    let pairs = _mm256_maddubs_epi16(ones8, v);
-                    sum = _mm256_add_epi32(sum, _mm256_madd_epi16(pairs, ones16));
-                }
             }
             // The f16 scale leads each block.
             let h: [i16; NC] =
                 std::array::from_fn(|c| (blk.add(c * stride) as *const i16).read_unaligned());
             let d16 = _mm_setr_epi16(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]);
             _mm256_storeu_ps(panel.dw.as_mut_ptr().add(b * NC), _mm256_cvtph_ps(d16));
-            if VNNI {
-                _mm256_storeu_si256(
-                    panel.sw.as_mut_ptr().add(b * NC) as *mut __m256i,
-                    _mm256_slli_epi32::<7>(sum),
-                );
-            }
         }
     }
 }
@@ -542,27 +536,13 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
     out: &mut [f32; gemm::MAX_MR * gemm::MAX_NC],
 ) {
     const NC: usize = 8;
-    const KC: usize = <Tile<false, false> as gemm::GemmTile>::KC;
     unsafe {
-        let flip = _mm256_set1_epi8(-128);
         let ones = _mm256_set1_epi16(1);
         let mut facc = [_mm256_setzero_ps(); R];
-        // VNNI takes unsigned activations: they are flipped once per tile, so that the
-        // quad loop broadcasts straight from memory (a flip and a register broadcast
-        // per row and quad doubled the Q4_0 form's instructions when it flipped too).
-        // Only the first `nblk · 32` bytes of a row are written, and only those are read.
-        let mut xf = crate::matmul::Aligned([[std::mem::MaybeUninit::<i8>::uninit(); KC * QK]; R]);
-        if VNNI {
-            for (r, row) in xf.0.iter_mut().enumerate() {
-                for c in (0..nblk * QK).step_by(32) {
-                    let v = _mm256_loadu_si256(x.add(r * kx + c) as *const __m256i);
-                    _mm256_store_si256(
-                        row.as_mut_ptr().add(c) as *mut __m256i,
-                        _mm256_xor_si256(v, flip),
-                    );
-                }
-            }
-        }
+        // VNNI takes the weights unsigned (`w + 128`, flipped at packing) against the
+        // activations as they are, and `128 · Σ x` comes back out per block in f32: no
+        // per-tile flip of every row's activations into a buffer (the AVX-512 tile's
+        // measured change).
         for b in 0..nblk {
             let mut iacc = [_mm256_setzero_si256(); R];
             let qb = panel.qs.as_ptr().add(b * (QK / 4) * NC * 4);
@@ -571,27 +551,24 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
                 // Q4: the panel holds the nibbles `q` themselves (`pack_panel`).
                 let a = if Q4 { w } else { _mm256_abs_epi8(w) };
                 for (r, acc) in iacc.iter_mut().enumerate() {
+                    let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
+                    let xv = _mm256_set1_epi32(quad);
                     *acc = if VNNI {
-                        // Written above: b · 32 + 4q + 4 <= nblk · 32.
-                        let quad = (xf.0[r].as_ptr().add(b * QK + 4 * q) as *const i32).read();
-                        _mm256_dpbusd_avx_epi32(*acc, _mm256_set1_epi32(quad), w)
+                        _mm256_dpbusd_avx_epi32(*acc, w, xv)
+                    } else if Q4 {
+                        _mm256_add_epi16(*acc, _mm256_maddubs_epi16(a, xv))
                     } else {
-                        let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
-                        let xv = _mm256_set1_epi32(quad);
-                        if Q4 {
-                            _mm256_add_epi16(*acc, _mm256_maddubs_epi16(a, xv))
-                        } else {
-                            _mm256_add_epi32(*acc, maddubs4(a, _mm256_sign_epi8(xv, w)))
-                        }
+                        _mm256_add_epi32(*acc, maddubs4(a, _mm256_sign_epi8(xv, w)))
                     };
                 }
             }
             let dw = _mm256_load_ps(panel.dw.as_ptr().add(b * NC));
-            let sw = _mm256_load_si256(panel.sw.as_ptr().add(b * NC) as *const __m256i);
             for (r, (f, &i)) in facc.iter_mut().zip(&iacc).enumerate() {
                 let dx = _mm256_set1_ps(*d.add(r * nd + b));
                 let v = if VNNI {
-                    _mm256_cvtepi32_ps(_mm256_sub_epi32(i, sw))
+                    // Both terms are integers below 2²⁴: the difference is exact.
+                    let sx = _mm256_set1_ps(128.0 * *sums.add(r * nd + b));
+                    _mm256_sub_ps(_mm256_cvtepi32_ps(i), sx)
                 } else if Q4 {
                     // Both terms are integers below 2²⁴: the difference is exact.
                     let s8 = _mm256_set1_ps(8.0 * *sums.add(r * nd + b));
@@ -679,8 +656,8 @@ mod tests {
         assert!(Int8Kernel::Avx512Vnni.q4_uses_dot());
     }
 
-    /// The vector packing writes the generic packing's bytes and scales (and, for the
-    /// VNNI form, its sums), for both weight types, whole and ragged panels (columns past
+    /// The vector packing writes the generic packing's bytes and scales (for the VNNI
+    /// form, flipped to `w + 128`), for both weight types, whole and ragged panels (columns past
     /// the matrix), full and short depths.
     #[test]
     fn vector_packing_equals_the_generic_packing() {
@@ -726,8 +703,8 @@ mod tests {
                 let mut got = empty_panel();
                 // SAFETY: as above.
                 unsafe { Tile::<true, false>::pack(w, j0, b0, nblk, &mut got) };
-                assert_eq!(want.qs[..used], got.qs[..used], "{what}: VNNI bytes");
-                assert_eq!(want.sw[..nblk * 8], got.sw[..nblk * 8], "{what}: VNNI sums");
+                let flipped: Vec<i8> = want.qs[..used].iter().map(|&v| v ^ i8::MIN).collect();
+                assert_eq!(flipped[..], got.qs[..used], "{what}: VNNI bytes, w + 128");
             }
         }
     }

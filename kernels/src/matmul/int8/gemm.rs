@@ -8,14 +8,13 @@
 //! and reused by every row tile (the f32 packed kernel's scheme, so there is no
 //! persistent copy of the weights): for block `b` and quad `q` (values `4q..4q+4`), the 4
 //! bytes of every column side by side, as signed values (Q4_0 nibbles as `q − 8`, or as
-//! `q` for the AVX2 Q4_0 tile, or flipped to `w + 128` for the AVX-512 VNNI tile), and per
+//! `q` for the AVX2 Q4_0 tile, or flipped to `w + 128` for the VNNI tiles), and per
 //! column and block the scale and `128 · Σ w` (where a tile uses it). A
 //! kernel broadcasts 4 activation bytes of one row against a vector of columns:
 //!
 //! | kernel | one quad × a vector of columns |
 //! |---|---|
-//! | AVX-512 VNNI | `vpdpbusd` on `w + 128` (unsigned, packed so) against `x`, minus `128 · Σ x` per block |
-//! | AVX-VNNI | `vpdpbusd` on `x + 128` (unsigned), minus `128 · Σ w` per block |
+//! | AVX-512 VNNI, AVX-VNNI | `vpdpbusd` on `w + 128` (unsigned, packed so) against `x`, minus `128 · Σ x` per block |
 //! | AVX-512 BW, AVX2 | `vpmaddubsw(|w|, x · sign w)` + `vpmaddwd` (no saturation: `2 · 128 · 127`) |
 //! | AVX-512 BW, Q4_0 weights | `vpmaddubsw(x + 128, w)` summed in 16 bits over a block, one `vpmaddwd` per block |
 //! | AVX2, Q4_0 weights | `vpmaddubsw(q, x)` summed in 16 bits over a block, one `vpmaddwd`, minus `8 · Σ x` per block |
