@@ -23,7 +23,8 @@
 # DECODE [parallel] is how the VLA decodes its answer: "parallel" (one LM pass, zeroed action
 # inputs, bidirectional within the answer: vla/reference.py) or "autoregressive" (SPEC's greedy
 # decoding, one pass per token, trained with CODE_NOISE). Everything lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete
-# it to redo).
+# it to redo). SHIP_MODEL [0]: 1 copies the converted policy to models/transfer_cube.gguf, the
+# file tools/demo.sh serves by default (F32 where it is at most 30 MB, else Q8_0).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --sim
@@ -174,3 +175,17 @@ MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --torch "$m" --episo
 echo "== Rust against PyTorch on the observations recorded from the real-time F32 loop"
 (cd tools && ../.venv/bin/python -m vla.agree_recorded "$m" "$dir/recorded-f32.npz" "$dir"/policy-{f32,q8_0,q4_0}.gguf \
     --bin "../$bin" --instruction "$instruction" --json "$dir/agree.json") 2> >(tail -c 2000 >&2) | tail -8
+# SHIP_MODEL=1: the F32 policy becomes tools/demo.sh's default (models/transfer_cube.gguf),
+# where it fits the repository's 30 MB per file; otherwise the Q8_0 one, if that fits.
+if [ "${SHIP_MODEL:-0}" = 1 ]; then
+    mkdir -p models
+    shipped=""
+    for name in f32 q8_0; do
+        if [ "$(stat -c %s "$dir/policy-$name.gguf")" -le $((30 * 1024 * 1024)) ]; then
+            cp "$dir/policy-$name.gguf" models/transfer_cube.gguf
+            shipped=$name
+            break
+        fi
+    done
+    echo "== shipped: ${shipped:-nothing (every file is over 30 MB)}${shipped:+ policy-$shipped.gguf as models/transfer_cube.gguf}"
+fi
