@@ -32,6 +32,10 @@ CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linu
     cargo test -p m2tok-kernels --target aarch64-unknown-linux-gnu 2>&1 | tee target/test-aarch64.log
 cargo test --workspace 2>&1 | tee target/test-rust.log
 cargo build -q --release -p m2tok-weights -p m2tok-runtime -p m2tok-client
+# The policy that ships (tools/demo.sh's default) must stay readable by this runtime.
+if [ -f models/transfer_cube.gguf ]; then
+    target/release/m2tok-model verify models/transfer_cube.gguf
+fi
 .venv/bin/python tools/check_gguf.py target/release/m2tok-model target/check_gguf | tee target/test-python.log
 # The Rust M²Tok against the PyTorch reference on the same weights (tiny and released widths).
 pystep m2tok-compare-tiny m2tok.compare_rust ../target/release ../target/compare_tiny
