@@ -654,6 +654,14 @@ mod tests {
     fn avx_vnni_takes_the_16_bit_form_for_q4_0_only() {
         assert!(!Int8Kernel::AvxVnni.q4_uses_dot());
         assert!(Int8Kernel::Avx512Vnni.q4_uses_dot());
+        assert_eq!(
+            Int8Kernel::AvxVnni.for_weights(crate::DType::Q4_0),
+            Int8Kernel::Avx2
+        );
+        assert_eq!(
+            Int8Kernel::AvxVnni.for_weights(crate::DType::Q8_0),
+            Int8Kernel::AvxVnni
+        );
     }
 
     /// The vector packing writes the generic packing's bytes and scales (for the VNNI

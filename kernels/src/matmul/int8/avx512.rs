@@ -574,7 +574,7 @@ unsafe fn tile_r<const R: usize, const VNNI: bool, const Q4: bool>(
                 for (r, acc) in iacc.iter_mut().enumerate() {
                     if VNNI {
                         // Unsigned weights (w + 128) against the signed activations,
-                        // broadcast by the instruction's own memory operand.
+                        // one broadcast per row and quad for both column vectors.
                         let quad = (x.add(r * kx + b * QK + 4 * q) as *const i32).read_unaligned();
                         let xs = _mm512_set1_epi32(quad);
                         acc[0] = _mm512_dpbusd_epi32(acc[0], w0, xs);

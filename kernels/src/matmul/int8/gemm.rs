@@ -271,15 +271,32 @@ pub(super) fn pack(
     nblk: usize,
     panel: &mut Panel,
 ) {
+    pack_as(w, j0, nc, b0, nblk, panel, |c, q| q * nc * 4 + c * 4)
+}
+
+/// [`pack`] with another place for each quad's 4 bytes in a block's `nc · 32`:
+/// `quad_at(c, q)` is the offset of column `c`'s values `4q..4q+4` (scales and sums as
+/// [`pack`] lays them out).
+#[inline(always)]
+pub(super) fn pack_as(
+    w: &Matrix<'_>,
+    j0: usize,
+    nc: usize,
+    b0: usize,
+    nblk: usize,
+    panel: &mut Panel,
+    quad_at: impl Fn(usize, usize) -> usize,
+) {
     match w.data() {
-        WeightData::Q8_0(d) => pack_blocks(d, w, j0, nc, b0, nblk, panel),
-        WeightData::Q4_0(d) => pack_blocks(d, w, j0, nc, b0, nblk, panel),
+        WeightData::Q8_0(d) => pack_blocks(d, w, j0, nc, b0, nblk, panel, quad_at),
+        WeightData::Q4_0(d) => pack_blocks(d, w, j0, nc, b0, nblk, panel, quad_at),
         _ => {}
     }
 }
 
-/// [`pack`] for one block type.
+/// [`pack_as`] for one block type.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn pack_blocks<B: PanelBlock>(
     blocks: &[B],
     w: &Matrix<'_>,
@@ -288,6 +305,7 @@ fn pack_blocks<B: PanelBlock>(
     b0: usize,
     nblk: usize,
     panel: &mut Panel,
+    quad_at: impl Fn(usize, usize) -> usize,
 ) {
     let nb = w.cols() / QK;
     let stride = nc * 4;
@@ -305,7 +323,8 @@ fn pack_blocks<B: PanelBlock>(
             let sum: i32 = vals.iter().map(|&v| v as i32).sum();
             let quads = &mut panel.qs[b * QUADS * stride..(b + 1) * QUADS * stride];
             for (q, v) in vals.chunks_exact(4).enumerate() {
-                quads[q * stride + c * 4..q * stride + c * 4 + 4].copy_from_slice(v);
+                let at = quad_at(c, q);
+                quads[at..at + 4].copy_from_slice(v);
             }
             panel.dw[b * nc + c] = d;
             panel.sw[b * nc + c] = 128 * sum;
@@ -328,7 +347,7 @@ pub fn gemm(
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     check_gemm(w, qs, d, m, bias, y)?;
-    let kernel = gemm_kernel(isa);
+    let kernel = gemm_kernel(isa).for_weights(w.dtype());
     let nc = match kernel {
         #[cfg(target_arch = "x86_64")]
         Int8Kernel::Avx512Vnni | Int8Kernel::Avx512Bw => 32,
@@ -363,12 +382,6 @@ pub fn gemm(
                 Int8Kernel::Avx512Vnni => super::avx512::gemm_vnni(&job),
                 #[cfg(target_arch = "x86_64")]
                 Int8Kernel::Avx512Bw => super::avx512::gemm_bw(&job),
-                #[cfg(target_arch = "x86_64")]
-                Int8Kernel::AvxVnni
-                    if !Int8Kernel::AvxVnni.q4_uses_dot() && w.dtype() == crate::DType::Q4_0 =>
-                {
-                    super::avx2::gemm_avx2(&job)
-                }
                 #[cfg(target_arch = "x86_64")]
                 Int8Kernel::AvxVnni => super::avx2::gemm_vnni(&job),
                 #[cfg(target_arch = "x86_64")]

@@ -173,6 +173,20 @@ impl Int8Kernel {
         !matches!(self, Int8Kernel::AvxVnni)
     }
 
+    /// The kernel that multiplies weights of `dtype` for this one: itself, or for Q4_0
+    /// where [`Int8Kernel::q4_uses_dot`] says no, its family's form without the dot
+    /// product (AVX-VNNI → AVX2, whose entries are compiled without AVX-VNNI: with it on,
+    /// LLVM fuses `vpmaddwd` + `vpaddd` into `vpdpwssd` chains). Both dispatchers (decode
+    /// and many rows) go through it, and the activations' layout is the same for both.
+    pub fn for_weights(self, dtype: crate::DType) -> Int8Kernel {
+        match self {
+            Int8Kernel::AvxVnni if dtype == crate::DType::Q4_0 && !self.q4_uses_dot() => {
+                Int8Kernel::Avx2
+            }
+            k => k,
+        }
+    }
+
     /// Lower-case name, as benches print it.
     pub fn name(self) -> &'static str {
         match self {
@@ -302,19 +316,11 @@ unsafe fn rows(isa: Isa, job: &RowsJob<'_>) {
     // SAFETY (each arm): the kernel's instruction set is proven by `isa`; the rest is
     // the caller's promise.
     unsafe {
-        match Int8Kernel::for_isa(isa) {
+        match Int8Kernel::for_isa(isa).for_weights(job.w.dtype()) {
             #[cfg(target_arch = "x86_64")]
             Int8Kernel::Avx512Vnni => avx512::rows_vnni(job),
             #[cfg(target_arch = "x86_64")]
             Int8Kernel::Avx512Bw => avx512::rows_bw(job),
-            // Dispatched here, not inside the AVX-VNNI entry: compiled with AVX-VNNI on,
-            // LLVM fuses the AVX2 form's `vpmaddwd` + `vpaddd` into `vpdpwssd` chains.
-            #[cfg(target_arch = "x86_64")]
-            Int8Kernel::AvxVnni
-                if !Int8Kernel::AvxVnni.q4_uses_dot() && job.w.dtype() == crate::DType::Q4_0 =>
-            {
-                avx2::rows_avx2(job)
-            }
             #[cfg(target_arch = "x86_64")]
             Int8Kernel::AvxVnni => avx2::rows_vnni(job),
             #[cfg(target_arch = "x86_64")]

@@ -261,7 +261,7 @@ unsafe fn sdot_lane<const L: u32>(mut acc: int32x4_t, w: int8x16_t, x: int8x16_t
 /// pairs × 4 column pairs, each `smmla` a 2 × 2 block of outputs over 8 values — twice the
 /// multiply-adds of an `sdot` by element — on a panel that holds, per block and 8-value
 /// step `s`, each column pair's 16 bytes (column `2c` values `8s..8s+8`, then column
-/// `2c + 1`'s; [`mmla_layout`]); scales as the shared layout has them.
+/// `2c + 1`'s, packed so by [`gemm::pack_as`]); scales as the shared layout has them.
 struct Tile<const MMLA: bool>;
 
 impl<const MMLA: bool> gemm::GemmTile for Tile<MMLA> {
@@ -289,9 +289,13 @@ impl<const MMLA: bool> gemm::GemmTile for Tile<MMLA> {
     }
     #[inline(always)]
     unsafe fn pack(w: &Matrix<'_>, j0: usize, b0: usize, nblk: usize, panel: &mut gemm::Panel) {
-        gemm::pack(w, j0, 8, b0, nblk, panel);
         if MMLA {
-            mmla_layout(panel, nblk);
+            // Column `c`'s values `4q..4q+4` at [step q/2][pair c/2][column c%2][(q%2)·4].
+            gemm::pack_as(w, j0, 8, b0, nblk, panel, |c, q| {
+                (((q / 2) * 4 + c / 2) * 2 + c % 2) * 8 + (q % 2) * 4
+            });
+        } else {
+            gemm::pack(w, j0, 8, b0, nblk, panel);
         }
     }
 }
@@ -373,23 +377,6 @@ accumulate_asm!(
     smmla,
     "smmla"
 );
-
-/// Rewrites the shared layout's `[block][quad][column][4]` bytes of an 8-column panel
-/// as `[block][step][column pair][column of the pair][8]` for the `smmla` tile.
-#[inline(always)]
-fn mmla_layout(panel: &mut gemm::Panel, nblk: usize) {
-    const NC: usize = 8;
-    for blk in panel.qs.chunks_exact_mut(QK * NC).take(nblk) {
-        let mut shared = [0i8; QK * NC];
-        shared.copy_from_slice(blk);
-        for (i, v) in blk.iter_mut().enumerate() {
-            // i = ((s · 4 + pair) · 2 + j) · 8 + t: value 8s + t of column 2 · pair + j.
-            let (t, j, pair, step) = (i % 8, (i / 8) % 2, (i / 16) % 4, i / 64);
-            let (c, val) = (2 * pair + j, 8 * step + t);
-            *v = shared[((val / 4) * NC + c) * 4 + val % 4];
-        }
-    }
-}
 
 // The pair indices address memory (rows, panel offsets, scales) as well as the arrays.
 #[allow(clippy::needless_range_loop)]
