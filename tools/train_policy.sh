@@ -8,7 +8,7 @@
 # demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
 # back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
-# tokenizer steps of TOK_BATCH [1024] chunks, VLA_STEPS [4000] VLA steps at BATCH [16] and VLA_LR [1e-3] with CODE_NOISE [0.25] of the
+# tokenizer steps of TOK_BATCH [1024] chunks, VLA_STEPS [4000] VLA steps at BATCH [16] and VLA_LR [1e-3] (in bfloat16 autocast unless VLA_BF16 [1] is 0: vla.train --bf16) with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
 # of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [50] closed-loop
 # episodes from seed EVAL_SEED [1000], CHUNK_LEN [8] action steps per chunk (SPEC's; up to 64, e.g. 16 with TOK_STEPS 3000 and
@@ -41,6 +41,8 @@ if [ $((chunk_len % (1 << down_blocks))) -ne 0 ] || [ "$chunk_len" -gt 64 ]; the
 fi
 M2TOK="{\"down_blocks\": $down_blocks, \"codes\": 32, \"chunk_len\": $chunk_len}"
 decode=${DECODE:-parallel}
+precision=()
+[ "${VLA_BF16:-1}" = 1 ] && precision=(--bf16)
 case "$decode" in
     parallel) feedback=() ;;
     autoregressive) feedback=(--code-noise "${CODE_NOISE:-0.25}") ;;
@@ -106,7 +108,7 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
     fi
     (cd tools && ../.venv/bin/python -m vla.train --init "$init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
         --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-4000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
-        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}") \
+        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}" "${precision[@]}") \
         2> >(tail -c 2000 >&2)
 fi
 echo "== the policy's chunk error on held-out episodes, teacher-forced and decoding freely (every 10th sample)"
@@ -137,7 +139,7 @@ if [ "$dagger_episodes" -gt 0 ]; then
         (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
             --data "${demos[@]}" "$dir"/dagger-[ab]/*.hdf5 --out "$dir/vla-dagger" --steps "${DAGGER_STEPS:-1200}" \
             --batch "${BATCH:-16}" --lr 3e-4 --val 0.1 --val-every 300 --threads 2 --text-bin "../$bin/m2tok-text" \
-            --decode "$decode" "${feedback[@]}") 2> >(tail -c 2000 >&2)
+            --decode "$decode" "${feedback[@]}" "${precision[@]}") 2> >(tail -c 2000 >&2)
     fi
     m="$dir/vla-dagger/model"
 fi

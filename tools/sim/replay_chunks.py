@@ -82,13 +82,16 @@ def make_env(seed):
 
 def replay(seed, next_chunk, n_chunks):
     """Plays `n_chunks` chunks, `next_chunk(i, qpos_now)` giving chunk i's deltas to the joints
-    measured at its start; True if the task is solved at the last step."""
+    measured at its start → (solved: reward 4 at the last step, the best reward reached: 1
+    touched, 2 lifted, 3 both grippers hold, 4 handed over)."""
     env, ts = make_env(seed)
+    best = 0.0
     for i in range(n_chunks):
         q0 = np.asarray(ts.observation["qpos"], np.float32)
         for d in next_chunk(i, q0):
             ts = env.step(np.clip(q0 + d, LOW, HIGH))
-    return ts.reward == 4
+            best = max(best, float(ts.reward or 0))
+    return ts.reward == 4, best
 
 
 def replan(act, qd, k):
@@ -109,10 +112,12 @@ def main():
     if not files:
         sys.exit(f"replay_chunks: no .npz in {a.dir} (run m2tok.replay_targets first)")
     tok = PipeTokenizer(a.m2tok, a.k) if a.m2tok else None
-    solved = {}
+    solved, stages = {}, {}
 
-    def count(name, ok):
+    def count(name, result):
+        ok, best = result
         solved[name] = solved.get(name, 0) + int(ok)
+        stages.setdefault(name, []).append(int(best))
 
     for f in files:
         z = np.load(f)
@@ -139,7 +144,10 @@ def main():
     if tok is not None:
         tok.close()
     for name, n in solved.items():
-        print(f"{name}: {n}/{len(files)} solved")
+        # Where the unsolved replays stopped: the stage each one reached at best.
+        lost = [b for b in stages[name] if b < 4]
+        best = ", ".join(f"{sum(b == s for b in lost)} at stage {s}" for s in range(4) if s in lost)
+        print(f"{name}: {n}/{len(files)} solved" + (f" (best stage of the others: {best})" if best else ""))
 
 
 if __name__ == "__main__":

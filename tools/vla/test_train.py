@@ -167,6 +167,40 @@ def main():
     one = curve(work / "one")
     first, last = np.mean([e["loss"] for e in one[:3]]), np.mean([e["loss"] for e in one[-3:]])
     check("loss falls", last < 0.8 * first, f"(first 3 steps {first:.3f}, last 3 {last:.3f})")
+    # bfloat16 autocast: the same batches, a falling loss near the f32 one (the first step
+    # starts from the same weights), and the run says it used it.
+    r = subprocess.run([py, "-m", "vla.train", "--out", str(work / "bf16"), "--steps", "30", "--bf16", *common],
+                       capture_output=True, text=True)
+    bf = curve(work / "bf16") if r.returncode == 0 else []
+    ok = (len(bf) == 30 and abs(bf[0]["loss"] - one[0]["loss"]) < 0.02 * one[0]["loss"]
+          and np.mean([e["loss"] for e in bf[-3:]]) < 0.8 * np.mean([e["loss"] for e in bf[:3]])
+          and json.loads((work / "bf16" / "run.json").read_text())["bf16"] is True)
+    check("trains under --bf16", ok, r.stderr[-1500:] if r.returncode else
+          f"(first loss {bf[0]['loss'] if bf else None} against f32's {one[0]['loss']:.4f})")
+    # Smooth state rows: the exported table's state rows are a function of the bin's value
+    # (in the span of the trainer's basis, visited or not), which free rows are not.
+    r = subprocess.run([py, "-m", "vla.train", "--out", str(work / "smooth"), "--steps", "30", "--state-embed",
+                        "smooth", *common], capture_output=True, text=True)
+    check("trains with --state-embed smooth", r.returncode == 0, r.stderr[-1500:])
+    if r.returncode == 0:
+        import torch
+        from safetensors.torch import load_file
+        from vla.reference import load_dir
+        from vla.train import state_basis
+        sm = curve(work / "smooth")
+        ref = load_dir(work / "smooth" / "model")
+        basis = state_basis(ref.t.state_bins, *ref.state_range, 8).double()
+
+        def off_span(lm_dir):
+            w = next(v for k, v in load_file(str(lm_dir / "model.safetensors")).items() if "embed_tokens" in k)
+            rows = w[ref.t.state_base:ref.t.state_base + ref.t.state_bins].double()
+            fit = basis @ torch.linalg.lstsq(basis, rows).solution
+            return float((fit - rows).norm() / rows.norm())
+
+        smooth_res, free_res = off_span(work / "smooth" / "model" / "lm"), off_span(work / "one" / "model" / "lm")
+        check("smooth state rows are exported in the basis' span", smooth_res < 1e-3 < 0.5 < free_res
+              and np.mean([e["loss"] for e in sm[-3:]]) < 0.8 * np.mean([e["loss"] for e in sm[:3]]),
+              f"(off the span: smooth {smooth_res:.1e}, free {free_res:.2f})")
     model = work / "one" / "model"
     layout = all((model / n).exists() for n in ("lm", "vision", "projectors.safetensors", "m2tok.safetensors",
                                                  "tokenizer.json", "vla.json"))

@@ -54,10 +54,50 @@ from vla.reference import load_dir, parallel_mask, pil_bicubic, tower_features
 SHIFT = 4  # pixels of random shift (each side)
 
 
-class TrainableVLA(nn.Module):
-    """The reference policy's modules, as one trainable module (M²Tok frozen)."""
+def state_basis(bins, lo, hi, octaves):
+    """[bins, 2 + 2·octaves] features of each state bin's centre value v: 1, u and sin/cos(π·2^i·u)
+    for i < octaves, u = v rescaled to [−1, 1] (over [−3, 3] rad and 8 octaves the finest
+    period is 4 bins)."""
+    centres = lo + (torch.arange(bins, dtype=torch.float64) + 0.5) * (hi - lo) / bins
+    u = (2 * centres - (lo + hi)) / (hi - lo)
+    feats = [torch.ones_like(u), u]
+    for i in range(octaves):
+        feats += [torch.sin(math.pi * 2 ** i * u), torch.cos(math.pi * 2 ** i * u)]
+    return torch.stack(feats, 1).float()
 
-    def __init__(self, ref):
+
+class SmoothStateRows(nn.Module):
+    """The state tokens' embedding rows as a linear function of their bin's joint value
+    (`state_basis`), trained in place of free rows; `vla.train --state-embed smooth`, a
+    deviation from the released recipe, which learns one free row per bin.
+
+    Free rows are learnt only for the bins the demonstrations visit, so a state off their
+    path reads as an untrained random row (in closed loop 81 % of one wrist's observations
+    fell in a bin no joint visited in training): here a bin's row follows from its value,
+    neighbours stay alike, and an unvisited bin reads as a joint value between, or just past,
+    the visited ones. The runtime is unchanged: export writes the rows into the embedding
+    table. Initialised to the least-squares fit of the current rows, weighted by how often
+    training visits each bin."""
+
+    def __init__(self, rows, counts, lo, hi, octaves):
+        super().__init__()
+        basis = state_basis(rows.shape[0], lo, hi, octaves)
+        self.register_buffer("basis", basis, persistent=False)
+        w = (counts.double() + 1e-3).sqrt()[:, None]
+        ridge = 1e-4 * torch.eye(basis.shape[1], dtype=torch.float64)
+        a = (basis.double() * w)
+        fit = torch.linalg.solve(a.T @ a + ridge, a.T @ (rows.double() * w))  # [features, hidden]
+        self.proj = nn.Parameter(fit.T.float().contiguous())
+
+    def forward(self):
+        return self.basis @ self.proj.T  # [bins, hidden]
+
+
+class TrainableVLA(nn.Module):
+    """The reference policy's modules, as one trainable module (M²Tok frozen); with
+    `state_counts` (visits per state bin in training), the state rows are `SmoothStateRows`."""
+
+    def __init__(self, ref, state_counts=None, octaves=8):
         super().__init__()
         self.lm, self.vision = ref.lm, ref.vision
         self.image_projector, self.action_projector = ref.image_projector, ref.action_projector
@@ -74,6 +114,28 @@ class TrainableVLA(nn.Module):
         self.register_buffer("codebooks", ref.codebooks.clone(), persistent=False)  # [h, N, d]
         self.heads, self.codes, self.steps = ref.heads, ref.codes, ref.latent_steps
         self.parallel = ref.decode == "parallel"
+        self.smooth = None
+        if state_counts is not None:
+            sb, nb = ref.t.state_base, ref.t.state_bins
+            rows = self.lm.get_input_embeddings().weight.detach()[sb:sb + nb]
+            self.smooth = SmoothStateRows(rows, state_counts, *ref.state_range, octaves)
+
+    def embed_prompt(self, prompt):
+        """Prompt ids → input rows, the state tokens' from `smooth` where it is on."""
+        x = self.lm.get_input_embeddings()(prompt)
+        if self.smooth is None:
+            return x
+        rel = prompt - self.ref.t.state_base
+        is_state = (rel >= 0) & (rel < self.ref.t.state_bins)
+        return torch.where(is_state[..., None], self.smooth()[rel.clamp(0, self.ref.t.state_bins - 1)], x)
+
+    @torch.no_grad()
+    def bake_state_rows(self):
+        """Writes the smooth state rows into the embedding table (what export saves and the
+        runtime reads)."""
+        if self.smooth is not None:
+            sb, nb = self.ref.t.state_base, self.ref.t.state_bins
+            self.lm.get_input_embeddings().weight[sb:sb + nb] = self.smooth().to(self.lm.dtype)
 
     def forward(self, pix, prompt, mask, img_at, ids, choices=False, inputs=None):
         """pix [B, 3, S, S], prompt/mask [B, P], ids [B, 2, R·h] (offset by head·codes) →
@@ -85,7 +147,7 @@ class TrainableVLA(nn.Module):
         b = pix.shape[0]
         embed = self.lm.get_input_embeddings()
         img = self.image_projector(tower_features(self.vision, pix))  # [B, tokens, H]
-        x = embed(prompt)
+        x = self.embed_prompt(prompt)
         x = torch.cat([x[:, :img_at], img, x[:, img_at + img.shape[1]:]], 1)
         # Answer: per arm and latent step, <soa> then the step's h codes then <eoa>.
         local = ids.view(b, 2, self.steps, h) - torch.arange(h, device=ids.device) * n
@@ -243,6 +305,7 @@ def export(model, ref_dir, out, m2tok=None, decode=None):
     the M²Tok is the one trained with (`m2tok`, the `--m2tok` file) — never the init's,
     whose codebooks the model did not see."""
     out.mkdir(parents=True, exist_ok=True)
+    model.bake_state_rows()
     model.lm.save_pretrained(out / "lm")
     model.vision.save_pretrained(out / "vision")
     proj = {f"image_projector.{k}": v for k, v in model.image_projector.state_dict().items()}
@@ -303,6 +366,14 @@ def main():
                     help="how the policy decodes its answer (default: the init's vla.json, else autoregressive): "
                          "parallel is one pass with zeroed action inputs, bidirectional within the answer "
                          "(vla.reference); nothing is fed back, so --code-noise and --self-feed do not apply")
+    ap.add_argument("--bf16", action="store_true",
+                    help="bfloat16 autocast for the forward pass (weights, optimizer and loss stay f32): 1.5x the "
+                         "steps per second on a Zen 5 CPU with AVX512-BF16; evaluation and export stay f32")
+    ap.add_argument("--state-embed", choices=["free", "smooth"], default="free",
+                    help="state tokens' embedding rows: free (one learnt row per bin, as released) or smooth "
+                         "(a learnt linear map of Fourier features of the bin's joint value: a deviation; "
+                         "SmoothStateRows says why)")
+    ap.add_argument("--state-octaves", type=int, default=8, help="frequencies of --state-embed smooth")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
@@ -324,7 +395,19 @@ def main():
     train_paths, val_paths = split_by_episode(expand_sources(a.data), a.val, a.seed)
     train = build_samples(ref, train_paths, frame_hw, text_of, a.targets, a.frames_every)
     val = build_samples(ref, val_paths, frame_hw, text_of, a.targets, a.frames_every) if val_paths else None
-    model = TrainableVLA(ref).to(device).train()
+    counts = None
+    if a.state_embed == "smooth":
+        rel = train["prompt"] - ref.t.state_base
+        rel = rel[(rel >= 0) & (rel < ref.t.state_bins)]
+        counts = torch.bincount(rel.flatten(), minlength=ref.t.state_bins)
+    model = TrainableVLA(ref, counts, a.state_octaves).to(device).train()
+    if model.smooth is not None and rank == 0:
+        sb, nb = ref.t.state_base, ref.t.state_bins
+        with torch.no_grad():
+            free = model.lm.get_input_embeddings().weight[sb:sb + nb][counts > 0]
+            fit = model.smooth()[counts > 0]
+        print(f"state rows: smooth ({2 + 2 * a.state_octaves} features), fit to the current rows of the "
+              f"{int((counts > 0).sum())} visited bins within {float((fit - free).norm() / free.norm()):.3f} (relative)")
     net = DDP(model) if world > 1 else model
     params = [p for p in model.parameters() if p.requires_grad]
     decay = [p for p in params if p.ndim >= 2]
@@ -347,7 +430,7 @@ def main():
             "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
             "augment": not a.no_augment, "frame": a.frame, "frames_every": a.frames_every,
-            "code_noise": a.code_noise,
+            "code_noise": a.code_noise, "bf16": a.bf16, "state_embed": a.state_embed,
             "self_feed": a.self_feed, "decode": ref.decode}, indent=1))
     local = a.batch // world
     warmup = max(1, int(a.warmup * a.steps))
@@ -377,8 +460,9 @@ def main():
                     model.train()
                 fed = mix_codes(target, own, a.self_feed, seeds_of(0xFEED))
             fed = corrupt_codes(fed, model.heads, model.codes, a.code_noise, seeds_of(0x5EED))
-            loss, correct, slots = net(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
-                                       train["img_at"], target.to(device), inputs=fed.to(device))
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=a.bf16):
+                loss, correct, slots = net(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
+                                           train["img_at"], target.to(device), inputs=fed.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(params, 1.0)
