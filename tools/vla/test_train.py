@@ -201,6 +201,30 @@ def main():
         check("smooth state rows are exported in the basis' span", smooth_res < 1e-3 < 0.5 < free_res
               and np.mean([e["loss"] for e in sm[-3:]]) < 0.8 * np.mean([e["loss"] for e in sm[:3]]),
               f"(off the span: smooth {smooth_res:.1e}, free {free_res:.2f})")
+        # --state-noise: the prompt shows the perturbed joints' bins, the target is the chunk
+        # re-anchored there, half the samples are left alone, and the draws follow the seeds.
+        from vla.reference import state_bins
+        from vla.train import encode_chunks, perturb_state, text_ids
+        words = np.array(text_ids(work / "smooth" / "model" / "tokenizer.json", Path(__file__).resolve().parents[2]
+                                  / "target" / "release" / "m2tok-text")("pick up the cube"), np.uint32)
+        rng2 = np.random.default_rng(5)
+        qpos = torch.from_numpy(rng2.uniform(-1.5, 1.5, (16, 14)).astype(np.float32))
+        deltas = torch.from_numpy(rng2.normal(0, 0.05, (16, ref.m2tok.config.chunk_len, 14)).astype(np.float32))
+        prompt = torch.tensor([ref.prompt_ids(words, q.numpy())[0] for q in qpos])
+        seeds = list(range(100, 116))
+        p2, ids2, noise = perturb_state(ref, prompt, qpos, deltas, 0.1, seeds)
+        at = (prompt >= ref.t.state_base) & (prompt < ref.t.state_base + ref.t.state_bins)
+        want_bins = torch.from_numpy(state_bins((qpos + noise).numpy(), ref.t.state_bins, *ref.state_range))
+        moved = noise.abs().sum(1) > 0
+        again = perturb_state(ref, prompt, qpos, deltas, 0.1, seeds)
+        check("--state-noise re-anchors the state and the target together",
+              torch.equal(p2[at].view(16, 14) - ref.t.state_base, want_bins)
+              and torch.equal(p2[~at], prompt[~at])
+              and torch.equal(ids2, encode_chunks(ref, deltas - noise[:, None, :]))
+              and not torch.equal(ids2[moved], encode_chunks(ref, deltas)[moved])
+              and torch.equal(p2[~moved], prompt[~moved]) and 3 <= int(moved.sum()) <= 13
+              and torch.equal(again[0], p2) and torch.equal(again[2], noise),
+              f"({int(moved.sum())} of 16 samples moved, offset RMS {float(noise[moved].pow(2).mean().sqrt()):.3f})")
     model = work / "one" / "model"
     layout = all((model / n).exists() for n in ("lm", "vision", "projectors.safetensors", "m2tok.safetensors",
                                                  "tokenizer.json", "vla.json"))

@@ -49,7 +49,7 @@ from tqdm import tqdm
 from m2tok.train import global_batches, start_processes
 from vla.episodes import read_source, samples, split_by_episode
 from vla.lerobot_episodes import expand_sources
-from vla.reference import load_dir, parallel_mask, pil_bicubic, tower_features
+from vla.reference import load_dir, parallel_mask, pil_bicubic, state_bins, tower_features
 
 SHIFT = 4  # pixels of random shift (each side)
 
@@ -248,7 +248,7 @@ def build_samples(ref, paths, frame_hw, text_of, targets="to_qpos", frames_every
     LeRobot episodes, of which every `frames_every`-th step's frame is a sample)."""
     cfg = ref.vision.config
     k = ref.m2tok.config.chunk_len
-    frames, prompts, masks, chunks, where = [], [], [], [], []
+    frames, prompts, masks, chunks, qpos, where = [], [], [], [], [], []
     img_at = None
     for p in paths:
         ep = read_source(p, frame_hw, k, frames_every)
@@ -264,16 +264,46 @@ def build_samples(ref, paths, frame_hw, text_of, targets="to_qpos", frames_every
             # lag the commands; in_chunk: a[t+i] − a[t] (the released representation).
             base = ep.qpos[t] if targets == "to_qpos" else ep.action[t]
             chunks.append(ep.action[t:t + k] - base)
+            qpos.append(ep.qpos[t])
             where.append((str(p), t))
     if not frames:
         raise SystemExit("no samples: no stored frame starts a whole chunk")
     deltas = torch.from_numpy(np.stack(chunks))  # [N, k, 14]
-    ids = []
-    with torch.no_grad():
-        for arm in (slice(0, 7), slice(7, 14)):
-            ids.append(torch.cat([ref.m2tok.encode(deltas[i:i + 256, :, arm]) for i in range(0, len(deltas), 256)]))
     return {"frames": torch.from_numpy(np.stack(frames)), "prompt": torch.tensor(prompts),
-            "mask": torch.tensor(masks), "ids": torch.stack(ids, 1), "img_at": img_at, "where": where}
+            "mask": torch.tensor(masks), "ids": encode_chunks(ref, deltas), "img_at": img_at, "where": where,
+            "qpos": torch.from_numpy(np.stack(qpos)), "deltas": deltas, "targets": targets}
+
+
+@torch.no_grad()
+def encode_chunks(ref, deltas):
+    """[N, k, 14] chunks → the M²Tok ids [N, 2, R·h] (offset by head·codes), per arm."""
+    ids = [torch.cat([ref.m2tok.encode(deltas[i:i + 256, :, arm]) for i in range(0, len(deltas), 256)])
+           for arm in (slice(0, 7), slice(7, 14))]
+    return torch.stack(ids, 1)
+
+
+def perturb_state(ref, prompt, qpos, deltas, sigma, seeds):
+    """One N(0, σ²) rad offset per joint, on half the samples, on the state the prompt shows, and the
+    target chunk re-anchored at it (a[t..t+k] − (qpos + δ), encoded again): the sample a
+    policy sees when its arm is δ off the demonstrated path, with the answer that goes back
+    to it. `vla.train --state-noise`, a deviation from training on the demonstrations' own
+    states (the tokenizer's `--anchor-noise` is the same offset): in closed loop the arm
+    lagged the demonstration by 0.3–0.5 rad within 30 ticks and the policy, which had only
+    seen states on the path (DART's 0.02 rad aside), went on from the lag instead of
+    correcting it. The frame still shows the arm where it was; the draws of sample i come
+    from `seeds[i]` alone. → (prompt, target ids, the offsets [B, 14])."""
+    def draw(seed):  # half the samples stay on the path, so its precision is still learnt
+        g = torch.Generator().manual_seed(int(seed))
+        return torch.randn(14, generator=g) * float(torch.rand(1, generator=g) < 0.5)
+
+    noise = torch.stack([draw(x) for x in seeds]) * sigma
+    q = qpos + noise
+    lo, hi = ref.state_range
+    bins = torch.from_numpy(state_bins(q.numpy(), ref.t.state_bins, lo, hi)) + ref.t.state_base
+    out = prompt.clone()
+    at = (prompt >= ref.t.state_base) & (prompt < ref.t.state_base + ref.t.state_bins)  # 14 per row, in order
+    out[at] = bins.reshape(-1).to(out.dtype)
+    return out, encode_chunks(ref, deltas - noise[:, None, :]), noise
 
 
 def pixels(frames, mean, std, shift_seeds=None):
@@ -374,6 +404,9 @@ def main():
                          "(a learnt linear map of Fourier features of the bin's joint value: a deviation; "
                          "SmoothStateRows says why)")
     ap.add_argument("--state-octaves", type=int, default=8, help="frequencies of --state-embed smooth")
+    ap.add_argument("--state-noise", type=float, default=0.0, metavar="RAD",
+                    help="perturb each training sample's state by one N(0, RAD²) offset per joint and re-anchor "
+                         "its target chunk there (to_qpos targets; a deviation: perturb_state says why)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
@@ -388,6 +421,8 @@ def main():
         ref.decode = a.decode
     if ref.decode == "parallel" and (a.code_noise > 0 or a.self_feed > 0):
         raise SystemExit("--code-noise and --self-feed change the fed-back codes, and parallel decoding feeds none back")
+    if a.state_noise > 0 and a.targets != "to_qpos":
+        raise SystemExit("--state-noise re-anchors to_qpos targets; --targets in_chunk does not depend on the state")
     if a.m2tok:
         ref.m2tok.load_state_dict(load_file(a.m2tok))
         ref.codebooks = ref.m2tok.quantizer.normalized_codes().detach()
@@ -430,7 +465,7 @@ def main():
             "val_samples": 0 if val is None else len(val["frames"]), "params": n_params,
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
             "augment": not a.no_augment, "frame": a.frame, "frames_every": a.frames_every,
-            "code_noise": a.code_noise, "bf16": a.bf16, "state_embed": a.state_embed,
+            "code_noise": a.code_noise, "bf16": a.bf16, "state_embed": a.state_embed, "state_noise": a.state_noise,
             "self_feed": a.self_feed, "decode": ref.decode}, indent=1))
     local = a.batch // world
     warmup = max(1, int(a.warmup * a.steps))
@@ -450,18 +485,21 @@ def main():
             pix = pixels(train["frames"][mine], mean, std, seeds).to(device)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, a.steps, warmup, a.lr)
-            target = train["ids"][mine]
+            target, prompt = train["ids"][mine], train["prompt"][mine]
+            if a.state_noise > 0:
+                prompt, target, _ = perturb_state(ref, prompt, train["qpos"][mine], train["deltas"][mine],
+                                                  a.state_noise, seeds_of(0x57A7E))
             fed = target
             if a.self_feed > 0:
                 with torch.no_grad():
                     model.eval()
-                    own = model(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
+                    own = model(pix, prompt.to(device), train["mask"][mine].to(device),
                                 train["img_at"], target.to(device), choices=True)[3].cpu()
                     model.train()
                 fed = mix_codes(target, own, a.self_feed, seeds_of(0xFEED))
             fed = corrupt_codes(fed, model.heads, model.codes, a.code_noise, seeds_of(0x5EED))
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=a.bf16):
-                loss, correct, slots = net(pix, train["prompt"][mine].to(device), train["mask"][mine].to(device),
+                loss, correct, slots = net(pix, prompt.to(device), train["mask"][mine].to(device),
                                            train["img_at"], target.to(device), inputs=fed.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
