@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from vla.episodes import read_source
-from vla.lerobot_episodes import LeRobotRef, parse_source
+from vla.lerobot_episodes import run_sources
 from vla.reference import load_dir
 from vla.train import TrainableVLA, build_samples, pixels, text_ids
 
@@ -42,10 +42,7 @@ def main():
     torch.set_num_threads(a.threads)
     run = json.loads(a.run.read_text())
     # run.json paths are relative to where vla.train ran (tools/ in train_policy.sh).
-    base = Path(run.get("cwd", Path(__file__).resolve().parents[1]))
-    rebase = lambda p: p if p.is_absolute() else base / p
-    paths = [LeRobotRef(rebase(s.root), s.index) if isinstance(s, LeRobotRef) else rebase(s)
-             for s in map(parse_source, run["val_episodes"])]
+    paths = run_sources(run, "val_episodes", Path(__file__).resolve().parents[1])
     frames_every = run.get("frames_every", 1)
     if not paths:
         raise SystemExit("chunk_error: the run held out no episodes")

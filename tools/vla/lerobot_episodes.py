@@ -83,6 +83,16 @@ def parse_source(text):
     return LeRobotRef(Path(root), int(index)) if sep and index.isdigit() else Path(text)
 
 
+def run_sources(run, key, base):
+    """The episode sources a `vla.train` run.json lists under `key` ("train_episodes" or
+    "val_episodes"), relative paths taken from `base` (where the trainer ran: the run's
+    "cwd" if it has one)."""
+    base = Path(run.get("cwd", base))
+    rebase = lambda p: p if p.is_absolute() else base / p  # noqa: E731
+    return [LeRobotRef(rebase(s.root), s.index) if isinstance(s, LeRobotRef) else rebase(s)
+            for s in map(parse_source, run[key])]
+
+
 def expand_sources(paths):
     """Episode sources for the trainers: an HDF5 file stays a path; a LeRobot dataset's
     root becomes one `LeRobotRef` per episode."""

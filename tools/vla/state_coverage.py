@@ -8,27 +8,30 @@ trained, so the policy reads that joint as noise (`vla.train --state-embed smoot
 remedy measured in the README).
 
 usage: python -m vla.state_coverage RUN_JSON RECORDED.npz [--bins 512] [--range -3 3] [--ticks FROM TO]
-       (RUN_JSON: vla.train's run.json, whose training episodes are HDF5 files)
+       (RUN_JSON: vla.train's run.json; its training episodes are read from HDF5 or LeRobot)
 """
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from vla.episodes import read_source
+from vla.lerobot_episodes import LeRobotRef, run_sources
 from vla.reference import state_bins
 
 
-def training_bins(paths, bins, lo, hi):
+def training_bins(sources, bins, lo, hi, frame_hw):
     """[14, bins] visits per joint and bin over every stored frame's step (the samples)."""
     counts = np.zeros((14, bins), np.int64)
-    for p in paths:
-        if not str(p).endswith(".hdf5"):
-            sys.exit(f"state_coverage: {p} is not an HDF5 episode (LeRobot sources are not read here)")
-        with h5py.File(p, "r") as f:
-            qpos = np.asarray(f["observations/qpos"])[np.asarray(f["observations/images/steps"])]
+    for src in sources:
+        if isinstance(src, LeRobotRef):
+            ep = read_source(src, frame_hw, 1, 1)
+            qpos = ep.qpos[ep.frame_steps]
+        else:  # HDF5: the joints and the frames' steps only, not the frames
+            with h5py.File(src, "r") as f:
+                qpos = np.asarray(f["observations/qpos"])[np.asarray(f["observations/images/steps"])]
         b = state_bins(qpos, bins, lo, hi)
         for j in range(14):
             np.add.at(counts[j], b[:, j], 1)
@@ -46,9 +49,9 @@ def main():
     a = ap.parse_args()
     run = json.loads(a.run.read_text())
     # run.json holds the paths as the trainer was given them (relative to tools/ when run there).
-    paths = [p if Path(p).is_absolute() else str((Path(__file__).resolve().parents[1] / p).resolve())
-             for p in run["train_episodes"]]
-    counts = training_bins(paths, a.bins, *a.range)
+    paths = run_sources(run, "train_episodes", Path(__file__).resolve().parents[1])
+    frame_hw = tuple(int(v) for v in run.get("frame", "480x640").split("x"))
+    counts = training_bins(paths, a.bins, *a.range, frame_hw)
     rec = np.load(a.recorded)
     keep = np.ones(len(rec["qpos"]), bool) if a.ticks is None else (rec["tick"] >= a.ticks[0]) & (rec["tick"] < a.ticks[1])
     loop = state_bins(rec["qpos"][keep], a.bins, *a.range)  # [N, 14]

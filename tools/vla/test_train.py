@@ -225,6 +225,19 @@ def main():
               and torch.equal(p2[~moved], prompt[~moved]) and 3 <= int(moved.sum()) <= 13
               and torch.equal(again[0], p2) and torch.equal(again[2], noise),
               f"({int(moved.sum())} of 16 samples moved, offset RMS {float(noise[moved].pow(2).mean().sqrt()):.3f})")
+    # vla.state_coverage: a recorded state the training sampled is covered, one at the
+    # range's end (a bin no training sample visits here) is not.
+    import h5py
+    trained_on = json.loads((work / "one" / "run.json").read_text())["train_episodes"][0]
+    with h5py.File(trained_on) as f:
+        seen = np.asarray(f["observations/qpos"])[np.asarray(f["observations/images/steps"])[:2]]
+    np.savez(work / "recorded.npz", qpos=np.concatenate([seen, np.full((2, 14), 2.99)]).astype(np.float32),
+             episode=np.zeros(4, np.int64), tick=np.array([0, 4, 8, 12]))
+    r = subprocess.run([py, "-m", "vla.state_coverage", str(work / "one" / "run.json"), str(work / "recorded.npz")],
+                       capture_output=True, text=True)
+    rows = [line.split("|")[3:5] for line in r.stdout.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    check("state_coverage counts the unvisited bins", r.returncode == 0 and len(rows) == 14
+          and all(float(a) == float(b) == 0.5 for a, b in rows), r.stderr[-500:] or r.stdout[-500:])
     model = work / "one" / "model"
     layout = all((model / n).exists() for n in ("lm", "vision", "projectors.safetensors", "m2tok.safetensors",
                                                  "tokenizer.json", "vla.json"))

@@ -271,7 +271,7 @@ def build_samples(ref, paths, frame_hw, text_of, targets="to_qpos", frames_every
     deltas = torch.from_numpy(np.stack(chunks))  # [N, k, 14]
     return {"frames": torch.from_numpy(np.stack(frames)), "prompt": torch.tensor(prompts),
             "mask": torch.tensor(masks), "ids": encode_chunks(ref, deltas), "img_at": img_at, "where": where,
-            "qpos": torch.from_numpy(np.stack(qpos)), "deltas": deltas, "targets": targets}
+            "qpos": torch.from_numpy(np.stack(qpos)), "deltas": deltas}
 
 
 @torch.no_grad()
