@@ -20,6 +20,9 @@
 # trains (vla.pretrain_vision on sim/cube_frames.py frames of seeds 2000-3499, never the
 # evaluation's; a stand-in for a pretrained SigLIP and a deviation from training from scratch;
 # 1000 is the README's row).
+# REPRESENTATION [to_qpos] is what an action chunk is: "to_qpos" (the commands less the joints
+# measured at the chunk's start, served with the runtime's qpos_now anchor) or "absolute" (the
+# commanded joints themselves, served with anchor none: a deviation, the README says why).
 # DECODE [parallel] is how the VLA decodes its answer: "parallel" (one LM pass, zeroed action
 # inputs, bidirectional within the answer: vla/reference.py) or "autoregressive" (SPEC's greedy
 # decoding, one pass per token, trained with CODE_NOISE). Everything lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete
@@ -41,6 +44,13 @@ if [ $((chunk_len % (1 << down_blocks))) -ne 0 ] || [ "$chunk_len" -gt 64 ]; the
 fi
 M2TOK="{\"down_blocks\": $down_blocks, \"codes\": 32, \"chunk_len\": $chunk_len}"
 decode=${DECODE:-parallel}
+representation=${REPRESENTATION:-to_qpos}
+case "$representation" in
+    # The chunks m2tok.data writes, and the tokenizer's per-sample anchor offset (to_qpos only).
+    to_qpos) chunk_flags=(--to-qpos) tok_flags=(--anchor-noise 0.1) anchor=qpos_now ;;
+    absolute) chunk_flags=() tok_flags=() anchor=none ;;
+    *) echo "train_policy: REPRESENTATION must be to_qpos or absolute, not $representation" >&2; exit 2 ;;
+esac
 precision=()
 [ "${VLA_BF16:-1}" = 1 ] && precision=(--bf16)
 case "$decode" in
@@ -67,7 +77,7 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # qpos_now anchor reproduces), not the released in-chunk deltas (vla/train.py says why).
     # The demonstrations of seeds 0–49 (the tokenizer measured in the README saw those).
     (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/transfer_cube_00[0-4]?.hdf5 --k "$chunk_len" \
-        --val 0.1 --to-qpos)
+        --val 0.1 "${chunk_flags[@]}")
     # Deviations from the released recipe, both needed here: lr 1e-3 (at 5e-5 nothing
     # trains in this budget) and dead-code restarts every 20 steps (without them 2–4 of
     # 16 codes per head stay in use and the reconstructed demonstrations fail).
@@ -79,7 +89,8 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # outside what the tokenizer reconstructs (re-targeted replays 0/10 → 10/10 with it).
     (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
         --config "$M2TOK" --steps "${TOK_STEPS:-1500}" --batch "${TOK_BATCH:-1024}" --lr 1e-3 --threads 2 --codebook-restart 20 \
-        --representation to_qpos --val "$dir/chunks/val.npy" --val-every 250 --schedule cosine --anchor-noise 0.1) | tail -2
+        --representation "$representation" --val "$dir/chunks/val.npy" --val-every 250 --schedule cosine \
+        "${tok_flags[@]}") | tail -2
 fi
 
 echo "== tokenizer error per episode phase on its held-out demonstrations (fast motion first)"
@@ -108,7 +119,8 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
     fi
     (cd tools && ../.venv/bin/python -m vla.train --init "$init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
         --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-4000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
-        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}" "${precision[@]}") \
+        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}" "${precision[@]}" \
+        --targets "$representation") \
         2> >(tail -c 2000 >&2)
 fi
 echo "== the policy's chunk error on held-out episodes, teacher-forced and decoding freely (every 10th sample)"
@@ -128,7 +140,7 @@ if [ "$dagger_episodes" -gt 0 ]; then
         { [ -f "$dir/policy-round0-f32.gguf" ] && $bin/m2tok-model verify "$dir/policy-round0-f32.gguf" >/dev/null 2>&1; } ||
             $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
             --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-            --chunk-len "$chunk_len" --decode "$decode" --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
+            --chunk-len "$chunk_len" --decode "$decode" --anchor "$anchor" --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
         half=$((dagger_episodes / 2))
         for part in "a:300:0" "b:$((300 + half)):0.5"; do
             IFS=: read -r name seed mix <<< "$part"
@@ -139,7 +151,7 @@ if [ "$dagger_episodes" -gt 0 ]; then
         (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
             --data "${demos[@]}" "$dir"/dagger-[ab]/*.hdf5 --out "$dir/vla-dagger" --steps "${DAGGER_STEPS:-1200}" \
             --batch "${BATCH:-16}" --lr 3e-4 --val 0.1 --val-every 300 --threads 2 --text-bin "../$bin/m2tok-text" \
-            --decode "$decode" "${feedback[@]}" "${precision[@]}") 2> >(tail -c 2000 >&2)
+            --decode "$decode" "${feedback[@]}" "${precision[@]}" --targets "$representation") 2> >(tail -c 2000 >&2)
     fi
     m="$dir/vla-dagger/model"
 fi
@@ -150,7 +162,7 @@ for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embe
     { [ -f "$dir/policy-$name.gguf" ] && $bin/m2tok-model verify "$dir/policy-$name.gguf" >/dev/null 2>&1; } ||
         $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
         --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-        --chunk-len "$chunk_len" --decode "$decode" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
+        --chunk-len "$chunk_len" --decode "$decode" --anchor "$anchor" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
 done
 
 eval_episodes=${EVAL_EPISODES:-50} eval_seed=${EVAL_SEED:-1000}

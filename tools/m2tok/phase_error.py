@@ -16,21 +16,24 @@ import h5py
 import numpy as np
 import torch
 
+from m2tok.frame import tokenizer_frame
 from m2tok.replay_targets import load_tokenizer
 
 ARM = list(range(6)) + list(range(7, 13))
 
 
 def chunks(paths, k):
-    """Every whole chunk of every episode: deltas [N, k, 14] and their start ticks [N]."""
-    out, ticks = [], []
+    """Every whole chunk of every episode: deltas [N, k, 14], their start ticks [N] and the
+    joints measured there [N, 1, 14]."""
+    out, ticks, at = [], [], []
     for p in paths:
         with h5py.File(p) as f:
             a, q = f["action"][:], f["observations/qpos"][:]
         for t in range(len(a) - k + 1):
             out.append(a[t:t + k] - q[t])
             ticks.append(t)
-    return np.stack(out).astype(np.float32), np.array(ticks)
+            at.append(q[t][None])
+    return np.stack(out).astype(np.float32), np.array(ticks), np.stack(at).astype(np.float32)
 
 
 def main():
@@ -41,15 +44,18 @@ def main():
     a = ap.parse_args()
     toks = [load_tokenizer(d) for d in a.tokenizers]
     k = toks[0].config.chunk_len
-    x, ticks = chunks(a.episodes, k)
+    x, ticks, starts = chunks(a.episodes, k)
     rec = []
+    # An absolute tokenizer reconstructs the commands: its input is the chunk plus qpos[t],
+    # and the error is the same in either frame.
     with torch.no_grad():
-        for tok in toks:
+        for d, tok in zip(a.tokenizers, toks):
+            base = starts if tokenizer_frame(d) == "absolute" else 0
             y = []
             for arm in (slice(0, 7), slice(7, 14)):
-                xa = torch.from_numpy(x[..., arm])
+                xa = torch.from_numpy((x + base)[..., arm])
                 y.append(torch.cat([tok.decode(tok.encode(xa[i:i + 1024])) for i in range(0, len(xa), 1024)]).numpy())
-            rec.append(np.concatenate(y, -1))
+            rec.append(np.concatenate(y, -1) - base)
     motion = x[:, -1] - x[:, 0]
     names = " | ".join(str(d.name) for d in a.tokenizers)
     print(f"{len(x)} chunks from {len(a.episodes)} episodes; RMS over the arm joints, rad")

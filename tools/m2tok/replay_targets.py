@@ -2,7 +2,8 @@
 """The chunks a policy would have to output to replay demonstrations, for
 `sim/replay_chunks.py`: per episode and every k-th step, the commanded chunk as in-chunk
 deltas (`a[t+i] − a[t]`), as deltas to the measured joints (`a[t+i] − qpos[t]`), and the
-latter through a trained M²Tok (encode, then decode) when one is given; plus the episode's
+latter through a trained M²Tok (encode, then decode) when one is given (an absolute
+tokenizer encodes the commands `a[t+i]` themselves: `tokenizer_frame`); plus the episode's
 absolute commands and measured joints (keys `action` and `qpos`, not chunk rows), from which
 the replay recomputes each chunk at the joints it measures.
 
@@ -18,6 +19,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
+from m2tok.frame import tokenizer_frame
 from m2tok.model import M2Tok, M2TokConfig
 
 
@@ -41,6 +43,7 @@ def main():
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     tok = load_tokenizer(a.m2tok) if a.m2tok else None
+    frame = tokenizer_frame(a.m2tok) if a.m2tok else None
     for p in a.episodes:
         with h5py.File(p) as f:
             act = np.asarray(f["action"], np.float32)
@@ -50,11 +53,14 @@ def main():
         out = {"action": act, "qpos": q, "in_chunk": np.stack([act[t:t + a.k] - act[t] for t in starts]),
                "to_qpos": np.stack([act[t:t + a.k] - q[t] for t in starts])}
         if tok is not None:
-            x = torch.from_numpy(out["to_qpos"])
+            # An absolute tokenizer encodes the commands themselves; its reconstruction is
+            # stored, as every row, relative to the measured joints at the chunk's start.
+            base = np.stack([q[t] for t in starts])[:, None] if frame == "absolute" else 0
+            x = torch.from_numpy(out["to_qpos"] + base)
             n = len(x)
             with torch.no_grad():
                 r = tok.decode(tok.encode(torch.cat([x[..., :7], x[..., 7:]], 0)))
-            out["tokenized"] = torch.cat([r[:n], r[n:]], -1).numpy()
+            out["tokenized"] = torch.cat([r[:n], r[n:]], -1).numpy() - base
             err = float(np.sqrt(((out["tokenized"] - out["to_qpos"]) ** 2).mean()))
             print(f"{p.name}: reconstruction RMS {err:.4f}")
         np.savez(a.out / f"{seed}.npz", **out)

@@ -12,6 +12,7 @@ import h5py
 import numpy as np
 
 from m2tok.data import build, chunks_of, read_actions
+from m2tok.frame import tokenizer_frame
 
 
 def main():
@@ -58,6 +59,18 @@ def main():
         raise AssertionError("NaN actions must be refused")
     except ValueError:
         pass
+    # What a tokenizer's chunks are relative to, from its trainer's model.json or a policy's
+    # vla.json: the replays feed an absolute one joint targets, any other deltas to the joints.
+    for name, meta, want in (("model.json", {"representation": "absolute"}, "absolute"),
+                             ("model.json", {"representation": "to_qpos"}, "to_qpos"),
+                             ("model.json", {"representation": "in_chunk"}, "to_qpos"),
+                             ("vla.json", {"anchor": "none"}, "absolute"),
+                             ("vla.json", {"anchor": "qpos_now"}, "to_qpos")):
+        d = work / f"frame_{name}_{want}_{len(meta)}_{list(meta.values())[0]}"
+        d.mkdir(exist_ok=True)
+        (d / name).write_text(json.dumps(meta))
+        assert tokenizer_frame(d) == want, (name, meta, tokenizer_frame(d))
+    assert json.loads((work / "out/split.json").read_text())["representation"] == "absolute"
     print(f"test_data: {len(tr)} training / {len(va)} validation chunks from 10 episodes in two layouts")
     print("test_data: 1 passed, 0 failed")
 

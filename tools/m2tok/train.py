@@ -53,8 +53,8 @@ TINY = dict(hidden=32, quant_dims=[32, 64, 64], post_quant_dims=[64, 64, 32], co
 
 def arm_samples(chunks, action_dim=7, in_chunk=True):
     """[N, T, 2A] → [2N, T, A] per-arm samples (left arms, then right arms): absolute
-    chunks made in-chunk deltas (`in_chunk`), or chunks already relative to the measured
-    joints (`m2tok.data --to-qpos`) taken as they are."""
+    chunks made in-chunk deltas (`in_chunk`), or taken as they are: chunks already relative
+    to the measured joints (`m2tok.data --to-qpos`) or absolute joint targets."""
     x = torch.from_numpy(np.ascontiguousarray(chunks, dtype=np.float32))
     f = to_deltas if in_chunk else (lambda v: v)
     return torch.cat([f(x[..., :action_dim]), f(x[..., action_dim:2 * action_dim])], 0)
@@ -158,9 +158,11 @@ def main():
     ap.add_argument("--codebook-restart", type=int, default=0, metavar="STEPS",
                     help="M²Tok only, not the released recipe: re-seed codes unused for STEPS steps "
                          "from the batch (0: off, as released)")
-    ap.add_argument("--representation", choices=["in_chunk", "to_qpos"], default="in_chunk",
+    ap.add_argument("--representation", choices=["in_chunk", "to_qpos", "absolute"], default="in_chunk",
                     help="in_chunk: a[t+i] − a[t] (released); to_qpos: chunks from m2tok.data --to-qpos, "
-                         "a[t+i] − qpos[t] (what the runtime's qpos_now anchor reproduces on a lagging arm)")
+                         "a[t+i] − qpos[t] (what the runtime's qpos_now anchor reproduces on a lagging arm); "
+                         "absolute: m2tok.data's plain chunks a[t+i] (a deviation, served with the runtime's "
+                         "anchor none: the policy names joint targets, not steps from where the arm is)")
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--schedule", choices=["constant", "cosine"], default="constant",
                     help="learning rate over the steps (cosine: a deviation from the released recipe)")

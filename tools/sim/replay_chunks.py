@@ -10,7 +10,7 @@ Two kinds of row:
   add up over the episode's 50 chunks.
 - **re-targeted**: each chunk recomputed from the demonstration's absolute commands at the
   joints the replay measures (`a[t+i] − qpos_now`), exactly or through the tokenizer
-  (`--m2tok`). That is what a policy that has learnt the demonstrations outputs — it sees
+  (`--m2tok`; an absolute tokenizer round-trips the joint targets `a[t+i]` themselves). That is what a policy that has learnt the demonstrations outputs — it sees
   the joints in its state tokens — so this row bounds what the tokenizer lets a policy
   reach; the open-loop rows bound only a policy blind to where the arm is.
 - **re-planned**: each chunk taken from the demonstration at the tick whose measured joints
@@ -55,17 +55,23 @@ class PipeTokenizer:
 
     def __init__(self, d, k):
         self.k = k
+        sys.path.insert(0, str(TOOLS))
+        from m2tok.frame import tokenizer_frame
+        # An absolute tokenizer round-trips joint targets, so a chunk relative to q0 goes in
+        # as q0 + chunk and comes back less q0: the rows below stay relative to q0.
+        self.absolute = tokenizer_frame(d) == "absolute"
         self.p = subprocess.Popen([str(TOOLS.parent / ".venv/bin/python"), "-m", "m2tok.roundtrip_pipe",
                                    str(Path(d).resolve()), "--k", str(k)], cwd=TOOLS,
                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE)
 
-    def __call__(self, chunk):
-        self.p.stdin.write(np.ascontiguousarray(chunk, "<f4").tobytes())
+    def __call__(self, chunk, q0):
+        base = q0 if self.absolute else 0
+        self.p.stdin.write(np.ascontiguousarray(chunk + base, "<f4").tobytes())
         self.p.stdin.flush()
         buf = self.p.stdout.read(self.k * 14 * 4)
         if len(buf) != self.k * 14 * 4:
             raise RuntimeError(f"m2tok.roundtrip_pipe stopped (exit {self.p.poll()})")
-        return np.frombuffer(buf, "<f4").reshape(self.k, 14)
+        return np.frombuffer(buf, "<f4").reshape(self.k, 14) - base
 
     def close(self):
         self.p.stdin.close()
@@ -130,9 +136,10 @@ def main():
         count("re-targeted: exact", replay(seed, retarget, len(starts)))
         count("re-planned: exact", replay(seed, replan(act, qd, a.k), len(starts)))
         if tok is not None:
-            count("re-targeted: through the tokenizer", replay(seed, lambda i, q0: tok(retarget(i, q0)), len(starts)))
+            count("re-targeted: through the tokenizer",
+                  replay(seed, lambda i, q0: tok(retarget(i, q0), q0), len(starts)))
             plan = replan(act, qd, a.k)
-            count("re-planned: through the tokenizer", replay(seed, lambda i, q0: tok(plan(i, q0)), len(starts)))
+            count("re-planned: through the tokenizer", replay(seed, lambda i, q0: tok(plan(i, q0), q0), len(starts)))
         for sigma in a.noise:
             for mname, mask in MASKS.items():
                 rng = np.random.default_rng(seed)

@@ -2,10 +2,11 @@
 """Where a trained policy's chunks go wrong, open loop, on its held-out episodes: for each
 stored frame the policy's teacher-forced greedy ids (one forward pass, the demonstration's
 earlier tokens in the answer) decoded by the policy's M²Tok, against the demonstration's
-chunk (`a[t:t+k] − qpos[t]`) and against the tokenizer's own reconstruction of it (the
-demonstration's ids decoded). RMS over the arm joints (rad), token accuracy, per 40-tick
-phase of the episode. Where the policy's error equals the tokenizer's, the tokens are
-right and the limit is the tokenizer; where it is larger, the policy.
+chunk in the run's target representation (`a[t:t+k] − qpos[t]` by default) and against
+the tokenizer's own reconstruction of it (the demonstration's ids decoded). RMS over the
+arm joints (rad), token accuracy, per 40-tick phase of the episode. Where the policy's
+error equals the tokenizer's, the tokens are right and the limit is the tokenizer; where
+it is larger, the policy.
 
 `--free N` adds, for every N-th sample, the policy decoding freely (greedy, each choice fed
 back as the runtime decodes: `VLAReference.step`): teacher forcing hides an early wrong
@@ -49,7 +50,8 @@ def main():
     ref = load_dir(a.model)
     frame_hw = tuple(int(v) for v in run.get("frame", "480x640").split("x"))
     text_of = text_ids(a.model / "tokenizer.json", a.text_bin)
-    data = build_samples(ref, paths, frame_hw, text_of, frames_every=frames_every)
+    targets = run.get("targets", "to_qpos")
+    data = build_samples(ref, paths, frame_hw, text_of, targets, frames_every)
     model = TrainableVLA(ref).eval()
     chosen = []
     with torch.no_grad():
@@ -67,7 +69,7 @@ def main():
     policy, tokenizer = decode(chosen), decode(true)
     k = ref.m2tok.config.chunk_len
     episodes = {str(p): read_source(p, frame_hw, k, frames_every) for p in paths}
-    demo = np.stack([episodes[p].action[t:t + k] - episodes[p].qpos[t] for p, t in data["where"]])
+    demo = data["deltas"].numpy()  # the targets in the run's representation, before the tokenizer
     ticks = np.array([t for _, t in data["where"]])
     rms = lambda x, s: float(np.sqrt(((x[s][..., ARM] - demo[s][..., ARM]) ** 2).mean()))
     free = np.zeros(len(ticks), bool)

@@ -48,6 +48,9 @@ from PIL import Image
 
 
 DECODES = ("autoregressive", "parallel")
+# What the decoded chunk is added to (vla.json's "anchor"; the model file's
+# `m2tok.vla.action.anchor`): the joints measured now (SPEC's inferred inverse), or nothing.
+ANCHORS = ("qpos_now", "none")
 
 
 def parallel_mask(mask, block_at, dtype=torch.float32):
@@ -141,10 +144,12 @@ class ReferencePolicy:
 
     def __init__(self, lm, vision, image_projector, action_projector, m2tok, specials: Specials,
                  text_len=40, state_range=(-3.0, 3.0), mean=(0.5,) * 3, std=(0.5,) * 3, dtype=torch.float32,
-                 decode="autoregressive"):
+                 decode="autoregressive", anchor="qpos_now"):
         if decode not in DECODES:
             raise ValueError(f"decode {decode!r} is not one of {DECODES}")
-        self.decode = decode
+        if anchor not in ANCHORS:
+            raise ValueError(f"anchor {anchor!r} is not one of {ANCHORS}")
+        self.decode, self.anchor = decode, anchor
         self.lm, self.vision = lm.eval().to(dtype), vision.eval().to(dtype)
         self.image_projector = image_projector.eval().to(dtype)
         self.action_projector = action_projector.eval().to(dtype)
@@ -256,7 +261,10 @@ class ReferencePolicy:
         clock.append(time.perf_counter())
         deltas = self.m2tok.decode(ids_t).numpy()  # [2, T, 7]
         out["deltas"] = np.concatenate([deltas[0], deltas[1]], -1)
-        out["chunk"] = out["deltas"] + np.asarray(qpos, np.float32)[None]
+        # The runtime's `m2tok.vla.action.anchor`: qpos_now adds the measured joints, none
+        # takes the decoded chunk as joint targets (a tokenizer trained on absolute chunks).
+        base = np.asarray(qpos, np.float32)[None] if self.anchor == "qpos_now" else np.float32(0)
+        out["chunk"] = out["deltas"] + base
         mark("m2tok")
         times["total"] = clock[-1] - clock[0]
         return out
@@ -300,4 +308,4 @@ def load_dir(d, dtype=torch.float32):
     m2.load_state_dict(load_file(d / "m2tok.safetensors"))
     sp = Specials(meta["base_len"], meta["state_bins"], m2.config.quant_heads * m2.config.codes)
     return ReferencePolicy(lm, vision, img, act, m2, sp, text_len=meta["text_len"], dtype=dtype,
-                           decode=meta.get("decode", "autoregressive"))
+                           decode=meta.get("decode", "autoregressive"), anchor=meta.get("anchor", "qpos_now"))

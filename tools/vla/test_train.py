@@ -12,7 +12,8 @@
 5. `--decode parallel` (one pass, zeroed action inputs, bidirectional answer block): the
    trainer's choices are the reference's one-pass choices whatever codes it is given, the
    export records the decoding, and the Rust policy converted with `--decode parallel`
-   chooses the reference's tokens in one LM pass; code noise is refused with it.
+   chooses the reference's tokens in one LM pass; code noise is refused with it;
+6. `--targets absolute`: the commands as targets, exported and served with anchor none.
 
 usage: python -m vla.test_train WORKDIR
 """
@@ -124,6 +125,62 @@ def parallel_checks(check, py, common, work, paths, release, words):
     check("Rust (--decode parallel) and PyTorch choose the same tokens in one pass",
           conv.returncode == 0 and min(agree, default=0) == 1.0 and set(passes) == {1},
           f"(agreement {agree}, decode passes {passes})")
+
+
+def absolute_checks(check, py, common, work, other, paths):
+    """`--targets absolute`: the samples' targets are the commands themselves, a tokenizer
+    trained on another representation is refused, the export says anchor none, and the
+    reference and the converted Rust policy both take the decoded chunk as joint targets."""
+    import shutil
+
+    import h5py
+    from vla.compare_rust import run_rust
+    from vla.episodes import read_source
+    from vla.reference import load_dir
+    from vla.train import build_samples, text_ids
+    tok = work / "abs_tok"
+    tok.mkdir(exist_ok=True)
+    shutil.copy(other / "m2tok.safetensors", tok / "m2tok.safetensors")
+    (tok / "model.json").write_text(json.dumps({"representation": "absolute"}))
+    wrong = subprocess.run([py, "-m", "vla.train", "--out", str(work / "abs_wrong"), "--steps", "1",
+                            "--m2tok", str(tok / "m2tok.safetensors"), *common], capture_output=True, text=True)
+    check("a tokenizer trained on absolute chunks is refused for to_qpos targets",
+          wrong.returncode != 0 and "absolute" in wrong.stderr, wrong.stderr[-300:])
+    r = subprocess.run([py, "-m", "vla.train", "--out", str(work / "abs"), "--steps", "2", "--targets", "absolute",
+                        "--m2tok", str(tok / "m2tok.safetensors"), *common], capture_output=True, text=True)
+    check("trains with --targets absolute", r.returncode == 0, r.stderr[-1500:])
+    if r.returncode:
+        return
+    model = work / "abs" / "model"
+    meta = json.loads((model / "vla.json").read_text())
+    run = json.loads((work / "abs" / "run.json").read_text())
+    check("the export of absolute targets says anchor none", meta.get("anchor") == "none"
+          and run.get("targets") == "absolute", f"(anchor {meta.get('anchor')}, targets {run.get('targets')})")
+    ref = load_dir(model)
+    release = Path(__file__).resolve().parents[2] / "target" / "release"
+    text_of = text_ids(model / "tokenizer.json", release / "m2tok-text")
+    k = ref.m2tok.config.chunk_len
+    data = build_samples(ref, paths[:1], FRAME, text_of, "absolute")
+    ep = read_source(paths[0], FRAME, k, 1)
+    want = np.stack([ep.action[t:t + k] for _, t in data["where"]])
+    check("absolute samples' targets are the commanded joints", np.array_equal(data["deltas"].numpy(), want))
+    words = np.array(text_of("pick up the cube"), np.uint32)
+    with h5py.File(paths[1]) as f:
+        frame, qpos = f["observations/images/top"][2], f["observations/qpos"][8]
+    out = ref.step(frame, qpos, words)
+    gguf = work / "abs.gguf"
+    conv = subprocess.run([str(release / "m2tok-model"), "convert", "--m2tok", str(model / "m2tok.safetensors"),
+                           "--lm", str(model / "lm"), "--vision", str(model / "vision"),
+                           "--projectors", str(model / "projectors.safetensors"),
+                           "--tokenizer", str(model / "tokenizer.json"), "--out", str(gguf), "--type", "all=f32",
+                           "--anchor", "none"], capture_output=True, text=True)
+    got = run_rust(release, gguf, (frame, qpos, words), work) if conv.returncode == 0 else {}
+    ok = (conv.returncode == 0 and np.array_equal(out["chunk"], out["deltas"])
+          and np.array_equal(got["action_ids"].astype(np.int64), out["action_ids"])
+          and np.abs(got["chunk"].reshape(out["chunk"].shape) - out["chunk"]).max() < 1e-4)
+    check("anchor none: PyTorch's and Rust's chunks are the decoded joint targets, not added to the joints", ok,
+          conv.stderr[-500:] if conv.returncode else
+          f"(Rust-PyTorch {np.abs(got['chunk'].reshape(out['chunk'].shape) - out['chunk']).max():.2e} rad)")
 
 
 def main():
@@ -263,6 +320,8 @@ def main():
     same = r.returncode == 0 and exported.read_bytes() == (other / "m2tok.safetensors").read_bytes()
     check("exports the M²Tok it was trained with", same,
           "" if same else f"(exit {r.returncode}; {r.stderr[-500:]})")
+
+    absolute_checks(check, py, common, work, other, paths)
 
     # The exported model, converted, in the Rust policy against the PyTorch reference on
     # observations from the episodes: the same tokens (F32 weights).

@@ -15,7 +15,11 @@ commanded joints `a[t..t+k]` minus the joints measured at the sample's step (`--
 to_qpos`, default): what the runtime's anchor (`qpos_now + deltas`) must reproduce. The
 released in-chunk deltas (`a[t..t+k] − a[t]`, `--targets in_chunk`) re-anchor every chunk
 at a measured position that lags the commands: replayed that way, exact demonstrations fail
-TransferCube 10 of 10 times here, against 10 of 10 successes with `to_qpos`.
+TransferCube 10 of 10 times here, against 10 of 10 successes with `to_qpos`. `--targets
+absolute` (a deviation, with a tokenizer trained on `--representation absolute`) makes the
+chunk the commanded joints themselves, exported with the runtime's anchor `none`: a policy
+that reads its joints poorly then names where the arm should be instead of a step from
+wherever it stands, the way ACT's and Diffusion Policy's joint targets work.
 
 AdamW with linear warm-up then cosine decay, gradient clipping at 1.0, validation on whole
 held-out episodes, a progress bar with loss and token accuracy, `checkpoint.pt` every
@@ -261,8 +265,9 @@ def build_samples(ref, paths, frame_hw, text_of, targets="to_qpos", frames_every
             prompts.append(ids)
             masks.append(mask)
             # to_qpos: what qpos_now + deltas must give on the robot, whose measured joints
-            # lag the commands; in_chunk: a[t+i] − a[t] (the released representation).
-            base = ep.qpos[t] if targets == "to_qpos" else ep.action[t]
+            # lag the commands; in_chunk: a[t+i] − a[t] (the released representation);
+            # absolute: the commands themselves (served with anchor none).
+            base = {"to_qpos": ep.qpos[t], "in_chunk": ep.action[t], "absolute": 0}[targets]
             chunks.append(ep.action[t:t + k] - base)
             qpos.append(ep.qpos[t])
             where.append((str(p), t))
@@ -272,6 +277,21 @@ def build_samples(ref, paths, frame_hw, text_of, targets="to_qpos", frames_every
     return {"frames": torch.from_numpy(np.stack(frames)), "prompt": torch.tensor(prompts),
             "mask": torch.tensor(masks), "ids": encode_chunks(ref, deltas), "img_at": img_at, "where": where,
             "qpos": torch.from_numpy(np.stack(qpos)), "deltas": deltas}
+
+
+# The runtime anchor each target representation is served with.
+ANCHOR_OF = {"to_qpos": "qpos_now", "in_chunk": "qpos_now", "absolute": "none"}
+
+
+def check_representation(m2tok_file, targets):
+    """Refuses targets the tokenizer was not trained on: its run's model.json (beside the
+    weights, where m2tok.train wrote it) names the representation; a bare file passes."""
+    meta = Path(m2tok_file).with_name("model.json")
+    if not meta.exists():
+        return
+    trained = json.loads(meta.read_text()).get("representation", "in_chunk")
+    if trained != targets:
+        raise SystemExit(f"{m2tok_file}: the tokenizer was trained on {trained} chunks, not --targets {targets}")
 
 
 @torch.no_grad()
@@ -330,7 +350,7 @@ def lr_at(step, total, warmup, base):
     return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def export(model, ref_dir, out, m2tok=None, decode=None):
+def export(model, ref_dir, out, m2tok=None, decode=None, anchor=None):
     """`out/` in `vla.make_tiny`'s layout, the trained weights in place of the initial ones;
     the M²Tok is the one trained with (`m2tok`, the `--m2tok` file) — never the init's,
     whose codebooks the model did not see."""
@@ -345,6 +365,7 @@ def export(model, ref_dir, out, m2tok=None, decode=None):
     shutil.copy(ref_dir / "tokenizer.json", out / "tokenizer.json")
     meta = json.loads((ref_dir / "vla.json").read_text())
     meta["decode"] = decode or meta.get("decode", "autoregressive")
+    meta["anchor"] = anchor or meta.get("anchor", "qpos_now")
     (out / "vla.json").write_text(json.dumps(meta, indent=1))
 
 
@@ -374,9 +395,10 @@ def main():
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--text-bin", type=Path, default=Path(__file__).resolve().parents[2] / "target/release/m2tok-text",
                     help="the runtime's tokenizer program (cargo build --release)")
-    ap.add_argument("--targets", choices=["to_qpos", "in_chunk"], default="to_qpos",
-                    help="deltas against the joints measured at the sample's step (to_qpos) or against "
-                         "its first command (in_chunk); must match the tokenizer's --representation")
+    ap.add_argument("--targets", choices=["to_qpos", "in_chunk", "absolute"], default="to_qpos",
+                    help="deltas against the joints measured at the sample's step (to_qpos), against its "
+                         "first command (in_chunk), or the commanded joints themselves (absolute: a deviation, "
+                         "exported with anchor none); must match the tokenizer's --representation")
     ap.add_argument("--frame", default="480x640", help="HEIGHTxWIDTH of the stored frames")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--batch", type=int, default=16, help="global batch (split across processes)")
@@ -422,8 +444,9 @@ def main():
     if ref.decode == "parallel" and (a.code_noise > 0 or a.self_feed > 0):
         raise SystemExit("--code-noise and --self-feed change the fed-back codes, and parallel decoding feeds none back")
     if a.state_noise > 0 and a.targets != "to_qpos":
-        raise SystemExit("--state-noise re-anchors to_qpos targets; --targets in_chunk does not depend on the state")
+        raise SystemExit(f"--state-noise re-anchors to_qpos targets; --targets {a.targets} does not depend on the state")
     if a.m2tok:
+        check_representation(a.m2tok, a.targets)
         ref.m2tok.load_state_dict(load_file(a.m2tok))
         ref.codebooks = ref.m2tok.quantizer.normalized_codes().detach()
     text_of = text_ids(a.init / "tokenizer.json", a.text_bin)
@@ -466,7 +489,7 @@ def main():
             "batch": a.batch, "lr": a.lr, "steps": a.steps, "seed": a.seed, "world": world,
             "augment": not a.no_augment, "frame": a.frame, "frames_every": a.frames_every,
             "code_noise": a.code_noise, "bf16": a.bf16, "state_embed": a.state_embed, "state_noise": a.state_noise,
-            "self_feed": a.self_feed, "decode": ref.decode}, indent=1))
+            "self_feed": a.self_feed, "decode": ref.decode, "targets": a.targets}, indent=1))
     local = a.batch // world
     warmup = max(1, int(a.warmup * a.steps))
     bar = tqdm(total=a.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
@@ -529,7 +552,7 @@ def main():
         bar.close()
         with open(a.out / "log.jsonl", "w") as f:
             f.write("".join(json.dumps(e) + "\n" for e in log))
-        export(model, a.init, a.out / "model", a.m2tok, ref.decode)
+        export(model, a.init, a.out / "model", a.m2tok, ref.decode, ANCHOR_OF[a.targets])
         last = log[-1]
         val_txt = f", val loss {last['val_loss']:.4f} acc {last['val_acc']:.3f}" if "val_loss" in last else ""
         print(f"trained {step} steps ({n_params / 1e6:.2f} M parameters, {len(train['frames'])} samples) in "
