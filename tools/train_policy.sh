@@ -7,7 +7,7 @@
 # Sizes and lengths come from the environment (defaults in brackets): EPISODES [150]
 # demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
-# back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500]
+# back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500; 6000 absolute]
 # tokenizer steps of TOK_BATCH [1024] chunks, VLA_STEPS [4000] VLA steps at BATCH [16] and VLA_LR [1e-3] (in bfloat16 autocast unless VLA_BF16 [1] is 0: vla.train --bf16) with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
 # of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [50] closed-loop
@@ -47,8 +47,8 @@ decode=${DECODE:-parallel}
 representation=${REPRESENTATION:-to_qpos}
 case "$representation" in
     # The chunks m2tok.data writes, and the tokenizer's per-sample anchor offset (to_qpos only).
-    to_qpos) chunk_flags=(--to-qpos) tok_flags=(--anchor-noise 0.1) anchor=qpos_now ;;
-    absolute) chunk_flags=() tok_flags=() anchor=none ;;
+    to_qpos) chunk_flags=(--to-qpos) tok_flags=(--anchor-noise 0.1) anchor=qpos_now tok_steps=1500 ;;
+    absolute) chunk_flags=() tok_flags=() anchor=none tok_steps=6000 ;;
     *) echo "train_policy: REPRESENTATION must be to_qpos or absolute, not $representation" >&2; exit 2 ;;
 esac
 precision=()
@@ -75,8 +75,11 @@ echo "== M²Tok tokenizer"
 if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # Chunks relative to the joints measured at their first step (what the runtime's
     # qpos_now anchor reproduces), not the released in-chunk deltas (vla/train.py says why).
-    # The demonstrations of seeds 0–49 (the tokenizer measured in the README saw those).
-    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "$dir"/demos/transfer_cube_00[0-4]?.hdf5 --k "$chunk_len" \
+    # to_qpos: the demonstrations of seeds 0–49 (the tokenizer measured in the README saw
+    # those); absolute: every demonstration, clean and DART (the README's absolute rows).
+    tok_demos=("$dir"/demos/transfer_cube_00[0-4]?.hdf5)
+    [ "$representation" = absolute ] && tok_demos=("${demos[@]}")
+    (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "${tok_demos[@]}" --k "$chunk_len" \
         --val 0.1 "${chunk_flags[@]}")
     # Deviations from the released recipe, both needed here: lr 1e-3 (at 5e-5 nothing
     # trains in this budget) and dead-code restarts every 20 steps (without them 2–4 of
@@ -88,7 +91,7 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # rad offset per joint and sample), without which a policy's correcting chunks fall
     # outside what the tokenizer reconstructs (re-targeted replays 0/10 → 10/10 with it).
     (cd tools && ../.venv/bin/python -m m2tok.train --data "$dir/chunks/train.npy" --out "$dir/tokenizer" --tiny \
-        --config "$M2TOK" --steps "${TOK_STEPS:-1500}" --batch "${TOK_BATCH:-1024}" --lr 1e-3 --threads 2 --codebook-restart 20 \
+        --config "$M2TOK" --steps "${TOK_STEPS:-$tok_steps}" --batch "${TOK_BATCH:-1024}" --lr 1e-3 --threads 2 --codebook-restart 20 \
         --representation "$representation" --val "$dir/chunks/val.npy" --val-every 250 --schedule cosine \
         "${tok_flags[@]}") | tail -2
 fi
