@@ -441,6 +441,7 @@ def main():
     ref = load_dir(a.init)
     if a.decode:
         ref.decode = a.decode
+    ref.anchor = ANCHOR_OF[a.targets]  # what the export and this run's reference add the chunk to
     if ref.decode == "parallel" and (a.code_noise > 0 or a.self_feed > 0):
         raise SystemExit("--code-noise and --self-feed change the fed-back codes, and parallel decoding feeds none back")
     if a.state_noise > 0 and a.targets != "to_qpos":
@@ -552,7 +553,7 @@ def main():
         bar.close()
         with open(a.out / "log.jsonl", "w") as f:
             f.write("".join(json.dumps(e) + "\n" for e in log))
-        export(model, a.init, a.out / "model", a.m2tok, ref.decode, ANCHOR_OF[a.targets])
+        export(model, a.init, a.out / "model", a.m2tok, ref.decode, ref.anchor)
         last = log[-1]
         val_txt = f", val loss {last['val_loss']:.4f} acc {last['val_acc']:.3f}" if "val_loss" in last else ""
         print(f"trained {step} steps ({n_params / 1e6:.2f} M parameters, {len(train['frames'])} samples) in "
