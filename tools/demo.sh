@@ -6,6 +6,8 @@
 # 1000), or else the demo model: tiny random checkpoints in the released layouts,
 # converted with mixed weight types, which proves the plumbing (frames in, chunks out,
 # timing, no drops) but never solves the task. DEMO_MODEL=path serves another file.
+# The robot plays a model's chunks as serve_closed_loop.sh's PLAYBACK says (default auto:
+# temporal ensembling for absolute joint-target policies, the newest chunk otherwise).
 # Prints the success rate, per-stage latency (median, p99), IPC latency, missed deadlines
 # and the daemon's control-tick lateness; writes the first episode as an mp4 and a PNG of
 # latency, chunk delay and lateness (target/demo/closed_loop.{mp4,png}).

@@ -6,12 +6,20 @@
 # printed (not after the client's connect timeout).
 #
 # DRAFTER (default off) sets the daemon's speculative drafter (README's config table).
+# PLAYBACK [auto] is how the robot plays the chunks in real time (tools/sim/playback.py):
+# "auto" ensembles them (closed_loop.py --ensemble 0.01) for a model whose chunks are
+# absolute joint targets (its GGUF's anchor "none") and plays the newest one otherwise;
+# "switch" always plays the newest, "ensemble" always ensembles. --ensemble or --sync in
+# the arguments win.
 #
-# usage: [DRAFTER=previous] tools/serve_closed_loop.sh MODEL.gguf LOG [closed_loop.py args...]
+# usage: [DRAFTER=previous] [PLAYBACK=auto] tools/serve_closed_loop.sh MODEL.gguf LOG [closed_loop.py args...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model=$1 log=$2
 shift 2
+flags=$(.venv-sim/bin/python tools/sim/playback.py target/release "$model" "${PLAYBACK:-auto}" "$@")
+playback=()
+[ -n "$flags" ] && mapfile -t playback <<< "$flags"
 prefix="m2tok-sim-$$"
 config="${log%.log}.json"
 cat > "$config" <<JSON
@@ -34,5 +42,5 @@ until grep -q "m2tokd: ready in" "$log" 2>/dev/null; do
     fi
     sleep 0.1
 done
-MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" "$@" \
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --prefix "$prefix" "${playback[@]}" "$@" \
     2> >(grep -v -e GLFW -e warnings.warn -e "config" >&2)

@@ -52,6 +52,8 @@ pystep client client.test_client ../target/release ../target/test_client
 pystep sim-commands sim.test_commands
 # The robot-side chunk players (switch, temporal ensembling) the simulator plays chunks with.
 pystep chunk-players client.test_chunk_player
+# Which player the simulated robot uses for a served model (PLAYBACK in serve_closed_loop.sh).
+pystep sim-playback sim.test_playback ../target/release ../target/test_playback
 # The scripted Insertion demonstrations end on the pin (in the simulator's venv).
 if ! MUJOCO_GL=egl .venv-sim/bin/python tools/sim/test_insertion.py 2>target/test-logs/sim-insertion.stderr \
     | tee -a target/test-python.log; then

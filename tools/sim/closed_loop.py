@@ -417,6 +417,7 @@ def main():
         "stages_ms": {s: {"p50": pct(v, 50), "p99": pct(v, 99)} for s, v in stage.items()},
         # Real time only: chunks by how many ticks after their observation they arrived.
         "chunk_delay_ticks": {str(d): delays.count(d) for d in sorted(set(delays))},
+        "playback": "switch" if a.ensemble is None else f"ensemble {a.ensemble}",
     }
     health = client.health() if a.torch is None else None
     if health is not None and health.steps:
@@ -432,7 +433,8 @@ def main():
           f"deadline misses {sum(r['misses'] for r in results)}")
     if delays:
         print(f"chunk delay (ticks from observation to chunk): {summary['chunk_delay_ticks']}")
-    print(f"solved {sum(r['success'] for r in results)} of {len(results)} episodes (seeds from {a.seed})")
+    print(f"solved {sum(r['success'] for r in results)} of {len(results)} episodes (seeds from {a.seed}); "
+          f"chunks played by {summary['playback']}")
     if "decode" in summary:
         d = summary["decode"]
         print(f"decoding: {d['passes_per_step']:.2f} LM passes per step over {d['steps']} steps; "
