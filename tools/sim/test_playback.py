@@ -9,16 +9,14 @@ import sys
 from pathlib import Path
 
 from sim.playback import PlaybackError, model_anchor, playback_flags
+from vla.convert import convert_checkpoint
 
 ENSEMBLE = ["--ensemble", "0.01"]
 
 
 def convert(bin_dir, d, anchor):
     out = d / f"policy-{anchor}.gguf"
-    subprocess.run([str(bin_dir / "m2tok-model"), "convert", "--m2tok", str(d / "m2tok.safetensors"),
-                    "--lm", str(d / "lm"), "--vision", str(d / "vision"),
-                    "--projectors", str(d / "projectors.safetensors"), "--tokenizer", str(d / "tokenizer.json"),
-                    "--anchor", anchor, "--out", str(out)], check=True, capture_output=True)
+    convert_checkpoint(bin_dir, d, out, "--anchor", anchor).check_returncode()
     return out
 
 

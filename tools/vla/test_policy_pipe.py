@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vla.convert import convert_checkpoint
 from vla.make_tiny import make
 from vla.reference import load_dir
 from vla.train import text_ids
@@ -37,13 +38,6 @@ def worker(model, bin_dir):
     return subprocess.Popen([sys.executable, "-m", "vla.policy_pipe", str(model), "--instruction", INSTRUCTION,
                              "--text-bin", str(bin_dir / "m2tok-text"), "--threads", "1"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-
-
-def convert(bin_dir, ckpt, out):
-    subprocess.run([str(bin_dir / "m2tok-model"), "convert", "--m2tok", str(ckpt / "m2tok.safetensors"),
-                    "--lm", str(ckpt / "lm"), "--vision", str(ckpt / "vision"), "--projectors",
-                    str(ckpt / "projectors.safetensors"), "--tokenizer", str(ckpt / "tokenizer.json"),
-                    "--out", str(out), "--type", "all=f32"], check=True, stdout=subprocess.DEVNULL)
 
 
 def main():
@@ -85,8 +79,8 @@ def main():
     rec = work / "rec.npz"
     np.savez(rec, frame=np.stack([o[0] for o in obs]), qpos=np.stack([o[1] for o in obs]),
              episode=np.zeros(2, np.int64), tick=np.array([0, 8]))
-    convert(bin_dir, ckpt, work / "same.gguf")
-    convert(bin_dir, other, work / "other.gguf")
+    for src, name in ((ckpt, "same.gguf"), (other, "other.gguf")):
+        convert_checkpoint(bin_dir, src, work / name).check_returncode()
     out = work / "agree.json"
     subprocess.run([sys.executable, "-m", "vla.agree_recorded", str(ckpt), str(rec), str(work / "same.gguf"),
                     str(work / "other.gguf"), "--bin", str(bin_dir), "--json", str(out)], check=True,

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vla.convert import convert_checkpoint
 from vla.episodes import EpisodeError, read_episode, write_episode
 from vla.make_tiny import make
 
@@ -62,15 +63,6 @@ def expect_refused(path, what):
     raise AssertionError(f"{path.name} was accepted")
 
 
-def convert(release, model, gguf, *flags):
-    """`m2tok-model convert` of a trainer's export to an F32 model file → the finished process."""
-    return subprocess.run([str(release / "m2tok-model"), "convert", "--m2tok", str(model / "m2tok.safetensors"),
-                           "--lm", str(model / "lm"), "--vision", str(model / "vision"),
-                           "--projectors", str(model / "projectors.safetensors"),
-                           "--tokenizer", str(model / "tokenizer.json"), "--out", str(gguf), "--type", "all=f32",
-                           *flags], capture_output=True, text=True)
-
-
 def curve(run):
     return [json.loads(l) for l in open(run / "log.jsonl")]
 
@@ -97,7 +89,7 @@ def parallel_checks(check, py, common, work, paths, release, words):
     ref = load_dir(model)
     tv = TrainableVLA(ref).eval()
     gguf = work / "par.gguf"
-    conv = convert(release, model, gguf, "--decode", "parallel")
+    conv = convert_checkpoint(release, model, gguf, "--decode", "parallel")
     check("a parallel model converts", conv.returncode == 0, conv.stderr[-500:])
     agree, same_slots, passes, differ = [], [], [], []
     for i, p in enumerate(paths[:3]):
@@ -174,7 +166,7 @@ def absolute_checks(check, py, common, work, other, paths):
         frame, qpos = f["observations/images/top"][2], f["observations/qpos"][8]
     out = ref.step(frame, qpos, words)
     gguf = work / "abs.gguf"
-    conv = convert(release, model, gguf, "--anchor", "none")
+    conv = convert_checkpoint(release, model, gguf, "--anchor", "none")
     got = run_rust(release, gguf, (frame, qpos, words), work) if conv.returncode == 0 else {}
     ok = (conv.returncode == 0 and np.array_equal(out["chunk"], out["deltas"])
           and np.array_equal(got["action_ids"].astype(np.int64), out["action_ids"])
@@ -328,7 +320,7 @@ def main():
     # observations from the episodes: the same tokens (F32 weights).
     release = Path(__file__).resolve().parents[2] / "target" / "release"
     gguf = work / "trained.gguf"
-    conv = convert(release, model, gguf)
+    conv = convert_checkpoint(release, model, gguf)
     check("the exported model converts", conv.returncode == 0, conv.stderr[-500:])
     if conv.returncode == 0:
         import h5py
