@@ -5,7 +5,8 @@
 # it is ready; a daemon that exits before that fails this script at once with its log
 # printed (not after the client's connect timeout).
 #
-# DRAFTER (default off) sets the daemon's speculative drafter (README's config table).
+# DRAFTER (default off) sets the daemon's speculative drafter (README's config table);
+# DRAFT_FALLBACK=false drafts every step even where drafts do not pay (to measure them).
 # PLAYBACK [auto] is how the robot plays the chunks in real time (tools/sim/playback.py):
 # "auto" ensembles them (closed_loop.py --ensemble 0.01) for a model whose chunks are
 # absolute joint targets (its GGUF's anchor "none") and plays the newest one otherwise;
@@ -25,7 +26,7 @@ config="${log%.log}.json"
 cat > "$config" <<JSON
 {"model": "$model", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
  "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch",
- "drafter": "${DRAFTER:-off}"}
+ "drafter": "${DRAFTER:-off}", "draft_fallback": ${DRAFT_FALLBACK:-true}}
 JSON
 # The ready line below is an info record: keep at least info for the daemon's target.
 RUST_LOG="${RUST_LOG:-info}" target/release/m2tokd "$config" 2> "$log" &

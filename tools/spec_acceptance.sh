@@ -9,6 +9,9 @@
 # prints passes per step and acceptance. A delay of 0 does not exist for a robot (the next
 # observation cannot be captured before the last chunk arrives): 1 tick is the fastest.
 #
+# NO_FALLBACK=1 drafts every step (a drafter's own acceptance; the default lets drafts that
+# do not pay switch themselves off, as m2tokd does).
+#
 # usage: tools/spec_acceptance.sh MODEL.gguf MODEL_DIR OUT_DIR [--episodes 1] [--seed 1000]
 #        (MODEL_DIR: the vla.train export the file was converted from, for its tokenizer)
 set -euo pipefail
@@ -35,6 +38,6 @@ for d in ${DELAYS:-1 2 4 8 25}; do
     for drafter in ${DRAFTERS:-previous motion motion-hold jacobi}; do
         echo "== delay $d ticks, drafter $drafter"
         target/release/m2tok-policy replay "$model" "$out/delay-$d" --drafter "$drafter" --executed "$d" \
-            --max-draft "${MAX_DRAFT:-16}" --threads 1 | tail -n 2
+            --max-draft "${MAX_DRAFT:-16}" ${NO_FALLBACK:+--no-fallback} --threads 1 | tail -n 2
     done
 done

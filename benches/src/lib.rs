@@ -5,6 +5,7 @@ pub mod int8_crossover;
 pub mod kernel_table;
 pub mod latency;
 pub mod spec_cost;
+pub mod spec_step;
 
 /// The fixed observation the VLA bench programs time (a 640×480 frame of hashed bytes,
 /// smooth joints, 12 text ids), so their tables describe the same input.

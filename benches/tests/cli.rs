@@ -23,4 +23,10 @@ fn bench_programs_follow_the_conventions() {
         &["--model", "--max-k", "--reps", "--out"],
     )
     .unwrap_or_else(|e| panic!("{e}"));
+    check_conventions(
+        Path::new(env!("CARGO_BIN_EXE_spec_step")),
+        &[],
+        &["--model", "--accept", "--steps", "--max-draft", "--out"],
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
 }

@@ -232,3 +232,56 @@ fn a_draft_of_the_wrong_length_is_refused_and_the_policy_stays_usable() {
         .unwrap();
     assert_eq!(answer(&p, &chunk), want);
 }
+
+#[test]
+fn without_the_fallback_every_step_after_the_first_is_drafted() {
+    let d = temp_dir("speculative-fallback");
+    let path = tiny_vla(&d, "f32", &[]);
+    let file = ModelFile::open(&path).unwrap();
+    let opts = PolicyOptions {
+        frame_width: FRAME.0,
+        frame_height: FRAME.1,
+        drafter: Drafter::PreviousAnswer,
+        ..PolicyOptions::default()
+    };
+    let mut plain = Policy::load(
+        &file,
+        PolicyOptions {
+            drafter: Drafter::Off,
+            ..opts.clone()
+        },
+    )
+    .unwrap();
+    let mut chunk = vec![0.0; plain.chunk_len()];
+    for fallback in [true, false] {
+        let o2 = PolicyOptions {
+            draft_fallback: fallback,
+            ..opts.clone()
+        };
+        let mut p = Policy::load(&file, o2).unwrap();
+        let mut plain_steps = 0;
+        // More steps than the periodic plain probe's period: with the fallback on, at
+        // least that probe decodes plainly, whatever the drafts' acceptance.
+        for i in 0..40u64 {
+            let o = observation(300 + i, 6 + (i % 4) as usize);
+            plain.step(&obs_of(&o), &mut chunk).unwrap();
+            let want = answer(&plain, &chunk);
+            let r = p.step(&obs_of(&o), &mut chunk).unwrap();
+            assert_eq!(answer(&p, &chunk), want, "step {i}, fallback {fallback}");
+            if i > 0 {
+                plain_steps += usize::from(r.spec.plain);
+                if !fallback {
+                    assert!(r.spec.drafted > 0, "step {i} verified no draft");
+                }
+            }
+        }
+        if fallback {
+            assert!(plain_steps > 0, "the fallback never decoded plainly");
+        } else {
+            assert_eq!(
+                plain_steps, 0,
+                "without the fallback, a step decoded plainly"
+            );
+        }
+    }
+}

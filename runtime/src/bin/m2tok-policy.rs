@@ -22,13 +22,14 @@ const USAGE: &str = "usage:
   m2tok-policy bench MODEL.gguf [--steps N] [--text-len N] [options]
       random observation of the configured frame size, N steps (default 10), per-stage
       median and p99 in ms
-  m2tok-policy replay MODEL.gguf IN_DIR [--drafter D] [--max-draft N] [--executed N] [options]
+  m2tok-policy replay MODEL.gguf IN_DIR [--drafter D] [--max-draft N] [--executed N] [--no-fallback] [options]
       IN_DIR: frames.npy (u8 [N, H, W, 3]), qpos.npy (f32 [N, 14]), text.npy (u32 [n]):
       the N observations in order, decoded plainly and with drafter D (previous: the
       last answer, default; motion / motion-hold: the last chunk from action N (--executed,
       default the whole chunk) continued at constant velocity / held, encoded by M²Tok;
       jacobi: the last answer refined by each verify pass, Jacobi iteration);
-      fails if any answer differs, else prints the acceptance (drafted, accepted, LM
+      --no-fallback: draft every step, even where drafts stop paying (a drafter's own
+      acceptance); fails if any answer differs, else prints the acceptance (drafted, accepted, LM
       passes per step) and the decode times
 options: --threads N (2)  --amx  --bf16-dot (AVX-512 BF16 for products of BF16 weights)  --no-int8 (f32 activations for Q8_0/Q4_0 decode; int8 is the default on every vector instruction set)  --no-int8-rows / --int8-rows (int8 activations for many-row products off / forced; default where the kernel pays)  --no-prefix-cache  --no-pack (AMX: expand weights per product, not once at load)  --repeat N (step: run N times, keep last)
   m2tok-policy --help";
@@ -78,6 +79,7 @@ fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
             Arg::Long("no-prefix-cache") => opts.reuse_text_prefix = false,
             Arg::Long("no-pack") => opts.pack_amx_weights = false,
             Arg::Long("max-draft") => opts.max_draft = cli::positive(p, "--max-draft")?,
+            Arg::Long("no-fallback") => opts.draft_fallback = false,
             Arg::Long("executed") => executed = Some(cli::value(p, "--executed")?),
             Arg::Long("drafter") => {
                 opts.drafter = match cli::string(p, "--drafter")?.as_str() {

@@ -88,6 +88,9 @@ pub struct DaemonConfig {
     pub drafter: Drafter,
     /// Most action slots one verify pass decides (2..=64; see `PolicyOptions::max_draft`).
     pub max_draft: usize,
+    /// Drafts are switched off while they do not pay (see
+    /// `PolicyOptions::draft_fallback`); on by default.
+    pub draft_fallback: bool,
     /// Lock the weights, then every mapped page (`mlockall`), in memory.
     pub mlock: bool,
     /// Pin the control loop's thread to this CPU.
@@ -132,6 +135,7 @@ pub const KEYS: &[&str] = &[
     "int8",
     "drafter",
     "max_draft",
+    "draft_fallback",
     "mlock",
     "control_cpu",
     "control_priority",
@@ -178,6 +182,7 @@ struct Raw {
     int8: Option<bool>,
     drafter: Option<String>,
     max_draft: Option<usize>,
+    draft_fallback: Option<bool>,
     mlock: Option<bool>,
     control_cpu: Option<usize>,
     control_priority: Option<i32>,
@@ -401,6 +406,7 @@ impl DaemonConfig {
             int8: r.int8.unwrap_or(true),
             drafter,
             max_draft: ranged("max_draft", r.max_draft, 16, 2, 64)?,
+            draft_fallback: r.draft_fallback.unwrap_or(true),
             mlock: r.mlock.unwrap_or(false),
             control_cpu: opt("control_cpu", r.control_cpu.map(|v| v as i64), 0, 4095)?
                 .map(|v| v as usize),
@@ -491,6 +497,15 @@ mod tests {
             DaemonConfig::from_json(r#"{"model": "m", "drafter": "previous", "max_draft": 8}"#)
                 .unwrap();
         assert_eq!((sp.drafter, sp.max_draft), (Drafter::PreviousAnswer, 8));
+        assert!(
+            c.draft_fallback && sp.draft_fallback,
+            "on unless switched off"
+        );
+        let measure = DaemonConfig::from_json(
+            r#"{"model": "m", "drafter": "jacobi", "draft_fallback": false}"#,
+        )
+        .unwrap();
+        assert!(!measure.draft_fallback);
         for bad in [
             r#"{"model": "m", "drafter": "motion-velocity"}"#,
             r#"{"model": "m", "max_draft": 1}"#,

@@ -258,6 +258,7 @@ pub fn load_policy<'f>(
         int8_activations: cfg.int8,
         drafter: cfg.drafter,
         max_draft: cfg.max_draft,
+        draft_fallback: cfg.draft_fallback,
         ..PolicyOptions::default()
     };
     let model_err = |source| DaemonError::Model {

@@ -391,7 +391,7 @@ impl<'a> Policy<'a> {
         let drafting = self.opts.drafter != Drafter::Off
             && self.vla.decode == DecodeMode::Autoregressive
             && self.have_answer
-            && self.spec.try_drafts();
+            && (!self.opts.draft_fallback || self.spec.try_drafts());
         let draft = if !drafting {
             1
         } else {

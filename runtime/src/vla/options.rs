@@ -64,6 +64,10 @@ pub struct PolicyOptions {
     /// Most action slots one verify pass decides (a draft of `max_draft − 1` tokens and
     /// the decided one); 1 is plain decoding.
     pub max_draft: usize,
+    /// Switch drafts off for a while when they stop paying (too few slots per pass, or
+    /// slower per slot than plain decoding); on by default. Off, every step after the
+    /// first is drafted: what measuring a drafter's own acceptance needs.
+    pub draft_fallback: bool,
     /// Kernel instruction set.
     pub isa: Isa,
 }
@@ -104,6 +108,7 @@ impl Default for PolicyOptions {
             joint_abs_max: 2.0 * std::f32::consts::PI,
             drafter: Drafter::Off,
             max_draft: 16,
+            draft_fallback: true,
             isa: Isa::detect(),
         }
     }

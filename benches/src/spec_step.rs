@@ -1,0 +1,289 @@
+//! Whole policy steps with speculative decoding, per model file, beside plain decoding in
+//! the same run: drafts that are the model's own answer (*oracle*, the upper bound),
+//! drafts wrong at every slot (*never*, the worst case of a drafted step), and drafts
+//! right at each slot with a given probability (`--accept NAME=RATE`, e.g. the token
+//! acceptance a drafter reached on a trained policy; errors placed independently, so a
+//! label, not a measurement of that drafter on this model). Every drafted step's ids and
+//! chunk are checked bit-identical to the plain step's before its time counts.
+//!
+//! Usage: [`USAGE`].
+
+use crate::latency::pair;
+use m2tok_kernels::Isa;
+use m2tok_runtime::stats::Summary;
+use m2tok_runtime::vla::{Policy, PolicyOptions, StepReport};
+use m2tok_weights::DecodeMode;
+use m2tok_weights::ModelFile;
+use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+/// The usage text (`--help`).
+pub const USAGE: &str =
+    "usage: spec_step --model NAME=FILE.gguf ... [--accept NAME=RATE ...] [--steps 5]
+       [--max-draft 8] [--threads 2] [--seed 1] [--no-int8] [--no-amx] [--no-bf16-dot]
+       [--out FILE.md]
+       spec_step --help";
+
+struct Args {
+    models: Vec<(String, PathBuf)>,
+    accept: Vec<(String, f64)>,
+    steps: usize,
+    max_draft: usize,
+    threads: usize,
+    seed: u64,
+    int8: bool,
+    amx: bool,
+    bf16_dot: bool,
+    out: Option<PathBuf>,
+}
+
+fn rate(p: &mut Parser) -> Result<(String, f64), UsageError> {
+    let v = cli::string(p, "--accept")?;
+    let bad = || {
+        UsageError(format!(
+            "--accept: {v:?} is not NAME=RATE with RATE in [0, 1]"
+        ))
+    };
+    let (n, r) = v.split_once('=').ok_or_else(bad)?;
+    let r: f64 = r.parse().map_err(|_| bad())?;
+    if !(0.0..=1.0).contains(&r) || n.is_empty() {
+        return Err(bad());
+    }
+    Ok((n.to_string(), r))
+}
+
+fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
+    let mut a = Args {
+        models: Vec::new(),
+        accept: Vec::new(),
+        steps: 5,
+        max_draft: 8,
+        threads: 2,
+        seed: 1,
+        int8: true,
+        amx: true,
+        bf16_dot: true,
+        out: None,
+    };
+    while let Some(arg) = p.next()? {
+        match arg {
+            Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
+            Arg::Long("model") => a.models.push(pair(p, "--model")?),
+            Arg::Long("accept") => a.accept.push(rate(p)?),
+            Arg::Long("steps") => a.steps = cli::positive(p, "--steps")?,
+            Arg::Long("max-draft") => a.max_draft = cli::positive(p, "--max-draft")?,
+            Arg::Long("threads") => a.threads = cli::positive(p, "--threads")?,
+            Arg::Long("seed") => a.seed = cli::value(p, "--seed")?,
+            Arg::Long("no-int8") => a.int8 = false,
+            Arg::Long("no-amx") => a.amx = false,
+            Arg::Long("no-bf16-dot") => a.bf16_dot = false,
+            Arg::Long("out") => a.out = Some(PathBuf::from(cli::string(p, "--out")?)),
+            other => return Err(other.unexpected().into()),
+        }
+    }
+    crate::require_models(&a.models)?;
+    if a.max_draft < 2 {
+        return Err(UsageError(
+            "--max-draft must be at least 2 (1 is plain decoding)".into(),
+        ));
+    }
+    Ok(Command::Run(a))
+}
+
+/// The program: parses the process's arguments (see [`USAGE`]) and prints the table.
+pub fn main() -> std::process::ExitCode {
+    main_with_args(std::env::args_os().skip(1))
+}
+
+/// [`main`] on the given arguments.
+pub fn main_with_args(
+    args: impl IntoIterator<Item = impl Into<std::ffi::OsString>>,
+) -> std::process::ExitCode {
+    cli::main_with_args(args, "spec_step", USAGE, parse, run)
+}
+
+/// A draft of `answer` (ids `head · codes + code`): slot `i` keeps its id where `right(i)`,
+/// else the next code of the same head (in its head, so verification does not stop at it).
+pub fn draft_of(answer: &[u32], codes: u32, mut right: impl FnMut(usize) -> bool) -> Vec<u32> {
+    answer
+        .iter()
+        .enumerate()
+        .map(|(i, &id)| {
+            if right(i) {
+                id
+            } else {
+                let head = id / codes;
+                head * codes + (id % codes + 1) % codes
+            }
+        })
+        .collect()
+}
+
+/// Independent draws in [0, 1) (xorshift), for placing a draft's errors.
+struct Draws(u64);
+
+impl Draws {
+    fn next(&mut self) -> f64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// One row's medians over its steps.
+struct Row {
+    drafts: String,
+    total_ms: f64,
+    decode_ms: f64,
+    passes: f64,
+    drafted: usize,
+    accepted: usize,
+}
+
+fn row(drafts: &str, reps: &[StepReport]) -> Row {
+    let med = |f: &dyn Fn(&StepReport) -> f64| {
+        Summary::of(&reps.iter().map(f).collect::<Vec<_>>()).median
+    };
+    Row {
+        drafts: drafts.to_string(),
+        total_ms: med(&|r| r.times.total_us / 1e3),
+        decode_ms: med(&|r| r.times.decode_total_us / 1e3),
+        passes: med(&|r| r.times.decode_passes as f64),
+        drafted: reps.iter().map(|r| r.spec.drafted).sum(),
+        accepted: reps.iter().map(|r| r.spec.accepted).sum(),
+    }
+}
+
+fn run(a: Args) -> Result<(), String> {
+    let isa = Isa::detect();
+    let bench_obs = crate::BenchObservation::new();
+    let obs = bench_obs.get();
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "# Whole policy steps with exact speculative decoding\n\n\
+         {} threads, {} (int8 activations {}, AMX {}, AVX-512 BF16 {}); window up to {} slots \
+         per verify pass (doubling while all accepted, 2 after a miss). Cells: median over {} \
+         steps of the bench observation; every drafted step's ids and chunk were checked equal \
+         to plain decoding's bit for bit. *oracle*: the draft is the model's own answer; \
+         *never*: every slot wrong (in its head); a rate: each slot right with that \
+         probability, independently (seed {}).\n",
+        a.threads,
+        isa.name(),
+        a.int8,
+        a.amx,
+        a.bf16_dot,
+        a.max_draft,
+        a.steps,
+        a.seed
+    );
+    let _ = writeln!(
+        out,
+        "| model | drafts | step ms | decode ms | LM passes | accepted / drafted | step vs plain |\n\
+         |---|---|---|---|---|---|---|"
+    );
+    print!("{out}");
+    for (name, path) in &a.models {
+        let file = ModelFile::open(path).map_err(|e| format!("{name}: {e}"))?;
+        let opts = PolicyOptions {
+            threads: a.threads,
+            amx: a.amx,
+            bf16_dot: a.bf16_dot,
+            int8_activations: a.int8,
+            ..PolicyOptions::default()
+        };
+        let mut p = Policy::load(&file, opts).map_err(|e| format!("{name}: {e}"))?;
+        if p.vla_config().decode != DecodeMode::Autoregressive {
+            return Err(format!(
+                "{name}: decodes its answer in one parallel pass: there is nothing to draft"
+            ));
+        }
+        let mut chunk = vec![0.0; p.chunk_len()];
+        let mut got = vec![0.0; p.chunk_len()];
+        let e = |e: m2tok_runtime::RuntimeError| format!("{name}: {e}");
+        // Warm-up (packs, caches), then the answer every draft is built from.
+        p.step(&obs, &mut chunk).map_err(e)?;
+        let answer = p.stages().map_err(e)?.action_ids.to_vec();
+        let codes = (p.stages().map_err(e)?.step_logits.len() / answer.len()) as u32;
+        let mut plain = Vec::new();
+        for _ in 0..a.steps {
+            plain.push(p.step(&obs, &mut chunk).map_err(e)?);
+        }
+        let mut rows = vec![row("plain", &plain)];
+        let mut kinds: Vec<(String, f64)> = vec![("oracle".into(), 1.0), ("never".into(), 0.0)];
+        kinds.extend(a.accept.iter().map(|(n, r)| (format!("{n} ({r:.2})"), *r)));
+        let mut draws = Draws(a.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+        for (kind, r) in kinds {
+            let mut reps = Vec::new();
+            for _ in 0..a.steps {
+                let draft = draft_of(&answer, codes, |_| draws.next() < r);
+                let rep = p
+                    .step_with_draft(&obs, &mut got, &draft, a.max_draft)
+                    .map_err(e)?;
+                let ids = p.stages().map_err(e)?.action_ids;
+                if ids != answer.as_slice()
+                    || got
+                        .iter()
+                        .zip(&chunk)
+                        .any(|(x, y)| x.to_bits() != y.to_bits())
+                {
+                    return Err(format!(
+                        "{name}: a step with {kind} drafts differs from plain decoding"
+                    ));
+                }
+                reps.push(rep);
+            }
+            rows.push(row(&kind, &reps));
+        }
+        let base = rows[0].total_ms;
+        let mut text = String::new();
+        for r in &rows {
+            let acc = if r.drafted == 0 {
+                "—".to_string()
+            } else {
+                format!("{} / {}", r.accepted, r.drafted)
+            };
+            let _ = writeln!(
+                text,
+                "| {name} | {} | {:.1} | {:.1} | {:.0} | {acc} | {:.2}× |",
+                r.drafts,
+                r.total_ms,
+                r.decode_ms,
+                r.passes,
+                r.total_ms / base
+            );
+        }
+        print!("{text}");
+        out.push_str(&text);
+    }
+    if let Some(path) = &a.out {
+        std::fs::write(path, &out).map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wrong_draft_ids_stay_in_their_head_and_differ() {
+        let codes = 5;
+        let answer: Vec<u32> = (0..40).map(|i| (i % 8) * codes + (i * 7) % codes).collect();
+        let never = draft_of(&answer, codes, |_| false);
+        for (a, n) in answer.iter().zip(&never) {
+            assert_ne!(a, n);
+            assert_eq!(a / codes, n / codes, "same head");
+        }
+        assert_eq!(draft_of(&answer, codes, |_| true), answer);
+        let half = draft_of(&answer, codes, |i| i % 2 == 0);
+        assert!(
+            half.iter()
+                .zip(&answer)
+                .enumerate()
+                .all(|(i, (h, a))| (h == a) == (i % 2 == 0))
+        );
+    }
+}
