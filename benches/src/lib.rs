@@ -4,6 +4,7 @@
 pub mod int8_crossover;
 pub mod kernel_table;
 pub mod latency;
+pub mod model_flags;
 pub mod spec_cost;
 pub mod spec_step;
 

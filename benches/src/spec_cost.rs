@@ -8,7 +8,7 @@
 //!
 //! Usage: [`USAGE`].
 
-use crate::latency::pair;
+use crate::model_flags::ModelFlags;
 use crate::read_bandwidth;
 use m2tok_kernels::Isa;
 use m2tok_runtime::compute::paths::DECODE_ROWS;
@@ -16,7 +16,6 @@ use m2tok_runtime::vla::{Policy, PolicyOptions};
 use m2tok_weights::ModelFile;
 use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use std::fmt::Write as _;
-use std::path::PathBuf;
 
 /// The usage text (`--help`).
 pub const USAGE: &str =
@@ -25,42 +24,30 @@ pub const USAGE: &str =
        spec_cost --help";
 
 struct Args {
-    models: Vec<(String, PathBuf)>,
+    m: ModelFlags,
     max_k: usize,
     reps: usize,
-    threads: usize,
-    int8: bool,
-    amx: bool,
-    bf16_dot: bool,
-    out: Option<PathBuf>,
 }
 
 fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
     let mut a = Args {
-        models: Vec::new(),
+        m: ModelFlags::default(),
         max_k: 35,
         reps: 5,
-        threads: 2,
-        int8: true,
-        amx: true,
-        bf16_dot: true,
-        out: None,
     };
     while let Some(arg) = p.next()? {
         match arg {
             Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
-            Arg::Long("model") => a.models.push(pair(p, "--model")?),
+            Arg::Long(f) if ModelFlags::has(f) => {
+                let f = f.to_string();
+                a.m.set(&f, p)?
+            }
             Arg::Long("max-k") => a.max_k = cli::positive(p, "--max-k")?,
             Arg::Long("reps") => a.reps = cli::positive(p, "--reps")?,
-            Arg::Long("threads") => a.threads = cli::positive(p, "--threads")?,
-            Arg::Long("no-int8") => a.int8 = false,
-            Arg::Long("no-amx") => a.amx = false,
-            Arg::Long("no-bf16-dot") => a.bf16_dot = false,
-            Arg::Long("out") => a.out = Some(PathBuf::from(cli::string(p, "--out")?)),
             other => return Err(other.unexpected().into()),
         }
     }
-    crate::require_models(&a.models)?;
+    a.m.check()?;
     Ok(Command::Run(a))
 }
 
@@ -88,20 +75,16 @@ struct Curve {
 
 fn run(a: Args) -> Result<(), String> {
     let isa = Isa::detect();
-    let bw = read_bandwidth(1 << 30, a.threads);
+    let bw = read_bandwidth(1 << 30, a.m.threads);
     let ks: Vec<usize> = (1..=a.max_k).collect();
     let bench_obs = crate::BenchObservation::new();
     let obs = bench_obs.get();
     let mut curves = Vec::new();
-    for (name, path) in &a.models {
+    for (name, path) in &a.m.models {
         let file = ModelFile::open(path).map_err(|e| format!("{name}: {e}"))?;
         let opts = PolicyOptions {
-            threads: a.threads,
-            amx: a.amx,
-            bf16_dot: a.bf16_dot,
-            int8_activations: a.int8,
             extra_positions: a.max_k,
-            ..PolicyOptions::default()
+            ..a.m.policy_options()
         };
         let mut p = Policy::load(&file, opts).map_err(|e| format!("{name}: {e}"))?;
         let mut exact = vec![0.0; ks.len()];
@@ -133,11 +116,11 @@ fn run(a: Args) -> Result<(), String> {
          attention per query) — what a verify pass runs; *many-row*: prefill's paths (not row-exact); \
          *floor*: the LM's weights read once per group of {} rows (once per pass for a BF16 LM on AVX-512 BF16, whose rows are exact whole); *plain*: k one-token passes (k × the k = 1 \
          exact pass), what decoding the same tokens costs without a draft.\n",
-        a.threads,
+        a.m.threads,
         isa.name(),
-        a.int8,
-        a.amx,
-        a.bf16_dot,
+        a.m.int8,
+        a.m.amx,
+        a.m.bf16_dot,
         bw / 1e9,
         a.reps,
         DECODE_ROWS,
@@ -172,8 +155,6 @@ fn run(a: Args) -> Result<(), String> {
         out.push('\n');
     }
     print!("{out}");
-    if let Some(path) = &a.out {
-        std::fs::write(path, &out).map_err(|e| format!("{}: {e}", path.display()))?;
-    }
+    a.m.write_out(&out)?;
     Ok(())
 }

@@ -8,15 +8,14 @@
 //!
 //! Usage: [`USAGE`].
 
-use crate::latency::pair;
+use crate::model_flags::ModelFlags;
 use m2tok_kernels::Isa;
 use m2tok_runtime::stats::Summary;
-use m2tok_runtime::vla::{Policy, PolicyOptions, StepReport};
+use m2tok_runtime::vla::{Policy, StepReport};
 use m2tok_weights::DecodeMode;
 use m2tok_weights::ModelFile;
 use m2tok_weights::cli::{self, Arg, Command, Parser, UsageError};
 use std::fmt::Write as _;
-use std::path::PathBuf;
 
 /// The usage text (`--help`).
 pub const USAGE: &str =
@@ -26,16 +25,11 @@ pub const USAGE: &str =
        spec_step --help";
 
 struct Args {
-    models: Vec<(String, PathBuf)>,
+    m: ModelFlags,
     accept: Vec<(String, f64)>,
     steps: usize,
     max_draft: usize,
-    threads: usize,
     seed: u64,
-    int8: bool,
-    amx: bool,
-    bf16_dot: bool,
-    out: Option<PathBuf>,
 }
 
 fn rate(p: &mut Parser) -> Result<(String, f64), UsageError> {
@@ -55,34 +49,27 @@ fn rate(p: &mut Parser) -> Result<(String, f64), UsageError> {
 
 fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
     let mut a = Args {
-        models: Vec::new(),
+        m: ModelFlags::default(),
         accept: Vec::new(),
         steps: 5,
         max_draft: 8,
-        threads: 2,
         seed: 1,
-        int8: true,
-        amx: true,
-        bf16_dot: true,
-        out: None,
     };
     while let Some(arg) = p.next()? {
         match arg {
             Arg::Short('h') | Arg::Long("help") => return Ok(Command::Help),
-            Arg::Long("model") => a.models.push(pair(p, "--model")?),
+            Arg::Long(f) if ModelFlags::has(f) => {
+                let f = f.to_string();
+                a.m.set(&f, p)?
+            }
             Arg::Long("accept") => a.accept.push(rate(p)?),
             Arg::Long("steps") => a.steps = cli::positive(p, "--steps")?,
             Arg::Long("max-draft") => a.max_draft = cli::positive(p, "--max-draft")?,
-            Arg::Long("threads") => a.threads = cli::positive(p, "--threads")?,
             Arg::Long("seed") => a.seed = cli::value(p, "--seed")?,
-            Arg::Long("no-int8") => a.int8 = false,
-            Arg::Long("no-amx") => a.amx = false,
-            Arg::Long("no-bf16-dot") => a.bf16_dot = false,
-            Arg::Long("out") => a.out = Some(PathBuf::from(cli::string(p, "--out")?)),
             other => return Err(other.unexpected().into()),
         }
     }
-    crate::require_models(&a.models)?;
+    a.m.check()?;
     if a.max_draft < 2 {
         return Err(UsageError(
             "--max-draft must be at least 2 (1 is plain decoding)".into(),
@@ -170,11 +157,11 @@ fn run(a: Args) -> Result<(), String> {
          to plain decoding's bit for bit. *oracle*: the draft is the model's own answer; \
          *never*: every slot wrong (in its head); a rate: each slot right with that \
          probability, independently (seed {}).\n",
-        a.threads,
+        a.m.threads,
         isa.name(),
-        a.int8,
-        a.amx,
-        a.bf16_dot,
+        a.m.int8,
+        a.m.amx,
+        a.m.bf16_dot,
         a.max_draft,
         a.steps,
         a.seed
@@ -185,16 +172,10 @@ fn run(a: Args) -> Result<(), String> {
          |---|---|---|---|---|---|---|"
     );
     print!("{out}");
-    for (name, path) in &a.models {
+    for (name, path) in &a.m.models {
         let file = ModelFile::open(path).map_err(|e| format!("{name}: {e}"))?;
-        let opts = PolicyOptions {
-            threads: a.threads,
-            amx: a.amx,
-            bf16_dot: a.bf16_dot,
-            int8_activations: a.int8,
-            ..PolicyOptions::default()
-        };
-        let mut p = Policy::load(&file, opts).map_err(|e| format!("{name}: {e}"))?;
+        let mut p =
+            Policy::load(&file, a.m.policy_options()).map_err(|e| format!("{name}: {e}"))?;
         if p.vla_config().decode != DecodeMode::Autoregressive {
             return Err(format!(
                 "{name}: decodes its answer in one parallel pass: there is nothing to draft"
@@ -258,9 +239,7 @@ fn run(a: Args) -> Result<(), String> {
         print!("{text}");
         out.push_str(&text);
     }
-    if let Some(path) = &a.out {
-        std::fs::write(path, &out).map_err(|e| format!("{}: {e}", path.display()))?;
-    }
+    a.m.write_out(&out)?;
     Ok(())
 }
 
