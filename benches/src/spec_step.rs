@@ -107,18 +107,6 @@ pub fn draft_of(answer: &[u32], codes: u32, mut right: impl FnMut(usize) -> bool
         .collect()
 }
 
-/// Independent draws in [0, 1) (xorshift), for placing a draft's errors.
-struct Draws(u64);
-
-impl Draws {
-    fn next(&mut self) -> f64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
-
 /// One row's medians over its steps.
 struct Row {
     drafts: String,
@@ -195,11 +183,16 @@ fn run(a: Args) -> Result<(), String> {
         let mut rows = vec![row("plain", &plain)];
         let mut kinds: Vec<(String, f64)> = vec![("oracle".into(), 1.0), ("never".into(), 0.0)];
         kinds.extend(a.accept.iter().map(|(n, r)| (format!("{n} ({r:.2})"), *r)));
-        let mut draws = Draws(a.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+        // Independent draws in [0, 1), one per slot and step, for placing a draft's errors.
+        let draws: Vec<f64> = crate::values(answer.len() * a.steps, a.seed)
+            .into_iter()
+            .map(|v| (f64::from(v) + 1.0) / 2.0)
+            .collect();
         for (kind, r) in kinds {
             let mut reps = Vec::new();
-            for _ in 0..a.steps {
-                let draft = draft_of(&answer, codes, |_| draws.next() < r);
+            for step in 0..a.steps {
+                let at = &draws[step * answer.len()..(step + 1) * answer.len()];
+                let draft = draft_of(&answer, codes, |i| at[i] < r);
                 let rep = p
                     .step_with_draft(&obs, &mut got, &draft, a.max_draft)
                     .map_err(e)?;
