@@ -79,15 +79,9 @@ fn parse(p: &mut Parser) -> Result<Command<Args>, UsageError> {
 }
 
 /// The program: parses the process's arguments (see [`USAGE`]) and prints the table.
+/// (No `cargo bench` target runs it, so it takes no other arguments.)
 pub fn main() -> std::process::ExitCode {
-    main_with_args(std::env::args_os().skip(1))
-}
-
-/// [`main`] on the given arguments.
-pub fn main_with_args(
-    args: impl IntoIterator<Item = impl Into<std::ffi::OsString>>,
-) -> std::process::ExitCode {
-    cli::main_with_args(args, "spec_step", USAGE, parse, run)
+    cli::main_with_args(std::env::args_os().skip(1), "spec_step", USAGE, parse, run)
 }
 
 /// A draft of `answer` (ids `head · codes + code`): slot `i` keeps its id where `right(i)`,
