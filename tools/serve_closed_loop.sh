@@ -5,6 +5,8 @@
 # it is ready; a daemon that exits before that fails this script at once with its log
 # printed (not after the client's connect timeout).
 #
+# THREADS [2] sets the daemon's compute threads (1 where another process shares the core:
+# spinning threads on an oversubscribed core slow a step several times).
 # DRAFTER (default off) sets the daemon's speculative drafter (README's config table);
 # DRAFT_FALLBACK=false drafts every step even where drafts do not pay (to measure them).
 # PLAYBACK [auto] is how the robot plays the chunks in real time (tools/sim/playback.py):
@@ -25,7 +27,7 @@ prefix="m2tok-sim-$$"
 config="${log%.log}.json"
 cat > "$config" <<JSON
 {"model": "$model", "prefix": "$prefix", "control_hz": 50, "frame_width": 640,
- "frame_height": 480, "threads": 2, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch",
+ "frame_height": 480, "threads": ${THREADS:-2}, "amx": true, "deadline_ms": 1000, "stale_ms": 1000, "overlap": "switch",
  "drafter": "${DRAFTER:-off}", "draft_fallback": ${DRAFT_FALLBACK:-true}}
 JSON
 # The ready line below is an info record: keep at least info for the daemon's target.

@@ -61,6 +61,13 @@ if ! MUJOCO_GL=egl .venv-sim/bin/python tools/sim/test_insertion.py 2>target/tes
     tail -n 60 target/test-logs/sim-insertion.stderr >&2
     exit 1
 fi
+# The closed loop's task scenes and its fixed chunk delay, through m2tokd serving the shipped policy.
+if [ -f models/transfer_cube.gguf ] && ! MUJOCO_GL=egl .venv-sim/bin/python tools/sim/test_closed_loop.py \
+    models/transfer_cube.gguf target/test_closed_loop 2>target/test-logs/sim-closed-loop.stderr | tee -a target/test-python.log; then
+    echo "test step 'sim-closed-loop' failed; its stderr:" >&2
+    tail -n 60 target/test-logs/sim-closed-loop.stderr >&2
+    exit 1
+fi
 # LeRobot datasets: lerobot's own writer (.venv-lerobot), our reader, both trainers on them.
 pystep lerobot vla.test_lerobot ../target/test_lerobot
 # The VLA trainer: bad episodes refused, the loss falls, two DDP processes follow one, and

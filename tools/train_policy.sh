@@ -4,6 +4,11 @@
 # VLA (tools/vla/train.py) → conversion → m2tokd serving it to the simulated robot in
 # real time at 50 Hz over shared memory, on seeds never used for training.
 #
+# TASK [transfer_cube] is the scene and script: "transfer_cube" or "insertion" (instruction
+# "insert the peg into the socket"; demonstrations, tokenizer, VLA and evaluation all on it).
+# INIT [none] warm-starts the VLA from a trained model directory (e.g. a TransferCube
+# policy's vla/model for Insertion: its vision and LM; the action rows are relearnt for the
+# new tokenizer's codes) instead of make_tiny's random init.
 # Sizes and lengths come from the environment (defaults in brackets): EPISODES [150]
 # demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
@@ -19,7 +24,7 @@
 # PRETRAIN_VISION [0] steps of teaching the init's vision tower where the cube is before the VLA
 # trains (vla.pretrain_vision on sim/cube_frames.py frames of seeds 2000-3499, never the
 # evaluation's; a stand-in for a pretrained SigLIP and a deviation from training from scratch;
-# 1000 is the README's row).
+# 1000 is the README's row; TransferCube only).
 # REPRESENTATION [to_qpos] is what an action chunk is: "to_qpos" (the commands less the joints
 # measured at the chunk's start, served with the runtime's qpos_now anchor) or "absolute" (the
 # commanded joints themselves, served with anchor none: a deviation, the README says why).
@@ -27,11 +32,22 @@
 # inputs, bidirectional within the answer: vla/reference.py) or "autoregressive" (SPEC's greedy
 # decoding, one pass per token, trained with CODE_NOISE). Everything lands in POLICY_DIR [target/policy]; a stage whose output exists is skipped (delete
 # it to redo). SHIP_MODEL [0]: 1 copies the converted policy to models/transfer_cube.gguf, the
-# file tools/demo.sh serves by default (F32 where it is at most 30 MB, else Q8_0).
+# file tools/demo.sh serves by default (F32 where it is at most 30 MB, else Q8_0); for
+# TASK=insertion, models/insertion.gguf.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tools/setup.sh --sim
 dir=$(realpath -m "${POLICY_DIR:-target/policy}")
+task=${TASK:-transfer_cube}
+case "$task" in
+    transfer_cube) instruction="transfer the cube to the other arm" ;;
+    insertion) instruction="insert the peg into the socket" ;;
+    *) echo "train_policy: TASK must be transfer_cube or insertion, not $task" >&2; exit 2 ;;
+esac
+if [ "$task" != transfer_cube ] && [ "${PRETRAIN_VISION:-0}" -gt 0 ]; then
+    echo "train_policy: PRETRAIN_VISION teaches where the cube is (TransferCube only); for $task use INIT" >&2
+    exit 2
+fi
 episodes=${EPISODES:-150}
 dart_episodes=${DART_EPISODES:-120}
 bin=target/release
@@ -59,13 +75,13 @@ case "$decode" in
     *) echo "train_policy: DECODE must be parallel or autoregressive, not $decode" >&2; exit 2 ;;
 esac
 
-echo "== demonstrations ($episodes TransferCube episodes, a frame every ${FRAMES_EVERY:-5} steps)"
-if [ ! -f "$dir/demos/transfer_cube_summary.json" ]; then
-    MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/demos" --episodes "$episodes" --seed 0 \
+echo "== demonstrations ($episodes $task episodes, a frame every ${FRAMES_EVERY:-5} steps)"
+if [ ! -f "$dir/demos/${task}_summary.json" ]; then
+    MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/demos" --task "$task" --episodes "$episodes" --seed 0 \
         --frames-every "${FRAMES_EVERY:-5}" | tail -1
 fi
-if [ "$dart_episodes" -gt 0 ] && [ ! -f "$dir/demos-dart/transfer_cube_summary.json" ]; then
-    MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/demos-dart" --episodes "$dart_episodes" \
+if [ "$dart_episodes" -gt 0 ] && [ ! -f "$dir/demos-dart/${task}_summary.json" ]; then
+    MUJOCO_GL=egl .venv-sim/bin/python tools/sim/aloha_demos.py "$dir/demos-dart" --task "$task" --episodes "$dart_episodes" \
         --seed 100 --frames-every "${FRAMES_EVERY:-5}" --noise "${DART_NOISE:-0.02}" | tail -1
 fi
 demos=("$dir"/demos/*.hdf5)
@@ -77,7 +93,7 @@ if [ ! -f "$dir/tokenizer/m2tok.safetensors" ]; then
     # qpos_now anchor reproduces), not the released in-chunk deltas (vla/train.py says why).
     # to_qpos: the demonstrations of seeds 0–49 (the tokenizer measured in the README saw
     # those); absolute: every demonstration, clean and DART (the README's absolute rows).
-    tok_demos=("$dir"/demos/transfer_cube_00[0-4]?.hdf5)
+    tok_demos=("$dir"/demos/"${task}"_00[0-4]?.hdf5)
     [ "$representation" = absolute ] && tok_demos=("${demos[@]}")
     (cd tools && ../.venv/bin/python -m m2tok.data "$dir/chunks" "${tok_demos[@]}" --k "$chunk_len" \
         --val 0.1 "${chunk_flags[@]}")
@@ -104,7 +120,7 @@ echo "== replay bound: demonstrations replayed through each representation and t
 (cd tools && ../.venv/bin/python -m m2tok.replay_targets "$dir/replay" $(ls "$dir"/demos/*.hdf5 | head -10) \
     --m2tok "$dir/tokenizer" --k "$chunk_len" >/dev/null)
 # Open loop and re-targeted at the measured joints, exactly and through the tokenizer.
-MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" --m2tok "$dir/tokenizer" --k "$chunk_len" \
+MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" --m2tok "$dir/tokenizer" --k "$chunk_len" --task "$task" \
     2> >(grep -v GLFW >&2)
 
 echo "== VLA"
@@ -112,7 +128,9 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
         --m2tok "$M2TOK")
     init="$dir/init"
-    if [ "${PRETRAIN_VISION:-0}" -gt 0 ]; then
+    if [ -n "${INIT:-}" ]; then
+        init=$(realpath "$INIT")
+    elif [ "${PRETRAIN_VISION:-0}" -gt 0 ]; then
         [ -f "$dir/cube_frames.npz" ] || MUJOCO_GL=egl .venv-sim/bin/python tools/sim/cube_frames.py \
             "$dir/cube_frames.npz" --seed 2000 --count 1500 2> >(grep -v GLFW >&2)
         [ -f "$dir/init-seen/pretrain_vision.json" ] || (cd tools && ../.venv/bin/python -m vla.pretrain_vision \
@@ -148,7 +166,7 @@ if [ "$dagger_episodes" -gt 0 ]; then
         for part in "a:300:0" "b:$((300 + half)):0.5"; do
             IFS=: read -r name seed mix <<< "$part"
             tools/serve_closed_loop.sh "$dir/policy-round0-f32.gguf" "$dir/dagger-$name.log" --episodes "$half" \
-                --seed "$seed" --steps 400 --sync --dagger "$dir/dagger-$name" --expert-mix "$mix" \
+                --seed "$seed" --steps 400 --task "$task" --sync --dagger "$dir/dagger-$name" --expert-mix "$mix" \
                 --chunk-len "$chunk_len" | grep -c '^episode'
         done
         (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
@@ -169,7 +187,6 @@ for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embe
 done
 
 eval_episodes=${EVAL_EPISODES:-50} eval_seed=${EVAL_SEED:-1000}
-instruction="transfer the cube to the other arm"
 # Each episode's line, and the solved count named after its row.
 rows() { grep -e "^episode" -e "^solved" | sed "s/^solved/$1: solved/"; }
 # The real-time rows play the chunks as serve_closed_loop.sh's PLAYBACK says: an absolute
@@ -184,27 +201,28 @@ for run in f32 q8_0 q4_0 f32:--sync; do
     record=()
     [ "$tag" = f32 ] && record=(--record "$dir/recorded-f32.npz")
     tools/serve_closed_loop.sh "$dir/policy-$name.gguf" "$dir/m2tokd-$tag.log" \
-        --episodes "$eval_episodes" --seed "$eval_seed" --steps 400 \
+        --episodes "$eval_episodes" --seed "$eval_seed" --steps 400 --task "$task" \
         --instruction "$instruction" $mode "${record[@]}" --json "$dir/closed_loop-$tag.json" | rows "$tag" || true
 done
 echo "== the PyTorch reference policy in-process and synchronously, on the same seeds"
 MUJOCO_GL=egl .venv-sim/bin/python tools/sim/closed_loop.py --torch "$m" --episodes "$eval_episodes" \
-    --seed "$eval_seed" --steps 400 --instruction "$instruction" --json "$dir/closed_loop-torch.json" \
+    --seed "$eval_seed" --steps 400 --task "$task" --instruction "$instruction" --json "$dir/closed_loop-torch.json" \
     2> >(grep -v -e GLFW -e warnings.warn >&2) | rows torch || true
 echo "== Rust against PyTorch on the observations recorded from the real-time F32 loop"
 (cd tools && ../.venv/bin/python -m vla.agree_recorded "$m" "$dir/recorded-f32.npz" "$dir"/policy-{f32,q8_0,q4_0}.gguf \
     --bin "../$bin" --instruction "$instruction" --json "$dir/agree.json") 2> >(tail -c 2000 >&2) | tail -8
-# SHIP_MODEL=1: the F32 policy becomes tools/demo.sh's default (models/transfer_cube.gguf),
+# SHIP_MODEL=1: the F32 policy becomes tools/demo.sh's default (models/transfer_cube.gguf;
+# models/insertion.gguf for TASK=insertion),
 # where it fits the repository's 30 MB per file; otherwise the Q8_0 one, if that fits.
 if [ "${SHIP_MODEL:-0}" = 1 ]; then
     mkdir -p models
     shipped=""
     for name in f32 q8_0; do
         if [ "$(stat -c %s "$dir/policy-$name.gguf")" -le $((30 * 1024 * 1024)) ]; then
-            cp "$dir/policy-$name.gguf" models/transfer_cube.gguf
+            cp "$dir/policy-$name.gguf" "models/$task.gguf"
             shipped=$name
             break
         fi
     done
-    echo "== shipped: ${shipped:-nothing (every file is over 30 MB)}${shipped:+ policy-$shipped.gguf as models/transfer_cube.gguf}"
+    echo "== shipped: ${shipped:-nothing (every file is over 30 MB)}${shipped:+ policy-$shipped.gguf as models/$task.gguf}"
 fi

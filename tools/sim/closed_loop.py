@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
 """The simulated robot in closed loop with the daemon: gym-aloha's MuJoCo TransferCube
-scene (joint space, 50 Hz) publishes its top camera frame (640×480) and joint state
+(or, `--task insertion`, Insertion) scene (joint space, 50 Hz) publishes its top camera frame (640×480) and joint state
 through the Python client, and applies the chunks it gets back, asynchronously: while a
 chunk plays out at the control rate the next observation is already being served; a
 chunk that arrives `d` ticks after its observation is entered at its step `d`.
 
 Reports per episode: success (reward 4 at the final step), the best reward reached (the
 task's stages: 1 the right gripper touches the cube, 2 lifts it, 3 both grippers hold it,
-4 the left holds it alone), chunks received, deadline
+4 the left holds it alone; Insertion: 1 both grippers touch their object, 2 both lift them,
+3 the peg touches the socket, 4 the peg touches the pin inside it), chunks received, deadline
 misses (a chunk whose steps were all in the past on arrival, or no chunk at all when the
 playing one ran out), observation-to-chunk latency, the daemon's per-stage times, and
 IPC time, and the ticks held between chunks (commanding the measured joints; `--hold
@@ -44,7 +45,12 @@ to the newest; with `--sync`, `--replan-every K` sets how often it asks (ACT ask
 first episode as the robot saw it: each observation's frame held until the next one, at
 the control rate (no extra renders, so real-time runs keep their timing).
 
-usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--prefix m2tok] [--episodes 2]
+`--sync --delay D` holds the chunk delay fixed instead, and deterministic: the simulation
+pauses while the daemon answers, then runs D more ticks on what was already playing before
+the chunk is entered at its step D, and the next observation is sent as the chunk lands (one
+in flight, as in real time): real time's execution with the host's timing taken out.
+
+usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--task transfer_cube|insertion] [--prefix m2tok] [--episodes 2]
        [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
        [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--record-ticks]
        [--video FILE.mp4] [--render-samples N] [--dagger DIR [--expert-mix BETA]] [--ensemble M]
@@ -63,7 +69,7 @@ from dm_control.rl import control
 from gym_aloha.constants import ASSETS_DIR, DT
 import gym_aloha.tasks.sim as joint_sim
 from gym_aloha import utils
-from gym_aloha.tasks.sim import TransferCubeTask
+from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from client.chunk_player import EnsemblePlayer, SwitchPlayer  # noqa: E402
@@ -141,26 +147,39 @@ def write_video(path, ticks, frames, steps, fps=50):
             w.append_data(frames[j])
 
 
-class FastTask(TransferCubeTask):
+def fast_task(base):
     """The joint-space task without its three per-step renders: the loop renders the top
     camera only when it sends an observation."""
 
-    def get_observation(self, physics):
-        o = collections.OrderedDict()
-        o["qpos"] = self.get_qpos(physics)
-        o["env_state"] = self.get_env_state(physics)
-        return o
+    class FastTask(base):
+        def get_observation(self, physics):
+            o = collections.OrderedDict()
+            o["qpos"] = self.get_qpos(physics)
+            o["env_state"] = self.get_env_state(physics)
+            return o
+    return FastTask
 
 
-def make_env(seed, render_samples=None):
-    """The joint-space scene for `seed`; `render_samples` sets the top camera's offscreen
-    multisamples (None: the scene's 4, as the demonstrations were rendered)."""
-    joint_sim.BOX_POSE[0] = utils.sample_box_pose(seed)  # the cube's pose for this episode
-    physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / "bimanual_viperx_transfer_cube.xml"))
+# Per task: the joint-space scene, its task class, the objects' seeded start pose (the pose
+# aloha_demos.py's demonstration of the same seed starts from) and the default instruction.
+TASKS = {
+    "transfer_cube": ("bimanual_viperx_transfer_cube.xml", fast_task(TransferCubeTask), utils.sample_box_pose,
+                      "transfer the cube to the other arm"),
+    "insertion": ("bimanual_viperx_insertion.xml", fast_task(InsertionTask),
+                  lambda seed: np.concatenate(utils.sample_insertion_pose(seed)), "insert the peg into the socket"),
+}
+
+
+def make_env(seed, render_samples=None, task="transfer_cube"):
+    """The joint-space scene of `task` for `seed`; `render_samples` sets the top camera's
+    offscreen multisamples (None: the scene's 4, as the demonstrations were rendered)."""
+    xml, task_class, pose, _ = TASKS[task]
+    joint_sim.BOX_POSE[0] = pose(seed)  # the objects' pose for this episode
+    physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / xml))
     physics.model.vis.quality.shadowsize = 0  # rendering is the slow part: no shadows
     if render_samples is not None:
         physics.model.vis.quality.offsamples = render_samples
-    task = FastTask(random=seed)
+    task = task_class(random=seed)
     return control.Environment(physics, task, time_limit=float("inf"), control_timestep=DT,
                                n_sub_steps=None, flat_observation=False), physics
 
@@ -173,9 +192,10 @@ class DaggerEpisode:
     """One seed's DAgger data: the scripted demonstration of the seed as the expert, the
     observations the policy was sent and the expert's chunk for each as its label."""
 
-    def __init__(self, seed, steps, expert_mix, return_ticks, max_return, chunk_len):
+    def __init__(self, seed, steps, expert_mix, return_ticks, max_return, chunk_len, task="transfer_cube"):
         from aloha_demos import record  # the end-effector script: only this mode needs it
-        demo = record("transfer_cube", seed)
+        demo = record(task, seed)
+        self.task = task
         if demo["final_reward"] != 4:
             raise ScriptFails(f"the scripted demonstration of seed {seed} fails (its labels would teach the failure)")
         self.chunk_len = chunk_len
@@ -217,7 +237,7 @@ class DaggerEpisode:
             covered[t:t + self.chunk_len] = True
         self.action[~covered] = self.qpos[~covered]
         write_episode(out / f"dagger_{self.seed:04d}.hdf5", self.action, self.qpos, np.stack(self.frames),
-                      self.ticks, instruction, success=success, task="transfer_cube", seed=self.seed)
+                      self.ticks, instruction, success=success, task=self.task, seed=self.seed)
         return len(self.ticks)
 
 
@@ -230,7 +250,8 @@ def main():
     ap.add_argument("--prefix", default="m2tok")
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--instruction", default="transfer the cube to the other arm")
+    ap.add_argument("--task", choices=sorted(TASKS), default="transfer_cube")
+    ap.add_argument("--instruction", default=None, help="default: the task's (as its demonstrations have it)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--connect-timeout", type=float, default=60)
     ap.add_argument("--json", type=Path, default=None)
@@ -250,6 +271,9 @@ def main():
                     help="with --dagger: the fraction of chunks the expert plays instead of the policy")
     ap.add_argument("--replan-every", type=int, default=0, metavar="TICKS",
                     help="with --sync: ask for a new chunk after this many of a chunk's steps (0: the whole chunk)")
+    ap.add_argument("--delay", type=int, default=0, metavar="TICKS",
+                    help="with --sync: each chunk lands this many ticks after its observation (entered at its step "
+                         "TICKS; the next observation leaves as it lands), a fixed and deterministic chunk delay")
     ap.add_argument("--ensemble", type=float, default=None, metavar="M",
                     help="temporal ensembling of overlapping chunks (ACT's weights exp(-M·i), i = 0 the oldest "
                          "prediction of a tick) instead of switching to each new chunk; with --sync, pair it with "
@@ -264,6 +288,10 @@ def main():
     ap.add_argument("--max-return", type=float, default=0.15,
                     help="with --dagger: ... and at most this many rad per joint over a chunk")
     a = ap.parse_args()
+    if a.instruction is None:
+        a.instruction = TASKS[a.task][3]
+    if a.delay and (not a.sync or a.replan_every or a.dagger is not None or a.delay < 0):
+        sys.exit("closed_loop: --delay needs --sync, and sets the re-planning itself (no --replan-every, no --dagger)")
     if a.torch is not None:
         meta = json.loads((a.torch / "vla.json").read_text())["m2tok"]
         steps = meta["chunk_len"] // 2 ** meta["down_blocks"]
@@ -299,12 +327,13 @@ def main():
     delays = []  # ticks from an observation's send to its chunk's arrival (real time)
     for ep in range(a.episodes):
         try:
-            dagger = DaggerEpisode(a.seed + ep, a.steps, a.expert_mix, a.return_ticks, a.max_return, a.chunk_len) \
+            dagger = DaggerEpisode(a.seed + ep, a.steps, a.expert_mix, a.return_ticks, a.max_return, a.chunk_len,
+                                   a.task) \
                 if a.dagger is not None else None
         except ScriptFails as e:
             print(f"episode {ep}: skipped, {e}", flush=True)
             continue
-        env, physics = make_env(a.seed + ep, a.render_samples)
+        env, physics = make_env(a.seed + ep, a.render_samples, a.task)
         ts = env.reset()
         qpos = np.asarray(ts.observation["qpos"], np.float32)
         playing, play_from, sent_tick = None, 0, {}
@@ -312,12 +341,20 @@ def main():
         player = SwitchPlayer() if a.ensemble is None else EnsemblePlayer(a.ensemble)
         chunks = misses = 0
         pending = None
+        landing = None  # --delay: (chunk, its observation's tick, the tick it lands)
         t0 = time.monotonic()
         reward = best = 0
         render_s = []
         for tick in range(a.steps):
             if a.sync:
-                replan = playing is None or tick - play_from >= min(len(playing), a.replan_every or len(playing))
+                if a.delay:
+                    if landing is not None and tick == landing[2]:
+                        playing, play_from = landing[0], landing[1]
+                        player.offer(playing, play_from)
+                        landing = None
+                    replan = landing is None  # one observation in flight, sent as the last chunk lands
+                else:
+                    replan = playing is None or tick - play_from >= min(len(playing), a.replan_every or len(playing))
                 if a.record_ticks:
                     frame = physics.render(height=480, width=640, camera_id="top")
                     keep(ep, tick, frame, qpos)
@@ -335,11 +372,19 @@ def main():
                         latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
                         for i, s in enumerate(STAGES):
                             stage[s].append(c.stage_us[i] / 1e3)
-                        if c.error == 0:
+                        if a.delay:
+                            if c.error == 0:
+                                landing = (c.chunk(), tick, tick + a.delay)
+                                delays.append(a.delay)
+                            else:
+                                misses += 1  # the old chunk plays on; the next tick asks again
+                        elif c.error == 0:
                             playing, play_from = c.chunk(), tick
                         else:
                             playing, misses = None, misses + 1
-                    if playing is not None:
+                    if a.delay:
+                        pass  # the chunk is offered when it lands
+                    elif playing is not None:
                         player.offer(playing, play_from)
                     else:
                         player.clear()

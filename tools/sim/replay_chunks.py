@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Replays demonstrations chunk by chunk in the joint-space TransferCube scene, each chunk
+"""Replays demonstrations chunk by chunk in the joint-space TransferCube (`--task insertion`:
+Insertion) scene, each chunk
 anchored at the joints measured when it starts — as the runtime's `qpos_now` anchor applies
 a policy's chunks — and counts the episodes solved (reward 4 at the last step) per row.
 
@@ -25,7 +26,7 @@ chunk, open loop and re-targeted, on all joints, the arm joints only and the gri
 how precise a policy's output must be.
 
 usage: MUJOCO_GL=egl python tools/sim/replay_chunks.py DIR [--m2tok TOKENIZER_DIR]
-       [--noise SIGMA ...] [--k 8]     (DIR: replay_targets' output)
+       [--noise SIGMA ...] [--k 8] [--task transfer_cube|insertion]     (DIR: replay_targets' output)
 """
 import argparse
 import subprocess
@@ -33,14 +34,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from dm_control import mujoco
-from dm_control.rl import control
-from gym_aloha.constants import ASSETS_DIR, DT
-import gym_aloha.tasks.sim as joint_sim
-from gym_aloha import utils
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from closed_loop import HIGH, LOW, FastTask  # noqa: E402
+from closed_loop import HIGH, LOW, make_env  # noqa: E402
 from commands import NearestTickExpert  # noqa: E402
 
 TOOLS = Path(__file__).resolve().parent.parent
@@ -78,19 +74,12 @@ class PipeTokenizer:
         self.p.wait()
 
 
-def make_env(seed):
-    joint_sim.BOX_POSE[0] = utils.sample_box_pose(seed)
-    physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / "bimanual_viperx_transfer_cube.xml"))
-    env = control.Environment(physics, FastTask(random=seed), time_limit=float("inf"), control_timestep=DT,
-                              n_sub_steps=None, flat_observation=False)
-    return env, env.reset()
-
-
-def replay(seed, next_chunk, n_chunks):
+def replay(seed, next_chunk, n_chunks, task="transfer_cube"):
     """Plays `n_chunks` chunks, `next_chunk(i, qpos_now)` giving chunk i's deltas to the joints
     measured at its start → (solved: reward 4 at the last step, the best reward reached: 1
     touched, 2 lifted, 3 both grippers hold, 4 handed over)."""
-    env, ts = make_env(seed)
+    env, _ = make_env(seed, None, task)
+    ts = env.reset()
     best = 0.0
     for i in range(n_chunks):
         q0 = np.asarray(ts.observation["qpos"], np.float32)
@@ -113,6 +102,8 @@ def main():
     ap.add_argument("--m2tok", type=Path, help="a trained tokenizer: adds the re-targeted row through it")
     ap.add_argument("--noise", type=float, nargs="*", default=[])
     ap.add_argument("--k", type=int, default=8)
+    ap.add_argument("--task", choices=["transfer_cube", "insertion"], default="transfer_cube",
+                    help="the scene the demonstrations were recorded in")
     a = ap.parse_args()
     files = sorted(a.dir.glob("*.npz"))
     if not files:
@@ -131,23 +122,23 @@ def main():
         starts = range(0, len(act) - a.k + 1, a.k)
         rows = [x for x in z.files if x not in ("action", "qpos")]
         for name in rows:
-            count(f"open loop: {name}", replay(seed, lambda i, q0, c=z[name]: c[i], len(starts)))
+            count(f"open loop: {name}", replay(seed, lambda i, q0, c=z[name]: c[i], len(starts), a.task))
         retarget = lambda i, q0: act[starts[i]:starts[i] + a.k] - q0  # noqa: E731
-        count("re-targeted: exact", replay(seed, retarget, len(starts)))
-        count("re-planned: exact", replay(seed, replan(act, qd, a.k), len(starts)))
+        count("re-targeted: exact", replay(seed, retarget, len(starts), a.task))
+        count("re-planned: exact", replay(seed, replan(act, qd, a.k), len(starts), a.task))
         if tok is not None:
             count("re-targeted: through the tokenizer",
-                  replay(seed, lambda i, q0: tok(retarget(i, q0), q0), len(starts)))
+                  replay(seed, lambda i, q0: tok(retarget(i, q0), q0), len(starts), a.task))
             plan = replan(act, qd, a.k)
-            count("re-planned: through the tokenizer", replay(seed, lambda i, q0: tok(plan(i, q0), q0), len(starts)))
+            count("re-planned: through the tokenizer", replay(seed, lambda i, q0: tok(plan(i, q0), q0), len(starts), a.task))
         for sigma in a.noise:
             for mname, mask in MASKS.items():
                 rng = np.random.default_rng(seed)
                 noisy = lambda c: c + rng.normal(0, sigma, c.shape) * mask  # noqa: E731
                 count(f"open loop: to_qpos + noise {sigma} rad on {mname}",
-                      replay(seed, lambda i, q0: noisy(act[starts[i]:starts[i] + a.k] - qd[starts[i]]), len(starts)))
+                      replay(seed, lambda i, q0: noisy(act[starts[i]:starts[i] + a.k] - qd[starts[i]]), len(starts), a.task))
                 count(f"re-targeted: exact + noise {sigma} rad on {mname}",
-                      replay(seed, lambda i, q0: noisy(retarget(i, q0)), len(starts)))
+                      replay(seed, lambda i, q0: noisy(retarget(i, q0)), len(starts), a.task))
     if tok is not None:
         tok.close()
     for name, n in solved.items():

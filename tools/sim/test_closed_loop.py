@@ -1,0 +1,75 @@
+#!/usr/bin/env python3
+"""sim/closed_loop.py's task and delay options (in .venv-sim, with m2tokd built): each task's
+scene starts every seed from the objects its scripted demonstration (aloha_demos.py) starts
+from; `--task insertion` through the daemon sends the Insertion scene's camera; `--sync
+--delay D` sends one observation every D ticks (each as the previous chunk lands) with every
+chunk's delay D; `--delay` without `--sync` is refused.
+
+usage: MUJOCO_GL=egl .venv-sim/bin/python tools/sim/test_closed_loop.py MODEL.gguf OUT_DIR
+"""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+import aloha_demos  # noqa: E402
+import closed_loop  # noqa: E402
+
+SEED = 5100  # never a training or evaluation seed
+
+
+def start_frame(task, seed):
+    env, physics = closed_loop.make_env(seed, None, task)
+    ts = env.reset()
+    return ts.observation["env_state"].copy(), physics.render(height=480, width=640, camera_id="top")
+
+
+def main():
+    model, out = Path(sys.argv[1]), Path(sys.argv[2])
+    out.mkdir(parents=True, exist_ok=True)
+    passed, failed = 0, 0
+
+    def check(name, ok, detail=""):
+        nonlocal passed, failed
+        passed, failed = passed + bool(ok), failed + (not ok)
+        print(f"{'ok' if ok else 'FAILED'}: {name} {detail}")
+
+    frames = {}
+    for task in ("transfer_cube", "insertion"):
+        objects, frames[task] = start_frame(task, SEED)
+        demo_objects = aloha_demos.script_commands(task, SEED)[1]
+        check(f"{task}: the closed loop's scene starts from the demonstration's objects",
+              objects.shape == demo_objects.shape and np.allclose(objects, demo_objects, atol=1e-6),
+              f"(largest difference {np.abs(objects - demo_objects).max() if objects.shape == demo_objects.shape else objects.shape})")
+
+    steps, delay = 40, 3
+    rec, js = out / "insertion.npz", out / "insertion.json"
+    run = subprocess.run([str(HERE.parent / "serve_closed_loop.sh"), str(model), str(out / "insertion.log"),
+                          "--task", "insertion", "--episodes", "1", "--seed", str(SEED), "--steps", str(steps),
+                          "--sync", "--delay", str(delay), "--record", str(rec), "--record-every", "1",
+                          "--json", str(js)], capture_output=True, text=True)
+    check("a synchronous run at a fixed delay completes", run.returncode == 0, run.stderr[-2000:])
+    if run.returncode == 0:
+        r, summary = np.load(rec), json.loads(js.read_text())
+        sent = list(range(0, steps, delay))
+        check("--delay 3: an observation every 3 ticks, each sent as the previous chunk lands",
+              r["tick"].tolist() == sent, f"(ticks {r['tick'].tolist()})")
+        check("--delay 3: every chunk's delay is 3 ticks", summary["chunk_delay_ticks"] == {str(delay): len(sent)},
+              f"({summary['chunk_delay_ticks']})")
+        first = r["frame"][0]
+        check("--task insertion: the daemon is sent the Insertion scene's camera",
+              np.array_equal(first, frames["insertion"]) and not np.array_equal(first, frames["transfer_cube"]),
+              f"(mean difference to the Insertion render {np.abs(first.astype(int) - frames['insertion']).mean():.3f})")
+    bad = subprocess.run([sys.executable, str(HERE / "closed_loop.py"), "--delay", "2"], capture_output=True, text=True)
+    check("--delay without --sync is refused with a message", bad.returncode != 0 and "--delay needs --sync" in bad.stderr,
+          bad.stderr[-300:])
+    print(f"test_closed_loop: {passed} passed, {failed} failed")
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
