@@ -182,14 +182,17 @@ def no_image_task(base):
     return Task()
 
 
-def no_image_joint_task(base):
-    class Task(base):
+def fast_task(base):
+    """The joint-space task class without its three per-step renders: the demonstrations and
+    the closed loop render the top camera themselves, only at the ticks that need a frame."""
+
+    class FastTask(base):
         def get_observation(self, physics):
             o = collections.OrderedDict()
             o["qpos"] = self.get_qpos(physics)
             o["env_state"] = self.get_env_state(physics)
             return o
-    return Task()
+    return FastTask
 
 
 TASKS = {
@@ -261,7 +264,7 @@ def replay(task, objects, commands, frames_every=0):
     joint_sim.BOX_POSE[0] = objects
     jphys = mujoco.Physics.from_xml_path(str(ASSETS_DIR / joint_xml))
     jphys.model.vis.quality.shadowsize = 0  # as the closed loop renders
-    jenv = control.Environment(jphys, no_image_joint_task(joint_task), float("inf"), control_timestep=DT,
+    jenv = control.Environment(jphys, fast_task(joint_task)(), float("inf"), control_timestep=DT,
                                n_sub_steps=None, flat_observation=False)
     ts = jenv.reset()
     measured, rewards, env_state, frames, frame_steps, render_s = [], [], [], [], [], 0.0

@@ -56,7 +56,6 @@ usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--task transfer_cube|inser
        [--video FILE.mp4] [--render-samples N] [--dagger DIR [--expert-mix BETA]] [--ensemble M]
 """
 import argparse
-import collections
 import json
 import subprocess
 import sys
@@ -76,6 +75,7 @@ from client.chunk_player import EnsemblePlayer, SwitchPlayer  # noqa: E402
 from client.m2tok_client import connect  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from aloha_demos import fast_task  # noqa: E402
 from commands import NearestTickExpert  # noqa: E402
 
 # Joint ranges of the ViperX arms in the scene (rad; grippers normalised 0..1): the robot
@@ -145,19 +145,6 @@ def write_video(path, ticks, frames, steps, fps=50):
             while j + 1 < len(ticks) and ticks[j + 1] <= t:
                 j += 1
             w.append_data(frames[j])
-
-
-def fast_task(base):
-    """The joint-space task without its three per-step renders: the loop renders the top
-    camera only when it sends an observation."""
-
-    class FastTask(base):
-        def get_observation(self, physics):
-            o = collections.OrderedDict()
-            o["qpos"] = self.get_qpos(physics)
-            o["env_state"] = self.get_env_state(physics)
-            return o
-    return FastTask
 
 
 # Per task: the joint-space scene, its task class, the objects' seeded start pose (the pose

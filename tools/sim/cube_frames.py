@@ -37,7 +37,7 @@ def main():
     _, _, joint_xml, joint_task, _ = ad.TASKS["transfer_cube"]
     physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / joint_xml))
     physics.model.vis.quality.shadowsize = 0
-    env = control.Environment(physics, ad.no_image_joint_task(joint_task), float("inf"), control_timestep=DT,
+    env = control.Environment(physics, ad.fast_task(joint_task)(), float("inf"), control_timestep=DT,
                               n_sub_steps=None, flat_observation=False)
     frames, xy, t0 = [], [], time.perf_counter()
     for seed in range(a.seed, a.seed + a.count):
