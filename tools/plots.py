@@ -132,6 +132,8 @@ def closed_loop(png, summary_json, log):
     bounds, counts, delays, late = parse_jitter_log(log)
     episodes = r["episodes"]
     solved = sum(e["success"] for e in episodes)
+    # ACT's criterion (closed_loop.episode_outcome); older summaries have only max_reward.
+    reached = sum(e.get("reached_max", e.get("max_reward") == 4) for e in episodes)
     fig, ((s, h), (d, t)) = plt.subplots(2, 2, figsize=(11, 7.5))
     stages = {k: v["p50"] for k, v in r["stages_ms"].items() if k != "total"}
     s.barh(list(stages)[::-1], list(stages.values())[::-1], color="tab:blue")
@@ -146,7 +148,8 @@ def closed_loop(png, summary_json, log):
     delay_bars(d, delays, late, 0, 0.8, "m2tokd")
     delay_axis(d, len(delays))
     lateness_bars(t, bounds, counts, 0, 0.8, "m2tokd")
-    fig.suptitle(f"closed loop: {solved} / {len(episodes)} episodes solved", fontsize=10)
+    fig.suptitle(f"closed loop: {solved} / {len(episodes)} episodes solved at the final tick, "
+                 f"{reached} reached the last stage", fontsize=10)
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     print(f"wrote {png}")

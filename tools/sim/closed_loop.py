@@ -5,7 +5,8 @@ through the Python client, and applies the chunks it gets back, asynchronously: 
 chunk plays out at the control rate the next observation is already being served; a
 chunk that arrives `d` ticks after its observation is entered at its step `d`.
 
-Reports per episode: success (reward 4 at the final step), the best reward reached (the
+Reports per episode: success (reward 4 at the final step), whether reward 4 was reached at
+any tick (ACT's success criterion, `episode_outcome`), the best reward reached (the
 task's stages: 1 the right gripper touches the cube, 2 lifts it, 3 both grippers hold it,
 4 the left holds it alone; Insertion: 1 both grippers touch their object, 2 both lift them,
 3 the peg touches the socket, 4 the peg touches the pin inside it), chunks received, deadline
@@ -228,6 +229,27 @@ class DaggerEpisode:
         return len(self.ticks)
 
 
+TASK_MAX_REWARD = 4  # both tasks' last stage
+
+
+def episode_outcome(final_reward, best_reward):
+    """An episode's two success criteria from its final and highest reward: `success`, the
+    task's last stage still held at the final tick (this project's, the stricter), and
+    `reached_max`, the last stage reached at any tick — ACT's (`imitate_episodes.py`: the
+    episode's highest reward equals the environment's maximum), which LeRobot's evaluation and
+    the ACT paper's success rates use."""
+    return {"success": bool(final_reward == TASK_MAX_REWARD), "reached_max": bool(best_reward == TASK_MAX_REWARD)}
+
+
+def solved_line(results, seed):
+    """The summary's count line, both criteria (`episode_outcome`); it starts with "solved" for
+    the scripts that grep it."""
+    final = sum(r["success"] for r in results)
+    reached = sum(r["reached_max"] for r in results)
+    return (f"solved {final} of {len(results)} episodes (seeds from {seed}; reward 4 at the final tick); "
+            f"reward 4 reached in {reached} of {len(results)} (ACT's criterion)")
+
+
 def pct(v, q):
     return float(np.percentile(v, q)) if len(v) else float("nan")
 
@@ -430,7 +452,7 @@ def main():
             reward = ts.reward or 0
             best = max(best, reward)
         wall = time.monotonic() - t0
-        res = {"episode": ep, "success": bool(reward == 4), "final_reward": float(reward),
+        res = {"episode": ep, **episode_outcome(reward, best), "final_reward": float(reward),
                "max_reward": float(best), "ticks": a.steps,
                "chunks": chunks, "misses": misses, "held_ticks": held, "wall_s": round(wall, 2),
                "render_ms_p50": round(1e3 * pct(render_s, 50), 1)}
@@ -465,8 +487,7 @@ def main():
           f"deadline misses {sum(r['misses'] for r in results)}")
     if delays:
         print(f"chunk delay (ticks from observation to chunk): {summary['chunk_delay_ticks']}")
-    print(f"solved {sum(r['success'] for r in results)} of {len(results)} episodes (seeds from {a.seed}); "
-          f"chunks played by {summary['playback']}")
+    print(f"{solved_line(results, a.seed)}; chunks played by {summary['playback']}")
     if "decode" in summary:
         d = summary["decode"]
         print(f"decoding: {d['passes_per_step']:.2f} LM passes per step over {d['steps']} steps; "

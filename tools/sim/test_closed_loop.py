@@ -3,7 +3,9 @@
 scene starts every seed from the objects its scripted demonstration (aloha_demos.py) starts
 from; `--task insertion` through the daemon sends the Insertion scene's camera; `--sync
 --delay D` sends one observation every D ticks (each as the previous chunk lands) with every
-chunk's delay D; `--delay` without `--sync` is refused.
+chunk's delay D; `--delay` without `--sync` is refused; an episode that reaches the task's last
+stage and loses it counts under ACT's criterion and not as solved at the final tick, and the
+summary line and JSON say both.
 
 usage: MUJOCO_GL=egl .venv-sim/bin/python tools/sim/test_closed_loop.py MODEL.gguf OUT_DIR
 """
@@ -46,6 +48,16 @@ def main():
               objects.shape == demo_objects.shape and np.allclose(objects, demo_objects, atol=1e-6),
               f"(largest difference {np.abs(objects - demo_objects).max() if objects.shape == demo_objects.shape else objects.shape})")
 
+    # Reward 4 reached, then the cube dropped (final reward 2): ACT's success, not ours.
+    dropped, held, never = (closed_loop.episode_outcome(f, b) for f, b in ((2, 4), (4, 4), (3, 3)))
+    check("a last stage reached and lost: reached_max, not success", dropped == {"success": False, "reached_max": True},
+          f"({dropped})")
+    check("a last stage held to the final tick: both", held == {"success": True, "reached_max": True}, f"({held})")
+    check("a last stage never reached: neither", never == {"success": False, "reached_max": False}, f"({never})")
+    line = closed_loop.solved_line([dropped, held, never], 1000)
+    check("the solved line counts both criteria", line.startswith("solved 1 of 3 ") and "reward 4 reached in 2 of 3" in line,
+          f"({line})")
+
     steps, delay = 40, 3
     rec, js = out / "insertion.npz", out / "insertion.json"
     run = subprocess.run([str(HERE.parent / "serve_closed_loop.sh"), str(model), str(out / "insertion.log"),
@@ -60,6 +72,11 @@ def main():
               r["tick"].tolist() == sent, f"(ticks {r['tick'].tolist()})")
         check("--delay 3: every chunk's delay is 3 ticks", summary["chunk_delay_ticks"] == {str(delay): len(sent)},
               f"({summary['chunk_delay_ticks']})")
+        ep = summary["episodes"][0]
+        check("the JSON's episode carries both criteria, from its rewards",
+              ep["reached_max"] == (ep["max_reward"] == 4) and ep["success"] == (ep["final_reward"] == 4),
+              f"({ep})")
+        check("the run's summary line says both criteria", "reward 4 reached in" in run.stdout, run.stdout[-300:])
         first = r["frame"][0]
         check("--task insertion: the daemon is sent the Insertion scene's camera",
               np.array_equal(first, frames["insertion"]) and not np.array_equal(first, frames["transfer_cube"]),
