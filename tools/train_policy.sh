@@ -13,7 +13,9 @@
 # demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
 # back to the demonstrated path), FRAMES_EVERY [5] steps per rendered frame, TOK_STEPS [1500; 6000 absolute]
-# tokenizer steps of TOK_BATCH [1024] chunks, VLA_STEPS [4000] VLA steps at BATCH [16] and VLA_LR [1e-3] (in bfloat16 autocast unless VLA_BF16 [1] is 0: vla.train --bf16) with CODE_NOISE [0.25] of the
+# tokenizer steps of TOK_BATCH [1024] chunks, VLA_STEPS [4000] VLA steps at BATCH [16] and VLA_LR [1e-3] (in bfloat16 autocast unless VLA_BF16 [1] is 0: vla.train --bf16),
+# then VLA_MORE [none] continuations, e.g. "2500 3500 3500" (the shipped policy's: each that many steps
+# warm-started from the one before at VLA_MORE_LR [5e-4], in vla-more1, vla-more2, ...), with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
 # of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [50] closed-loop
 # episodes from seed EVAL_SEED [1000], CHUNK_LEN [8] action steps per chunk (SPEC's; up to 64, e.g. 16 with TOK_STEPS 3000 and
@@ -144,10 +146,25 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
         --targets "$representation") \
         2> >(tail -c 2000 >&2)
 fi
+m="$dir/vla/model" run_json="$dir/vla/run.json"
+# VLA_MORE: each continuation warm-starts from the one before (a new warm-up and cosine
+# decay at VLA_MORE_LR), the way the shipped policy was trained (README: "Training time").
+stage=0
+for more_steps in ${VLA_MORE:-}; do
+    stage=$((stage + 1))
+    out="$dir/vla-more$stage"
+    echo "== VLA, continuation $stage: $more_steps steps from $m"
+    if [ ! -f "$out/model/vla.json" ]; then
+        (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
+            --data "${demos[@]}" --out "$out" --steps "$more_steps" --batch "${BATCH:-16}" --lr "${VLA_MORE_LR:-5e-4}" \
+            --val 0.1 --val-every 500 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}" \
+            "${precision[@]}" --targets "$representation") 2> >(tail -c 2000 >&2)
+    fi
+    m="$out/model" run_json="$out/run.json"
+done
 echo "== the policy's chunk error on held-out episodes, teacher-forced and decoding freely (every 10th sample)"
-(cd tools && ../.venv/bin/python -m vla.chunk_error "$dir/vla/model" "$dir/vla/run.json" --free 10 \
+(cd tools && ../.venv/bin/python -m vla.chunk_error "$m" "$run_json" --free 10 \
     --text-bin "../$bin/m2tok-text") 2>/dev/null
-m="$dir/vla/model"
 # DAgger (Ross et al. 2011), one round: the policy drives the simulated robot on new seeds
 # (synchronously; half the episodes with the scripted expert playing half the chunks, so
 # later phases are reached too), every state it is sent is labelled with the seed's scripted

@@ -236,8 +236,8 @@ def episode_outcome(final_reward, best_reward):
     """An episode's two success criteria from its final and highest reward: `success`, the
     task's last stage still held at the final tick (this project's, the stricter), and
     `reached_max`, the last stage reached at any tick — ACT's (`imitate_episodes.py`: the
-    episode's highest reward equals the environment's maximum), which LeRobot's evaluation and
-    the ACT paper's success rates use."""
+    episode's highest reward equals the environment's maximum; its paper's success rates) and
+    gym-aloha's (`env.step` ends the episode as a success at the first tick of reward 4)."""
     return {"success": bool(final_reward == TASK_MAX_REWARD), "reached_max": bool(best_reward == TASK_MAX_REWARD)}
 
 
