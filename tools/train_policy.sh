@@ -125,6 +125,17 @@ echo "== replay bound: demonstrations replayed through each representation and t
 MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" --m2tok "$dir/tokenizer" --k "$chunk_len" --task "$task" \
     2> >(grep -v GLFW >&2)
 
+# vla_train INIT OUT STEPS LR VAL_EVERY [EPISODE_FILE...]: the VLA trained on the demonstrations (and
+# any extra episodes) with this run's tokenizer, decoding, precision and targets.
+vla_train() {
+    local init=$1 out=$2 steps=$3 lr=$4 val_every=$5
+    shift 5
+    (cd tools && ../.venv/bin/python -m vla.train --init "$init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
+        --data "${demos[@]}" "$@" --out "$out" --steps "$steps" --batch "${BATCH:-16}" --lr "$lr" --val 0.1 \
+        --val-every "$val_every" --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}" \
+        "${precision[@]}" --targets "$representation") 2> >(tail -c 2000 >&2)
+}
+
 echo "== VLA"
 if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
@@ -140,11 +151,7 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
             --threads 2) 2> >(tail -c 2000 >&2)
         init="$dir/init-seen"
     fi
-    (cd tools && ../.venv/bin/python -m vla.train --init "$init" --m2tok "$dir/tokenizer/m2tok.safetensors" \
-        --data "${demos[@]}" --out "$dir/vla" --steps "${VLA_STEPS:-4000}" --batch "${BATCH:-16}" --lr "${VLA_LR:-1e-3}" \
-        --val 0.1 --val-every 250 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}" "${precision[@]}" \
-        --targets "$representation") \
-        2> >(tail -c 2000 >&2)
+    vla_train "$init" "$dir/vla" "${VLA_STEPS:-4000}" "${VLA_LR:-1e-3}" 250
 fi
 m="$dir/vla/model" run_json="$dir/vla/run.json"
 # VLA_MORE: each continuation warm-starts from the one before (a new warm-up and cosine
@@ -155,10 +162,7 @@ for more_steps in ${VLA_MORE:-}; do
     out="$dir/vla-more$stage"
     echo "== VLA, continuation $stage: $more_steps steps from $m"
     if [ ! -f "$out/model/vla.json" ]; then
-        (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
-            --data "${demos[@]}" --out "$out" --steps "$more_steps" --batch "${BATCH:-16}" --lr "${VLA_MORE_LR:-5e-4}" \
-            --val 0.1 --val-every 500 --threads 2 --text-bin "../$bin/m2tok-text" --decode "$decode" "${feedback[@]}" \
-            "${precision[@]}" --targets "$representation") 2> >(tail -c 2000 >&2)
+        vla_train "$m" "$out" "$more_steps" "${VLA_MORE_LR:-5e-4}" 500
     fi
     m="$out/model" run_json="$out/run.json"
 done
@@ -186,10 +190,7 @@ if [ "$dagger_episodes" -gt 0 ]; then
                 --seed "$seed" --steps 400 --task "$task" --sync --dagger "$dir/dagger-$name" --expert-mix "$mix" \
                 --chunk-len "$chunk_len" | grep -c '^episode'
         done
-        (cd tools && ../.venv/bin/python -m vla.train --init "$m" --m2tok "$dir/tokenizer/m2tok.safetensors" \
-            --data "${demos[@]}" "$dir"/dagger-[ab]/*.hdf5 --out "$dir/vla-dagger" --steps "${DAGGER_STEPS:-1200}" \
-            --batch "${BATCH:-16}" --lr 3e-4 --val 0.1 --val-every 300 --threads 2 --text-bin "../$bin/m2tok-text" \
-            --decode "$decode" "${feedback[@]}" "${precision[@]}" --targets "$representation") 2> >(tail -c 2000 >&2)
+        vla_train "$m" "$dir/vla-dagger" "${DAGGER_STEPS:-1200}" 3e-4 300 "$dir"/dagger-[ab]/*.hdf5
     fi
     m="$dir/vla-dagger/model"
 fi
