@@ -27,7 +27,8 @@ tells a policy's failures from the runtime's. `--record FILE.npz` keeps every
 agreement between Rust and PyTorch (`vla.agree_recorded`); with `--sync`, `--record-ticks`
 records the observation of every control tick instead (also the ticks that send none),
 for offline speculative-decoding acceptance at any chunk delay (`vla.replay_dir`).
-`--dagger DIR` (with `--sync`) collects DAgger data: every seed's scripted demonstration is
+`--dagger DIR` (with `--sync`, and with `--delay D` the states a fixed delay's ensembled
+play visits; a label kept every chunk's length at most) collects DAgger data: every seed's scripted demonstration is
 recorded first (no frames), and each observation the policy is sent is kept with the
 demonstration's answer for that state (`sim.commands.NearestTickExpert`: the motion from the
 demonstrated tick nearest the measured joints, replayed from where the arm is and coming
@@ -195,16 +196,15 @@ class DaggerEpisode:
         self.rng, self.mix = np.random.default_rng(20_000 + seed), expert_mix
 
     def label(self, tick, frame, qpos):
-        """The expert's absolute chunk for this observation, kept with it."""
+        """The expert's absolute chunk for this observation; kept with it unless the rows of
+        the last kept label still cover this tick."""
         _, chunk = self.expert(qpos)
-        # A re-plan inside the previous chunk's rows (a failed answer) overwrites them:
-        # that observation's label is gone, so it is dropped rather than mislabelled.
-        while self.ticks and self.ticks[-1] + self.chunk_len > tick:
-            self.ticks.pop()
-            self.frames.pop()
+        # One /action row per tick holds one label, so observations closer together than a
+        # chunk (a re-plan after a failed answer; --delay D < chunk_len) keep the first one's:
+        # a label every chunk_len ticks at most, never one overwritten by the next.
         n = min(self.chunk_len, len(self.action) - tick)
-        self.action[tick:tick + n] = chunk[:n]
-        if n == self.chunk_len:
+        if n == self.chunk_len and not (self.ticks and self.ticks[-1] + self.chunk_len > tick):
+            self.action[tick:tick + n] = chunk[:n]
             self.ticks.append(tick)
             self.frames.append(np.asarray(frame, np.uint8).copy())
         return np.asarray(chunk, np.float32)
@@ -299,8 +299,8 @@ def main():
     a = ap.parse_args()
     if a.instruction is None:
         a.instruction = TASKS[a.task][3]
-    if a.delay and (not a.sync or a.replan_every or a.dagger is not None or a.delay < 0):
-        sys.exit("closed_loop: --delay needs --sync, and sets the re-planning itself (no --replan-every, no --dagger)")
+    if a.delay and (not a.sync or a.replan_every or a.delay < 0):
+        sys.exit("closed_loop: --delay needs --sync, and sets the re-planning itself (no --replan-every)")
     if a.torch is not None:
         meta = json.loads((a.torch / "vla.json").read_text())["m2tok"]
         steps = meta["chunk_len"] // 2 ** meta["down_blocks"]
@@ -373,7 +373,10 @@ def main():
                     observed(ep, tick, frame, qpos)
                     expert_chunk = dagger.label(tick, frame, qpos) if dagger is not None else None
                     if dagger is not None and dagger.expert_plays():
-                        playing, play_from = expert_chunk, tick
+                        if a.delay:  # the expert's chunk lands as the policy's would
+                            landing = (expert_chunk, tick, tick + a.delay)
+                        else:
+                            playing, play_from = expert_chunk, tick
                     else:
                         seq = client.send_observation(frame, qpos, a.instruction)
                         c = client.wait_chunk(seq, timeout=30)

@@ -3,7 +3,8 @@
 scene starts every seed from the objects its scripted demonstration (aloha_demos.py) starts
 from; `--task insertion` through the daemon sends the Insertion scene's camera; `--sync
 --delay D` sends one observation every D ticks (each as the previous chunk lands) with every
-chunk's delay D; `--delay` without `--sync` is refused; an episode that reaches the task's last
+chunk's delay D; `--dagger` at `--delay 2` labels an observation every chunk's length with
+the scripted expert's chunk for its joints; `--delay` without `--sync` is refused; an episode that reaches the task's last
 stage and loses it counts under ACT's criterion and not as solved at the final tick, and the
 summary line and JSON say both.
 
@@ -28,6 +29,37 @@ def start_frame(task, seed):
     env, physics = closed_loop.make_env(seed, None, task)
     ts = env.reset()
     return ts.observation["env_state"].copy(), physics.render(height=480, width=640, camera_id="top")
+
+
+def dagger_at_delay(model, out, check):
+    """`--dagger` at `--delay 2`: an observation every 2 ticks, a label kept every chunk's
+    length (8), each the scripted expert's chunk for the joints of its observation."""
+    import h5py
+    from commands import NearestTickExpert
+    steps, delay, chunk = 40, 2, 8
+    rec, ddir = out / "dagger.npz", out / "dagger"
+    run = subprocess.run([str(HERE.parent / "serve_closed_loop.sh"), str(model), str(out / "dagger.log"),
+                          "--episodes", "1", "--seed", str(SEED), "--steps", str(steps), "--sync", "--delay", str(delay),
+                          "--ensemble", "0.01", "--dagger", str(ddir), "--expert-mix", "0.5", "--chunk-len", str(chunk),
+                          "--record", str(rec), "--record-every", "1"], capture_output=True, text=True)
+    check("DAgger at a fixed delay completes", run.returncode == 0, (run.stdout + run.stderr)[-2000:])
+    if run.returncode != 0:
+        return
+    r = np.load(rec)
+    with h5py.File(ddir / f"dagger_{SEED:04d}.hdf5") as f:
+        labelled, action = f["observations/images/steps"][()].tolist(), f["action"][()]
+    check("DAgger at --delay 2: observations every 2 ticks", r["tick"].tolist() == list(range(0, steps, delay)),
+          f"(ticks {r['tick'].tolist()})")
+    check("DAgger at --delay 2: a label every 8 ticks, none overwritten", labelled == list(range(0, steps - chunk + 1, chunk)),
+          f"(labelled ticks {labelled})")
+    demo = aloha_demos.record("transfer_cube", SEED)
+    expert = NearestTickExpert(demo["action"], demo["qpos"], chunk, return_ticks=16, max_return=0.15)
+    want = {}
+    for tick, qpos in zip(r["tick"].tolist(), r["qpos"]):
+        _, c = expert(qpos)
+        want[tick] = np.asarray(c, np.float32)
+    err = max(float(np.abs(action[t:t + chunk] - want[t]).max()) for t in labelled)
+    check("each label is the expert's chunk for its observation's joints", err < 1e-5, f"(largest difference {err:.2e})")
 
 
 def main():
@@ -81,6 +113,7 @@ def main():
         check("--task insertion: the daemon is sent the Insertion scene's camera",
               np.array_equal(first, frames["insertion"]) and not np.array_equal(first, frames["transfer_cube"]),
               f"(mean difference to the Insertion render {np.abs(first.astype(int) - frames['insertion']).mean():.3f})")
+    dagger_at_delay(model, out, check)
     bad = subprocess.run([sys.executable, str(HERE / "closed_loop.py"), "--delay", "2"], capture_output=True, text=True)
     check("--delay without --sync is refused with a message", bad.returncode != 0 and "--delay needs --sync" in bad.stderr,
           bad.stderr[-300:])
