@@ -16,8 +16,9 @@
 # tokenizer steps of TOK_BATCH [1024] chunks, VLA_STEPS [4000] VLA steps at BATCH [16] and VLA_LR [1e-3] (in bfloat16 autocast unless VLA_BF16 [1] is 0: vla.train --bf16),
 # then VLA_MORE [none] continuations, e.g. "2500 3500 3500" (the shipped policy's: each that many steps
 # warm-started from the one before at VLA_MORE_LR [5e-4], in vla-more1, vla-more2, ...), with CODE_NOISE [0.25] of the
-# fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_EPISODES [0] episodes
-# of one DAgger round and DAGGER_STEPS [1200] fine-tuning steps on them, EVAL_EPISODES [50] closed-loop
+# fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_ROUNDS [1] DAgger rounds
+# of DAGGER_EPISODES [0] episodes each and DAGGER_STEPS [1200] fine-tuning steps at DAGGER_LR [3e-4] after
+# each (the shipped policy's: 2 rounds of 120 episodes and 3000 steps, README "DAgger"), EVAL_EPISODES [50] closed-loop
 # episodes from seed EVAL_SEED [1000], CHUNK_LEN [8] action steps per chunk (SPEC's; up to 64, e.g. 16 with TOK_STEPS 3000 and
 # TOK_BATCH 512, the README's 16-step rows) and DOWN_BLOCKS [1] halvings in the tokenizer (8 steps →
 # 4 latent steps, 64 action tokens per answer: at 2 halvings the re-planned replays solve 4 of 10).
@@ -169,31 +170,47 @@ done
 echo "== the policy's chunk error on held-out episodes, teacher-forced and decoding freely (every 10th sample)"
 (cd tools && ../.venv/bin/python -m vla.chunk_error "$m" "$run_json" --free 10 \
     --text-bin "../$bin/m2tok-text") 2>/dev/null
-# DAgger (Ross et al. 2011), one round: the policy drives the simulated robot on new seeds
-# (synchronously; half the episodes with the scripted expert playing half the chunks, so
-# later phases are reached too), every state it is sent is labelled with the seed's scripted
+# DAgger (Ross et al. 2011), in rounds: the policy drives the simulated robot on new seeds
+# (synchronously; half the episodes with the scripted expert playing half the chunks, so later
+# phases are reached too), every state it is sent is labelled with the seed's scripted
 # demonstration (sim.commands.NearestTickExpert: the demonstrated motion from the nearest
-# demonstrated tick, coming back to the path over 16 ticks, at most 0.15 rad a chunk), and
-# the policy is fine-tuned on demonstrations and labelled states together.
+# demonstrated tick, coming back to the path over 16 ticks, at most 0.15 rad a chunk), and the
+# policy is fine-tuned from itself on the demonstrations and every round's labelled states.
+# An absolute policy drives as it is evaluated (ensembled, one observation in flight at a fixed
+# 2-tick delay: the states real time visits); a to_qpos one plays whole chunks, as measured first.
 dagger_episodes=${DAGGER_EPISODES:-0}
-if [ "$dagger_episodes" -gt 0 ]; then
-    echo "== DAgger: $dagger_episodes episodes of the policy's own states (seeds from 300), labelled by the script"
-    if [ ! -f "$dir/vla-dagger/model/vla.json" ]; then
-        { [ -f "$dir/policy-round0-f32.gguf" ] && $bin/m2tok-model verify "$dir/policy-round0-f32.gguf" >/dev/null 2>&1; } ||
+dagger_flags=(--sync)
+[ "$representation" = absolute ] && dagger_flags=(--sync --delay 2 --ensemble 0.01)
+dagger_data=()
+for round in $(seq 1 "${DAGGER_ROUNDS:-1}"); do
+    [ "$dagger_episodes" -gt 0 ] || break
+    # Round 1 keeps the directory names of the one-round script before.
+    tag=""
+    [ "$round" -gt 1 ] && tag=$round
+    first_seed=$((300 + (round - 1) * dagger_episodes))
+    echo "== DAgger round $round: $dagger_episodes episodes of the policy's own states (seeds from $first_seed), labelled by the script"
+    half=$((dagger_episodes / 2))
+    if [ ! -f "$dir/vla-dagger$tag/model/vla.json" ]; then
+        policy="$dir/policy-round$((round - 1))-f32.gguf"
+        { [ -f "$policy" ] && $bin/m2tok-model verify "$policy" >/dev/null 2>&1; } ||
             $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
             --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-            --chunk-len "$chunk_len" --decode "$decode" --anchor "$anchor" --out "$dir/policy-round0-f32.gguf" --type all=f32 >/dev/null
-        half=$((dagger_episodes / 2))
-        for part in "a:300:0" "b:$((300 + half)):0.5"; do
+            --chunk-len "$chunk_len" --decode "$decode" --anchor "$anchor" --out "$policy" --type all=f32 >/dev/null
+        for part in "a:$first_seed:0" "b:$((first_seed + half)):0.5"; do
             IFS=: read -r name seed mix <<< "$part"
-            tools/serve_closed_loop.sh "$dir/policy-round0-f32.gguf" "$dir/dagger-$name.log" --episodes "$half" \
-                --seed "$seed" --steps 400 --task "$task" --sync --dagger "$dir/dagger-$name" --expert-mix "$mix" \
-                --chunk-len "$chunk_len" | grep -c '^episode'
+            rm -rf "$dir/dagger$tag-$name"
+            tools/serve_closed_loop.sh "$policy" "$dir/dagger$tag-$name.log" --episodes "$half" \
+                --seed "$seed" --steps 400 --task "$task" "${dagger_flags[@]}" --dagger "$dir/dagger$tag-$name" \
+                --expert-mix "$mix" --chunk-len "$chunk_len" | grep -c '^episode'
         done
-        vla_train "$m" "$dir/vla-dagger" "${DAGGER_STEPS:-1200}" 3e-4 300 "$dir"/dagger-[ab]/*.hdf5
     fi
-    m="$dir/vla-dagger/model"
-fi
+    # Every round so far: DAgger's aggregated data set.
+    dagger_data+=("$dir"/dagger$tag-a/*.hdf5 "$dir"/dagger$tag-b/*.hdf5)
+    if [ ! -f "$dir/vla-dagger$tag/model/vla.json" ]; then
+        vla_train "$m" "$dir/vla-dagger$tag" "${DAGGER_STEPS:-1200}" "${DAGGER_LR:-3e-4}" 300 "${dagger_data[@]}"
+    fi
+    m="$dir/vla-dagger$tag/model"
+done
 for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embed=q8_0" \
     "q4_0:--type all=f32 --type lm=q4_0 --type embed=q8_0"; do
     name=${spec%%:*}
