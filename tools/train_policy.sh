@@ -18,7 +18,8 @@
 # warm-started from the one before at VLA_MORE_LR [5e-4], in vla-more1, vla-more2, ...), with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_ROUNDS [1] DAgger rounds
 # of DAGGER_EPISODES [0] episodes each and DAGGER_STEPS [1200] fine-tuning steps at DAGGER_LR [3e-4] after
-# each (the shipped policy's: 2 rounds of 120 episodes and 3000 steps, README "DAgger"), EVAL_EPISODES [50] closed-loop
+# each, collected at DAGGER_DELAYS [2] ticks of fixed chunk delay (per round, the last repeating)
+# (the shipped policy's: 2 rounds of 120 episodes and 3000 steps, README "DAgger"), EVAL_EPISODES [50] closed-loop
 # episodes from seed EVAL_SEED [1000], CHUNK_LEN [8] action steps per chunk (SPEC's; up to 64, e.g. 16 with TOK_STEPS 3000 and
 # TOK_BATCH 512, the README's 16-step rows) and DOWN_BLOCKS [1] halvings in the tokenizer (8 steps →
 # 4 latent steps, 64 action tokens per answer: at 2 halvings the re-planned replays solve 4 of 10).
@@ -126,6 +127,16 @@ echo "== replay bound: demonstrations replayed through each representation and t
 MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" --m2tok "$dir/tokenizer" --k "$chunk_len" --task "$task" \
     2> >(grep -v GLFW >&2)
 
+# convert_policy MODEL_DIR OUT.gguf TYPE_FLAGS...: the trained model as the runtime's file; an
+# existing one is kept only while this runtime still reads it (verify).
+convert_policy() {
+    local model=$1 out=$2
+    shift 2
+    { [ -f "$out" ] && $bin/m2tok-model verify "$out" >/dev/null 2>&1; } ||
+        $bin/m2tok-model convert --m2tok "$model/m2tok.safetensors" --lm "$model/lm" \
+        --vision "$model/vision" --projectors "$model/projectors.safetensors" --tokenizer "$model/tokenizer.json" \
+        --chunk-len "$chunk_len" --decode "$decode" --anchor "$anchor" --out "$out" "$@" >/dev/null
+}
 # vla_train INIT OUT STEPS LR VAL_EVERY [EPISODE_FILE...]: the VLA trained on the demonstrations (and
 # any extra episodes) with this run's tokenizer, decoding, precision and targets.
 vla_train() {
@@ -178,9 +189,10 @@ echo "== the policy's chunk error on held-out episodes, teacher-forced and decod
 # policy is fine-tuned from itself on the demonstrations and every round's labelled states.
 # An absolute policy drives as it is evaluated (ensembled, one observation in flight at a fixed
 # 2-tick delay: the states real time visits); a to_qpos one plays whole chunks, as measured first.
+# DAGGER_DELAYS [2] is the fixed delay of each round in ticks, a list whose last entry repeats
+# (e.g. "2 2 3": round 3 at the 3 ticks real time mostly gives here).
 dagger_episodes=${DAGGER_EPISODES:-0}
-dagger_flags=(--sync)
-[ "$representation" = absolute ] && dagger_flags=(--sync --delay 2 --ensemble 0.01)
+read -r -a dagger_delays <<< "${DAGGER_DELAYS:-2}"
 dagger_data=()
 for round in $(seq 1 "${DAGGER_ROUNDS:-1}"); do
     [ "$dagger_episodes" -gt 0 ] || break
@@ -188,14 +200,14 @@ for round in $(seq 1 "${DAGGER_ROUNDS:-1}"); do
     tag=""
     [ "$round" -gt 1 ] && tag=$round
     first_seed=$((300 + (round - 1) * dagger_episodes))
-    echo "== DAgger round $round: $dagger_episodes episodes of the policy's own states (seeds from $first_seed), labelled by the script"
     half=$((dagger_episodes / 2))
+    delay=${dagger_delays[$(( round <= ${#dagger_delays[@]} ? round - 1 : ${#dagger_delays[@]} - 1 ))]}
+    dagger_flags=(--sync) how="whole chunks"
+    [ "$representation" = absolute ] && dagger_flags=(--sync --delay "$delay" --ensemble 0.01) how="ensembled, ${delay}-tick delay"
+    echo "== DAgger round $round: $dagger_episodes episodes of the policy's own states (seeds from $first_seed; $how), labelled by the script"
     if [ ! -f "$dir/vla-dagger$tag/model/vla.json" ]; then
         policy="$dir/policy-round$((round - 1))-f32.gguf"
-        { [ -f "$policy" ] && $bin/m2tok-model verify "$policy" >/dev/null 2>&1; } ||
-            $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
-            --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-            --chunk-len "$chunk_len" --decode "$decode" --anchor "$anchor" --out "$policy" --type all=f32 >/dev/null
+        convert_policy "$m" "$policy" --type all=f32
         for part in "a:$first_seed:0" "b:$((first_seed + half)):0.5"; do
             IFS=: read -r name seed mix <<< "$part"
             rm -rf "$dir/dagger$tag-$name"
@@ -214,11 +226,8 @@ done
 for spec in "f32:--type all=f32" "q8_0:--type all=f32 --type lm=q8_0 --type embed=q8_0" \
     "q4_0:--type all=f32 --type lm=q4_0 --type embed=q8_0"; do
     name=${spec%%:*}
-    # An existing file is kept only while this runtime still reads it (verify).
-    { [ -f "$dir/policy-$name.gguf" ] && $bin/m2tok-model verify "$dir/policy-$name.gguf" >/dev/null 2>&1; } ||
-        $bin/m2tok-model convert --m2tok "$m/m2tok.safetensors" --lm "$m/lm" \
-        --vision "$m/vision" --projectors "$m/projectors.safetensors" --tokenizer "$m/tokenizer.json" \
-        --chunk-len "$chunk_len" --decode "$decode" --anchor "$anchor" --out "$dir/policy-$name.gguf" ${spec#*:} >/dev/null
+    # shellcheck disable=SC2086 # the spec's flags are words
+    convert_policy "$m" "$dir/policy-$name.gguf" ${spec#*:}
 done
 
 eval_episodes=${EVAL_EPISODES:-50} eval_seed=${EVAL_SEED:-1000}
