@@ -36,7 +36,10 @@ back to the path over `--return-ticks` ticks, at most `--max-return` rad a chunk
 `vla.episodes`' layout (frames at the chunk starts; `/action` holds each chunk's label in
 the rows the chunk covers). With `--expert-mix BETA` a chunk is the expert's own with
 probability BETA (seeded per episode) instead of the policy's, as DAgger's first rounds mix.
-`--render-samples 0` renders the camera without antialiasing: 30 against 70 ms a frame
+In real time one observation is in flight; `--send after-poll` sends the next one on the
+tick its answer lands (the arrived chunk is taken before the tick's observation leaves)
+instead of the tick after (`next-tick`, the default), as a robot that publishes as soon as
+its answer is in would. `--render-samples 0` renders the camera without antialiasing: 30 against 70 ms a frame
 here, which in real time is 2 ticks less of every chunk's delay; the policy's answers on
 the same states rendered both ways agree to 98.9 % of tokens (`sim/render_pairs.py`,
 `vla.agree_renders`).
@@ -56,6 +59,7 @@ usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--task transfer_cube|inser
        [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
        [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--record-ticks]
        [--video FILE.mp4] [--render-samples N] [--dagger DIR [--expert-mix BETA]] [--ensemble M]
+       [--send next-tick|after-poll]
 """
 import argparse
 import json
@@ -287,6 +291,10 @@ def main():
                     help="temporal ensembling of overlapping chunks (ACT's weights exp(-M·i), i = 0 the oldest "
                          "prediction of a tick) instead of switching to each new chunk; with --sync, pair it with "
                          "--replan-every (ACT asks every tick)")
+    ap.add_argument("--send", choices=["next-tick", "after-poll"], default="next-tick",
+                    help="real time: when the next observation leaves once a chunk has landed: on the tick after "
+                         "(next-tick, the default; every real-time row before 2026-12-25) or on the same tick "
+                         "(after-poll: the arrived chunk is taken first)")
     ap.add_argument("--hold", choices=["measured", "last"], default="measured",
                     help="real time: what a tick no chunk covers commands: the measured joints (default) or "
                          "the last target sent (as m2tokd's CAN loop and the Piper hold)")
@@ -350,6 +358,7 @@ def main():
         player = SwitchPlayer() if a.ensemble is None else EnsemblePlayer(a.ensemble)
         chunks = misses = 0
         pending = None
+        episode_delays = []  # real time: each answer's delay in ticks, in the order sent
         landing = None  # --delay: (chunk, its observation's tick, the tick it lands)
         t0 = time.monotonic()
         reward = best = 0
@@ -413,31 +422,39 @@ def main():
             now = time.monotonic()
             if now < due:
                 time.sleep(due - now)
-            if pending is None:
-                tr = time.perf_counter()
-                frame = physics.render(height=480, width=640, camera_id="top")
-                render_s.append(time.perf_counter() - tr)
-                observed(ep, tick, frame, qpos)
-                pending = client.send_observation(frame, qpos, a.instruction)
-                sent_tick[pending] = tick
-            c = client.latest_chunk()
-            if c is not None and c.obs_seq == pending:
-                pending = None
-                if c.error == 0:
-                    recv = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
-                    delay = tick - sent_tick[c.obs_seq]
-                    delays.append(delay)
-                    chunks += 1
-                    latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
-                    ipc_in_us.append((c.received_ns - c.obs_capture_ns) / 1e3)
-                    ipc_out_us.append((recv - c.published_ns) / 1e3)
-                    for i, s in enumerate(STAGES):
-                        stage[s].append(c.stage_us[i] / 1e3)
-                    if delay < c.steps:
-                        playing, play_from = c.chunk(), tick - delay
-                        player.offer(playing, play_from)
+            # --send after-poll: a chunk that has arrived is taken before this tick's
+            # observation leaves, so the next one goes out on the tick its answer lands.
+            for phase in ("poll", "send") if a.send == "after-poll" else ("send", "poll"):
+                if phase == "send":
+                    if pending is None:
+                        tr = time.perf_counter()
+                        frame = physics.render(height=480, width=640, camera_id="top")
+                        render_s.append(time.perf_counter() - tr)
+                        observed(ep, tick, frame, qpos)
+                        pending = client.send_observation(frame, qpos, a.instruction)
+                        sent_tick[pending] = tick
+                    continue
+                c = client.latest_chunk()
+                if c is not None and c.obs_seq == pending:
+                    pending = None
+                    if c.error == 0:
+                        recv = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+                        delay = tick - sent_tick[c.obs_seq]
+                        delays.append(delay)
+                        episode_delays.append(delay)
+                        chunks += 1
+                        latency_ms.append((c.published_ns - c.obs_capture_ns) / 1e6)
+                        ipc_in_us.append((c.received_ns - c.obs_capture_ns) / 1e3)
+                        ipc_out_us.append((recv - c.published_ns) / 1e3)
+                        for i, s in enumerate(STAGES):
+                            stage[s].append(c.stage_us[i] / 1e3)
+                        if delay < c.steps:
+                            playing, play_from = c.chunk(), tick - delay
+                            player.offer(playing, play_from)
+                        else:
+                            misses += 1
                     else:
-                        misses += 1
+                        episode_delays.append(None)  # answered with an error: nothing plays
             target = player.at(tick)
             if target is not None:
                 action = np.clip(target, LOW, HIGH)
@@ -459,6 +476,8 @@ def main():
                "max_reward": float(best), "ticks": a.steps,
                "chunks": chunks, "misses": misses, "held_ticks": held, "wall_s": round(wall, 2),
                "render_ms_p50": round(1e3 * pct(render_s, 50), 1)}
+        if not a.sync:
+            res["chunk_delays"] = episode_delays
         results.append(res)
         if dagger is not None:
             res["dagger_samples"] = dagger.write(a.dagger, a.instruction, res["success"])

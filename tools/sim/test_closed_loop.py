@@ -62,6 +62,26 @@ def dagger_at_delay(model, out, check):
     check("each label is the expert's chunk for its observation's joints", err < 1e-5, f"(largest difference {err:.2e})")
 
 
+def send_order(model, out, check):
+    """Real time, one observation in flight: the next one leaves on the tick after its answer
+    lands (next-tick) or on that tick (after-poll); the recorded send ticks show which."""
+    for send, extra in (("next-tick", 1), ("after-poll", 0)):
+        rec, js = out / f"send-{send}.npz", out / f"send-{send}.json"
+        run = subprocess.run([str(HERE.parent / "serve_closed_loop.sh"), str(model), str(out / f"send-{send}.log"),
+                              "--episodes", "1", "--seed", str(SEED), "--steps", "60", "--send", send,
+                              "--record", str(rec), "--record-every", "1", "--json", str(js)],
+                             capture_output=True, text=True)
+        check(f"--send {send}: a real-time run completes", run.returncode == 0, run.stderr[-2000:])
+        if run.returncode != 0:
+            continue
+        ticks = np.load(rec)["tick"].tolist()
+        delays = json.loads(js.read_text())["episodes"][0]["chunk_delays"]
+        # An answer that is an error carries no delay (None); the gap after it is not checked.
+        gaps = [(b - a, d) for a, b, d in zip(ticks, ticks[1:], delays) if d is not None]
+        check(f"--send {send}: each observation leaves {extra} tick(s) after the answer before it lands",
+              len(gaps) >= 5 and all(g == d + extra for g, d in gaps), f"(send ticks {ticks}, delays {delays})")
+
+
 def main():
     model, out = Path(sys.argv[1]), Path(sys.argv[2])
     out.mkdir(parents=True, exist_ok=True)
@@ -114,6 +134,7 @@ def main():
               np.array_equal(first, frames["insertion"]) and not np.array_equal(first, frames["transfer_cube"]),
               f"(mean difference to the Insertion render {np.abs(first.astype(int) - frames['insertion']).mean():.3f})")
     dagger_at_delay(model, out, check)
+    send_order(model, out, check)
     bad = subprocess.run([sys.executable, str(HERE / "closed_loop.py"), "--delay", "2"], capture_output=True, text=True)
     check("--delay without --sync is refused with a message", bad.returncode != 0 and "--delay needs --sync" in bad.stderr,
           bad.stderr[-300:])
