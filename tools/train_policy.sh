@@ -19,7 +19,7 @@
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_ROUNDS [1] DAgger rounds
 # of DAGGER_EPISODES [0] episodes each and DAGGER_STEPS [1200] fine-tuning steps at DAGGER_LR [3e-4] after
 # each, collected at DAGGER_DELAYS [2] ticks of fixed chunk delay (per round, the last repeating)
-# (the shipped policy's: 2 rounds of 120 episodes and 3000 steps, README "DAgger"), EVAL_EPISODES [50] closed-loop
+# (the shipped policy's: 3 rounds of 120 episodes and 3000 steps at delays "2 2 3", README "DAgger"), EVAL_EPISODES [50] closed-loop
 # episodes from seed EVAL_SEED [1000], CHUNK_LEN [8] action steps per chunk (SPEC's; up to 64, e.g. 16 with TOK_STEPS 3000 and
 # TOK_BATCH 512, the README's 16-step rows) and DOWN_BLOCKS [1] halvings in the tokenizer (8 steps →
 # 4 latent steps, 64 action tokens per answer: at 2 halvings the re-planned replays solve 4 of 10).
@@ -187,10 +187,9 @@ echo "== the policy's chunk error on held-out episodes, teacher-forced and decod
 # demonstration (sim.commands.NearestTickExpert: the demonstrated motion from the nearest
 # demonstrated tick, coming back to the path over 16 ticks, at most 0.15 rad a chunk), and the
 # policy is fine-tuned from itself on the demonstrations and every round's labelled states.
-# An absolute policy drives as it is evaluated (ensembled, one observation in flight at a fixed
-# 2-tick delay: the states real time visits); a to_qpos one plays whole chunks, as measured first.
-# DAGGER_DELAYS [2] is the fixed delay of each round in ticks, a list whose last entry repeats
-# (e.g. "2 2 3": round 3 at the 3 ticks real time mostly gives here).
+# An absolute policy drives as it is evaluated (ensembled, one observation in flight at the
+# round's fixed DAGGER_DELAYS delay: the states real time visits, mostly 3 ticks late here); a
+# to_qpos one plays whole chunks, as measured first.
 dagger_episodes=${DAGGER_EPISODES:-0}
 read -r -a dagger_delays <<< "${DAGGER_DELAYS:-2}"
 dagger_data=()
@@ -201,7 +200,7 @@ for round in $(seq 1 "${DAGGER_ROUNDS:-1}"); do
     [ "$round" -gt 1 ] && tag=$round
     first_seed=$((300 + (round - 1) * dagger_episodes))
     half=$((dagger_episodes / 2))
-    delay=${dagger_delays[$(( round <= ${#dagger_delays[@]} ? round - 1 : ${#dagger_delays[@]} - 1 ))]}
+    delay=${dagger_delays[round - 1]:-${dagger_delays[-1]}}
     dagger_flags=(--sync) how="whole chunks"
     [ "$representation" = absolute ] && dagger_flags=(--sync --delay "$delay" --ensemble 0.01) how="ensembled, ${delay}-tick delay"
     echo "== DAgger round $round: $dagger_episodes episodes of the policy's own states (seeds from $first_seed; $how), labelled by the script"

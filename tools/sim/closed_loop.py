@@ -425,14 +425,14 @@ def main():
             # --send after-poll: a chunk that has arrived is taken before this tick's
             # observation leaves, so the next one goes out on the tick its answer lands.
             for phase in ("poll", "send") if a.send == "after-poll" else ("send", "poll"):
-                if phase == "send":
-                    if pending is None:
-                        tr = time.perf_counter()
-                        frame = physics.render(height=480, width=640, camera_id="top")
-                        render_s.append(time.perf_counter() - tr)
-                        observed(ep, tick, frame, qpos)
-                        pending = client.send_observation(frame, qpos, a.instruction)
-                        sent_tick[pending] = tick
+                if phase == "send" and pending is None:
+                    tr = time.perf_counter()
+                    frame = physics.render(height=480, width=640, camera_id="top")
+                    render_s.append(time.perf_counter() - tr)
+                    observed(ep, tick, frame, qpos)
+                    pending = client.send_observation(frame, qpos, a.instruction)
+                    sent_tick[pending] = tick
+                if phase != "poll":
                     continue
                 c = client.latest_chunk()
                 if c is not None and c.obs_seq == pending:
