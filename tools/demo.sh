@@ -7,7 +7,8 @@
 # converted with mixed weight types, which proves the plumbing (frames in, chunks out,
 # timing, no drops) but never solves the task. DEMO_MODEL=path serves another file.
 # The robot plays a model's chunks as serve_closed_loop.sh's PLAYBACK says (default auto:
-# temporal ensembling for absolute joint-target policies, the newest chunk otherwise).
+# temporal ensembling for absolute joint-target policies, the newest chunk otherwise), and
+# sends its next observation on the tick its answer lands (closed_loop.py --send after-poll).
 # Prints the success rate, per-stage latency (median, p99), IPC latency, missed deadlines
 # and the daemon's control-tick lateness; writes the first episode as an mp4 and a PNG of
 # latency, chunk delay and lateness (target/demo/closed_loop.{mp4,png}).

@@ -36,10 +36,10 @@ back to the path over `--return-ticks` ticks, at most `--max-return` rad a chunk
 `vla.episodes`' layout (frames at the chunk starts; `/action` holds each chunk's label in
 the rows the chunk covers). With `--expert-mix BETA` a chunk is the expert's own with
 probability BETA (seeded per episode) instead of the policy's, as DAgger's first rounds mix.
-In real time one observation is in flight; `--send after-poll` sends the next one on the
-tick its answer lands (the arrived chunk is taken before the tick's observation leaves)
-instead of the tick after (`next-tick`, the default), as a robot that publishes as soon as
-its answer is in would. `--render-samples 0` renders the camera without antialiasing: 30 against 70 ms a frame
+In real time one observation is in flight; it leaves on the tick its answer lands (`--send
+after-poll`, the default: the arrived chunk is taken before the tick's observation leaves),
+as a robot that publishes as soon as its answer is in would, or on the tick after
+(`next-tick`, every real-time row before 2026-12-25; one tick more of every chunk's delay). `--render-samples 0` renders the camera without antialiasing: 30 against 70 ms a frame
 here, which in real time is 2 ticks less of every chunk's delay; the policy's answers on
 the same states rendered both ways agree to 98.9 % of tokens (`sim/render_pairs.py`,
 `vla.agree_renders`).
@@ -59,7 +59,7 @@ usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--task transfer_cube|inser
        [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
        [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--record-ticks]
        [--video FILE.mp4] [--render-samples N] [--dagger DIR [--expert-mix BETA]] [--ensemble M]
-       [--send next-tick|after-poll]
+       [--send after-poll|next-tick]
 """
 import argparse
 import json
@@ -291,10 +291,10 @@ def main():
                     help="temporal ensembling of overlapping chunks (ACT's weights exp(-M·i), i = 0 the oldest "
                          "prediction of a tick) instead of switching to each new chunk; with --sync, pair it with "
                          "--replan-every (ACT asks every tick)")
-    ap.add_argument("--send", choices=["next-tick", "after-poll"], default="next-tick",
-                    help="real time: when the next observation leaves once a chunk has landed: on the tick after "
-                         "(next-tick, the default; every real-time row before 2026-12-25) or on the same tick "
-                         "(after-poll: the arrived chunk is taken first)")
+    ap.add_argument("--send", choices=["next-tick", "after-poll"], default="after-poll",
+                    help="real time: when the next observation leaves once a chunk has landed: on the same tick "
+                         "(after-poll, the default: the arrived chunk is taken first) or on the tick after "
+                         "(next-tick, every real-time row before 2026-12-25)")
     ap.add_argument("--hold", choices=["measured", "last"], default="measured",
                     help="real time: what a tick no chunk covers commands: the measured joints (default) or "
                          "the last target sent (as m2tokd's CAN loop and the Piper hold)")

@@ -64,11 +64,13 @@ def dagger_at_delay(model, out, check):
 
 def send_order(model, out, check):
     """Real time, one observation in flight: the next one leaves on the tick after its answer
-    lands (next-tick) or on that tick (after-poll); the recorded send ticks show which."""
-    for send, extra in (("next-tick", 1), ("after-poll", 0)):
+    lands (next-tick) or on that tick (after-poll, also what a run without --send does); the
+    recorded send ticks show which."""
+    for send, extra in (("next-tick", 1), ("after-poll", 0), ("default", 0)):
         rec, js = out / f"send-{send}.npz", out / f"send-{send}.json"
+        flag = [] if send == "default" else ["--send", send]
         run = subprocess.run([str(HERE.parent / "serve_closed_loop.sh"), str(model), str(out / f"send-{send}.log"),
-                              "--episodes", "1", "--seed", str(SEED), "--steps", "60", "--send", send,
+                              "--episodes", "1", "--seed", str(SEED), "--steps", "60", *flag,
                               "--record", str(rec), "--record-every", "1", "--json", str(js)],
                              capture_output=True, text=True)
         check(f"--send {send}: a real-time run completes", run.returncode == 0, run.stderr[-2000:])
