@@ -11,10 +11,14 @@
 - `closed_loop PNG JSON LOG`: one closed-loop run of the simulated robot (`sim/closed_loop.py
   --json`) and its daemon's log: the policy step per stage (median), the observation → chunk
   latency per chunk, the chunk delay and the control-tick lateness (`tools/demo.sh` calls it).
+- `stills PNG MP4 TICK...`: frames of a closed-loop video (`sim/closed_loop.py --video`, one
+  frame per control tick) side by side, each titled with its tick (in `.venv-sim`: imageio
+  decodes the mp4).
 
 usage: python tools/plots.py latency benches/results/vla_latency.md benches/results/vla_latency.png
        python tools/plots.py jitter benches/results/daemon_jitter.png normal=target/jitter/normal.log ...
        python tools/plots.py closed_loop target/demo/closed_loop.png target/demo/closed_loop.json target/demo/m2tokd.log
+       python tools/plots.py stills benches/results/closed_loop_solved.png target/demo/closed_loop.mp4 60 120 180 240 300 399
 """
 import ast
 import json
@@ -155,6 +159,37 @@ def closed_loop(png, summary_json, log):
     print(f"wrote {png}")
 
 
+def stills(png, frames, title):
+    """Frames {tick: H×W×3 uint8} in tick order, two rows, each panel titled with its tick."""
+    ticks = sorted(frames)
+    cols = (len(ticks) + 1) // 2
+    fig, axes = plt.subplots(2, cols, figsize=(3.2 * cols, 5.6), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, tick in zip(axes.flat, ticks):
+        ax.imshow(frames[tick])
+        ax.set_title(f"tick {tick} ({tick / 50:.1f} s)", fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(png, dpi=90)
+    print(f"wrote {png}")
+
+
+def video_frames(mp4, ticks):
+    """The frames at `ticks` of an mp4 written one frame per control tick."""
+    import imageio.v2 as imageio
+
+    want, frames = set(ticks), {}
+    with imageio.get_reader(str(mp4)) as r:
+        for i, frame in enumerate(r):
+            if i in want:
+                frames[i] = frame
+    missing = want - set(frames)
+    if missing:
+        sys.exit(f"plots: {mp4} has no frame at tick(s) {sorted(missing)}")
+    return frames
+
+
 def main():
     if len(sys.argv) >= 4 and sys.argv[1] == "latency":
         latency(sys.argv[2], sys.argv[3])
@@ -162,6 +197,9 @@ def main():
         jitter(sys.argv[2], [tuple(a.split("=", 1)) for a in sys.argv[3:]])
     elif len(sys.argv) == 5 and sys.argv[1] == "closed_loop":
         closed_loop(*sys.argv[2:])
+    elif len(sys.argv) >= 5 and sys.argv[1] == "stills":
+        ticks = [int(t) for t in sys.argv[4:]]
+        stills(sys.argv[2], video_frames(sys.argv[3], ticks), f"{Path(sys.argv[3]).name}: ticks {', '.join(sys.argv[4:])}")
     else:
         sys.exit(__doc__)
 

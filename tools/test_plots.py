@@ -2,14 +2,16 @@
 """The README's charts render from what the benches write: the latency chart from the
 committed `benches/results/vla_latency.md`, the jitter chart from daemon log lines in the
 format `m2tokd` prints at exit (copied from runtime/src/daemon/mod.rs), including a delay
-histogram shorter than 8 bins (the daemon prints up to the largest delay it saw), and the
-demo's closed-loop picture from a `sim/closed_loop.py --json` summary.
+histogram shorter than 8 bins (the daemon prints up to the largest delay it saw), the
+demo's closed-loop picture from a `sim/closed_loop.py --json` summary, and a video's stills.
 
 usage: python -m test_plots OUT_DIR   (in tools/)
 """
 import json
 import sys
 from pathlib import Path
+
+import numpy as np
 
 import plots
 
@@ -46,6 +48,11 @@ def main():
     (out / "closed_loop.json").write_text(json.dumps(SUMMARY))
     plots.closed_loop(out / "closed_loop.png", out / "closed_loop.json", out / "short.log")
     assert (out / "closed_loop.png").stat().st_size > 10_000
+    passed += 1
+    rng = np.random.default_rng(0)
+    frames = {t: rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for t in (399, 0, 60, 120, 180)}
+    plots.stills(out / "stills.png", frames, "five frames, an odd count")
+    assert (out / "stills.png").stat().st_size > 10_000
     passed += 1
     print(f"test_plots: {passed} passed, 0 failed")
 
