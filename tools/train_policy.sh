@@ -233,7 +233,8 @@ eval_episodes=${EVAL_EPISODES:-50} eval_seed=${EVAL_SEED:-1000}
 # Each episode's line, and the solved count named after its row.
 rows() { grep -e "^episode" -e "^solved" | sed "s/^solved/$1: solved/"; }
 # The real-time rows play the chunks as serve_closed_loop.sh's PLAYBACK says: an absolute
-# policy's by temporal ensembling, a to_qpos one's newest chunk (each row's line names it).
+# policy's by temporal ensembling, a to_qpos one's newest chunk (each row's line names it);
+# the robot sends its next observation on the tick its answer lands (closed_loop.py's default).
 echo "== closed loop through m2tokd ($eval_episodes held-out seeds from $eval_seed; real time, and synchronous)"
 for run in f32 q8_0 q4_0 f32:--sync; do
     name=${run%%:*}
