@@ -184,6 +184,8 @@ def video_frames(mp4, ticks):
         for i, frame in enumerate(r):
             if i in want:
                 frames[i] = frame
+                if len(frames) == len(want):
+                    break  # the rest of the video need not be decoded
     missing = want - set(frames)
     if missing:
         sys.exit(f"plots: {mp4} has no frame at tick(s) {sorted(missing)}")
