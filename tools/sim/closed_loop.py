@@ -41,8 +41,8 @@ after-poll`, the default: the arrived chunk is taken before the tick's observati
 as a robot that publishes as soon as its answer is in would, or on the tick after
 (`next-tick`, every real-time row before 2026-12-25; one tick more of every chunk's delay).
 `--render-samples 0` renders the camera without antialiasing: 30 against 70 ms a frame here,
-which in real time is 2 ticks less of every chunk's delay; the policy's answers on the same states rendered both ways agree to 98.9 % of tokens (`sim/render_pairs.py`,
-`vla.agree_renders`).
+which in real time is 2 ticks less of every chunk's delay; the policy's answers on the same
+states rendered both ways agree to 98.9 % of tokens (`sim/render_pairs.py`, `vla.agree_renders`).
 `--ensemble M` plays the chunks by temporal ensembling (`client.chunk_player.EnsemblePlayer`,
 ACT's weights `exp(-M·i)` over every received chunk that covers a tick) instead of switching
 to the newest; with `--sync`, `--replan-every K` sets how often it asks (ACT asks every tick).
