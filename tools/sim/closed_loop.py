@@ -56,7 +56,7 @@ the chunk is entered at its step D, and the next observation is sent as the chun
 in flight, as in real time): real time's execution with the host's timing taken out.
 
 usage: MUJOCO_GL=egl python tools/sim/closed_loop.py [--task transfer_cube|insertion] [--prefix m2tok] [--episodes 2]
-       [--steps 200] [--instruction TEXT] [--seed 0] [--sync] [--json OUT.json]
+       [--steps 200] [--instruction TEXT] [--seed 0 | --seeds S1,S2,...] [--sync] [--json OUT.json]
        [--torch MODEL_DIR] [--record FILE.npz] [--record-every 10] [--record-ticks]
        [--video FILE.mp4] [--render-samples N] [--dagger DIR [--expert-mix BETA]] [--ensemble M]
        [--send after-poll|next-tick]
@@ -245,12 +245,15 @@ def episode_outcome(final_reward, best_reward):
     return {"success": bool(final_reward == TASK_MAX_REWARD), "reached_max": bool(best_reward == TASK_MAX_REWARD)}
 
 
-def solved_line(results, seed):
+def solved_line(results, seeds):
     """The summary's count line, both criteria (`episode_outcome`); it starts with "solved" for
-    the scripts that grep it."""
+    the scripts that grep it. `seeds`: the first seed of a run of them, or the list run."""
     final = sum(r["success"] for r in results)
     reached = sum(r["reached_max"] for r in results)
-    return (f"solved {final} of {len(results)} episodes (seeds from {seed}; reward 4 at the final tick); "
+    consecutive = isinstance(seeds, int) or list(seeds) == list(range(seeds[0], seeds[0] + len(seeds)))
+    which = f"seeds from {seeds if isinstance(seeds, int) else seeds[0]}" if consecutive else \
+        f"seeds {','.join(map(str, seeds))}"
+    return (f"solved {final} of {len(results)} episodes ({which}; reward 4 at the final tick); "
             f"reward 4 reached in {reached} of {len(results)} (ACT's criterion)")
 
 
@@ -266,6 +269,8 @@ def main():
     ap.add_argument("--task", choices=sorted(TASKS), default="transfer_cube")
     ap.add_argument("--instruction", default=None, help="default: the task's (as its demonstrations have it)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default=None, metavar="S1,S2,...",
+                    help="these seeds, one episode each, instead of --episodes from --seed")
     ap.add_argument("--connect-timeout", type=float, default=60)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--sync", action="store_true", help="pause the simulation while the daemon answers")
@@ -305,6 +310,12 @@ def main():
     ap.add_argument("--max-return", type=float, default=0.15,
                     help="with --dagger: ... and at most this many rad per joint over a chunk")
     a = ap.parse_args()
+    try:
+        seeds = [int(v) for v in a.seeds.split(",")] if a.seeds else list(range(a.seed, a.seed + a.episodes))
+    except ValueError:
+        sys.exit(f"closed_loop: --seeds takes comma-separated integers, not {a.seeds!r}")
+    if not seeds:
+        sys.exit("closed_loop: no episodes to run")
     if a.instruction is None:
         a.instruction = TASKS[a.task][3]
     if a.delay and (not a.sync or a.replan_every or a.delay < 0):
@@ -327,7 +338,7 @@ def main():
         sys.exit("closed_loop: --dagger needs --sync (labels are for the states the chunks start at)")
 
     def keep(ep, tick, frame, qpos):
-        for k, v in (("frame", frame), ("qpos", qpos), ("episode", a.seed + ep), ("tick", tick)):
+        for k, v in (("frame", frame), ("qpos", qpos), ("episode", seeds[ep]), ("tick", tick)):
             recorded[k].append(np.array(v))
 
     def observed(ep, tick, frame, qpos):
@@ -342,15 +353,15 @@ def main():
     results = []
     latency_ms, ipc_in_us, ipc_out_us, stage = [], [], [], {s: [] for s in STAGES}
     delays = []  # ticks from an observation's send to its chunk's arrival (real time)
-    for ep in range(a.episodes):
+    for ep, seed in enumerate(seeds):
         try:
-            dagger = DaggerEpisode(a.seed + ep, a.steps, a.expert_mix, a.return_ticks, a.max_return, a.chunk_len,
+            dagger = DaggerEpisode(seed, a.steps, a.expert_mix, a.return_ticks, a.max_return, a.chunk_len,
                                    a.task) \
                 if a.dagger is not None else None
         except ScriptFails as e:
             print(f"episode {ep}: skipped, {e}", flush=True)
             continue
-        env, physics = make_env(a.seed + ep, a.render_samples, a.task)
+        env, physics = make_env(seed, a.render_samples, a.task)
         ts = env.reset()
         qpos = np.asarray(ts.observation["qpos"], np.float32)
         playing, play_from, sent_tick = None, 0, {}
@@ -472,7 +483,7 @@ def main():
             reward = ts.reward or 0
             best = max(best, reward)
         wall = time.monotonic() - t0
-        res = {"episode": ep, **episode_outcome(reward, best), "final_reward": float(reward),
+        res = {"episode": ep, "seed": seed, **episode_outcome(reward, best), "final_reward": float(reward),
                "max_reward": float(best), "ticks": a.steps,
                "chunks": chunks, "misses": misses, "held_ticks": held, "wall_s": round(wall, 2),
                "render_ms_p50": round(1e3 * pct(render_s, 50), 1)}
@@ -509,7 +520,7 @@ def main():
           f"deadline misses {sum(r['misses'] for r in results)}")
     if delays:
         print(f"chunk delay (ticks from observation to chunk): {summary['chunk_delay_ticks']}")
-    print(f"{solved_line(results, a.seed)}; chunks played by {summary['playback']}")
+    print(f"{solved_line(results, seeds)}; chunks played by {summary['playback']}")
     if "decode" in summary:
         d = summary["decode"]
         print(f"decoding: {d['passes_per_step']:.2f} LM passes per step over {d['steps']} steps; "

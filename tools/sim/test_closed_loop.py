@@ -6,7 +6,7 @@ from; `--task insertion` through the daemon sends the Insertion scene's camera; 
 chunk's delay D; `--dagger` at `--delay 2` labels an observation every chunk's length with
 the scripted expert's chunk for its joints; `--delay` without `--sync` is refused; an episode that reaches the task's last
 stage and loses it counts under ACT's criterion and not as solved at the final tick, and the
-summary line and JSON say both.
+summary line and JSON say both; `--seeds` runs the seeds listed, each its own scene.
 
 usage: MUJOCO_GL=egl .venv-sim/bin/python tools/sim/test_closed_loop.py MODEL.gguf OUT_DIR
 """
@@ -60,6 +60,31 @@ def dagger_at_delay(model, out, check):
         want[tick] = np.asarray(c, np.float32)
     err = max(float(np.abs(action[t:t + chunk] - want[t]).max()) for t in labelled)
     check("each label is the expert's chunk for its observation's joints", err < 1e-5, f"(largest difference {err:.2e})")
+
+
+def seed_list(model, out, frame, check):
+    """`--seeds`: one episode per listed seed, in the order listed, each scene that seed's
+    (the first frame sent is its start render) and each episode's JSON naming its seed."""
+    seeds = [SEED + 1, SEED]
+    rec, js = out / "seeds.npz", out / "seeds.json"
+    run = subprocess.run([str(HERE.parent / "serve_closed_loop.sh"), str(model), str(out / "seeds.log"),
+                          "--seeds", ",".join(map(str, seeds)), "--steps", "6", "--sync", "--delay", "3",
+                          "--record", str(rec), "--record-every", "1", "--json", str(js)],
+                         capture_output=True, text=True)
+    check("--seeds: a run over a seed list completes", run.returncode == 0, run.stderr[-2000:])
+    if run.returncode != 0:
+        return
+    r, summary = np.load(rec), json.loads(js.read_text())
+    check("--seeds: one episode per seed, in the order listed, each naming its seed",
+          [e["seed"] for e in summary["episodes"]] == seeds and r["episode"].tolist() == [s for s in seeds for _ in (0, 3)],
+          f"({[e.get('seed') for e in summary['episodes']]}, recorded {r['episode'].tolist()})")
+    second = r["frame"][r["episode"].tolist().index(SEED)]
+    check("--seeds: each episode's scene is its seed's", np.array_equal(second, frame),
+          f"(mean difference {np.abs(second.astype(int) - frame).mean():.3f})")
+    check("--seeds: the summary line lists the seeds", f"seeds {SEED + 1},{SEED};" in run.stdout, run.stdout[-300:])
+    bad = subprocess.run([sys.executable, str(HERE / "closed_loop.py"), "--seeds", "1,x"], capture_output=True, text=True)
+    check("--seeds with a non-integer is refused with a message", bad.returncode != 0 and "--seeds takes" in bad.stderr,
+          bad.stderr[-300:])
 
 
 def send_order(model, out, check):
@@ -136,6 +161,7 @@ def main():
               np.array_equal(first, frames["insertion"]) and not np.array_equal(first, frames["transfer_cube"]),
               f"(mean difference to the Insertion render {np.abs(first.astype(int) - frames['insertion']).mean():.3f})")
     dagger_at_delay(model, out, check)
+    seed_list(model, out, frames["transfer_cube"], check)
     send_order(model, out, check)
     bad = subprocess.run([sys.executable, str(HERE / "closed_loop.py"), "--delay", "2"], capture_output=True, text=True)
     check("--delay without --sync is refused with a message", bad.returncode != 0 and "--delay needs --sync" in bad.stderr,
