@@ -50,6 +50,8 @@ pystep text-tokenizer vla.test_text_tokenizer ../target/release
 # The daemon with the Python client: layouts, chunks equal to the policy's, bad input, a dead client.
 pystep client client.test_client ../target/release ../target/test_client
 pystep sim-commands sim.test_commands
+# Closed-loop outcomes binned by the objects' start pose (where in the scene a policy fails).
+pystep sim-outcome-by-pose sim.test_outcome_by_pose
 # The robot-side chunk players (switch, temporal ensembling) the simulator plays chunks with.
 pystep chunk-players client.test_chunk_player
 # Which player the simulated robot uses for a served model (PLAYBACK in serve_closed_loop.sh).
