@@ -1,9 +1,11 @@
 """sim/outcome_by_pose.py's arithmetic (no simulator imports; run by tools/test.sh): per-seed
 rates over runs, with and without seeds in the episodes, and equal-count bins that put
-each seed in one bin in the order of its coordinate."""
+each seed in one bin in the order of its coordinate; sim/pick_seeds.py's choice of the
+first seeds whose pose lies below a value."""
 import numpy as np
 
 from sim.outcome_by_pose import rates_by_quantile, seed_rates
+from sim.pick_seeds import pick
 
 
 def main():
@@ -35,6 +37,16 @@ def main():
     want = [float(rates[np.argsort(values)][i].mean()) for i in np.array_split(np.arange(23), 5)]
     check("each bin's rate is its seeds' mean", np.allclose([b[3] for b in bins], want), f"({bins} vs {want})")
     check("a region that fails shows as its bins' rate", bins[0][3] == 0.0 and bins[-1][3] == 1.0, f"({bins})")
+    poses = {s: np.array([0.0, 0.4 + 0.2 * ((7 * s) % 10) / 10]) for s in range(100, 200)}
+    got = pick(poses.__getitem__, 100, 6, 1, 0.47)
+    want = [s for s in range(100, 200) if poses[s][1] < 0.47][:6]
+    check("pick_seeds: the first seeds from FIRST below the value, in order", got == want and len(set(got)) == 6,
+          f"({got} vs {want})")
+    try:
+        pick(poses.__getitem__, 100, 6, 1, 0.0, limit=50)
+        check("pick_seeds: a value no seed starts below is refused", False)
+    except ValueError as e:
+        check("pick_seeds: a value no seed starts below is refused", "fewer than 6 of 50" in str(e), f"({e})")
     print(f"outcome_by_pose: {passed} passed, {failed} failed")
     raise SystemExit(1 if failed else 0)
 
