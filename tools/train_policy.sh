@@ -18,8 +18,12 @@
 # warm-started from the one before at VLA_MORE_LR [5e-4], in vla-more1, vla-more2, ...), with CODE_NOISE [0.25] of the
 # fed-back answer codes replaced by random ones (vla.train --code-noise), DAGGER_ROUNDS [1] DAgger rounds
 # of DAGGER_EPISODES [0] episodes each and DAGGER_STEPS [1200] fine-tuning steps at DAGGER_LR [3e-4] after
-# each, collected at DAGGER_DELAYS [2] ticks of fixed chunk delay (per round, the last repeating)
-# (the shipped policy's: 3 rounds of 120 episodes and 3000 steps at delays "2 2 3", README "DAgger"), EVAL_EPISODES [50] closed-loop
+# each, collected at DAGGER_DELAYS [2] ticks of fixed chunk delay (per round, the last repeating),
+# and DAGGER_FOCUS [0] more episodes per round (a list like DAGGER_DELAYS) on seeds whose objects
+# start where the policy fails, below DAGGER_FOCUS_BELOW ["cube y=0.47"] (sim/pick_seeds.py, from
+# seed 3500 on, never an evaluation seed; sim/outcome_by_pose.py shows where that is)
+# (the shipped policy's: 4 rounds of 120 episodes and 3000 steps at delays "2 2 3 3", the fourth with
+# 130 focus episodes at cube y < 0.47 m, DAGGER_FOCUS="0 0 0 130"; README "DAgger"), EVAL_EPISODES [50] closed-loop
 # episodes from seed EVAL_SEED [1000], CHUNK_LEN [8] action steps per chunk (SPEC's; up to 64, e.g. 16 with TOK_STEPS 3000 and
 # TOK_BATCH 512, the README's 16-step rows) and DOWN_BLOCKS [1] halvings in the tokenizer (8 steps →
 # 4 latent steps, 64 action tokens per answer: at 2 halvings the re-planned replays solve 4 of 10).
@@ -192,6 +196,8 @@ echo "== the policy's chunk error on held-out episodes, teacher-forced and decod
 # to_qpos one plays whole chunks, as measured first.
 dagger_episodes=${DAGGER_EPISODES:-0}
 read -r -a dagger_delays <<< "${DAGGER_DELAYS:-2}"
+read -r -a dagger_focus <<< "${DAGGER_FOCUS:-0}"
+focus_seen=0  # focus seeds the rounds before took (each round's follow on from them)
 dagger_data=()
 for round in $(seq 1 "${DAGGER_ROUNDS:-1}"); do
     [ "$dagger_episodes" -gt 0 ] || break
@@ -201,22 +207,40 @@ for round in $(seq 1 "${DAGGER_ROUNDS:-1}"); do
     first_seed=$((300 + (round - 1) * dagger_episodes))
     half=$((dagger_episodes / 2))
     delay=${dagger_delays[round - 1]:-${dagger_delays[-1]}}
+    focus=${dagger_focus[round - 1]:-${dagger_focus[-1]}}
+    # The round's collections (name:seed flags:expert mix): its seeds, then any focus seeds,
+    # each half with the policy alone and half with the expert playing half the chunks.
+    parts=("a:--seed $first_seed --episodes $half:0" "b:--seed $((first_seed + half)) --episodes $half:0.5")
+    if [ "$focus" -gt 0 ]; then
+        focus_seeds=$(MUJOCO_GL=egl .venv-sim/bin/python tools/sim/pick_seeds.py --task "$task" --from 3500 \
+            --count $((focus_seen + focus)) --below "${DAGGER_FOCUS_BELOW:-cube y=0.47}" 2> >(grep -v GLFW >&2))
+        IFS=, read -r -a picked <<< "$focus_seeds"
+        picked=("${picked[@]:focus_seen}")
+        focus_half=$((focus / 2))
+        a_list=$(IFS=,; echo "${picked[*]:0:focus_half}") b_list=$(IFS=,; echo "${picked[*]:focus_half}")
+        parts+=("focus-a:--seeds $a_list:0" "focus-b:--seeds $b_list:0.5")
+        focus_seen=$((focus_seen + focus))
+    fi
     dagger_flags=(--sync) how="whole chunks"
     [ "$representation" = absolute ] && dagger_flags=(--sync --delay "$delay" --ensemble 0.01) how="ensembled, ${delay}-tick delay"
+    [ "$focus" -gt 0 ] && how="$how; and $focus episodes below ${DAGGER_FOCUS_BELOW:-cube y=0.47}"
     echo "== DAgger round $round: $dagger_episodes episodes of the policy's own states (seeds from $first_seed; $how), labelled by the script"
     if [ ! -f "$dir/vla-dagger$tag/model/vla.json" ]; then
         policy="$dir/policy-round$((round - 1))-f32.gguf"
         convert_policy "$m" "$policy" --type all=f32
-        for part in "a:$first_seed:0" "b:$((first_seed + half)):0.5"; do
-            IFS=: read -r name seed mix <<< "$part"
+        for part in "${parts[@]}"; do
+            IFS=: read -r name seeds mix <<< "$part"
             rm -rf "$dir/dagger$tag-$name"
-            tools/serve_closed_loop.sh "$policy" "$dir/dagger$tag-$name.log" --episodes "$half" \
-                --seed "$seed" --steps 400 --task "$task" "${dagger_flags[@]}" --dagger "$dir/dagger$tag-$name" \
-                --expert-mix "$mix" --chunk-len "$chunk_len" | grep -c '^episode'
+            # shellcheck disable=SC2086 # the part's seed flags are words
+            tools/serve_closed_loop.sh "$policy" "$dir/dagger$tag-$name.log" $seeds --steps 400 --task "$task" \
+                "${dagger_flags[@]}" --dagger "$dir/dagger$tag-$name" --expert-mix "$mix" --chunk-len "$chunk_len" |
+                grep -c '^episode'
         done
     fi
     # Every round so far: DAgger's aggregated data set.
-    dagger_data+=("$dir"/dagger$tag-a/*.hdf5 "$dir"/dagger$tag-b/*.hdf5)
+    for part in "${parts[@]}"; do
+        dagger_data+=("$dir/dagger$tag-${part%%:*}"/*.hdf5)
+    done
     if [ ! -f "$dir/vla-dagger$tag/model/vla.json" ]; then
         vla_train "$m" "$dir/vla-dagger$tag" "${DAGGER_STEPS:-1200}" "${DAGGER_LR:-3e-4}" 300 "${dagger_data[@]}"
     fi
