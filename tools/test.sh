@@ -75,6 +75,8 @@ pystep lerobot vla.test_lerobot ../target/test_lerobot
 # The VLA trainer: bad episodes refused, the loss falls, two DDP processes follow one, and
 # the exported model, converted, gives the Rust policy the reference's tokens.
 pystep vla-train vla.test_train ../target/test_vla_train
+# A model file back to the trainer's checkpoint directory (round trip, reference tokens, refusals).
+pystep vla-from-gguf vla.test_from_gguf ../target/release ../target/test_from_gguf
 # The PyTorch policy worker the simulator drives, and Rust/PyTorch agreement on recorded observations.
 pystep vla-policy-pipe vla.test_policy_pipe ../target/release ../target/test_policy_pipe
 # The Rust policy against transformers' Qwen2 + SigLIP (tiny random weights), stage by stage.

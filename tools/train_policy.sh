@@ -8,7 +8,8 @@
 # "insert the peg into the socket"; demonstrations, tokenizer, VLA and evaluation all on it).
 # INIT [none] warm-starts the VLA from a trained model directory (e.g. a TransferCube
 # policy's vla/model for Insertion: its vision and LM; the action rows are relearnt for the
-# new tokenizer's codes) instead of make_tiny's random init.
+# new tokenizer's codes) instead of make_tiny's random init; a model file (INIT=models/transfer_cube.gguf)
+# is turned back into such a directory first (vla/from_gguf.py, in POLICY_DIR/init-gguf).
 # Sizes and lengths come from the environment (defaults in brackets): EPISODES [150]
 # demonstrations from seed 0 and DART_EPISODES [120] from seed 100 with the executed joints
 # perturbed by DART_NOISE [0.02] rad (the recorded actions are the clean script's: the way
@@ -157,7 +158,11 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
         --m2tok "$M2TOK")
     init="$dir/init"
-    if [ -n "${INIT:-}" ]; then
+    if [ -n "${INIT:-}" ] && [ "${INIT%.gguf}" != "$INIT" ]; then
+        [ -f "$dir/init-gguf/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.from_gguf "$(realpath "$INIT")" \
+            "$dir/init-gguf") 2> >(grep -v 'Writing model' >&2)
+        init="$dir/init-gguf"
+    elif [ -n "${INIT:-}" ]; then
         init=$(realpath "$INIT")
     elif [ "${PRETRAIN_VISION:-0}" -gt 0 ]; then
         [ -f "$dir/cube_frames.npz" ] || MUJOCO_GL=egl .venv-sim/bin/python tools/sim/cube_frames.py \
