@@ -90,12 +90,13 @@ def seed_list(model, out, frame, check):
 def send_order(model, out, check):
     """Real time, one observation in flight: the next one leaves on the tick after its answer
     lands (next-tick) or on that tick (after-poll, also what a run without --send does); the
-    recorded send ticks show which."""
+    recorded send ticks show which. 150 ticks (3 s) give the check its five answers even where
+    a shared core makes a step 200 ms (60 ticks gave three there)."""
     for send, extra in (("next-tick", 1), ("after-poll", 0), ("default", 0)):
         rec, js = out / f"send-{send}.npz", out / f"send-{send}.json"
         flag = [] if send == "default" else ["--send", send]
         run = subprocess.run([str(HERE.parent / "serve_closed_loop.sh"), str(model), str(out / f"send-{send}.log"),
-                              "--episodes", "1", "--seed", str(SEED), "--steps", "60", *flag,
+                              "--episodes", "1", "--seed", str(SEED), "--steps", "150", *flag,
                               "--record", str(rec), "--record-every", "1", "--json", str(js)],
                              capture_output=True, text=True)
         check(f"--send {send}: a real-time run completes", run.returncode == 0, run.stderr[-2000:])
