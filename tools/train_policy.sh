@@ -159,7 +159,8 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
         --m2tok "$M2TOK")
     init="$dir/init"
     if [ -n "${INIT:-}" ] && [ "${INIT%.gguf}" != "$INIT" ]; then
-        [ -f "$dir/init-gguf/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.from_gguf "$(realpath "$INIT")" \
+        init_file=$(realpath "$INIT")  # before the cd below: INIT is relative to the repository
+        [ -f "$dir/init-gguf/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.from_gguf "$init_file" \
             "$dir/init-gguf") 2> >(grep -v 'Writing model' >&2)
         init="$dir/init-gguf"
     elif [ -n "${INIT:-}" ]; then
