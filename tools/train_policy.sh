@@ -158,13 +158,13 @@ if [ ! -f "$dir/vla/model/vla.json" ]; then
     [ -f "$dir/init/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.make_tiny "$dir/init" --small --seed 1 \
         --m2tok "$M2TOK")
     init="$dir/init"
-    if [ -n "${INIT:-}" ] && [ "${INIT%.gguf}" != "$INIT" ]; then
-        init_file=$(realpath "$INIT")  # before the cd below: INIT is relative to the repository
-        [ -f "$dir/init-gguf/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.from_gguf "$init_file" \
-            "$dir/init-gguf") 2> >(grep -v 'Writing model' >&2)
-        init="$dir/init-gguf"
-    elif [ -n "${INIT:-}" ]; then
-        init=$(realpath "$INIT")
+    if [ -n "${INIT:-}" ]; then
+        init=$(realpath "$INIT")  # before any cd: INIT is relative to the repository
+        if [ "${init%.gguf}" != "$init" ]; then
+            [ -f "$dir/init-gguf/vla.json" ] || (cd tools && ../.venv/bin/python -m vla.from_gguf "$init" \
+                "$dir/init-gguf") 2> >(grep -v 'Writing model' >&2)
+            init="$dir/init-gguf"
+        fi
     elif [ "${PRETRAIN_VISION:-0}" -gt 0 ]; then
         [ -f "$dir/cube_frames.npz" ] || MUJOCO_GL=egl .venv-sim/bin/python tools/sim/cube_frames.py \
             "$dir/cube_frames.npz" --seed 2000 --count 1500 2> >(grep -v GLFW >&2)

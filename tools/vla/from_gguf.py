@@ -28,7 +28,6 @@ import torch
 PREFIX_LM = "model."
 PREFIX_VISION = "vision_model."
 PREFIX_PROJ = ("image_projector.", "action_projector.")
-EXACT_TYPES = {"F32"}
 
 
 class FromGgufError(Exception):
@@ -56,11 +55,8 @@ def _tensors(reader):
     for t in reader.tensors:
         shape = tuple(int(d) for d in reversed(t.shape))
         kind = GGMLQuantizationType(t.tensor_type)
-        if kind.name in ("F32", "F16"):
-            vals = np.asarray(t.data, dtype=np.float32)
-        else:
-            vals = dequantize(t.data, kind)
-        if kind.name not in EXACT_TYPES:
+        vals = dequantize(t.data, kind)  # F32 passes through unchanged
+        if kind != GGMLQuantizationType.F32:
             inexact.append(t.name)
         vals = np.ascontiguousarray(vals, dtype=np.float32).reshape(shape)
         if not np.isfinite(vals).all():

@@ -10,6 +10,7 @@
 usage: python -m vla.test_from_gguf BIN_DIR WORKDIR
 """
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -93,7 +94,6 @@ def main():
     cut = work / "cut.gguf"
     cut.write_bytes(gguf.read_bytes()[: gguf.stat().st_size // 2])
     tok_only = work / "tok_only.gguf"
-    import subprocess
     subprocess.run([str(bin_dir / "m2tok-model"), "convert", "--m2tok", str(ckpt / "m2tok.safetensors"),
                     "--out", str(tok_only)], check=True, capture_output=True)
     for bad, why in ((cut, "not a readable GGUF"), (tok_only, "not a VLA")):
