@@ -1406,7 +1406,10 @@ fn run(o: Options) {
         report += "\n";
         report += &crossover;
     }
-    println!("{report}");
+    if let Err(e) = m2tok_weights::cli::print_line(&report) {
+        eprintln!("kernels: <stdout>: {e}");
+        std::process::exit(1);
+    }
     if let Some(path) = out
         && let Err(e) = std::fs::write(&path, &report)
     {

@@ -8,7 +8,10 @@
 //! - anything starting with `-` is a flag, never a positional argument (`--` ends the
 //!   flags, for a file whose name starts with `-`);
 //! - a failure while running prints `PROGRAM: error` on stderr and exits 1, or the code the
-//!   program's error names (see [`ExitStatus`]).
+//!   program's error names (see [`ExitStatus`]);
+//! - a reader of stdout that goes away early (`| head -1`) is not a failure: the output
+//!   ends there and the program finishes its work and exits 0 ([`print_line`]), where
+//!   `println!` would panic (Rust ignores SIGPIPE, so the write fails instead).
 //!
 //! [`check_conventions`] is the conformance test each program's crate runs on its binaries.
 
@@ -92,10 +95,13 @@ fn main_with<T, E: Display + ExitStatus>(
     run: impl FnOnce(T) -> Result<(), E>,
 ) -> ExitCode {
     match parse(&mut parser) {
-        Ok(Command::Help) => {
-            println!("{}", usage.trim_end());
-            ExitCode::SUCCESS
-        }
+        Ok(Command::Help) => match print_line(usage.trim_end()) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("{name}: <stdout>: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Err(e) => {
             eprintln!("{name}: {e}\n{}", usage.trim_end());
             ExitCode::from(USAGE_EXIT)
@@ -107,6 +113,16 @@ fn main_with<T, E: Display + ExitStatus>(
                 ExitCode::from(e.exit_code().max(1))
             }
         },
+    }
+}
+
+/// Writes `text` and a newline to stdout. A reader that has gone (a closed pipe) ends the
+/// output quietly and the call succeeds; any other write error is returned.
+pub fn print_line(text: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    match writeln!(std::io::stdout().lock(), "{text}") {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r,
     }
 }
 
@@ -177,8 +193,26 @@ fn run_exe(exe: &Path, args: &[&str]) -> std::io::Result<(Option<i32>, String, S
     ))
 }
 
+/// Runs `exe` with `args`, its stdout a pipe whose reading end is already closed (a reader
+/// that left at once), and returns (exit code, stderr).
+pub fn run_exe_reader_gone(exe: &Path, args: &[&str]) -> std::io::Result<(Option<i32>, String)> {
+    let (reader, writer) = std::io::pipe()?;
+    drop(reader);
+    let out = std::process::Command::new(exe)
+        .args(args)
+        .stdin(std::process::Stdio::null())
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()?;
+    Ok((
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    ))
+}
+
 /// The conformance test of the conventions above for one program: `--help` and `-h` exit 0
-/// with the usage on stdout; an unknown flag (alone, and after a subcommand in
+/// with the usage on stdout, and exit 0 without a panic when stdout's reader is gone;
+/// an unknown flag (alone, and after a subcommand in
 /// `prefix`) exits 2 naming the flag with the usage on stderr; each flag of
 /// `flags_with_values` given without its value exits 2. Returns what failed, if anything.
 pub fn check_conventions(
@@ -198,6 +232,13 @@ pub fn check_conventions(
                 "{name} {help}: exit {code:?}, stdout {out:?} (want 0 and the usage)"
             ));
         }
+    }
+    let (code, err) =
+        run_exe_reader_gone(exe, &["--help"]).map_err(|e| format!("{name}: cannot run: {e}"))?;
+    if code != Some(0) || err.contains("panicked") {
+        return Err(format!(
+            "{name} --help into a closed pipe: exit {code:?}, stderr {err:?} (want 0, no panic)"
+        ));
     }
     let bogus = "--no-such-flag";
     let mut cases: Vec<Vec<&str>> = vec![vec![bogus]];

@@ -48,3 +48,39 @@ fn a_bad_option_value_is_a_usage_error_not_a_failure() {
         .expect("run m2tok-model");
     assert_eq!(out.status.code(), Some(1), "{out:?}");
 }
+
+/// A reader that leaves early (`m2tok-model convert ... | head -1`) must not turn finished
+/// work into a panic: each command that prints a report still does its job and exits 0.
+#[test]
+fn a_closed_stdout_is_not_a_failure() {
+    use m2tok_weights::cli::run_exe_reader_gone;
+    let d = std::env::temp_dir().join(format!("m2tok-cli-pipe-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    let fx = d.join("fixtures");
+    let model = d.join("model.gguf");
+    let (fx_s, model_s) = (fx.to_str().unwrap(), model.to_str().unwrap());
+    let no_panic = |args: &[&str]| {
+        let (code, err) = run_exe_reader_gone(Path::new(EXE), args).expect("run m2tok-model");
+        assert!(
+            code == Some(0) && !err.contains("panicked"),
+            "{args:?} into a closed pipe: exit {code:?}, stderr {err}"
+        );
+    };
+    no_panic(&["fixtures", fx_s, "3"]);
+    let part = |name: &str| fx.join(name).to_str().unwrap().to_owned();
+    let (m2tok, lm, vision) = (part("m2tok.safetensors"), part("lm"), part("vision"));
+    let (proj, tok) = (part("projectors.safetensors"), part("tokenizer.json"));
+    #[rustfmt::skip]
+    let convert = ["convert", "--m2tok", &m2tok, "--lm", &lm, "--vision", &vision,
+        "--projectors", &proj, "--tokenizer", &tok, "--out", model_s];
+    no_panic(&convert);
+    no_panic(&["verify", model_s]);
+    no_panic(&["inspect", model_s]);
+    // The file written while nobody read the report is whole.
+    let out = Command::new(EXE)
+        .args(["verify", model_s])
+        .output()
+        .expect("run m2tok-model");
+    assert!(out.status.success(), "{out:?}");
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -123,6 +123,11 @@ fn parse(p: &mut Parser) -> std::result::Result<Command<Args>, UsageError> {
     }))
 }
 
+/// One report line on stdout ([`cli::print_line`]: a reader that left is not a failure).
+fn print_line(text: &str) -> Result<()> {
+    cli::print_line(text).map_err(|e| m2tok_weights::WeightsError::io("<stdout>", e).into())
+}
+
 fn read(dir: &Path, name: &str) -> Result<NpyArray> {
     NpyArray::read(&dir.join(name))
 }
@@ -266,15 +271,15 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
             c.push(v / 1e3);
         }
     }
-    println!(
+    print_line(&format!(
         "model {model}: loaded in {load_ms:.1} ms; {} threads; AMX {} ({:.1} MB of weights packed as tiles); AVX-512 BF16 {}; int8 activations {}; {n} steps after one warm-up",
         policy.threads(),
         if policy.uses_amx() { "on" } else { "off" },
         policy.packed_weight_bytes() as f64 / 1e6,
         if policy.uses_bf16_dot() { "on" } else { "off" },
         if policy.uses_int8() { "on" } else { "off" }
-    );
-    println!("| stage | median ms | p99 ms |\n|---|---|---|");
+    ))?;
+    print_line("| stage | median ms | p99 ms |\n|---|---|---|")?;
     let names = [
         "preprocess",
         "vision tower",
@@ -287,7 +292,7 @@ fn bench_cmd(model: &str, a: Args) -> Result<()> {
     ];
     for (name, c) in names.iter().zip(cols.iter_mut()) {
         let (m, p) = med_p99(c);
-        println!("| {name} | {m:.3} | {p:.3} |");
+        print_line(&format!("| {name} | {m:.3} | {p:.3} |"))?;
     }
     Ok(())
 }
@@ -370,23 +375,23 @@ fn replay_cmd(model: &str, input: &Path, mut a: Args) -> Result<()> {
     }
     let (mp, _) = med_p99(&mut dec_plain);
     let (ms, _) = med_p99(&mut dec_spec);
-    println!(
+    print_line(&format!(
         "{n} observations from {}: answers identical to plain decoding in all {n}",
         input.display()
-    );
-    println!(
-        "| decoding | LM passes per step | drafted / accepted tokens | decode ms (median) |\n|---|---|---|---|"
-    );
-    println!(
+    ))?;
+    print_line(
+        "| decoding | LM passes per step | drafted / accepted tokens | decode ms (median) |\n|---|---|---|---|",
+    )?;
+    print_line(&format!(
         "| plain | {:.2} | — | {mp:.2} |",
         passes_plain as f64 / n as f64
-    );
-    println!(
+    ))?;
+    print_line(&format!(
         "| {drafter:?} draft (max {} slots per pass; {plain_steps} steps fell back to plain) | {:.2} | {drafted} / {accepted} ({:.1} %) | {ms:.2} |",
         a.opts.max_draft,
         passes_spec as f64 / n as f64,
         100.0 * accepted as f64 / drafted.max(1) as f64
-    );
+    ))?;
     Ok(())
 }
 

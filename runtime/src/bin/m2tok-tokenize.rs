@@ -116,6 +116,11 @@ impl<T> Shared<T> {
     }
 }
 
+/// One report line on stdout ([`cli::print_line`]: a reader that left is not a failure).
+fn print_line(text: &str) -> Result<()> {
+    cli::print_line(text).map_err(|e| m2tok_weights::WeightsError::io("<stdout>", e).into())
+}
+
 fn load_chunks(path: &Path, model: &M2Tok<'_>) -> Result<(usize, Vec<f32>)> {
     let c = model.config();
     let arr = NpyArray::read(path)?;
@@ -240,10 +245,10 @@ fn run(a: Args) -> Result<()> {
                 us.push(t.elapsed().as_secs_f64() * 1e6);
             }
             let s = m2tok_runtime::stats::Summary::of(&us);
-            println!(
+            print_line(&format!(
                 "{{\"chunks\": {}, \"median_us\": {:.1}, \"p99_us\": {:.1}, \"threads\": 1}}",
                 s.n, s.median, s.p99
-            );
+            ))?;
         }
         ("roundtrip", [input]) => {
             let (n, chunks) = load_chunks(Path::new(input), &model)?;
@@ -267,11 +272,11 @@ fn run(a: Args) -> Result<()> {
                         }
                     }
                 }
-                println!(
+                print_line(&format!(
                     "arm {arm}: mean L1 {:.6}, max {:.6} over {n} chunks",
                     sum / cnt.max(1) as f64,
                     max
-                );
+                ))?;
             }
         }
         // parse() admits only the commands above with their argument counts.

@@ -121,30 +121,33 @@ fn first([x]: [String; 1]) -> String {
     x
 }
 
+/// One report line on stdout ([`cli::print_line`]: a reader that left is not a failure).
+fn print_line(text: &str) -> Result<(), WeightsError> {
+    cli::print_line(text).map_err(|e| WeightsError::io("<stdout>", e))
+}
+
 fn convert_cmd(opts: &ConvertOptions) -> Result<(), WeightsError> {
     let report = convert::convert(opts)?;
     let mut by_type = std::collections::BTreeMap::new();
     for (_, t) in &report.written {
         *by_type.entry(t.name()).or_insert(0usize) += 1;
     }
-    println!(
+    let mut report_lines = vec![format!(
         "wrote {} ({} bytes): {} tensors {:?}",
         opts.out.display(),
         report.file_bytes,
         report.written.len(),
         by_type
-    );
+    )];
     if !report.skipped.is_empty() {
-        println!(
+        report_lines.push(format!(
             "skipped {} source tensors the runtime does not use, e.g. {:?}",
             report.skipped.len(),
             &report.skipped[..report.skipped.len().min(4)]
-        );
+        ));
     }
-    for n in &report.notes {
-        println!("note: {n}");
-    }
-    Ok(())
+    report_lines.extend(report.notes.iter().map(|n| format!("note: {n}")));
+    report_lines.iter().try_for_each(|l| print_line(l))
 }
 
 fn inspect_cmd(path: &str) -> Result<(), WeightsError> {
@@ -187,12 +190,11 @@ fn inspect_cmd(path: &str) -> Result<(), WeightsError> {
 
 fn verify_cmd(path: &str) -> Result<(), WeightsError> {
     let cfg: ModelConfig = convert::verify(std::path::Path::new(path))?;
-    println!(
+    print_line(&format!(
         "{path}: OK ({:?}; {} tensors with expected shapes, all values finite)",
         cfg.kind,
         cfg.expected_tensors().len()
-    );
-    Ok(())
+    ))
 }
 
 fn dump_cmd(path: &str, tensor: &str) -> Result<(), WeightsError> {
@@ -212,15 +214,14 @@ fn dump_cmd(path: &str, tensor: &str) -> Result<(), WeightsError> {
 
 fn fixtures_cmd(dir: &str, seed: u64) -> Result<(), WeightsError> {
     let p = m2tok_weights::fixtures::write_tiny_vla(std::path::Path::new(dir), seed)?;
-    println!(
+    print_line(&format!(
         "m2tok={} lm={} vision={} projectors={} tokenizer={}",
         p.m2tok.display(),
         p.lm.display(),
         p.vision.display(),
         p.projectors.display(),
         p.tokenizer.display()
-    );
-    Ok(())
+    ))
 }
 
 fn main() -> ExitCode {

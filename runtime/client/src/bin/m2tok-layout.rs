@@ -16,8 +16,7 @@ fn parse_args() -> Option<ExitCode> {
     match p.next() {
         Ok(None) => None,
         Ok(Some(lexopt::Arg::Long("help") | lexopt::Arg::Short('h'))) => {
-            println!("{USAGE}");
-            Some(ExitCode::SUCCESS)
+            Some(print_lines(&[USAGE.to_owned()]))
         }
         Ok(Some(arg)) => {
             eprintln!("m2tok-layout: {}\n{USAGE}", arg.unexpected());
@@ -30,17 +29,34 @@ fn parse_args() -> Option<ExitCode> {
     }
 }
 
+/// Writes `lines` to stdout; a reader that left early (`| head -1`) is not a failure (this
+/// crate keeps to the project's CLI conventions without linking `m2tok_weights::cli`).
+fn print_lines(lines: &[String]) -> ExitCode {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match lines.iter().try_for_each(|l| writeln!(out, "{l}")) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            eprintln!("m2tok-layout: <stdout>: {e}");
+            ExitCode::FAILURE
+        }
+        _ => ExitCode::SUCCESS,
+    }
+}
+
 fn main() -> ExitCode {
     if let Some(code) = parse_args() {
         return code;
     }
-    for (name, offset, size) in m2tok_client::msg::layout_table() {
-        println!("{{\"field\": \"{name}\", \"offset\": {offset}, \"size\": {size}}}");
-    }
-    println!(
+    let mut lines: Vec<String> = m2tok_client::msg::layout_table()
+        .into_iter()
+        .map(|(name, offset, size)| {
+            format!("{{\"field\": \"{name}\", \"offset\": {offset}, \"size\": {size}}}")
+        })
+        .collect();
+    lines.push(format!(
         "{{\"field\": \"version\", \"offset\": {}, \"size\": 0}}",
         m2tok_client::msg::LAYOUT_VERSION
-    );
+    ));
     // The codes come from their enums (`m2tok_client::codes`), so the Python mirror is
     // checked against the enums themselves.
     let mut consts: Vec<(String, u64)> = Vec::new();
@@ -67,8 +83,10 @@ fn main() -> ExitCode {
             m2tok_client::msg::daemon_timeout_ns(period),
         );
     }
-    for (name, value) in consts {
-        println!("{{\"const\": \"{name}\", \"value\": {value}}}");
-    }
-    ExitCode::SUCCESS
+    lines.extend(
+        consts
+            .into_iter()
+            .map(|(name, value)| format!("{{\"const\": \"{name}\", \"value\": {value}}}")),
+    );
+    print_lines(&lines)
 }
