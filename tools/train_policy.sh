@@ -133,11 +133,12 @@ MUJOCO_GL=egl .venv-sim/bin/python tools/sim/replay_chunks.py "$dir/replay" --m2
     2> >(grep -v GLFW >&2)
 
 # convert_policy MODEL_DIR OUT.gguf TYPE_FLAGS...: the trained model as the runtime's file; an
-# existing one is kept only while this runtime still reads it (verify).
+# existing one is kept only while it is newer than the model (a run re-entered with another
+# continuation or DAgger round has a new final model) and this runtime still reads it (verify).
 convert_policy() {
     local model=$1 out=$2
     shift 2
-    { [ -f "$out" ] && $bin/m2tok-model verify "$out" >/dev/null 2>&1; } ||
+    { [ "$out" -nt "$model/vla.json" ] && $bin/m2tok-model verify "$out" >/dev/null 2>&1; } ||
         $bin/m2tok-model convert --m2tok "$model/m2tok.safetensors" --lm "$model/lm" \
         --vision "$model/vision" --projectors "$model/projectors.safetensors" --tokenizer "$model/tokenizer.json" \
         --chunk-len "$chunk_len" --decode "$decode" --anchor "$anchor" --out "$out" "$@" >/dev/null
