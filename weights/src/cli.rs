@@ -179,13 +179,17 @@ pub fn one_positional(p: &mut Parser, what: &str) -> Result<Command<String>, Usa
     Ok(Command::Run(x))
 }
 
+/// `exe` with `args` and no stdin, as the conformance checks run it.
+fn exe_command(exe: &Path, args: &[&str]) -> std::process::Command {
+    let mut c = std::process::Command::new(exe);
+    c.args(args).stdin(std::process::Stdio::null());
+    c
+}
+
 /// Runs `exe` with `args` and returns (exit code, stdout, stderr); `None` for the code if a
 /// signal ended it.
 fn run_exe(exe: &Path, args: &[&str]) -> std::io::Result<(Option<i32>, String, String)> {
-    let out = std::process::Command::new(exe)
-        .args(args)
-        .stdin(std::process::Stdio::null())
-        .output()?;
+    let out = exe_command(exe, args).output()?;
     Ok((
         out.status.code(),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -198,9 +202,7 @@ fn run_exe(exe: &Path, args: &[&str]) -> std::io::Result<(Option<i32>, String, S
 pub fn run_exe_reader_gone(exe: &Path, args: &[&str]) -> std::io::Result<(Option<i32>, String)> {
     let (reader, writer) = std::io::pipe()?;
     drop(reader);
-    let out = std::process::Command::new(exe)
-        .args(args)
-        .stdin(std::process::Stdio::null())
+    let out = exe_command(exe, args)
         .stdout(writer)
         .stderr(std::process::Stdio::piped())
         .output()?;
